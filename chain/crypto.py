@@ -1,0 +1,59 @@
+"""Ed25519 signatures over canonical sign inputs.
+
+Keys travel as lowercase hex of their 32 raw bytes; signatures as hex of 64 bytes. Signing
+is deterministic (RFC 8032), so the same key and message give the same signature on every
+peer. Key *generation* needs randomness and lives in the shell (``chain.keys``).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from cryptography.exceptions import InvalidSignature as _CryptoInvalidSignature
+from cryptography.hazmat.primitives.asymmetric.ed25519 import (
+    Ed25519PrivateKey,
+    Ed25519PublicKey,
+)
+
+from chain.exceptions import InvalidSignature
+
+_HEX64 = re.compile(r"^[0-9a-f]{64}$")
+_HEX128 = re.compile(r"^[0-9a-f]{128}$")
+
+
+@dataclass(frozen=True, slots=True)
+class Signer:
+    """A daemon's signing identity: its name and its private key."""
+
+    name: str
+    private_key: Ed25519PrivateKey
+
+    @classmethod
+    def from_seed(cls, name: str, seed: bytes) -> Signer:
+        return cls(name, Ed25519PrivateKey.from_private_bytes(seed))
+
+    @property
+    def public_key(self) -> str:
+        return self.private_key.public_key().public_bytes_raw().hex()
+
+    def sign(self, message: bytes) -> str:
+        return self.private_key.sign(message).hex()
+
+
+def is_public_key(text: object) -> bool:
+    return isinstance(text, str) and bool(_HEX64.match(text))
+
+
+def verify(public_key: str, signature: object, message: bytes) -> None:
+    """Raise ``InvalidSignature`` unless ``signature`` signs ``message`` under ``public_key``."""
+    if not is_public_key(public_key):
+        raise InvalidSignature("public key is not 64 hex digits")
+    if not isinstance(signature, str) or not _HEX128.match(signature):
+        raise InvalidSignature("signature is not 128 hex digits")
+    try:
+        Ed25519PublicKey.from_public_bytes(bytes.fromhex(public_key)).verify(
+            bytes.fromhex(signature), message
+        )
+    except (_CryptoInvalidSignature, ValueError) as exc:
+        raise InvalidSignature("signature does not verify") from exc

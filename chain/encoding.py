@@ -1,0 +1,140 @@
+"""Canonical encoding of signed data.
+
+Everything that is hashed or signed is encoded as RFC 8785 JSON (the JSON Canonicalization
+Scheme): object keys sorted by UTF-16 code units, no insignificant white space, one
+spelling per string. Signed data never holds floats: amounts are integers in fixed units
+(thousandths, see ``to_milli``). ``decode`` rejects input that is not already canonical, so
+that a message has exactly one byte form and one hash.
+
+Sign inputs start with a domain tag (``flotilla/v1/tx``, ``flotilla/v1/block``,
+``flotilla/v1/vote``, ``flotilla/v1/peer``, ``flotilla/v1/invite``) and a NUL byte, so that
+a signature over one kind of message can never be replayed as another.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from decimal import ROUND_HALF_EVEN, Decimal, InvalidOperation
+from typing import Any
+
+import rfc8785
+
+from chain.exceptions import EncodingError
+
+JsonValue = Any
+
+MAX_INT = 2**53 - 1
+TAG_TX = b"flotilla/v1/tx"
+TAG_BLOCK = b"flotilla/v1/block"
+TAG_VOTE = b"flotilla/v1/vote"
+TAG_PEER = b"flotilla/v1/peer"
+TAG_INVITE = b"flotilla/v1/invite"
+
+
+def _check(value: JsonValue, depth: int = 0) -> None:
+    if depth > 64:
+        raise EncodingError("value nested deeper than 64 levels")
+    if value is None or isinstance(value, bool | str):
+        return
+    if isinstance(value, int):
+        if abs(value) > MAX_INT:
+            raise EncodingError(f"integer {value} outside ±2^53-1")
+        return
+    if isinstance(value, float):
+        raise EncodingError("floats are not allowed in signed data; use integer milli-units")
+    if isinstance(value, list | tuple):
+        for item in value:
+            _check(item, depth + 1)
+        return
+    if isinstance(value, dict):
+        for key, item in value.items():
+            if not isinstance(key, str):
+                raise EncodingError("object keys must be strings")
+            _check(item, depth + 1)
+        return
+    raise EncodingError(f"type {type(value).__name__} cannot be encoded")
+
+
+def encode(value: JsonValue) -> bytes:
+    """Canonical bytes of a JSON value (RFC 8785); floats and big integers are refused."""
+    _check(value)
+    try:
+        return bytes(rfc8785.dumps(value))
+    except Exception as exc:  # rfc8785 raises its own error types
+        raise EncodingError(str(exc)) from exc
+
+
+def decode(data: bytes, *, max_size: int) -> JsonValue:
+    """Parse canonical JSON; refuse oversized, malformed or non-canonical input."""
+    if len(data) > max_size:
+        raise EncodingError(f"message of {len(data)} bytes exceeds {max_size}")
+    try:
+        value = json.loads(data.decode("utf-8"), parse_float=_refuse_float)
+    except EncodingError:
+        raise
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise EncodingError(f"not JSON: {exc}") from exc
+    if encode(value) != data:
+        raise EncodingError("not in canonical form (RFC 8785)")
+    return value
+
+
+def _refuse_float(text: str) -> float:
+    raise EncodingError(f"float {text} in signed data")
+
+
+def sha256_hex(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def hash_value(value: JsonValue) -> str:
+    """Hex SHA-256 of a value's canonical encoding."""
+    return sha256_hex(encode(value))
+
+
+def sign_input(tag: bytes, value: JsonValue) -> bytes:
+    return tag + b"\x00" + encode(value)
+
+
+def merkle_root(leaves: list[str]) -> str:
+    """Binary Merkle root over hex hashes (the last one is paired with itself when odd).
+
+    The empty list has the hash of the empty string as its root. Leaves and nodes carry
+    different prefixes so that a node can never pass for a leaf.
+    """
+    if not leaves:
+        return sha256_hex(b"")
+    level = [hashlib.sha256(b"\x00" + bytes.fromhex(leaf)).digest() for leaf in leaves]
+    while len(level) > 1:
+        if len(level) % 2:
+            level.append(level[-1])
+        level = [
+            hashlib.sha256(b"\x01" + level[i] + level[i + 1]).digest()
+            for i in range(0, len(level), 2)
+        ]
+    return level[0].hex()
+
+
+def to_milli(number: int | float | str | Decimal) -> int:
+    """A user-facing amount in thousandths, rounded half to even; refuses NaN and infinity."""
+    if isinstance(number, bool):
+        raise EncodingError("a boolean is not an amount")
+    if isinstance(number, float) and not math.isfinite(number):
+        raise EncodingError("amount must be finite")
+    try:
+        scaled = (Decimal(str(number)) * 1000).quantize(Decimal(1), rounding=ROUND_HALF_EVEN)
+    except InvalidOperation as exc:
+        raise EncodingError(f"not a number: {number!r}") from exc
+    value = int(scaled)
+    if abs(value) > MAX_INT:
+        raise EncodingError(f"amount {number} too large")
+    return value
+
+
+def from_milli(value: int) -> float | int:
+    """The user-facing number for an amount in thousandths (an int when whole)."""
+    if value % 1000 == 0:
+        return value // 1000
+    return value / 1000

@@ -1,0 +1,47 @@
+"""Errors raised by the chain package.
+
+ChainError
+├── EncodingError        bytes or values that are not canonical signed data
+├── InvalidSignature     a signature does not verify under the claimed key
+├── InvalidTransaction   a transaction breaks a chain rule (membership, sequence, kind)
+├── InvalidBlock         a block or its commit certificate breaks a chain rule
+├── TermSyntaxError      a paper-notation term does not parse (carries the position)
+├── StorageError         the chain store failed (translated from sqlite3)
+└── UnknownChain         no chain with that id on this node
+"""
+
+from __future__ import annotations
+
+
+class ChainError(Exception):
+    """Base of every error the chain package raises."""
+
+
+class EncodingError(ChainError):
+    pass
+
+
+class InvalidSignature(ChainError):
+    pass
+
+
+class InvalidTransaction(ChainError):
+    pass
+
+
+class InvalidBlock(ChainError):
+    pass
+
+
+class TermSyntaxError(ChainError):
+    def __init__(self, message: str, position: int) -> None:
+        super().__init__(f"{message} at position {position}")
+        self.position = position
+
+
+class StorageError(ChainError):
+    pass
+
+
+class UnknownChain(ChainError):
+    pass

@@ -1,0 +1,417 @@
+"""The chain's values: transactions, blocks, commit certificates and the ledger state.
+
+All values are frozen. Their wire form is canonical JSON (``chain.encoding``); each class
+has ``to_json`` and a ``from_json`` that checks shape only (signatures and chain rules are
+checked by ``chain.rules``). ``ChainState`` is the state every peer derives from the same
+blocks: membership, per-sender sequence numbers, the mission (regions, roles, tasks) and the
+bid book. Its mappings are never mutated once built; ``chain.rules`` builds new ones.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, NewType
+
+from chain.encoding import TAG_TX, JsonValue, hash_value, sign_input
+from chain.exceptions import EncodingError
+
+ChainId = NewType("ChainId", str)
+TxId = NewType("TxId", str)
+BlockHash = NewType("BlockHash", str)
+
+NAME_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+ID_RE = re.compile(r"^[A-Za-z0-9_.:-]{1,64}$")
+ZERO_HASH = "0" * 64
+PROTOCOL_VERSION = 1
+KIND_ORGANISATION = "organisation"
+KIND_ROBOT = "robot"
+
+
+def is_name(text: object) -> bool:
+    return isinstance(text, str) and bool(NAME_RE.match(text))
+
+
+def is_id(text: object) -> bool:
+    return isinstance(text, str) and bool(ID_RE.match(text))
+
+
+def _want(obj: object, keys: set[str], what: str) -> dict[str, Any]:
+    if not isinstance(obj, dict):
+        raise EncodingError(f"{what} must be an object")
+    if set(obj) != keys:
+        raise EncodingError(f"{what} must have exactly the fields {sorted(keys)}")
+    return obj
+
+
+@dataclass(frozen=True, slots=True)
+class Member:
+    name: str
+    key: str
+    kind: str
+
+    def to_json(self) -> dict[str, str]:
+        return {"name": self.name, "key": self.key, "kind": self.kind}
+
+
+@dataclass(frozen=True, slots=True)
+class Tx:
+    """A signed transaction. Its id is the hash of the unsigned body (signatures are not
+    unique in Ed25519), and replays are caught by ``(sender, seq)``."""
+
+    chain_id: str
+    sender: str
+    seq: int
+    payload: Mapping[str, JsonValue]
+    signature: str
+
+    def body(self) -> dict[str, JsonValue]:
+        return {
+            "chain": self.chain_id,
+            "sender": self.sender,
+            "seq": self.seq,
+            "payload": dict(self.payload),
+        }
+
+    @property
+    def tx_id(self) -> str:
+        return hash_value(self.body())
+
+    @property
+    def kind(self) -> str:
+        return str(self.payload.get("kind"))
+
+    def sign_input(self) -> bytes:
+        return sign_input(TAG_TX, self.body())
+
+    def to_json(self) -> dict[str, JsonValue]:
+        return {"body": self.body(), "signature": self.signature}
+
+    @classmethod
+    def from_json(cls, obj: object) -> Tx:
+        top = _want(obj, {"body", "signature"}, "transaction")
+        body = _want(top["body"], {"chain", "sender", "seq", "payload"}, "transaction body")
+        if not isinstance(body["chain"], str) or not is_name(body["sender"]):
+            raise EncodingError("transaction chain or sender malformed")
+        seq = body["seq"]
+        if not isinstance(seq, int) or isinstance(seq, bool) or seq < 1:
+            raise EncodingError("transaction seq must be a positive integer")
+        if not isinstance(body["payload"], dict):
+            raise EncodingError("transaction payload must be an object")
+        if not isinstance(top["signature"], str):
+            raise EncodingError("transaction signature must be a string")
+        return cls(body["chain"], body["sender"], seq, body["payload"], top["signature"])
+
+
+@dataclass(frozen=True, slots=True)
+class Genesis:
+    """What a chain is: its name, creator, validators. The chain id is derived from it."""
+
+    name: str
+    creator: Member
+    validators: tuple[str, ...]
+    created_ms: int
+    nonce: str
+
+    def to_json(self) -> dict[str, JsonValue]:
+        return {
+            "name": self.name,
+            "creator": self.creator.to_json(),
+            "validators": list(self.validators),
+            "created_ms": self.created_ms,
+            "nonce": self.nonce,
+        }
+
+    @property
+    def chain_id(self) -> str:
+        return f"{self.name}-{hash_value(self.to_json())[:24]}"
+
+    @classmethod
+    def from_json(cls, obj: object) -> Genesis:
+        g = _want(obj, {"name", "creator", "validators", "created_ms", "nonce"}, "genesis")
+        c = _want(g["creator"], {"name", "key", "kind"}, "genesis creator")
+        if not is_name(g["name"]) or not is_name(c["name"]) or not isinstance(c["key"], str):
+            raise EncodingError("genesis name or creator malformed")
+        vals = g["validators"]
+        if not isinstance(vals, list) or not vals or not all(is_name(v) for v in vals):
+            raise EncodingError("genesis validators malformed")
+        if not isinstance(g["created_ms"], int) or not isinstance(g["nonce"], str):
+            raise EncodingError("genesis created_ms or nonce malformed")
+        creator = Member(c["name"], c["key"], str(c["kind"]))
+        return cls(g["name"], creator, tuple(vals), g["created_ms"], g["nonce"])
+
+
+HEADER_FIELDS = {
+    "version",
+    "chain",
+    "height",
+    "round",
+    "parent",
+    "timestamp_ms",
+    "proposer",
+    "validators_hash",
+    "tx_root",
+    "state_root",
+    "parent_commit",
+}
+
+
+@dataclass(frozen=True, slots=True)
+class BlockHeader:
+    version: int
+    chain_id: str
+    height: int
+    round: int
+    parent: str
+    timestamp_ms: int
+    proposer: str
+    validators_hash: str
+    tx_root: str
+    state_root: str
+    parent_commit: str
+
+    def to_json(self) -> dict[str, JsonValue]:
+        return {
+            "version": self.version,
+            "chain": self.chain_id,
+            "height": self.height,
+            "round": self.round,
+            "parent": self.parent,
+            "timestamp_ms": self.timestamp_ms,
+            "proposer": self.proposer,
+            "validators_hash": self.validators_hash,
+            "tx_root": self.tx_root,
+            "state_root": self.state_root,
+            "parent_commit": self.parent_commit,
+        }
+
+    @property
+    def block_hash(self) -> str:
+        return hash_value(self.to_json())
+
+    @classmethod
+    def from_json(cls, obj: object) -> BlockHeader:
+        h = _want(obj, HEADER_FIELDS, "block header")
+        for key in ("version", "height", "round", "timestamp_ms"):
+            if not isinstance(h[key], int) or isinstance(h[key], bool) or h[key] < 0:
+                raise EncodingError(f"header {key} must be a non-negative integer")
+        for key in ("chain", "parent", "proposer", "validators_hash", "tx_root", "state_root"):
+            if not isinstance(h[key], str):
+                raise EncodingError(f"header {key} must be a string")
+        if not isinstance(h["parent_commit"], str):
+            raise EncodingError("header parent_commit must be a string")
+        return cls(
+            h["version"],
+            h["chain"],
+            h["height"],
+            h["round"],
+            h["parent"],
+            h["timestamp_ms"],
+            h["proposer"],
+            h["validators_hash"],
+            h["tx_root"],
+            h["state_root"],
+            h["parent_commit"],
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class Commit:
+    """A quorum certificate: validators' signatures over (chain, height, round, block)."""
+
+    height: int
+    round: int
+    block_hash: str
+    signatures: Mapping[str, str]
+
+    def to_json(self) -> dict[str, JsonValue]:
+        return {
+            "height": self.height,
+            "round": self.round,
+            "block": self.block_hash,
+            "signatures": dict(sorted(self.signatures.items())),
+        }
+
+    @property
+    def commit_hash(self) -> str:
+        return hash_value(self.to_json())
+
+    @classmethod
+    def from_json(cls, obj: object) -> Commit:
+        c = _want(obj, {"height", "round", "block", "signatures"}, "commit")
+        if not isinstance(c["height"], int) or not isinstance(c["round"], int):
+            raise EncodingError("commit height and round must be integers")
+        sigs = c["signatures"]
+        if not isinstance(c["block"], str) or not isinstance(sigs, dict):
+            raise EncodingError("commit block or signatures malformed")
+        if not all(isinstance(k, str) and isinstance(v, str) for k, v in sigs.items()):
+            raise EncodingError("commit signatures malformed")
+        return cls(c["height"], c["round"], c["block"], dict(sigs))
+
+
+def vote_body(chain_id: str, height: int, round_: int, block_hash: str) -> dict[str, JsonValue]:
+    return {"chain": chain_id, "height": height, "round": round_, "block": block_hash}
+
+
+@dataclass(frozen=True, slots=True)
+class Block:
+    header: BlockHeader
+    txs: tuple[Tx, ...]
+    genesis: Genesis | None = None
+
+    @property
+    def height(self) -> int:
+        return self.header.height
+
+    @property
+    def block_hash(self) -> str:
+        return self.header.block_hash
+
+    def to_json(self) -> dict[str, JsonValue]:
+        out: dict[str, JsonValue] = {
+            "header": self.header.to_json(),
+            "txs": [tx.to_json() for tx in self.txs],
+        }
+        if self.genesis is not None:
+            out["genesis"] = self.genesis.to_json()
+        return out
+
+    @classmethod
+    def from_json(cls, obj: object) -> Block:
+        if not isinstance(obj, dict) or not {"header", "txs"} <= set(obj) <= {
+            "header",
+            "txs",
+            "genesis",
+        }:
+            raise EncodingError("block must have header, txs and optionally genesis")
+        if not isinstance(obj["txs"], list):
+            raise EncodingError("block txs must be a list")
+        genesis = Genesis.from_json(obj["genesis"]) if "genesis" in obj else None
+        txs = tuple(Tx.from_json(t) for t in obj["txs"])
+        return cls(BlockHeader.from_json(obj["header"]), txs, genesis)
+
+
+@dataclass(frozen=True, slots=True)
+class CommittedBlock:
+    """A block with the certificate that makes it final."""
+
+    block: Block
+    commit: Commit
+
+    def to_json(self) -> dict[str, JsonValue]:
+        return {"block": self.block.to_json(), "commit": self.commit.to_json()}
+
+    @classmethod
+    def from_json(cls, obj: object) -> CommittedBlock:
+        top = _want(obj, {"block", "commit"}, "committed block")
+        return cls(Block.from_json(top["block"]), Commit.from_json(top["commit"]))
+
+
+@dataclass(frozen=True, slots=True)
+class Leaf:
+    """An atomic task as the allocation sees it."""
+
+    id: str
+    name: str
+    region: str
+    role: str
+    reward_milli: int
+    root: str
+
+
+@dataclass(frozen=True, slots=True)
+class TaskNode:
+    """A task of the mission tree (paper §2.1): AT, DS, CN or CM."""
+
+    id: str
+    name: str
+    type: str
+    region: str | None = None
+    role: str | None = None
+    reward_milli: int = 0
+    subtasks: tuple[TaskNode, ...] = ()
+
+    def to_json(self) -> dict[str, JsonValue]:
+        out: dict[str, JsonValue] = {"id": self.id, "name": self.name, "type": self.type}
+        if self.type == "AT":
+            out["region"] = self.region
+            out["role"] = self.role
+            out["reward_milli"] = self.reward_milli
+        else:
+            out["subtasks"] = [s.to_json() for s in self.subtasks]
+        return out
+
+    def walk(self) -> list[TaskNode]:
+        nodes = [self]
+        for sub in self.subtasks:
+            nodes.extend(sub.walk())
+        return nodes
+
+    def leaves(self) -> list[TaskNode]:
+        return [n for n in self.walk() if n.type == "AT"]
+
+
+@dataclass(frozen=True, slots=True)
+class ChainState:
+    """The ledger state after a block: what every honest peer derives from the same chain."""
+
+    chain_id: str
+    genesis: Genesis
+    height: int
+    head_hash: str
+    head_timestamp_ms: int
+    head_commit: str
+    members: Mapping[str, Member]
+    seqs: Mapping[str, int]
+    regions: Mapping[str, tuple[int, int]] = field(default_factory=dict)
+    roles: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+    tasks: Mapping[str, TaskNode] = field(default_factory=dict)
+    leaves: Mapping[str, Leaf] = field(default_factory=dict)
+    bids: Mapping[str, Mapping[str, int]] = field(default_factory=dict)
+    done: Mapping[str, str] = field(default_factory=dict)
+    last_change: int = 0
+    agreed: frozenset[str] = frozenset()
+    tx_count: int = 0
+
+    @property
+    def validators(self) -> tuple[str, ...]:
+        return self.genesis.validators
+
+    @property
+    def creator(self) -> str:
+        return self.genesis.creator.name
+
+    def robots(self) -> list[str]:
+        return sorted(n for n, m in self.members.items() if m.kind == KIND_ROBOT)
+
+    def node_ids(self) -> set[str]:
+        ids: set[str] = set()
+        for task in self.tasks.values():
+            ids.update(n.id for n in task.walk())
+        return ids
+
+    def to_json(self) -> dict[str, JsonValue]:
+        """Everything the state root commits to (the head hash excepted: it names the block
+        whose header carries the root)."""
+        return {
+            "chain": self.chain_id,
+            "height": self.height,
+            "members": [m.to_json() for m in sorted(self.members.values(), key=_by_name)],
+            "seqs": dict(sorted(self.seqs.items())),
+            "regions": {k: list(v) for k, v in sorted(self.regions.items())},
+            "roles": {k: list(v) for k, v in sorted(self.roles.items())},
+            "tasks": [t.to_json() for t in self.tasks.values()],
+            "bids": {k: dict(sorted(v.items())) for k, v in sorted(self.bids.items()) if v},
+            "done": dict(sorted(self.done.items())),
+            "last_change": self.last_change,
+            "agreed": sorted(self.agreed),
+        }
+
+    @property
+    def state_root(self) -> str:
+        return hash_value(self.to_json())
+
+
+def _by_name(member: Member) -> str:
+    return member.name

@@ -1,0 +1,192 @@
+"""Shapes of transaction payloads, by kind.
+
+A payload is a JSON object with a ``kind``. ``validate_payload_shape`` checks the fields
+of its kind and nothing else (no state): the stateful rules (who may send it, what it
+refers to) are in ``chain.rules``. Amounts are integers in thousandths (``*_milli``).
+
+    kind      sender        fields
+    share     organisation  members: [{name, key, kind: "robot"}]
+    region    organisation  name, position_milli: [x, y]
+    role      organisation  name, capabilities: [str]
+    task      organisation  task: a task tree (AT, DS, CN, CM)
+    bid       robot         task (a leaf id), value_milli, robot (= sender)
+    withdraw  robot         task, robot (= sender)
+    agree     robot         basis: the height of the last change the robot has seen
+    done      robot         task, robot (= sender)
+    note      any member    data: any JSON (kept, not interpreted)
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from chain.crypto import is_public_key
+from chain.encoding import MAX_INT, JsonValue, encode
+from chain.exceptions import EncodingError, InvalidTransaction
+from chain.model import KIND_ROBOT, TaskNode, is_id, is_name
+
+ORG_KINDS = frozenset({"share", "region", "role", "task"})
+ROBOT_KINDS = frozenset({"bid", "withdraw", "agree", "done"})
+ANY_KINDS = frozenset({"note"})
+KINDS = ORG_KINDS | ROBOT_KINDS | ANY_KINDS
+TASK_TYPES = ("AT", "DS", "CN", "CM")
+MAX_TASK_NODES = 2000
+MAX_TASK_DEPTH = 16
+MAX_NOTE_BYTES = 16_384
+
+_FIELDS: dict[str, set[str]] = {
+    "share": {"members"},
+    "region": {"name", "position_milli"},
+    "role": {"name", "capabilities"},
+    "task": {"task"},
+    "bid": {"task", "value_milli", "robot"},
+    "withdraw": {"task", "robot"},
+    "agree": {"basis"},
+    "done": {"task", "robot"},
+    "note": {"data"},
+}
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and abs(value) <= MAX_INT
+
+
+def validate_payload_shape(payload: dict[str, Any]) -> None:
+    """Raise ``InvalidTransaction`` unless the payload has the fields of its kind."""
+    kind = payload.get("kind")
+    if kind not in KINDS:
+        raise InvalidTransaction(f"unknown payload kind {kind!r}; known: {sorted(KINDS)}")
+    want = _FIELDS[str(kind)] | {"kind"}
+    if set(payload) != want:
+        extra, missing = set(payload) - want, want - set(payload)
+        raise InvalidTransaction(
+            f"{kind} payload fields wrong (missing {sorted(missing)}, unexpected {sorted(extra)})"
+        )
+    check = _CHECKS[str(kind)]
+    check(payload)
+
+
+def _share(p: dict[str, Any]) -> None:
+    members = p["members"]
+    if not isinstance(members, list) or not members:
+        raise InvalidTransaction("share needs a non-empty list of members")
+    names = set()
+    for m in members:
+        if not isinstance(m, dict) or set(m) != {"name", "key", "kind"}:
+            raise InvalidTransaction("each shared member is {name, key, kind}")
+        if not is_name(m["name"]) or not is_public_key(m["key"]) or m["kind"] != KIND_ROBOT:
+            raise InvalidTransaction(f"shared member {m.get('name')!r} malformed")
+        names.add(m["name"])
+    if len(names) != len(members):
+        raise InvalidTransaction("share lists a member twice")
+
+
+def _region(p: dict[str, Any]) -> None:
+    pos = p["position_milli"]
+    if not is_id(p["name"]):
+        raise InvalidTransaction(f"region name {p['name']!r} is not a valid id")
+    if not isinstance(pos, list) or len(pos) != 2 or not all(_is_int(c) for c in pos):
+        raise InvalidTransaction("region position_milli must be [x, y] integers")
+
+
+def _role(p: dict[str, Any]) -> None:
+    caps = p["capabilities"]
+    if not is_id(p["name"]):
+        raise InvalidTransaction(f"role name {p['name']!r} is not a valid id")
+    if not isinstance(caps, list) or not caps or not all(is_id(c) for c in caps):
+        raise InvalidTransaction("role capabilities must be a non-empty list of ids")
+    if len(set(caps)) != len(caps):
+        raise InvalidTransaction("role lists a capability twice")
+
+
+def _task(p: dict[str, Any]) -> None:
+    parse_task(p["task"])
+
+
+def _bid(p: dict[str, Any]) -> None:
+    _task_robot(p)
+    value = p["value_milli"]
+    if not _is_int(value) or value <= 0:
+        raise InvalidTransaction("bid value_milli must be a positive integer")
+
+
+def _task_robot(p: dict[str, Any]) -> None:
+    if not is_id(p["task"]) or not is_name(p["robot"]):
+        raise InvalidTransaction("task or robot malformed")
+
+
+def _agree(p: dict[str, Any]) -> None:
+    if not _is_int(p["basis"]) or p["basis"] < 0:
+        raise InvalidTransaction("agree basis must be a non-negative height")
+
+
+def _note(p: dict[str, Any]) -> None:
+    try:
+        size = len(encode(p["data"]))
+    except EncodingError as exc:
+        raise InvalidTransaction(f"note data: {exc}") from exc
+    if size > MAX_NOTE_BYTES:
+        raise InvalidTransaction(f"note data of {size} bytes exceeds {MAX_NOTE_BYTES}")
+
+
+_CHECKS = {
+    "share": _share,
+    "region": _region,
+    "role": _role,
+    "task": _task,
+    "bid": _bid,
+    "withdraw": _task_robot,
+    "agree": _agree,
+    "done": _task_robot,
+    "note": _note,
+}
+
+
+def parse_task(obj: JsonValue) -> TaskNode:
+    """A task tree from its payload form; every node is checked, ids must be unique."""
+    seen: set[str] = set()
+    count = [0]
+    return _parse_node(obj, 0, seen, count)
+
+
+def _parse_node(obj: JsonValue, depth: int, seen: set[str], count: list[int]) -> TaskNode:
+    if depth >= MAX_TASK_DEPTH:
+        raise InvalidTransaction(f"task tree deeper than {MAX_TASK_DEPTH} levels")
+    count[0] += 1
+    if count[0] > MAX_TASK_NODES:
+        raise InvalidTransaction(f"task tree has more than {MAX_TASK_NODES} nodes")
+    if not isinstance(obj, dict):
+        raise InvalidTransaction("a task must be an object")
+    tid, ttype = obj.get("id"), obj.get("type")
+    if not isinstance(tid, str) or not is_id(tid):
+        raise InvalidTransaction(f"task id {tid!r} is not a valid id ([A-Za-z0-9_.:-]{{1,64}})")
+    if tid in seen:
+        raise InvalidTransaction(f"task id {tid!r} appears twice")
+    seen.add(tid)
+    if ttype not in TASK_TYPES:
+        raise InvalidTransaction(f"task {tid}: type {ttype!r} is not one of {list(TASK_TYPES)}")
+    name = obj.get("name")
+    if not isinstance(name, str) or not is_id(name):
+        raise InvalidTransaction(f"task {tid}: name {name!r} is not a valid id")
+    if ttype == "AT":
+        if set(obj) != {"id", "name", "type", "region", "role", "reward_milli"}:
+            raise InvalidTransaction(
+                f"task {tid}: an AT task has id, name, type, region, role, reward_milli"
+            )
+        region, role, reward = obj["region"], obj["role"], obj["reward_milli"]
+        if not isinstance(region, str) or not isinstance(role, str):
+            raise InvalidTransaction(f"task {tid}: region and role must be ids")
+        if not is_id(region) or not is_id(role):
+            raise InvalidTransaction(f"task {tid}: region and role must be ids")
+        if not _is_int(reward):
+            raise InvalidTransaction(f"task {tid}: reward_milli must be an integer")
+        return TaskNode(tid, name, "AT", region=region, role=role, reward_milli=reward)
+    if set(obj) != {"id", "name", "type", "subtasks"}:
+        raise InvalidTransaction(f"task {tid}: a {ttype} task has id, name, type, subtasks")
+    subs = obj["subtasks"]
+    if not isinstance(subs, list) or not subs:
+        raise InvalidTransaction(f"task {tid}: a {ttype} task needs at least one subtask")
+    children = tuple(_parse_node(s, depth + 1, seen, count) for s in subs)
+    if ttype == "DS" and any(c.type not in ("AT", "DS") for c in children):
+        raise InvalidTransaction(f"task {tid}: a DS task's subtasks must be AT or DS")
+    return TaskNode(tid, name, ttype, subtasks=children)

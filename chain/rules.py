@@ -1,0 +1,537 @@
+"""The chain rules: which transactions and blocks are valid, and what they do to the state.
+
+One function per rule. ``apply_tx`` and ``apply_block`` either apply whole or raise and
+leave the state as it was (they work on a draft copy). The clock is an argument
+(``timestamp_ms``), keys are arguments (``Signer``); nothing here does IO.
+
+Consensus is proof of authority: the genesis names the validators, a block is final when
+signed by a quorum of them (``quorum``), and the proposer at a height is
+``validators[(height + round) % n]``. With the default single validator (the creator) the
+quorum is one signature. Auction deadlines are heights, never wall-clock times.
+
+Allocation bookkeeping kept here because it is part of the replicated state:
+``last_change`` is the height of the last block that changed the mission, membership or
+bid book; a robot's ``agree`` counts only when its ``basis`` equals it; any change clears
+the agreements. Winner of a leaf: the highest bid, ties to the smaller robot name.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field, replace
+from enum import Enum
+from typing import Any
+
+from chain.crypto import Signer, verify
+from chain.encoding import TAG_BLOCK, TAG_VOTE, hash_value, merkle_root, sign_input
+from chain.exceptions import EncodingError, InvalidBlock, InvalidSignature, InvalidTransaction
+from chain.model import (
+    KIND_ORGANISATION,
+    KIND_ROBOT,
+    PROTOCOL_VERSION,
+    ZERO_HASH,
+    Block,
+    BlockHeader,
+    ChainState,
+    Commit,
+    CommittedBlock,
+    Genesis,
+    Leaf,
+    Member,
+    TaskNode,
+    Tx,
+    vote_body,
+)
+from chain.payloads import ORG_KINDS, ROBOT_KINDS, parse_task, validate_payload_shape
+
+MAX_TXS_PER_BLOCK = 1000
+MAX_SEQ_AHEAD = 64
+
+
+def quorum(n: int) -> int:
+    """Votes needed among ``n`` validators: floor((n + f) / 2) + 1 with f = floor((n-1)/3)."""
+    f = (n - 1) // 3
+    return (n + f) // 2 + 1
+
+
+def get_proposer(validators: tuple[str, ...], height: int, round_: int) -> str:
+    return validators[(height + round_) % len(validators)]
+
+
+def compute_validators_hash(state_members: Mapping[str, Member], validators: Iterable[str]) -> str:
+    return hash_value([[v, state_members[v].key] for v in sorted(validators)])
+
+
+def get_winner(bids: Mapping[str, int]) -> tuple[str, int] | None:
+    """The winning (robot, value) of one leaf's bids: highest value, then smaller name."""
+    if not bids:
+        return None
+    robot = min(bids, key=lambda r: (-bids[r], r))
+    return robot, bids[robot]
+
+
+# --- genesis ---------------------------------------------------------------------------
+
+
+def make_genesis(signer: Signer, name: str, *, created_ms: int, nonce: str) -> CommittedBlock:
+    """The height-0 block of a new chain whose creator (an organisation) is its validator."""
+    creator = Member(signer.name, signer.public_key, KIND_ORGANISATION)
+    genesis = Genesis(name, creator, (signer.name,), created_ms, nonce)
+    state = _empty_state(genesis)
+    header = BlockHeader(
+        version=PROTOCOL_VERSION,
+        chain_id=genesis.chain_id,
+        height=0,
+        round=0,
+        parent=ZERO_HASH,
+        timestamp_ms=created_ms,
+        proposer=signer.name,
+        validators_hash=compute_validators_hash(state.members, genesis.validators),
+        tx_root=hash_value(genesis.to_json()),
+        state_root=state.state_root,
+        parent_commit=ZERO_HASH,
+    )
+    return _seal(signer, Block(header, (), genesis))
+
+
+def _empty_state(genesis: Genesis) -> ChainState:
+    creator = genesis.creator
+    return ChainState(
+        chain_id=genesis.chain_id,
+        genesis=genesis,
+        height=0,
+        head_hash=ZERO_HASH,
+        head_timestamp_ms=genesis.created_ms,
+        head_commit=ZERO_HASH,
+        members={creator.name: creator},
+        seqs={},
+    )
+
+
+def validate_genesis(cblock: CommittedBlock, chain_id: str) -> None:
+    block = cblock.block
+    genesis = block.genesis
+    if genesis is None or block.height != 0 or block.txs:
+        raise InvalidBlock("a genesis block has height 0, a genesis and no transactions")
+    if genesis.chain_id != chain_id:
+        raise InvalidBlock("genesis does not match the chain id")
+    if genesis.validators != (genesis.creator.name,):
+        raise InvalidBlock("only single-validator chains (the creator) are supported")
+    if genesis.creator.kind != KIND_ORGANISATION:
+        raise InvalidBlock("the creator of a chain is an organisation")
+    state = _empty_state(genesis)
+    expected = BlockHeader(
+        PROTOCOL_VERSION,
+        chain_id,
+        0,
+        0,
+        ZERO_HASH,
+        genesis.created_ms,
+        genesis.creator.name,
+        compute_validators_hash(state.members, genesis.validators),
+        hash_value(genesis.to_json()),
+        state.state_root,
+        ZERO_HASH,
+    )
+    if block.header != expected:
+        raise InvalidBlock("genesis header does not match its genesis")
+    validate_commit(state.members, genesis.validators, chain_id, block, cblock.commit)
+
+
+def genesis_state(cblock: CommittedBlock) -> ChainState:
+    """The state after a verified genesis block."""
+    if cblock.block.genesis is None:
+        raise InvalidBlock("not a genesis block")
+    validate_genesis(cblock, cblock.block.genesis.chain_id)
+    state = _empty_state(cblock.block.genesis)
+    return replace(state, head_hash=cblock.block.block_hash, head_commit=cblock.commit.commit_hash)
+
+
+# --- transactions ----------------------------------------------------------------------
+
+
+def sign_tx(signer: Signer, chain_id: str, seq: int, payload: dict[str, Any]) -> Tx:
+    unsigned = Tx(chain_id, signer.name, seq, payload, "")
+    return replace(unsigned, signature=signer.sign(unsigned.sign_input()))
+
+
+class Admission(Enum):
+    ACCEPT = "accept"
+    IGNORE = "ignore"  # duplicate or stale: not the sender's fault
+    FUTURE = "future"  # a sequence gap: hold until its predecessors arrive
+    REJECT = "reject"  # the sender misbehaved
+
+
+@dataclass(frozen=True, slots=True)
+class Verdict:
+    admission: Admission
+    reason: str = ""
+
+
+def admit_tx(state: ChainState, tx: Tx) -> Verdict:
+    """Gossip admission of a transaction against the committed state (no side effects)."""
+    if tx.chain_id != state.chain_id:
+        return Verdict(Admission.REJECT, "wrong chain id")
+    member = state.members.get(tx.sender)
+    if member is None:
+        return Verdict(Admission.REJECT, f"{tx.sender} is not a member")
+    try:
+        verify(member.key, tx.signature, tx.sign_input())
+    except (InvalidSignature, EncodingError) as exc:
+        return Verdict(Admission.REJECT, f"signature: {exc}")
+    last = state.seqs.get(tx.sender, 0)
+    if tx.seq <= last:
+        return Verdict(Admission.IGNORE, f"seq {tx.seq} already committed (last {last})")
+    if tx.seq > last + MAX_SEQ_AHEAD:
+        return Verdict(Admission.REJECT, f"seq {tx.seq} too far ahead of {last}")
+    if tx.seq > last + 1:
+        return Verdict(Admission.FUTURE, f"seq {tx.seq} waits for {last + 1}")
+    try:
+        apply_tx(state, tx, state.height + 1)
+    except InvalidTransaction as exc:
+        return Verdict(Admission.REJECT, str(exc))
+    return Verdict(Admission.ACCEPT)
+
+
+@dataclass(slots=True)
+class _Draft:
+    """Mutable copies of a state's mappings, used while applying one block."""
+
+    base: ChainState
+    height: int
+    members: dict[str, Member] = field(default_factory=dict)
+    seqs: dict[str, int] = field(default_factory=dict)
+    regions: dict[str, tuple[int, int]] = field(default_factory=dict)
+    roles: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    tasks: dict[str, TaskNode] = field(default_factory=dict)
+    leaves: dict[str, Leaf] = field(default_factory=dict)
+    bids: dict[str, dict[str, int]] = field(default_factory=dict)
+    done: dict[str, str] = field(default_factory=dict)
+    last_change: int = 0
+    agreed: set[str] = field(default_factory=set)
+    tx_count: int = 0
+
+    @classmethod
+    def of(cls, s: ChainState, height: int) -> _Draft:
+        return cls(
+            s,
+            height,
+            dict(s.members),
+            dict(s.seqs),
+            dict(s.regions),
+            dict(s.roles),
+            dict(s.tasks),
+            dict(s.leaves),
+            {k: dict(v) for k, v in s.bids.items()},
+            dict(s.done),
+            s.last_change,
+            set(s.agreed),
+            s.tx_count,
+        )
+
+    def node_ids(self) -> set[str]:
+        ids: set[str] = set()
+        for task in self.tasks.values():
+            ids.update(n.id for n in task.walk())
+        return ids
+
+    def changed(self) -> None:
+        self.last_change = self.height
+        self.agreed.clear()
+
+    def freeze(self, head_hash: str, timestamp_ms: int, head_commit: str) -> ChainState:
+        return replace(
+            self.base,
+            height=self.height,
+            head_hash=head_hash,
+            head_timestamp_ms=timestamp_ms,
+            head_commit=head_commit,
+            members=self.members,
+            seqs=self.seqs,
+            regions=self.regions,
+            roles=self.roles,
+            tasks=self.tasks,
+            leaves=self.leaves,
+            bids={k: v for k, v in self.bids.items() if v},
+            done=self.done,
+            last_change=self.last_change,
+            agreed=frozenset(self.agreed),
+            tx_count=self.tx_count,
+        )
+
+
+def apply_tx(state: ChainState, tx: Tx, height: int) -> ChainState:
+    """Apply one transaction as if in a block at ``height``; raise and change nothing if invalid.
+
+    The signature is not checked here (``admit_tx`` and ``apply_block`` do it)."""
+    draft = _Draft.of(state, height)
+    _apply_tx(draft, tx)
+    return draft.freeze(state.head_hash, state.head_timestamp_ms, state.head_commit)
+
+
+def _apply_tx(d: _Draft, tx: Tx) -> None:
+    # Every rule checks before it writes, so a failing transaction leaves the draft as it was.
+    if tx.chain_id != d.base.chain_id:
+        raise InvalidTransaction("wrong chain id")
+    sender = d.members.get(tx.sender)
+    if sender is None:
+        raise InvalidTransaction(f"{tx.sender} is not a member of the chain")
+    expected = d.seqs.get(tx.sender, 0) + 1
+    if tx.seq != expected:
+        raise InvalidTransaction(f"seq {tx.seq} from {tx.sender}, expected {expected}")
+    payload = dict(tx.payload)
+    validate_payload_shape(payload)
+    kind = payload["kind"]
+    if kind in ORG_KINDS and tx.sender != d.base.creator:
+        raise InvalidTransaction(f"only the organisation {d.base.creator} may post {kind}")
+    if kind in ROBOT_KINDS:
+        if sender.kind != KIND_ROBOT:
+            raise InvalidTransaction(f"only robots may post {kind}")
+        if "robot" in payload and payload["robot"] != tx.sender:
+            raise InvalidTransaction(f"{tx.sender} may {kind} only as itself")
+    _APPLY[kind](d, tx.sender, payload)
+    d.seqs[tx.sender] = tx.seq
+    d.tx_count += 1
+
+
+def _apply_share(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    for m in p["members"]:
+        if m["name"] in d.members:
+            raise InvalidTransaction(f"{m['name']} is already a member")
+    for m in p["members"]:
+        d.members[m["name"]] = Member(m["name"], m["key"], m["kind"])
+    d.changed()
+
+
+def _apply_region(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    if p["name"] in d.regions:
+        raise InvalidTransaction(f"region {p['name']} already defined")
+    x, y = p["position_milli"]
+    d.regions[p["name"]] = (x, y)
+    d.changed()
+
+
+def _apply_role(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    if p["name"] in d.roles:
+        raise InvalidTransaction(f"role {p['name']} already defined")
+    d.roles[p["name"]] = tuple(p["capabilities"])
+    d.changed()
+
+
+def _apply_task(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    task = parse_task(p["task"])
+    validate_task_refs(task, d.roles, d.regions, d.node_ids())
+    d.tasks[task.id] = task
+    for leaf in task.leaves():
+        d.leaves[leaf.id] = Leaf(
+            leaf.id, leaf.name, str(leaf.region), str(leaf.role), leaf.reward_milli, task.id
+        )
+    d.changed()
+
+
+SUPPORTED_TASK_TYPES = frozenset({"AT"})
+
+
+def validate_task_refs(
+    task: TaskNode,
+    roles: Mapping[str, object],
+    regions: Mapping[str, object],
+    existing_ids: set[str],
+) -> None:
+    """A task tree may be posted when its ids are new and its roles and regions exist."""
+    for node in task.walk():
+        if node.type not in SUPPORTED_TASK_TYPES:
+            raise InvalidTransaction(
+                f"task {node.id}: type {node.type} is not allocated yet; only AT tasks are"
+            )
+        if node.id in existing_ids:
+            raise InvalidTransaction(f"task id {node.id} is already used in this chain")
+        if node.type == "AT":
+            if node.role not in roles:
+                raise InvalidTransaction(f"task {node.id}: unknown role {node.role}")
+            if node.region not in regions:
+                raise InvalidTransaction(f"task {node.id}: unknown region {node.region}")
+
+
+def _leaf_open(d: _Draft, leaf: str) -> None:
+    if leaf not in d.leaves:
+        raise InvalidTransaction(f"no atomic task {leaf} in this chain")
+    if leaf in d.done:
+        raise InvalidTransaction(f"task {leaf} is already done")
+
+
+def _apply_bid(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    _leaf_open(d, p["task"])
+    d.bids.setdefault(p["task"], {})[sender] = p["value_milli"]
+    d.changed()
+
+
+def _apply_withdraw(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    book = d.bids.get(p["task"], {})
+    if sender not in book:
+        raise InvalidTransaction(f"{sender} has no bid on {p['task']} to withdraw")
+    del book[sender]
+    d.changed()
+
+
+def _apply_agree(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    if p["basis"] > d.height:
+        raise InvalidTransaction(f"agree basis {p['basis']} is in the future")
+    if p["basis"] == d.last_change:
+        d.agreed.add(sender)
+    # An older basis is stale, not wrong: the robot had not yet seen the latest change.
+
+
+def _apply_done(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    _leaf_open(d, p["task"])
+    winner = get_winner(d.bids.get(p["task"], {}))
+    if winner is None or winner[0] != sender:
+        raise InvalidTransaction(f"{sender} does not hold {p['task']}")
+    d.done[p["task"]] = sender
+    d.changed()
+
+
+def _apply_note(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    return None
+
+
+_APPLY = {
+    "share": _apply_share,
+    "region": _apply_region,
+    "role": _apply_role,
+    "task": _apply_task,
+    "bid": _apply_bid,
+    "withdraw": _apply_withdraw,
+    "agree": _apply_agree,
+    "done": _apply_done,
+    "note": _apply_note,
+}
+
+
+# --- blocks ----------------------------------------------------------------------------
+
+
+def compute_tx_root(txs: Iterable[Tx]) -> str:
+    return merkle_root([tx.tx_id for tx in txs])
+
+
+def _seal(signer: Signer, block: Block) -> CommittedBlock:
+    h = block.header
+    vote = sign_input(TAG_VOTE, vote_body(h.chain_id, h.height, h.round, block.block_hash))
+    return CommittedBlock(
+        block, Commit(h.height, h.round, block.block_hash, {signer.name: signer.sign(vote)})
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class Proposal:
+    block: CommittedBlock
+    state: ChainState
+    rejected: tuple[tuple[Tx, str], ...]
+
+
+def build_block(
+    state: ChainState, candidates: Iterable[Tx], signer: Signer, *, timestamp_ms: int
+) -> Proposal:
+    """Order valid candidates into the next block, signed by ``signer`` (the proposer).
+
+    Candidates are applied in order; one that fails is left out and reported. The block
+    timestamp is at least the parent's plus one."""
+    height = state.height + 1
+    if get_proposer(state.validators, height, 0) != signer.name:
+        raise InvalidBlock(f"{signer.name} is not the proposer at height {height}")
+    draft = _Draft.of(state, height)
+    included: list[Tx] = []
+    rejected: list[tuple[Tx, str]] = []
+    for tx in candidates:
+        if len(included) >= MAX_TXS_PER_BLOCK:
+            break
+        try:
+            _apply_tx(draft, tx)
+        except InvalidTransaction as exc:
+            rejected.append((tx, str(exc)))
+            continue
+        included.append(tx)
+    ts = max(timestamp_ms, state.head_timestamp_ms + 1)
+    after = draft.freeze(ZERO_HASH, ts, ZERO_HASH)
+    header = BlockHeader(
+        version=PROTOCOL_VERSION,
+        chain_id=state.chain_id,
+        height=height,
+        round=0,
+        parent=state.head_hash,
+        timestamp_ms=ts,
+        proposer=signer.name,
+        validators_hash=compute_validators_hash(state.members, state.validators),
+        tx_root=compute_tx_root(included),
+        state_root=after.state_root,
+        parent_commit=state.head_commit,
+    )
+    sealed = _seal(signer, Block(header, tuple(included)))
+    final = replace(after, head_hash=sealed.block.block_hash, head_commit=sealed.commit.commit_hash)
+    return Proposal(sealed, final, tuple(rejected))
+
+
+def validate_commit(
+    members: Mapping[str, Member],
+    validators: tuple[str, ...],
+    chain_id: str,
+    block: Block,
+    commit: Commit,
+) -> None:
+    h = block.header
+    if (commit.height, commit.round, commit.block_hash) != (h.height, h.round, block.block_hash):
+        raise InvalidBlock("commit certificate is for another block")
+    vote = sign_input(TAG_VOTE, vote_body(chain_id, h.height, h.round, block.block_hash))
+    good = 0
+    for name, signature in commit.signatures.items():
+        if name not in validators:
+            raise InvalidBlock(f"{name} is not a validator")
+        try:
+            verify(members[name].key, signature, vote)
+        except InvalidSignature as exc:
+            raise InvalidBlock(f"bad vote signature from {name}") from exc
+        good += 1
+    if good < quorum(len(validators)):
+        raise InvalidBlock(f"{good} votes, quorum is {quorum(len(validators))}")
+
+
+def apply_block(state: ChainState, cblock: CommittedBlock) -> ChainState:
+    """Verify a committed block on top of ``state`` and return the state after it.
+
+    Raises ``InvalidBlock`` (and changes nothing) when any header field, transaction,
+    signature or the state root is wrong."""
+    block, h = cblock.block, cblock.block.header
+    if block.genesis is not None:
+        raise InvalidBlock("a genesis block can only start a chain")
+    if h.version != PROTOCOL_VERSION or h.chain_id != state.chain_id:
+        raise InvalidBlock("wrong version or chain id")
+    if h.height != state.height + 1:
+        raise InvalidBlock(f"height {h.height} does not follow {state.height}")
+    if h.parent != state.head_hash or h.parent_commit != state.head_commit:
+        raise InvalidBlock("parent hash or parent commit does not match the head")
+    if h.timestamp_ms <= state.head_timestamp_ms:
+        raise InvalidBlock("timestamp not after the parent's")
+    if h.proposer != get_proposer(state.validators, h.height, h.round):
+        raise InvalidBlock(f"{h.proposer} is not the proposer at height {h.height}")
+    if h.validators_hash != compute_validators_hash(state.members, state.validators):
+        raise InvalidBlock("validators hash mismatch")
+    if len(block.txs) > MAX_TXS_PER_BLOCK:
+        raise InvalidBlock("too many transactions")
+    if h.tx_root != compute_tx_root(block.txs):
+        raise InvalidBlock("transaction root mismatch")
+    validate_commit(state.members, state.validators, state.chain_id, block, cblock.commit)
+    draft = _Draft.of(state, h.height)
+    for tx in block.txs:
+        member = draft.members.get(tx.sender)
+        if member is None:
+            raise InvalidBlock(f"transaction from non-member {tx.sender}")
+        try:
+            verify(member.key, tx.signature, tx.sign_input())
+            _apply_tx(draft, tx)
+        except (InvalidSignature, InvalidTransaction) as exc:
+            raise InvalidBlock(f"transaction {tx.tx_id[:12]}: {exc}") from exc
+    after = draft.freeze(block.block_hash, h.timestamp_ms, cblock.commit.commit_hash)
+    if after.state_root != h.state_root:
+        raise InvalidBlock("state root mismatch: this peer derives a different state")
+    return after
