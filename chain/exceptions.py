@@ -7,7 +7,9 @@ ChainError
 ├── InvalidBlock         a block or its commit certificate breaks a chain rule
 ├── TermSyntaxError      a paper-notation term does not parse (carries the position)
 ├── StorageError         the chain store failed (translated from sqlite3)
-└── UnknownChain         no chain with that id on this node
+├── UnknownChain         no chain with that id on this node
+├── Conflict             well-formed, but clashes with the node's state
+└── NotFound             a peer, block or transaction that is not known here
 """
 
 from __future__ import annotations
@@ -45,3 +47,12 @@ class StorageError(ChainError):
 
 class UnknownChain(ChainError):
     pass
+
+
+class Conflict(ChainError):
+    """The call is well-formed but clashes with the node's state (read-only copy, name taken,
+    a peer name claimed by two keys)."""
+
+
+class NotFound(ChainError):
+    """A peer, block or transaction the call names is not known here."""

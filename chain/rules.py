@@ -23,7 +23,7 @@ from enum import Enum
 from typing import Any
 
 from chain.crypto import Signer, verify
-from chain.encoding import TAG_BLOCK, TAG_VOTE, hash_value, merkle_root, sign_input
+from chain.encoding import TAG_VOTE, hash_value, merkle_root, sign_input
 from chain.exceptions import EncodingError, InvalidBlock, InvalidSignature, InvalidTransaction
 from chain.model import (
     KIND_ORGANISATION,

@@ -1,0 +1,1 @@
+"""Flotilla's daemons' common shell (config, REST API, app factory) and the ``flotilla`` CLI."""

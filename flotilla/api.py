@@ -1,0 +1,329 @@
+"""The REST API every daemon serves (SPEC §5): the blockchain controller and the allocation.
+
+Routes carry the paper's action names in their summaries (createBlockchain,
+shareBlockchain, ...), so ``/docs`` reads like Fig. 4. Mutating calls need
+``Authorization: Bearer <token>``. Domain errors become HTTP codes in one handler
+(``install_error_handlers``): unknown chain 404, clash 409, broken rule or bad term 422.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import secrets
+from collections.abc import AsyncIterator
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from sse_starlette.sse import EventSourceResponse
+
+from alloc.allocation import compute_allocation
+from chain.encoding import from_milli
+from chain.exceptions import (
+    ChainError,
+    Conflict,
+    EncodingError,
+    InvalidBlock,
+    InvalidTransaction,
+    NotFound,
+    StorageError,
+    TermSyntaxError,
+    UnknownChain,
+)
+from chain.model import KIND_ROBOT, Member
+from chain.node import Node, Replica
+from chain.terms import parse_term
+
+MAX_BATCH = 1000
+
+
+# --- errors and auth -------------------------------------------------------------------
+
+_STATUS: list[tuple[type[ChainError], int]] = [
+    (UnknownChain, 404),
+    (NotFound, 404),
+    (Conflict, 409),
+    (TermSyntaxError, 422),
+    (InvalidTransaction, 422),
+    (InvalidBlock, 422),
+    (EncodingError, 422),
+    (StorageError, 503),
+]
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    async def on_chain_error(request: Request, exc: Exception) -> JSONResponse:
+        status = next((code for cls, code in _STATUS if isinstance(exc, cls)), 400)
+        return JSONResponse({"detail": str(exc)}, status_code=status)
+
+    app.add_exception_handler(ChainError, on_chain_error)
+
+
+def get_node(request: Request) -> Node:
+    node: Node = request.app.state.node
+    return node
+
+
+def require_token(request: Request) -> None:
+    expected: str = request.app.state.api_token
+    header = request.headers.get("authorization", "")
+    scheme, _, token = header.partition(" ")
+    if scheme.lower() != "bearer" or not secrets.compare_digest(token.strip(), expected):
+        raise HTTPException(
+            status_code=401,
+            detail="missing or wrong bearer token (Authorization: Bearer <token>)",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+
+
+NodeDep = Annotated[Node, Depends(get_node)]
+Auth = [Depends(require_token)]
+
+
+# --- schemas ---------------------------------------------------------------------------
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class CreateChain(Strict):
+    name: str = Field(examples=["bcTaskAlloc1"])
+    validators: list[str] | None = None
+
+
+class MemberIn(Strict):
+    name: str
+    key: str
+
+
+class ShareRequest(Strict):
+    members: list[str | MemberIn] = Field(min_length=1, max_length=1000)
+
+
+class PerceivingRequest(Strict):
+    perceiving: bool
+
+
+class DuplicateRequest(Strict):
+    name: str
+
+
+class TxItem(Strict):
+    payload: dict[str, Any] | None = None
+    term: str | None = Field(default=None, examples=["bid(t1, 5, USV1)"])
+
+    @model_validator(mode="after")
+    def _one(self) -> TxItem:
+        if (self.payload is None) == (self.term is None):
+            raise ValueError("give exactly one of payload or term")
+        return self
+
+    def to_payload(self) -> dict[str, Any]:
+        return parse_term(self.term) if self.term is not None else dict(self.payload or {})
+
+
+def chain_summary(node: Node, rep: Replica) -> dict[str, Any]:
+    s = rep.state
+    return {
+        "chain_id": rep.local_id,
+        "name": s.genesis.name,
+        "creator": s.creator,
+        "joined": True,
+        "perceiving": rep.perceiving,
+        "private": rep.private,
+        "source": rep.source,
+        "height": s.height,
+        "head_hash": s.head_hash,
+        "member": node.name in s.members,
+    }
+
+
+def chain_detail(node: Node, rep: Replica) -> dict[str, Any]:
+    s = rep.state
+    out = chain_summary(node, rep)
+    out.update(
+        {
+            "chain": s.chain_id,
+            "members": [m.to_json() for m in sorted(s.members.values(), key=lambda m: m.name)],
+            "validators": list(s.validators),
+            "state_root": s.state_root,
+            "timestamp_ms": s.head_timestamp_ms,
+            "transactions": s.tx_count,
+            "pending": len(rep.outbox),
+            "regions": {k: [from_milli(c) for c in v] for k, v in s.regions.items()},
+            "roles": {k: list(v) for k, v in s.roles.items()},
+            "tasks": [t.to_json() for t in s.tasks.values()],
+        }
+    )
+    return out
+
+
+def allocation_json(rep: Replica) -> dict[str, Any]:
+    a = compute_allocation(rep.state)
+    return {
+        "chain_id": rep.local_id,
+        "status": a.status,
+        "height": a.height,
+        "head_hash": rep.state.head_hash,
+        "assignments": a.assignments,
+        "values": {leaf: from_milli(v) for leaf, v in a.values_milli.items()},
+        "value": from_milli(a.value_milli),
+        "tasks": {
+            tid: {"status": t.status, "robots": list(t.robots), "done": t.done}
+            for tid, t in a.tasks.items()
+        },
+    }
+
+
+# --- the blockchain controller ---------------------------------------------------------
+
+
+def controller_router() -> APIRouter:
+    r = APIRouter(tags=["blockchain controller"])
+
+    @r.get("/health", summary="Liveness, identity and counters (no token needed)")
+    async def health(node: NodeDep) -> dict[str, Any]:
+        return {
+            "status": "ok",
+            "name": node.name,
+            "kind": node.kind,
+            "public_key": node.signer.public_key,
+            "chains": len(node.replicas),
+            "peers": sorted(node.peers_alive),
+            "metrics": dict(node.metrics),
+        }
+
+    @r.post("/chains", status_code=201, dependencies=Auth, summary="createBlockchain")
+    async def create(body: CreateChain, node: NodeDep) -> dict[str, Any]:
+        return chain_detail(node, node.create_chain(body.name, body.validators))
+
+    @r.get("/chains", summary="List joined and invited chains")
+    async def list_chains(node: NodeDep) -> list[dict[str, Any]]:
+        out = [chain_summary(node, rep) for rep in node.replicas.values()]
+        for chain_id, inv in node.invites.items():
+            if chain_id not in node.replicas:
+                out.append(
+                    {
+                        "chain_id": chain_id,
+                        "name": inv.genesis.block.genesis.name if inv.genesis.block.genesis else "",
+                        "creator": inv.org.name,
+                        "joined": False,
+                        "perceiving": False,
+                        "private": False,
+                    }
+                )
+        return out
+
+    @r.get("/chains/{chain_id}", summary="Chain state: height, head, members, validators")
+    async def get_chain(chain_id: str, node: NodeDep) -> dict[str, Any]:
+        return chain_detail(node, node.replica(chain_id))
+
+    @r.post("/chains/{chain_id}/share", dependencies=Auth, summary="shareBlockchain")
+    async def share(chain_id: str, body: ShareRequest, node: NodeDep) -> dict[str, Any]:
+        node.writable(chain_id)
+        members = []
+        for item in body.members:
+            if isinstance(item, MemberIn):
+                members.append(Member(item.name, item.key, KIND_ROBOT))
+            else:
+                members.append(await node.resolve_member(item))
+        tx_ids = await node.share(chain_id, members)
+        return {"chain_id": chain_id, "tx_ids": tx_ids, "members": [m.name for m in members]}
+
+    @r.post("/chains/{chain_id}/join", dependencies=Auth, summary="joinBlockchain")
+    async def join(chain_id: str, node: NodeDep) -> dict[str, Any]:
+        return chain_detail(node, await node.join(chain_id))
+
+    @r.post(
+        "/chains/{chain_id}/perceiving",
+        dependencies=Auth,
+        summary="stopPerceivingBlockchain (false) / resume (true)",
+    )
+    async def perceiving(chain_id: str, body: PerceivingRequest, node: NodeDep) -> dict[str, Any]:
+        return chain_summary(node, await node.set_perceiving(chain_id, body.perceiving))
+
+    @r.delete("/chains/{chain_id}", dependencies=Auth, summary="deleteBlockchain")
+    async def delete(chain_id: str, node: NodeDep) -> dict[str, Any]:
+        node.delete(chain_id)
+        return {"chain_id": chain_id, "deleted": True}
+
+    @r.post(
+        "/chains/{chain_id}/duplicate",
+        status_code=201,
+        dependencies=Auth,
+        summary="duplicateBlockchain",
+    )
+    async def duplicate(chain_id: str, body: DuplicateRequest, node: NodeDep) -> dict[str, Any]:
+        return chain_detail(node, node.duplicate(chain_id, body.name))
+
+    @r.post(
+        "/chains/{chain_id}/transactions",
+        status_code=202,
+        dependencies=Auth,
+        summary="insertTransaction (JSON payload or the paper's term; one or a list)",
+    )
+    async def insert(chain_id: str, body: TxItem | list[TxItem], node: NodeDep) -> dict[str, Any]:
+        items = body if isinstance(body, list) else [body]
+        if not items or len(items) > MAX_BATCH:
+            raise HTTPException(422, detail=f"give 1 to {MAX_BATCH} transactions")
+        payloads = []
+        for i, item in enumerate(items):
+            try:
+                payloads.append(item.to_payload())
+            except TermSyntaxError as exc:
+                where = f"item {i}: " if len(items) > 1 else ""
+                raise HTTPException(422, detail=f"{where}{exc}") from exc
+        return {"chain_id": chain_id, "tx_ids": node.submit(chain_id, payloads)}
+
+    @r.get("/chains/{chain_id}/blocks", summary="Read blocks by height")
+    async def blocks(
+        chain_id: str,
+        node: NodeDep,
+        start: Annotated[int, Query(alias="from", ge=0)] = 0,
+        limit: Annotated[int, Query(ge=1, le=500)] = 100,
+    ) -> list[dict[str, Any]]:
+        return node.read_blocks(node.replica(chain_id), start, limit)
+
+    @r.get("/chains/{chain_id}/blocks/{height}", summary="Read one block")
+    async def block(chain_id: str, height: int, node: NodeDep) -> dict[str, Any]:
+        if height < 0:
+            raise HTTPException(422, detail="height must be >= 0")
+        return node.read_block(node.replica(chain_id), height)
+
+    @r.get("/chains/{chain_id}/transactions/{tx_id}", summary="Read one transaction")
+    async def transaction(chain_id: str, tx_id: str, node: NodeDep) -> dict[str, Any]:
+        return node.find_tx(node.replica(chain_id), tx_id)
+
+    @r.get("/chains/{chain_id}/events", summary="perceive: Server-Sent Events")
+    async def events(chain_id: str, request: Request, node: NodeDep) -> EventSourceResponse:
+        node.replica(chain_id)
+        return EventSourceResponse(stream_percepts(node, request, chain_id))
+
+    @r.get("/chains/{chain_id}/allocation", summary="The allocation computed from this copy")
+    async def allocation(chain_id: str, node: NodeDep) -> dict[str, Any]:
+        return allocation_json(node.replica(chain_id))
+
+    return r
+
+
+async def stream_percepts(
+    node: Node, request: Request, chain_id: str | None
+) -> AsyncIterator[dict[str, str]]:
+    queue = node.listen(chain_id)
+    try:
+        yield {"event": "hello", "data": json.dumps({"peer": node.name, "chain": chain_id})}
+        while True:
+            try:
+                event = await asyncio.wait_for(queue.get(), timeout=15)
+            except TimeoutError:
+                if await request.is_disconnected():
+                    return
+                continue
+            yield {"event": event["type"], "data": json.dumps(event)}
+            if event["type"] == "lagged":
+                return
+    finally:
+        node.unlisten(queue)

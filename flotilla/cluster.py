@@ -1,0 +1,207 @@
+"""Start and stop real daemon processes on loopback (for ``flotilla demo`` and the tests).
+
+Each daemon runs its own console script (``orgd``, ``robotd``) with its example config and
+flags that move it to free ports and a fresh data directory. Robots connect to the
+organisation's Zenoh endpoint and listen on their own, so gossip completes the mesh.
+Processes are stopped by pid: SIGTERM, then SIGKILL after a deadline.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any, TypeVar
+
+import httpx
+
+T = TypeVar("T")
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def eventually(
+    probe: Callable[[], T | None], *, timeout: float, interval: float = 0.05, what: str = ""
+) -> T:
+    """Call ``probe`` until it returns something truthy, or raise TimeoutError."""
+    deadline = time.monotonic() + timeout
+    last_error: Exception | None = None
+    while time.monotonic() < deadline:
+        try:
+            value = probe()
+        except (httpx.HTTPError, OSError) as exc:
+            last_error = exc
+            value = None
+        if value:
+            return value
+        time.sleep(interval)
+    raise TimeoutError(f"timed out after {timeout}s waiting for {what or probe}: {last_error}")
+
+
+def _script(name: str) -> list[str]:
+    candidate = Path(sys.executable).parent / name
+    if candidate.exists():
+        return [str(candidate)]
+    module = {"orgd": "orgd.cli", "robotd": "robotd.cli"}[name]
+    return [sys.executable, "-m", module]
+
+
+@dataclass
+class Daemon:
+    name: str
+    kind: str  # "orgd" or "robotd"
+    config: Path
+    data_dir: Path
+    api_port: int = field(default_factory=free_port)
+    zenoh_port: int = field(default_factory=free_port)
+    connect: list[str] = field(default_factory=list)
+    proc: subprocess.Popen[bytes] | None = None
+    log: IO[bytes] | None = None
+    extra_args: list[str] = field(default_factory=list)
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.api_port}"
+
+    @property
+    def endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.zenoh_port}"
+
+    def command(self) -> list[str]:
+        cmd = [
+            *_script(self.kind),
+            "--config", str(self.config),
+            "--data-dir", str(self.data_dir),
+            "--api", f"127.0.0.1:{self.api_port}",
+            "--zenoh-listen", self.endpoint,
+        ]  # fmt: skip
+        for endpoint in self.connect:
+            cmd += ["--zenoh-connect", endpoint]
+        return cmd + self.extra_args
+
+    def start(self, env: dict[str, str]) -> None:
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        self.log = open(self.data_dir / "daemon.log", "ab")  # noqa: SIM115 (closed in stop)
+        self.proc = subprocess.Popen(
+            self.command(), stdout=self.log, stderr=subprocess.STDOUT, env=env
+        )
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self, timeout: float = 10.0) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout)
+        self.proc = None
+        if self.log is not None:
+            self.log.close()
+            self.log = None
+
+    def kill(self) -> None:
+        """kill -9: a crash, with no chance to clean up."""
+        if self.proc is not None:
+            self.proc.kill()
+            self.proc.wait(10)
+        self.stop()
+
+    def logs(self) -> str:
+        path = self.data_dir / "daemon.log"
+        return path.read_text(errors="replace") if path.exists() else ""
+
+
+class Cluster:
+    """A set of daemons sharing one API token."""
+
+    def __init__(self, base: Path, token: str) -> None:
+        self.base = base
+        self.token = token
+        self.daemons: dict[str, Daemon] = {}
+
+    def add(self, name: str, kind: str, config: Path, connect_to: str | None = None) -> Daemon:
+        connect = [self.daemons[connect_to].endpoint] if connect_to else []
+        daemon = Daemon(name, kind, config, self.base / name, connect=connect)
+        self.daemons[name] = daemon
+        return daemon
+
+    def env(self) -> dict[str, str]:
+        env = dict(os.environ)
+        env["FLOTILLA_API_TOKEN"] = self.token
+        return env
+
+    def start(self, *names: str, timeout: float = 30.0) -> None:
+        for name in names or list(self.daemons):
+            self.daemons[name].start(self.env())
+        for name in names or list(self.daemons):
+            self.wait_healthy(name, timeout)
+
+    def wait_healthy(self, name: str, timeout: float = 30.0) -> None:
+        daemon = self.daemons[name]
+
+        def probe() -> bool:
+            if not daemon.alive():
+                raise RuntimeError(f"{name} exited:\n{daemon.logs()[-3000:]}")
+            return httpx.get(f"{daemon.url}/health", timeout=2).status_code == 200
+
+        eventually(probe, timeout=timeout, what=f"{name} to be healthy")
+
+    def client(self, name: str) -> httpx.Client:
+        return httpx.Client(
+            base_url=self.daemons[name].url,
+            headers={"Authorization": f"Bearer {self.token}"},
+            timeout=10,
+        )
+
+    def stop(self) -> None:
+        for daemon in reversed(list(self.daemons.values())):
+            daemon.stop()
+
+    @contextlib.contextmanager
+    def running(self, *names: str, timeout: float = 30.0) -> Iterator[Cluster]:
+        try:
+            self.start(*names, timeout=timeout)
+            yield self
+        finally:
+            self.stop()
+
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples" / "flooding"
+CASE_STUDY_ROBOTS = ("USV1", "UAV1", "UAV2")
+
+
+def flooding_cluster(base: Path, token: str, examples: Path = EXAMPLES) -> Cluster:
+    """The paper's case study: orgd and USV1, UAV1, UAV2, each robot connected to org."""
+    cluster = Cluster(base, token)
+    cluster.add("org", "orgd", examples / "org.toml")
+    for robot in CASE_STUDY_ROBOTS:
+        cluster.add(robot, "robotd", examples / f"{robot}.toml", connect_to="org")
+    return cluster
+
+
+def read_terms(path: Path) -> list[str]:
+    lines = [line.strip() for line in path.read_text().splitlines()]
+    return [line for line in lines if line and not line.startswith("#")]
+
+
+def json_of(response: httpx.Response) -> Any:
+    if response.status_code >= 400:
+        raise RuntimeError(
+            f"{response.request.method} {response.request.url}: "
+            f"{response.status_code} {response.text}"
+        )
+    return response.json()

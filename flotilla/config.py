@@ -1,0 +1,205 @@
+"""Daemon configuration (SPEC §2): a TOML file, then environment, then flags.
+
+Every key can be set three ways; later ones win:
+    file   ``--config PATH`` (TOML)
+    env    ``FLOTILLA_<KEY>`` (``FLOTILLA_MAX_TASKS=2``; lists comma-separated;
+           ``FLOTILLA_ZENOH_LISTEN``, ``FLOTILLA_ZENOH_CONNECT``)
+    flag   ``--max-tasks 2`` (see ``orgd --help``, ``robotd --help``)
+A bad value is a ``ConfigError`` naming the key and the reason; nothing starts.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import secrets
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from chain.crypto import is_public_key
+from chain.keys import read_secret, write_secret
+
+NAME_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
+TOKEN_FILE = "api_token"
+
+
+class ConfigError(Exception):
+    pass
+
+
+class ZenohConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    listen: list[str] = Field(default_factory=list)
+    connect: list[str] = Field(default_factory=list)
+    multicast: bool = False
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _endpoints(cls, value: list[str]) -> list[str]:
+        for endpoint in value:
+            if not re.match(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/.+", endpoint):
+                raise ValueError(f"{endpoint!r} is not a Zenoh endpoint like tcp/127.0.0.1:7447")
+        return value
+
+
+class DaemonConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str = Field(pattern=NAME_PATTERN)
+    data_dir: Path
+    api: str = "127.0.0.1:8000"
+    zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
+    api_token: str | None = None
+    log_level: str = "info"
+
+    @field_validator("api")
+    @classmethod
+    def _api(cls, value: str) -> str:
+        host, sep, port = value.rpartition(":")
+        if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+            raise ValueError(f"{value!r} is not host:port")
+        return value
+
+    @field_validator("log_level")
+    @classmethod
+    def _level(cls, value: str) -> str:
+        if value.lower() not in ("debug", "info", "warning", "error"):
+            raise ValueError("log_level is debug, info, warning or error")
+        return value.lower()
+
+    @property
+    def host(self) -> str:
+        return self.api.rpartition(":")[0]
+
+    @property
+    def port(self) -> int:
+        return int(self.api.rpartition(":")[2])
+
+
+class OrgConfig(DaemonConfig):
+    pass
+
+
+class RobotConfig(DaemonConfig):
+    api: str = "127.0.0.1:8100"
+    capabilities: list[str] = Field(default_factory=list)
+    max_tasks: int = Field(default=1, ge=0, le=10_000)
+    position: tuple[float, float] = (0.0, 0.0)
+    cost_per_unit: float = Field(default=1.0, ge=0)
+    utilities: dict[str, float] = Field(default_factory=dict)
+    organisations: list[str] = Field(default_factory=list)
+    auto_join: bool = True
+
+    @field_validator("position")
+    @classmethod
+    def _finite(cls, value: tuple[float, float]) -> tuple[float, float]:
+        if not all(math.isfinite(v) for v in value):
+            raise ValueError("position must be finite")
+        return value
+
+    @field_validator("utilities")
+    @classmethod
+    def _utilities(cls, value: dict[str, float]) -> dict[str, float]:
+        for key, v in value.items():
+            if not math.isfinite(v):
+                raise ValueError(f"utility of {key} must be finite")
+        return value
+
+    @field_validator("organisations")
+    @classmethod
+    def _keys(cls, value: list[str]) -> list[str]:
+        for key in value:
+            if not is_public_key(key):
+                raise ValueError(f"{key!r} is not a public key (64 hex digits)")
+        return value
+
+
+C = TypeVar("C", bound=DaemonConfig)
+
+_LIST_KEYS = {"capabilities", "organisations"}
+
+
+def _from_env(env: Mapping[str, str], cls: type[DaemonConfig]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key in cls.model_fields:
+        if key == "zenoh":
+            continue
+        value = env.get(f"FLOTILLA_{key.upper()}")
+        if value is None:
+            continue
+        if key in _LIST_KEYS:
+            out[key] = [v.strip() for v in value.split(",") if v.strip()]
+        elif key == "position":
+            out[key] = [float(v) for v in value.split(",")]
+        else:
+            out[key] = value
+    zenoh: dict[str, Any] = {}
+    for key in ("listen", "connect"):
+        value = env.get(f"FLOTILLA_ZENOH_{key.upper()}")
+        if value is not None:
+            zenoh[key] = [v.strip() for v in value.split(",") if v.strip()]
+    if zenoh:
+        out["zenoh"] = zenoh
+    return out
+
+
+def _merge(base: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in extra.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def load_config(
+    cls: type[C],
+    path: Path | None,
+    *,
+    env: Mapping[str, str] | None = None,
+    overrides: Mapping[str, Any] | None = None,
+) -> C:
+    data: dict[str, Any] = {}
+    if path is not None:
+        try:
+            data = tomllib.loads(Path(path).read_text())
+        except FileNotFoundError as exc:
+            raise ConfigError(f"config file {path} not found") from exc
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"config file {path}: {exc}") from exc
+    env = os.environ if env is None else env
+    try:
+        data = _merge(data, _from_env(env, cls))
+    except ValueError as exc:
+        raise ConfigError(f"environment: {exc}") from exc
+    data = _merge(data, {k: v for k, v in (overrides or {}).items() if v is not None})
+    if path is not None and "data_dir" in data and not Path(data["data_dir"]).is_absolute():
+        data["data_dir"] = str(Path(path).parent / data["data_dir"])
+    try:
+        return cls.model_validate(data)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in err['loc']) or 'config'}: {err['msg']}"
+            for err in exc.errors()
+        )
+        where = f" in {path}" if path else ""
+        raise ConfigError(f"invalid configuration{where}: {problems}") from exc
+
+
+def resolve_token(config: DaemonConfig, env: Mapping[str, str] | None = None) -> str:
+    """The API token: from the config, else ``FLOTILLA_API_TOKEN``, else generated once into
+    ``<data_dir>/api_token`` (mode 0600)."""
+    if config.api_token:
+        return config.api_token
+    env = os.environ if env is None else env
+    if env.get("FLOTILLA_API_TOKEN"):
+        return env["FLOTILLA_API_TOKEN"]
+    path = config.data_dir / TOKEN_FILE
+    if not path.exists():
+        write_secret(path, secrets.token_urlsafe(32).encode())
+    return read_secret(path).decode().strip()

@@ -1,0 +1,96 @@
+"""The app factory both daemons share: ``create_app(config, kind, ...) -> FastAPI``.
+
+The lifespan opens the store and the Zenoh session, loads the chains, runs the node's
+loops, and on the way out cancels them and closes the session (a Zenoh session left open
+keeps the process from exiting). Nothing is module-level, so a test can run several
+daemons in one process.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import sys
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+
+from fastapi import APIRouter, FastAPI
+
+from chain.keys import load_or_create_signer
+from chain.node import Node
+from chain.store import SqliteStore
+from chain.transport import ZenohTransport
+from flotilla.api import controller_router, install_error_handlers
+from flotilla.config import DaemonConfig, resolve_token
+
+log = logging.getLogger("flotilla.daemon")
+
+Setup = Callable[[FastAPI, Node], None]
+
+
+def configure_logging(level: str) -> None:
+    logging.basicConfig(
+        level=level.upper(),
+        stream=sys.stderr,
+        format="%(asctime)s %(levelname)s %(name)s %(message)s",
+    )
+
+
+def create_app(
+    config: DaemonConfig,
+    kind: str,
+    *,
+    routers: tuple[APIRouter, ...] = (),
+    setup: Setup | None = None,
+    trusted_orgs: tuple[str, ...] = (),
+    auto_join: bool = True,
+) -> FastAPI:
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        config.data_dir.mkdir(parents=True, exist_ok=True)
+        app.state.api_token = resolve_token(config)
+        signer = load_or_create_signer(config.name, config.data_dir)
+        store = SqliteStore(config.data_dir / "chains.sqlite3")
+        transport = ZenohTransport(
+            config.zenoh.listen, config.zenoh.connect, multicast=config.zenoh.multicast
+        )
+        await transport.open()
+        try:
+            node = Node(
+                signer=signer,
+                kind=kind,
+                store=store,
+                transport=transport,
+                trusted_orgs=trusted_orgs,
+                auto_join=auto_join,
+            )
+            node.load()
+            app.state.node = node
+            if setup is not None:
+                setup(app, node)
+            runner = asyncio.create_task(node.run(), name=f"node-{config.name}")
+            node.log.info(
+                "%s %s up, api %s, key %s", kind, config.name, config.api, signer.public_key
+            )
+            try:
+                yield
+            finally:
+                runner.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await runner
+        finally:
+            await transport.close()
+            store.close()
+
+    app = FastAPI(
+        title=f"Flotilla {kind} {config.name}",
+        description="Blockchain controller and task allocation (see the README).",
+        version="0.1.0",
+        lifespan=lifespan,
+    )
+    install_error_handlers(app)
+    app.include_router(controller_router())
+    for router in routers:
+        app.include_router(router)
+    return app

@@ -1,0 +1,181 @@
+"""``flotilla demo``: the paper's flooding case study (section 4) on four real daemons.
+
+It starts orgd and the robots USV1, UAV1 and UAV2 on loopback, then plays the paper's
+script through the REST API: createBlockchain(bcTaskAlloc1), shareBlockchain with the
+three robots, insertTransaction of the roles and the tasks. The robots bid on their own;
+the demo prints every percept as the organisation perceives it, then the final allocation
+as each of the four peers computes it, and stops the daemons.
+"""
+
+from __future__ import annotations
+
+import json
+import secrets
+import shutil
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from flotilla.cluster import (
+    CASE_STUDY_ROBOTS,
+    EXAMPLES,
+    Cluster,
+    eventually,
+    flooding_cluster,
+    json_of,
+    read_terms,
+)
+
+PAPER_ALLOCATION = {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}
+
+
+def iter_sse(response: httpx.Response) -> Any:
+    """(event, data) pairs from a text/event-stream response."""
+    event, data = "message", []
+    for line in response.iter_lines():
+        if not line:
+            if data:
+                yield event, "\n".join(data)
+            event, data = "message", []
+        elif line.startswith("event:"):
+            event = line[6:].strip()
+        elif line.startswith("data:"):
+            data.append(line[5:].strip())
+
+
+class PerceptPrinter(threading.Thread):
+    """Prints the organisation's percepts (SSE) as the paper writes them."""
+
+    def __init__(self, url: str, out: Callable[[str], None]) -> None:
+        super().__init__(daemon=True)
+        self.url, self.out = url, out
+        self.ready = threading.Event()
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        try:
+            with httpx.stream("GET", self.url, timeout=httpx.Timeout(5, read=None)) as response:
+                for event, data in iter_sse(response):
+                    if self.stop.is_set():
+                        return
+                    if event == "hello":
+                        self.ready.set()
+                    elif event == "transaction":
+                        self._print(json.loads(data))
+        except httpx.HTTPError:
+            return  # the daemons are going away
+
+    def _print(self, tx: dict[str, Any]) -> None:
+        kind = tx["payload"]["kind"]
+        if kind == "agree":
+            self.out(
+                f"  block {tx['height']:>2}  {tx['sender']} agrees (basis {tx['payload']['basis']})"
+            )
+        elif tx["term"]:
+            self.out(f"  block {tx['height']:>2}  {tx['sender']:<5} {tx['term']}")
+        else:
+            self.out(f"  block {tx['height']:>2}  {tx['sender']:<5} {kind}")
+
+
+def wait_final(cluster: Cluster, chain_id: str, timeout: float) -> dict[str, dict[str, Any]]:
+    def probe() -> dict[str, dict[str, Any]] | None:
+        views = {}
+        for name in cluster.daemons:
+            response = httpx.get(f"{cluster.daemons[name].url}/chains/{chain_id}/allocation")
+            if response.status_code != 200:
+                return None
+            views[name] = response.json()
+        heads = {(v["status"], v["height"], v["head_hash"]) for v in views.values()}
+        if len(heads) == 1 and next(iter(heads))[0] == "final":
+            return views
+        return None
+
+    return eventually(probe, timeout=timeout, interval=0.05, what="a final allocation on all peers")
+
+
+def run_case_study(
+    cluster: Cluster, out: Callable[[str], None], timeout: float = 60
+) -> dict[str, Any]:
+    """Play the paper's script on a running cluster; returns the allocation and timings."""
+    org = cluster.client("org")
+    out("createBlockchain(bcTaskAlloc1)")
+    chain = json_of(org.post("/chains", json={"name": "bcTaskAlloc1"}))
+    chain_id = chain["chain_id"]
+    out(f"  -> chain id {chain_id}")
+    out(f"shareBlockchain({chain_id[:12]}…, [{', '.join(CASE_STUDY_ROBOTS)}])")
+
+    def share() -> bool:
+        r = org.post(f"/chains/{chain_id}/share", json={"members": list(CASE_STUDY_ROBOTS)})
+        if r.status_code == 404:  # a robot's peer card is not reachable yet
+            return False
+        json_of(r)
+        return True
+
+    eventually(share, timeout=timeout, interval=0.2, what="the robots to be reachable")
+
+    def joined() -> bool:
+        for robot in CASE_STUDY_ROBOTS:
+            r = httpx.get(f"{cluster.daemons[robot].url}/chains/{chain_id}")
+            if r.status_code != 200 or not r.json()["member"]:
+                return False
+        return True
+
+    eventually(joined, timeout=timeout, interval=0.05, what="the robots to join")
+    out("  -> every robot has joined and holds a copy")
+    printer = PerceptPrinter(f"{cluster.daemons['org'].url}/chains/{chain_id}/events", out)
+    printer.start()
+    printer.ready.wait(10)
+    terms = read_terms(EXAMPLES / "mission.terms")
+    setup = [t for t in terms if not t.startswith("task(")]
+    tasks = [t for t in terms if t.startswith("task(")]
+    out("insertTransaction: regions and roles; then the tasks. Percepts at the organisation:")
+    roles = json_of(org.post(f"/chains/{chain_id}/transactions", json=[{"term": t} for t in setup]))
+
+    def committed() -> bool:
+        r = org.get(f"/chains/{chain_id}/transactions/{roles['tx_ids'][-1]}")
+        return r.status_code == 200 and r.json()["status"] == "committed"
+
+    eventually(committed, timeout=timeout, what="the roles to be committed")
+    posted = time.monotonic()
+    json_of(org.post(f"/chains/{chain_id}/transactions", json=[{"term": t} for t in tasks]))
+    views = wait_final(cluster, chain_id, timeout)
+    elapsed = time.monotonic() - posted
+    printer.stop.set()
+    first = views["org"]
+    out("")
+    out(
+        f"final allocation at height {first['height']} (head {first['head_hash'][:16]}…), "
+        f"the same on all {len(views)} peers:"
+    )
+    for leaf, robot in first["assignments"].items():
+        out(f"  {leaf} -> {robot}   (bid {first['values'][leaf]})")
+    out(f"tasks posted to final on every peer: {elapsed:.2f} s")
+    return {"chain_id": chain_id, "views": views, "seconds_to_final": elapsed}
+
+
+def main(keep: bool = False) -> int:
+    started = time.monotonic()
+    base = Path(tempfile.mkdtemp(prefix="flotilla-demo-"))
+    cluster = flooding_cluster(base, secrets.token_urlsafe(16))
+    print("starting orgd and robotd USV1, UAV1, UAV2 on loopback …", flush=True)
+    try:
+        with cluster.running():
+            print(f"  up in {time.monotonic() - started:.2f} s", flush=True)
+            result = run_case_study(cluster, lambda line: print(line, flush=True))
+    except (TimeoutError, RuntimeError) as exc:
+        print(f"demo failed: {exc}")
+        for daemon in cluster.daemons.values():
+            print(f"--- {daemon.name} log (tail) ---\n{daemon.logs()[-2000:]}")
+        return 1
+    finally:
+        if not keep:
+            shutil.rmtree(base, ignore_errors=True)
+    ok = result["views"]["org"]["assignments"] == PAPER_ALLOCATION
+    print(f"{'matches' if ok else 'DIFFERS FROM'} the paper: t1→USV1, t2→UAV1, t3→UAV2")
+    print(f"daemons stopped; demo took {time.monotonic() - started:.2f} s")
+    return 0 if ok else 1

@@ -1,0 +1,79 @@
+"""Command lines of the two daemons: flags over env over the TOML file, then uvicorn."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, TypeVar
+
+import uvicorn
+from fastapi import FastAPI
+
+from flotilla.config import ConfigError, DaemonConfig, load_config
+from flotilla.daemon import configure_logging
+
+C = TypeVar("C", bound=DaemonConfig)
+
+
+def common_parser(prog: str, description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=description)
+    p.add_argument("--config", type=Path, help="TOML configuration file")
+    p.add_argument("--name", help="unique daemon name [A-Za-z0-9_-]{1,64}")
+    p.add_argument("--data-dir", help="directory for keys, the chain store and the API token")
+    p.add_argument("--api", help="REST API host:port")
+    p.add_argument("--zenoh-listen", action="append", help="Zenoh endpoint to listen on")
+    p.add_argument("--zenoh-connect", action="append", help="Zenoh endpoint to connect to")
+    p.add_argument("--api-token", help="bearer token (else FLOTILLA_API_TOKEN, else generated)")
+    p.add_argument("--log-level", choices=["debug", "info", "warning", "error"])
+    return p
+
+
+def overrides_of(args: argparse.Namespace, extra: Sequence[str] = ()) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key in ("name", "data_dir", "api", "api_token", "log_level", *extra):
+        value = getattr(args, key, None)
+        if value is not None:
+            out[key] = value
+    zenoh = {}
+    if args.zenoh_listen:
+        zenoh["listen"] = args.zenoh_listen
+    if args.zenoh_connect:
+        zenoh["connect"] = args.zenoh_connect
+    if zenoh:
+        out["zenoh"] = zenoh
+    return out
+
+
+def serve(
+    cls: type[C],
+    parser: argparse.ArgumentParser,
+    make_app: Callable[[C], FastAPI],
+    argv: Sequence[str] | None,
+    extra: Sequence[str] = (),
+    convert: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
+) -> int:
+    args = parser.parse_args(argv)
+    try:
+        overrides = overrides_of(args, extra)
+        if convert is not None:
+            overrides = convert(overrides)
+        config = load_config(cls, args.config, overrides=overrides)
+    except (ConfigError, ValueError) as exc:
+        print(f"{parser.prog}: {exc}", file=sys.stderr)
+        return 2
+    configure_logging(config.log_level)
+    app = make_app(config)
+    server = uvicorn.Server(
+        uvicorn.Config(
+            app,
+            host=config.host,
+            port=config.port,
+            log_level="warning" if config.log_level == "info" else config.log_level,
+            lifespan="on",
+            timeout_graceful_shutdown=3,
+        )
+    )
+    server.run()
+    return 0 if server.started else 1

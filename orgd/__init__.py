@@ -1,0 +1,1 @@
+"""orgd: the organisation daemon. Creates chains, shares them, posts roles and tasks."""

@@ -1,0 +1,91 @@
+"""robotd's app: the common controller API plus ``/robot``."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from fastapi import APIRouter, FastAPI, Request
+from pydantic import Field, field_validator
+
+from alloc.allocation import get_holders
+from alloc.utility import RobotProfile
+from chain.exceptions import NotFound
+from chain.model import KIND_ROBOT
+from chain.node import Node
+from flotilla.api import Auth, NodeDep, Strict
+from flotilla.config import RobotConfig
+from flotilla.daemon import create_app
+from robotd.agent import RobotAgent
+
+
+class RobotPatch(Strict):
+    max_tasks: int | None = Field(default=None, ge=0, le=10_000)
+    position: tuple[float, float] | None = None
+
+    @field_validator("position")
+    @classmethod
+    def _finite(cls, value: tuple[float, float] | None) -> tuple[float, float] | None:
+        if value is not None and not all(math.isfinite(v) for v in value):
+            raise ValueError("position must be finite")
+        return value
+
+
+def get_agent(request: Request) -> RobotAgent:
+    agent: RobotAgent = request.app.state.agent
+    return agent
+
+
+def robot_router() -> APIRouter:
+    r = APIRouter(tags=["robot"])
+
+    @r.get("/robot", summary="Capabilities, playable roles, capacity and held tasks")
+    async def get_robot(request: Request) -> dict[str, Any]:
+        return get_agent(request).describe()
+
+    @r.patch("/robot", dependencies=Auth, summary="Change capacity or position at run time")
+    async def patch_robot(body: RobotPatch, request: Request) -> dict[str, Any]:
+        agent = get_agent(request)
+        changes = body.model_dump(exclude_none=True)
+        if changes:
+            agent.update(**changes)
+        return agent.describe()
+
+    @r.post("/robot/tasks/{leaf}/done", status_code=202, dependencies=Auth)
+    async def task_done(leaf: str, node: NodeDep) -> dict[str, Any]:
+        """Report an allocated atomic task as carried out."""
+        for local_id, rep in node.replicas.items():
+            holder = get_holders(rep.state).get(leaf)
+            if holder and holder[0] == node.name and leaf not in rep.state.done:
+                payload = {"kind": "done", "task": leaf, "robot": node.name}
+                return {"chain_id": local_id, "tx_ids": node.submit(local_id, [payload])}
+        raise NotFound(f"{node.name} holds no open task {leaf}")
+
+    return r
+
+
+def profile_of(config: RobotConfig) -> RobotProfile:
+    return RobotProfile(
+        name=config.name,
+        capabilities=frozenset(config.capabilities),
+        max_tasks=config.max_tasks,
+        position=config.position,
+        cost_per_unit=config.cost_per_unit,
+        utilities=dict(config.utilities),
+    )
+
+
+def create_robot_app(config: RobotConfig) -> FastAPI:
+    def setup(app: FastAPI, node: Node) -> None:
+        agent = RobotAgent(node, profile_of(config))
+        app.state.agent = agent
+        agent.kick()
+
+    return create_app(
+        config,
+        KIND_ROBOT,
+        routers=(robot_router(),),
+        setup=setup,
+        trusted_orgs=tuple(config.organisations),
+        auto_join=config.auto_join,
+    )
