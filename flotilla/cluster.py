@@ -132,6 +132,7 @@ class Cluster:
         self.base = base
         self.token = token
         self.daemons: dict[str, Daemon] = {}
+        self._clients: list[httpx.Client] = []
 
     def add(self, name: str, kind: str, config: Path, connect_to: str | None = None) -> Daemon:
         connect = [self.daemons[connect_to].endpoint] if connect_to else []
@@ -161,13 +162,19 @@ class Cluster:
         eventually(probe, timeout=timeout, what=f"{name} to be healthy")
 
     def client(self, name: str) -> httpx.Client:
-        return httpx.Client(
+        """An authenticated client for one daemon (closed by ``stop``)."""
+        client = httpx.Client(
             base_url=self.daemons[name].url,
             headers={"Authorization": f"Bearer {self.token}"},
             timeout=10,
         )
+        self._clients.append(client)
+        return client
 
     def stop(self) -> None:
+        for client in self._clients:
+            client.close()
+        self._clients.clear()
         for daemon in reversed(list(self.daemons.values())):
             daemon.stop()
 

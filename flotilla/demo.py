@@ -55,20 +55,26 @@ class PerceptPrinter(threading.Thread):
         super().__init__(daemon=True)
         self.url, self.out = url, out
         self.ready = threading.Event()
-        self.stop = threading.Event()
+        self.done = threading.Event()
+        self.client = httpx.Client(timeout=httpx.Timeout(5, read=None))
 
     def run(self) -> None:
         try:
-            with httpx.stream("GET", self.url, timeout=httpx.Timeout(5, read=None)) as response:
+            with self.client.stream("GET", self.url) as response:
                 for event, data in iter_sse(response):
-                    if self.stop.is_set():
+                    if self.done.is_set():
                         return
                     if event == "hello":
                         self.ready.set()
                     elif event == "transaction":
                         self._print(json.loads(data))
-        except httpx.HTTPError:
-            return  # the daemons are going away
+        except (httpx.HTTPError, RuntimeError):
+            return  # the stream was closed under us: the demo is over
+
+    def close(self) -> None:
+        self.done.set()
+        self.client.close()
+        self.join(5)
 
     def _print(self, tx: dict[str, Any]) -> None:
         kind = tx["payload"]["kind"]
@@ -129,23 +135,27 @@ def run_case_study(
     out("  -> every robot has joined and holds a copy")
     printer = PerceptPrinter(f"{cluster.daemons['org'].url}/chains/{chain_id}/events", out)
     printer.start()
-    printer.ready.wait(10)
-    terms = read_terms(EXAMPLES / "mission.terms")
-    setup = [t for t in terms if not t.startswith("task(")]
-    tasks = [t for t in terms if t.startswith("task(")]
-    out("insertTransaction: regions and roles; then the tasks. Percepts at the organisation:")
-    roles = json_of(org.post(f"/chains/{chain_id}/transactions", json=[{"term": t} for t in setup]))
+    try:
+        printer.ready.wait(10)
+        terms = read_terms(EXAMPLES / "mission.terms")
+        setup = [t for t in terms if not t.startswith("task(")]
+        tasks = [t for t in terms if t.startswith("task(")]
+        out("insertTransaction: regions and roles; then the tasks. Percepts at the organisation:")
+        roles = json_of(
+            org.post(f"/chains/{chain_id}/transactions", json=[{"term": t} for t in setup])
+        )
 
-    def committed() -> bool:
-        r = org.get(f"/chains/{chain_id}/transactions/{roles['tx_ids'][-1]}")
-        return r.status_code == 200 and r.json()["status"] == "committed"
+        def committed() -> bool:
+            r = org.get(f"/chains/{chain_id}/transactions/{roles['tx_ids'][-1]}")
+            return r.status_code == 200 and r.json()["status"] == "committed"
 
-    eventually(committed, timeout=timeout, what="the roles to be committed")
-    posted = time.monotonic()
-    json_of(org.post(f"/chains/{chain_id}/transactions", json=[{"term": t} for t in tasks]))
-    views = wait_final(cluster, chain_id, timeout)
-    elapsed = time.monotonic() - posted
-    printer.stop.set()
+        eventually(committed, timeout=timeout, what="the roles to be committed")
+        posted = time.monotonic()
+        json_of(org.post(f"/chains/{chain_id}/transactions", json=[{"term": t} for t in tasks]))
+        views = wait_final(cluster, chain_id, timeout)
+        elapsed = time.monotonic() - posted
+    finally:
+        printer.close()
     first = views["org"]
     out("")
     out(

@@ -1,0 +1,154 @@
+"""Canonical encoding: golden vectors (bytes -> hash -> signature) and round trips."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from chain.crypto import verify
+from chain.encoding import (
+    MAX_INT,
+    decode,
+    encode,
+    from_milli,
+    hash_value,
+    merkle_root,
+    to_milli,
+)
+from chain.exceptions import EncodingError, InvalidSignature
+from chain.model import Tx
+from chain.rules import sign_tx
+from tests.scenario import USV1, Scenario
+
+BID = {"kind": "bid", "task": "t1", "value_milli": 5000, "robot": "USV1"}
+CHAIN = "bcTaskAlloc1-000000000000000000000000"
+
+# Frozen: changing any of these breaks every stored chain and every peer on the wire.
+GOLDEN_VALUE = {"b": [1, "é", True, None], "a": {"z": -5, "y": "\u2028"}}
+GOLDEN_BYTES = b'{"a":{"y":"\xe2\x80\xa8","z":-5},"b":[1,"\xc3\xa9",true,null]}'
+GOLDEN_HASH = "e02ee0cdfe38282b8cce6f2ae877f23637205d3dae74049a958d28b39d43d1d5"
+GOLDEN_TX_INPUT = (
+    b'flotilla/v1/tx\x00{"chain":"bcTaskAlloc1-000000000000000000000000","payload":'
+    b'{"kind":"bid","robot":"USV1","task":"t1","value_milli":5000},"sender":"USV1","seq":1}'
+)
+GOLDEN_TX_ID = "5988a451c40ad6334915919b9efa0bed24559f59fb3ed6e5caa34e9efe2c0205"
+GOLDEN_TX_SIG = (
+    "42484e7b29f01ae5cdbd6ae4c3e0c30c66edccd8ba5c447bb3417974a75a37cc"
+    "39c835bd65cdfc66f4e8e41f91cb2ad4f82b89320d98fdfbceb68c7df4bc6308"
+)
+GOLDEN_USV1_KEY = "c083e9e607fafb46b3d3ad66730ad02ac06230089f0d2106d8efc16e0a4666d7"
+GOLDEN_GENESIS = (
+    "bcTaskAlloc1-775107cac95236e676ba1a1c",
+    "098a91902de6e6bf25400e554411ddc40ac5529fb987c859803b7f3acd9cc78a",
+)
+
+
+def test_golden_value_bytes_and_hash() -> None:
+    assert encode(GOLDEN_VALUE) == GOLDEN_BYTES
+    assert hash_value(GOLDEN_VALUE) == GOLDEN_HASH
+
+
+def test_golden_transaction_sign_input_id_and_signature() -> None:
+    tx = sign_tx(USV1, CHAIN, 1, BID)
+    assert USV1.public_key == GOLDEN_USV1_KEY
+    assert tx.sign_input() == GOLDEN_TX_INPUT
+    assert tx.tx_id == GOLDEN_TX_ID
+    assert tx.signature == GOLDEN_TX_SIG
+    verify(GOLDEN_USV1_KEY, GOLDEN_TX_SIG, GOLDEN_TX_INPUT)
+
+
+def test_golden_genesis() -> None:
+    genesis = Scenario.new().genesis
+    assert genesis.block.genesis is not None
+    assert (genesis.block.genesis.chain_id, genesis.block.block_hash) == GOLDEN_GENESIS
+
+
+def test_golden_merkle_roots() -> None:
+    assert merkle_root([]) == "e3b0c44298fc1c149afbf4c8996fb92427ae41e4649b934ca495991b7852b855"
+    assert merkle_root([GOLDEN_TX_ID]) == (
+        "3ef6691b9f7c140ecc5a1ecabf9c9c267e069db62cc22e076611d1d9e24641d9"
+    )
+    assert merkle_root([GOLDEN_TX_ID] * 3) == (
+        "f025ed4ebc704e719ec803344eb2ae99389b93f45f13df8eda2e0563a4d6b047"
+    )
+
+
+def test_signature_is_bound_to_every_field() -> None:
+    tx = sign_tx(USV1, CHAIN, 1, BID)
+    for forged in (
+        Tx(tx.chain_id, tx.sender, 2, tx.payload, tx.signature),
+        Tx("other-chain", tx.sender, 1, tx.payload, tx.signature),
+        Tx(tx.chain_id, tx.sender, 1, {**BID, "value_milli": 9000}, tx.signature),
+    ):
+        with pytest.raises(InvalidSignature):
+            verify(USV1.public_key, forged.signature, forged.sign_input())
+
+
+json_values = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.integers(min_value=-MAX_INT, max_value=MAX_INT)
+    | st.text(max_size=20),
+    lambda children: (
+        st.lists(children, max_size=5) | st.dictionaries(st.text(max_size=10), children, max_size=5)
+    ),
+    max_leaves=30,
+)
+
+
+@given(json_values)
+def test_round_trip(value: object) -> None:
+    data = encode(value)
+    assert decode(data, max_size=1 << 20) == value
+    assert encode(decode(data, max_size=1 << 20)) == data
+
+
+@given(json_values)
+def test_non_canonical_spelling_is_rejected(value: object) -> None:
+    loose = json.dumps(value, indent=1).encode()
+    if loose != encode(value):
+        with pytest.raises(EncodingError):
+            decode(loose, max_size=1 << 20)
+
+
+@pytest.mark.parametrize(
+    ("data", "reason"),
+    [
+        (b'{"a":1.5}', "float"),
+        (b'{"a":1,"a":2}', "canonical"),
+        (b"\xff\xfe", "JSON"),
+        (b"[1,2", "JSON"),
+        (b'{"b":1,"a":2}', "canonical"),
+        (b"[" * 5000 + b"]" * 5000, "JSON|nested"),
+    ],
+)
+def test_bad_bytes_are_rejected(data: bytes, reason: str) -> None:
+    with pytest.raises(EncodingError, match=reason):
+        decode(data, max_size=1 << 20)
+
+
+def test_oversized_is_rejected_before_parsing() -> None:
+    with pytest.raises(EncodingError, match="exceeds"):
+        decode(b"[" + b"1," * 100 + b"1]", max_size=64)
+
+
+def test_floats_and_huge_integers_cannot_be_signed() -> None:
+    with pytest.raises(EncodingError, match="float"):
+        encode({"x": 0.5})
+    with pytest.raises(EncodingError, match="2\\^53"):
+        encode({"x": 2**60})
+
+
+@given(st.decimals(min_value=-(10**9), max_value=10**9, places=3, allow_nan=False))
+def test_milli_round_trip(amount: object) -> None:
+    milli = to_milli(amount)  # type: ignore[arg-type]
+    assert to_milli(from_milli(milli)) == milli
+
+
+def test_milli_refuses_non_numbers() -> None:
+    for bad in (float("nan"), float("inf"), "abc", True):
+        with pytest.raises(EncodingError):
+            to_milli(bad)  # type: ignore[arg-type]

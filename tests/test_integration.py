@@ -1,0 +1,207 @@
+"""End to end: four real daemons started by their CLI, driven only through REST."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import httpx
+
+from chain.model import Tx
+from chain.terms import parse_term
+from flotilla.cluster import Cluster, eventually, json_of
+from flotilla.demo import PAPER_ALLOCATION, run_case_study, wait_final
+
+TIMEOUT = 60
+
+
+def blocks_of(cluster: Cluster, name: str, chain_id: str) -> list[dict[str, Any]]:
+    return json_of(httpx.get(f"{cluster.daemons[name].url}/chains/{chain_id}/blocks?limit=500"))
+
+
+def terms_in(blocks: list[dict[str, Any]]) -> list[tuple[int, str, dict[str, Any]]]:
+    out = []
+    for b in blocks:
+        for tx in b["block"]["txs"]:
+            out.append(
+                (b["block"]["header"]["height"], tx["body"]["sender"], tx["body"]["payload"])
+            )
+    return out
+
+
+def test_case_study_is_final_and_identical_on_all_four_peers(flooding: Cluster) -> None:
+    result = run_case_study(flooding, lambda line: None, timeout=TIMEOUT)
+    chain_id, views = result["chain_id"], result["views"]
+    assert set(views) == {"org", "USV1", "UAV1", "UAV2"}
+    for view in views.values():
+        assert view["status"] == "final"
+        assert view["assignments"] == PAPER_ALLOCATION
+    assert len({(v["height"], v["head_hash"]) for v in views.values()}) == 1
+
+    chains = {name: blocks_of(flooding, name, chain_id) for name in views}
+    hashes = {name: [b["block"]["header"] for b in bl] for name, bl in chains.items()}
+    assert all(h == hashes["org"] for h in hashes.values()), "peers hold different blocks"
+
+    txs = terms_in(chains["org"])
+    first: dict[str, int] = {}
+    for height, _sender, payload in txs:
+        first.setdefault(
+            f"{payload['kind']}:{payload.get('name') or payload.get('task', {}) if payload['kind'] != 'task' else payload['task']['id']}",
+            height,
+        )
+    role_heights = [h for h, _, p in txs if p["kind"] == "role"]
+    task_heights = [h for h, _, p in txs if p["kind"] == "task"]
+    bid_heights = [h for h, _, p in txs if p["kind"] == "bid"]
+    assert max(role_heights) < min(task_heights) < min(bid_heights)
+    bids = [(s, p["task"], p["value_milli"]) for _, s, p in txs if p["kind"] == "bid"]
+    assert sorted(bids) == sorted(
+        [("USV1", "t1", 5000), ("UAV1", "t2", 5000), ("UAV2", "t2", 4000), ("UAV2", "t3", 3000)]
+    )
+    uav2 = [(p["kind"], p.get("task")) for _, s, p in txs if s == "UAV2" and p["kind"] != "agree"]
+    assert uav2 == [("bid", "t2"), ("withdraw", "t2"), ("bid", "t3")]
+    for _, sender, payload in txs:
+        if payload["kind"] in ("bid", "withdraw"):
+            assert payload["robot"] == sender
+
+
+def test_restart_after_kill_9_reloads_and_catches_up(flooding: Cluster) -> None:
+    result = run_case_study(flooding, lambda line: None, timeout=TIMEOUT)
+    chain_id = result["chain_id"]
+    uav2 = flooding.daemons["UAV2"]
+    uav2.kill()
+    org = flooding.client("org")
+    # While UAV2 is down the organisation posts another task: the chain moves on.
+    json_of(
+        org.post(
+            f"/chains/{chain_id}/transactions",
+            json={"term": "task(t4, takeImage, regionB, mapper)"},
+        )
+    )
+    eventually(
+        lambda: (
+            json_of(org.get(f"/chains/{chain_id}"))["height"] > result["views"]["org"]["height"]
+        ),
+        timeout=TIMEOUT,
+        what="the chain to move on",
+    )
+    assert json_of(org.get(f"/chains/{chain_id}/allocation"))["status"] == "bidding"
+    flooding.start("UAV2")
+    assert "loaded " + chain_id in uav2.logs()
+    views = wait_final(flooding, chain_id, TIMEOUT)
+    assert len({(v["height"], v["head_hash"]) for v in views.values()}) == 1
+    assert views["UAV2"]["assignments"] == PAPER_ALLOCATION
+    assert views["UAV2"]["tasks"]["t4"]["status"] == "unallocated"
+
+
+def test_a_robot_shared_after_the_auction_began_catches_up_and_takes_part(
+    flooding: Cluster,
+) -> None:
+    org = flooding.client("org")
+    chain_id = json_of(org.post("/chains", json={"name": "bcTaskAlloc1"}))["chain_id"]
+    eventually(
+        lambda: (
+            org.post(f"/chains/{chain_id}/share", json={"members": ["UAV1", "UAV2"]}).status_code
+            == 200
+        ),
+        timeout=TIMEOUT,
+        interval=0.2,
+        what="share",
+    )
+    mission = {
+        "regions": {"regionA": [0, 0], "regionB": [40, 10]},
+        "roles": {"mapper": ["fly", "camera"], "collector": ["sail", "waterCollector"]},
+        "tasks": [
+            {"id": "t1", "name": "collectWater", "region": "regionA", "role": "collector"},
+            {"id": "t2", "name": "takeImage", "region": "regionA", "role": "mapper"},
+            {"id": "t3", "name": "takeImage", "region": "regionB", "role": "mapper"},
+        ],
+    }
+    json_of(org.post(f"/chains/{chain_id}/mission", json=mission))
+    without_usv1 = Cluster(flooding.base, flooding.token)
+    without_usv1.daemons = {k: v for k, v in flooding.daemons.items() if k != "USV1"}
+    views = wait_final(without_usv1, chain_id, TIMEOUT)
+    assert views["org"]["tasks"]["t1"]["status"] == "unallocated"
+    assert httpx.get(f"{flooding.daemons['USV1'].url}/chains/{chain_id}").status_code == 404
+
+    json_of(org.post(f"/chains/{chain_id}/share", json={"members": ["USV1"]}))
+    views = wait_final(flooding, chain_id, TIMEOUT)
+    assert views["USV1"]["assignments"] == PAPER_ALLOCATION
+    usv1_blocks = blocks_of(flooding, "USV1", chain_id)
+    assert usv1_blocks[0]["block"]["header"]["height"] == 0  # the whole history, from genesis
+    assert len(usv1_blocks) == views["USV1"]["height"] + 1
+
+
+def test_stop_perceiving_duplicate_and_delete(flooding: Cluster) -> None:
+    result = run_case_study(flooding, lambda line: None, timeout=TIMEOUT)
+    chain_id = result["chain_id"]
+    org, uav1 = flooding.client("org"), flooding.client("UAV1")
+    height = json_of(uav1.get(f"/chains/{chain_id}"))["height"]
+    json_of(uav1.post(f"/chains/{chain_id}/perceiving", json={"perceiving": False}))
+    json_of(
+        org.post(
+            f"/chains/{chain_id}/transactions",
+            json={"payload": {"kind": "note", "data": {"msg": "levee breach"}}},
+        )
+    )
+    eventually(
+        lambda: json_of(org.get(f"/chains/{chain_id}"))["height"] > height,
+        timeout=TIMEOUT,
+        what="org height",
+    )
+    eventually(
+        lambda: json_of(flooding.client("USV1").get(f"/chains/{chain_id}"))["height"] > height,
+        timeout=TIMEOUT,
+        what="USV1 to perceive the note",
+    )
+    assert json_of(uav1.get(f"/chains/{chain_id}"))["height"] == height  # not perceiving
+    json_of(uav1.post(f"/chains/{chain_id}/perceiving", json={"perceiving": True}))
+    eventually(
+        lambda: (
+            json_of(uav1.get(f"/chains/{chain_id}"))["head_hash"]
+            == json_of(org.get(f"/chains/{chain_id}"))["head_hash"]
+        ),
+        timeout=TIMEOUT,
+        what="UAV1 to catch up after resuming",
+    )
+
+    copy = uav1.post(f"/chains/{chain_id}/duplicate", json={"name": "myCopy"})
+    assert copy.status_code == 201 and copy.json()["private"] is True
+    assert json_of(uav1.get("/chains/myCopy/allocation"))["assignments"] == PAPER_ALLOCATION
+    refused = uav1.post("/chains/myCopy/transactions", json={"term": "bid(t3, 9, UAV1)"})
+    assert refused.status_code == 409 and "read-only" in refused.json()["detail"]
+    assert uav1.post(f"/chains/{chain_id}/duplicate", json={"name": "myCopy"}).status_code == 409
+
+    assert uav1.delete("/chains/myCopy").status_code == 200
+    assert uav1.get("/chains/myCopy").status_code == 404
+    assert json_of(uav1.get(f"/chains/{chain_id}"))["height"] >= height  # the original is kept
+
+
+def test_robot_api_reports_its_tasks_and_done(flooding: Cluster) -> None:
+    result = run_case_study(flooding, lambda line: None, timeout=TIMEOUT)
+    chain_id = result["chain_id"]
+    usv1 = flooding.client("USV1")
+    robot = json_of(usv1.get("/robot"))
+    assert robot["capabilities"] == ["sail", "waterCollector"]
+    assert robot["roles"][chain_id] == ["collector"]
+    assert robot["tasks"] == {chain_id: ["t1"]}
+    assert usv1.post("/robot/tasks/t2/done").status_code == 404  # UAV1's task
+    json_of(usv1.post("/robot/tasks/t1/done"))
+    views = wait_final(flooding, chain_id, TIMEOUT)
+    assert views["org"]["tasks"]["t1"]["done"] is True
+    assert json_of(usv1.get("/robot"))["done"] == {chain_id: ["t1"]}
+
+
+def test_bids_by_hand_follow_the_rules(flooding: Cluster) -> None:
+    result = run_case_study(flooding, lambda line: None, timeout=TIMEOUT)
+    chain_id = result["chain_id"]
+    uav1 = flooding.client("UAV1")
+    as_other = uav1.post(f"/chains/{chain_id}/transactions", json={"term": "bid(t1, 9, USV1)"})
+    assert as_other.status_code == 422 and "only as itself" in as_other.json()["detail"]
+    org = flooding.client("org")
+    org_bid = org.post(f"/chains/{chain_id}/transactions", json={"term": "bid(t1, 9, org)"})
+    assert org_bid.status_code == 422 and "only robots" in org_bid.json()["detail"]
+    robot_task = uav1.post(
+        f"/chains/{chain_id}/transactions", json={"term": "task(t9, x, regionA, mapper)"}
+    )
+    assert robot_task.status_code == 422 and "only the organisation" in robot_task.json()["detail"]
+    tx = Tx.from_json(blocks_of(flooding, "org", chain_id)[1]["block"]["txs"][0])
+    assert parse_term("bid(t1, 5, USV1)")["kind"] == "bid" and tx.payload["kind"] == "share"

@@ -1,0 +1,201 @@
+"""Chain rules: admission, authorization, sequence numbers, blocks that must be rejected."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from chain.exceptions import InvalidBlock, InvalidTransaction
+from chain.model import Block, Commit, CommittedBlock, Tx
+from chain.rules import (
+    Admission,
+    admit_tx,
+    apply_block,
+    apply_tx,
+    build_block,
+    genesis_state,
+    make_genesis,
+    quorum,
+    sign_tx,
+)
+from chain.terms import parse_term
+from tests.scenario import ORG, UAV1, UAV2, USV1, Scenario, actor, case_study
+
+BID_T1 = {"kind": "bid", "task": "t1", "value_milli": 5000, "robot": "USV1"}
+
+
+def test_quorum_matches_the_consensus_notes() -> None:
+    assert [quorum(n) for n in (1, 3, 4, 7)] == [1, 2, 3, 5]
+
+
+def test_genesis_verifies_and_a_tampered_one_does_not() -> None:
+    genesis = make_genesis(ORG, "bcTaskAlloc1", created_ms=5, nonce="ab")
+    state = genesis_state(genesis)
+    assert state.members["org"].key == ORG.public_key
+    assert state.validators == ("org",)
+    forged = replace(genesis, commit=replace(genesis.commit, signatures={"org": "00" * 64}))
+    with pytest.raises(InvalidBlock):
+        genesis_state(forged)
+    mallory = actor("mallory")
+    other = make_genesis(mallory, "bcTaskAlloc1", created_ms=5, nonce="ab")
+    swapped = CommittedBlock(genesis.block, other.commit)
+    with pytest.raises(InvalidBlock):
+        genesis_state(swapped)
+
+
+def test_admission_accepts_ignores_holds_and_rejects() -> None:
+    sc = case_study()
+    state = sc.state
+    good = sign_tx(USV1, state.chain_id, 1, BID_T1)
+    assert admit_tx(state, good).admission is Admission.ACCEPT
+    sc.commit([good])
+    assert admit_tx(sc.state, good).admission is Admission.IGNORE  # replay
+    later = sign_tx(USV1, state.chain_id, 3, {"kind": "agree", "basis": 0})
+    assert admit_tx(sc.state, later).admission is Admission.FUTURE
+    far = sign_tx(USV1, state.chain_id, 500, {"kind": "agree", "basis": 0})
+    assert admit_tx(sc.state, far).admission is Admission.REJECT
+    forged = Tx(state.chain_id, "USV1", 2, {**BID_T1, "value_milli": 1}, good.signature)
+    verdict = admit_tx(sc.state, forged)
+    assert verdict.admission is Admission.REJECT and "signature" in verdict.reason
+    other_chain = sign_tx(USV1, "elsewhere-1", 2, BID_T1)
+    assert admit_tx(sc.state, other_chain).admission is Admission.REJECT
+    stranger = sign_tx(actor("mallory"), state.chain_id, 1, BID_T1)
+    assert "not a member" in admit_tx(sc.state, stranger).reason
+
+
+@pytest.mark.parametrize(
+    ("signer", "payload", "reason"),
+    [
+        (USV1, parse_term("role(spy, [fly])"), "only the organisation"),
+        (UAV1, parse_term("task(t9, x, regionA, mapper)"), "only the organisation"),
+        (ORG, BID_T1, "only robots"),
+        (UAV1, BID_T1, "only as itself"),
+        (USV1, {**BID_T1, "task": "t42"}, "no atomic task"),
+        (USV1, {**BID_T1, "value_milli": 0}, "positive"),
+        (USV1, {**BID_T1, "extra": 1}, "unexpected"),
+        (USV1, {"kind": "mint", "amount": 1}, "unknown payload kind"),
+        (USV1, {"kind": "withdraw", "task": "t1", "robot": "USV1"}, "no bid"),
+        (USV1, {"kind": "done", "task": "t1", "robot": "USV1"}, "does not hold"),
+        (ORG, parse_term("task(t1, again, regionA, mapper)"), "already used"),
+        (ORG, parse_term("task(t9, x, regionZ, mapper)"), "unknown region"),
+        (ORG, parse_term("task(t9, x, regionA, pilot)"), "unknown role"),
+        (ORG, parse_term("role(mapper, [fly])"), "already defined"),
+    ],
+)
+def test_transactions_that_break_a_rule(signer: object, payload: dict, reason: str) -> None:
+    sc = case_study()
+    tx = sign_tx(signer, sc.state.chain_id, sc.seqs.get(signer.name, 0) + 1, payload)  # type: ignore[attr-defined]
+    with pytest.raises(InvalidTransaction, match=reason):
+        apply_tx(sc.state, tx, sc.state.height + 1)
+    assert admit_tx(sc.state, tx).admission is Admission.REJECT
+
+
+def test_compound_tasks_are_refused_until_supported() -> None:
+    sc = case_study()
+    payload = {
+        "kind": "task",
+        "task": {
+            "id": "t4",
+            "name": "surveyLevee",
+            "type": "CN",
+            "subtasks": [
+                {"id": "t4.1", "name": "takeImage", "type": "AT", "region": "regionB",
+                 "role": "mapper", "reward_milli": 8000},
+            ],
+        },
+    }  # fmt: skip
+    tx = sc.tx(ORG, payload)
+    with pytest.raises(InvalidTransaction, match="only AT"):
+        apply_tx(sc.state, tx, sc.state.height + 1)
+
+
+def test_build_block_leaves_out_invalid_transactions_and_reports_them() -> None:
+    sc = case_study()
+    good = sc.tx(USV1, BID_T1)
+    bad = sign_tx(UAV1, sc.state.chain_id, 1, BID_T1)  # UAV1 bidding as USV1
+    proposal = build_block(sc.state, [bad, good], ORG, timestamp_ms=0)
+    assert proposal.block.block.txs == (good,)
+    assert [tx for tx, _ in proposal.rejected] == [bad]
+    assert proposal.block.block.header.timestamp_ms > sc.state.head_timestamp_ms
+    assert apply_block(sc.state, proposal.block).state_root == proposal.state.state_root
+
+
+def test_only_the_proposer_builds_blocks() -> None:
+    sc = case_study()
+    with pytest.raises(InvalidBlock, match="proposer"):
+        build_block(sc.state, [], UAV1, timestamp_ms=0)
+
+
+def _next_block(sc: Scenario) -> CommittedBlock:
+    txs = [sc.tx(USV1, BID_T1), sc.tx(UAV1, {**BID_T1, "task": "t2", "robot": "UAV1"})]
+    return build_block(sc.state, txs, ORG, timestamp_ms=sc.clock + 10).block
+
+
+def _resign(block: Block) -> CommittedBlock:
+    """A block altered by a validator who re-signs it (so only the content rules can catch it)."""
+    from chain.rules import _seal
+
+    return _seal(ORG, block)
+
+
+MUTATIONS = [
+    ("height", lambda b: _resign(replace(b.block, header=replace(b.block.header, height=9)))),
+    ("parent", lambda b: _resign(replace(b.block, header=replace(b.block.header, parent="ab" * 32)))),
+    ("timestamp", lambda b: _resign(replace(b.block, header=replace(b.block.header, timestamp_ms=0)))),
+    ("state root", lambda b: _resign(replace(b.block, header=replace(b.block.header, state_root="00" * 32)))),
+    ("tx root", lambda b: _resign(replace(b.block, txs=b.block.txs[:1]))),
+    ("unsigned", lambda b: replace(b, commit=Commit(b.commit.height, 0, b.commit.block_hash, {}))),
+    ("forged vote", lambda b: replace(b, commit=replace(b.commit, signatures={"org": "11" * 64}))),
+    ("foreign voter", lambda b: replace(b, commit=replace(b.commit, signatures={"UAV1": "11" * 64}))),
+    ("proposer", lambda b: _resign(replace(b.block, header=replace(b.block.header, proposer="UAV1")))),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("what", "mutate"), MUTATIONS, ids=[m[0] for m in MUTATIONS])
+def test_a_rejected_block_changes_nothing(what: str, mutate: object) -> None:
+    sc = case_study()
+    before = sc.state
+    snapshot = before.to_json()
+    bad = mutate(_next_block(sc))  # type: ignore[operator]
+    with pytest.raises(InvalidBlock):
+        apply_block(before, bad)
+    assert before.to_json() == snapshot and sc.state is before
+
+
+def test_a_transaction_tampered_inside_a_signed_block_is_caught() -> None:
+    sc = case_study()
+    block = _next_block(sc)
+    tx = block.block.txs[0]
+    tampered_tx = Tx(
+        tx.chain_id, tx.sender, tx.seq, {**tx.payload, "value_milli": 9999}, tx.signature
+    )
+    from chain.rules import compute_tx_root
+
+    txs = (tampered_tx, *block.block.txs[1:])
+    header = replace(block.block.header, tx_root=compute_tx_root(txs))
+    with pytest.raises(InvalidBlock, match="signature"):
+        apply_block(sc.state, _resign(Block(header, txs)))
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.permutations(["USV1", "UAV1", "UAV2"]), st.integers(min_value=1, max_value=3))
+def test_applying_the_same_chain_is_deterministic(order: list[str], per_block: int) -> None:
+    sc = case_study()
+    signers = {"USV1": USV1, "UAV1": UAV1, "UAV2": UAV2}
+    bids = {"USV1": ("t1", 5000), "UAV1": ("t2", 5000), "UAV2": ("t2", 4000)}
+    txs = [
+        sc.tx(
+            signers[r], {"kind": "bid", "task": bids[r][0], "value_milli": bids[r][1], "robot": r}
+        )
+        for r in order
+    ]
+    for i in range(0, len(txs), per_block):
+        sc.commit(txs[i : i + per_block])
+    replay = genesis_state(sc.genesis)
+    for block in sc.blocks:
+        replay = apply_block(replay, block)
+    assert replay == sc.state
+    assert replay.state_root == sc.state.state_root
