@@ -7,7 +7,6 @@ from typing import Any
 import httpx
 
 from chain.model import Tx
-from chain.terms import parse_term
 from flotilla.cluster import Cluster, eventually, json_of
 from flotilla.demo import PAPER_ALLOCATION, run_case_study, wait_final
 
@@ -42,12 +41,6 @@ def test_case_study_is_final_and_identical_on_all_four_peers(flooding: Cluster) 
     assert all(h == hashes["org"] for h in hashes.values()), "peers hold different blocks"
 
     txs = terms_in(chains["org"])
-    first: dict[str, int] = {}
-    for height, _sender, payload in txs:
-        first.setdefault(
-            f"{payload['kind']}:{payload.get('name') or payload.get('task', {}) if payload['kind'] != 'task' else payload['task']['id']}",
-            height,
-        )
     role_heights = [h for h, _, p in txs if p["kind"] == "role"]
     task_heights = [h for h, _, p in txs if p["kind"] == "task"]
     bid_heights = [h for h, _, p in txs if p["kind"] == "bid"]
@@ -203,5 +196,6 @@ def test_bids_by_hand_follow_the_rules(flooding: Cluster) -> None:
         f"/chains/{chain_id}/transactions", json={"term": "task(t9, x, regionA, mapper)"}
     )
     assert robot_task.status_code == 422 and "only the organisation" in robot_task.json()["detail"]
-    tx = Tx.from_json(blocks_of(flooding, "org", chain_id)[1]["block"]["txs"][0])
-    assert parse_term("bid(t1, 5, USV1)")["kind"] == "bid" and tx.payload["kind"] == "share"
+    share = Tx.from_json(blocks_of(flooding, "org", chain_id)[1]["block"]["txs"][0])
+    assert share.payload["kind"] == "share"
+    assert [m["name"] for m in share.payload["members"]] == ["USV1", "UAV1", "UAV2"]
