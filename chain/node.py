@@ -385,6 +385,14 @@ class Node:
         self.log.info("duplicateBlockchain %s -> %s", local_id, name)
         return copy
 
+    def projected(self, rep: Replica) -> ChainState:
+        """The committed state with this node's own pending transactions applied."""
+        state = rep.state
+        for tx, _ in sorted(rep.outbox.values(), key=lambda item: item[0].seq):
+            with contextlib.suppress(InvalidTransaction):
+                state = apply_tx(state, tx, state.height + 1)
+        return state
+
     def submit(self, local_id: str, payloads: list[dict[str, Any]]) -> list[str]:
         """insertTransaction: sign and send payloads, in order, all or none.
 
@@ -393,10 +401,7 @@ class Node:
         rep = self.writable(local_id)
         if self.name not in rep.state.members:
             raise InvalidTransaction(f"{self.name} is not (yet) a member of {local_id}")
-        projected = rep.state
-        for tx, _ in sorted(rep.outbox.values(), key=lambda item: item[0].seq):
-            with contextlib.suppress(InvalidTransaction):
-                projected = apply_tx(projected, tx, projected.height + 1)
+        projected = self.projected(rep)
         seq = rep.state.seqs.get(self.name, 0) + len(rep.outbox)
         txs = []
         for i, payload in enumerate(payloads):

@@ -508,6 +508,8 @@ def apply_block(state: ChainState, cblock: CommittedBlock) -> ChainState:
         raise InvalidBlock("wrong version or chain id")
     if h.height != state.height + 1:
         raise InvalidBlock(f"height {h.height} does not follow {state.height}")
+    # Authenticate first: an unsigned block is not worth examining further.
+    validate_commit(state.members, state.validators, state.chain_id, block, cblock.commit)
     if h.parent != state.head_hash or h.parent_commit != state.head_commit:
         raise InvalidBlock("parent hash or parent commit does not match the head")
     if h.timestamp_ms <= state.head_timestamp_ms:
@@ -520,7 +522,6 @@ def apply_block(state: ChainState, cblock: CommittedBlock) -> ChainState:
         raise InvalidBlock("too many transactions")
     if h.tx_root != compute_tx_root(block.txs):
         raise InvalidBlock("transaction root mismatch")
-    validate_commit(state.members, state.validators, state.chain_id, block, cblock.commit)
     draft = _Draft.of(state, h.height)
     for tx in block.txs:
         member = draft.members.get(tx.sender)

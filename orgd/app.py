@@ -78,7 +78,7 @@ def task_payload(task: TaskIn) -> dict[str, Any]:
 
 
 def mission_payloads(node: Node, chain_id: str, mission: MissionIn) -> list[dict[str, Any]]:
-    state = node.replica(chain_id).state
+    state = node.projected(node.writable(chain_id))
     payloads: list[dict[str, Any]] = []
     for name, (x, y) in mission.regions.items():
         position = [to_milli(x), to_milli(y)]

@@ -185,7 +185,7 @@ def missions(draw: st.DrawFn) -> tuple[list[str], dict[str, RobotProfile]]:
     profiles = {}
     for r in range(n_robots):
         name = f"R{r}"
-        kind = draw(st.sampled_from(caps + [caps[0] + caps[1]]))
+        kind = draw(st.sampled_from([*caps, caps[0] + caps[1]]))
         utilities = {f"t{i}": draw(st.integers(min_value=-2, max_value=6)) for i in range(n_tasks)}
         profiles[name] = RobotProfile(
             name, frozenset(kind), draw(st.integers(min_value=0, max_value=3)), utilities=utilities

@@ -1,0 +1,224 @@
+"""The REST API of an in-process orgd (real Zenoh on loopback, real SQLite): bad input gets
+a clear 4xx and changes nothing."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from pathlib import Path
+
+import httpx
+import pytest
+
+from flotilla.cluster import free_port
+from flotilla.config import OrgConfig
+from orgd.app import create_org_app
+from tests.aio import eventually
+
+TOKEN = "test-token"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+@pytest.fixture
+async def org(tmp_path: Path) -> AsyncIterator[httpx.AsyncClient]:
+    config = OrgConfig(
+        name="org",
+        data_dir=tmp_path / "org",
+        api_token=TOKEN,
+        zenoh={"listen": [f"tcp/127.0.0.1:{free_port()}"]},
+    )
+    app = create_org_app(config)
+    async with app.router.lifespan_context(app):
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://org") as client:
+            yield client
+
+
+async def new_chain(org: httpx.AsyncClient) -> str:
+    r = await org.post("/chains", json={"name": "bcTaskAlloc1"}, headers=AUTH)
+    assert r.status_code == 201
+    chain_id: str = r.json()["chain_id"]
+    return chain_id
+
+
+async def test_health_needs_no_token(org: httpx.AsyncClient) -> None:
+    r = await org.get("/health")
+    assert r.status_code == 200
+    assert r.json()["name"] == "org"
+    assert r.json()["kind"] == "organisation"
+
+
+@pytest.mark.parametrize(
+    ("method", "path", "body"),
+    [
+        ("POST", "/chains", {"name": "x"}),
+        ("POST", "/chains/{id}/share", {"members": ["USV1"]}),
+        ("POST", "/chains/{id}/join", None),
+        ("POST", "/chains/{id}/perceiving", {"perceiving": False}),
+        ("DELETE", "/chains/{id}", None),
+        ("POST", "/chains/{id}/duplicate", {"name": "copy"}),
+        ("POST", "/chains/{id}/transactions", {"term": "role(a, [b])"}),
+        ("POST", "/chains/{id}/mission", {"roles": {"a": ["b"]}}),
+        ("POST", "/chains/{id}/roles", {"roles": {"a": ["b"]}}),
+        ("POST", "/chains/{id}/tasks", {"tasks": []}),
+    ],
+)
+@pytest.mark.parametrize("header", [None, "Bearer wrong", "Basic dGVzdA==", "Bearer"])
+async def test_mutating_calls_without_the_token_get_401(
+    org: httpx.AsyncClient, method: str, path: str, body: object, header: str | None
+) -> None:
+    chain_id = await new_chain(org)
+    headers = {"Authorization": header} if header else {}
+    r = await org.request(method, path.format(id=chain_id), json=body, headers=headers)
+    assert r.status_code == 401
+    assert "bearer token" in r.json()["detail"]
+    state = (await org.get(f"/chains/{chain_id}")).json()
+    assert state["height"] == 0  # nothing happened
+
+
+async def test_unknown_chains_are_404(org: httpx.AsyncClient) -> None:
+    for method, path in [
+        ("GET", "/chains/nope"),
+        ("GET", "/chains/nope/allocation"),
+        ("GET", "/chains/nope/blocks"),
+        ("GET", "/chains/nope/events"),
+        ("POST", "/chains/nope/transactions"),
+        ("DELETE", "/chains/nope"),
+        ("POST", "/chains/nope/join"),
+    ]:
+        body = {"term": "role(a, [b])"} if path.endswith("transactions") else None
+        r = await org.request(method, path, json=body, headers=AUTH)
+        assert r.status_code == 404, (method, path, r.text)
+        assert "nope" in r.json()["detail"]
+
+
+@pytest.mark.parametrize(
+    ("body", "needle"),
+    [
+        ({"term": "bid(t1, 5 USV1)"}, "position 10"),
+        ({"term": "role(mapper fly)"}, "position"),
+        ({"payload": {"kind": "mint"}}, "unknown payload kind"),
+        ({"payload": {"kind": "role", "name": "a", "capabilities": []}}, "non-empty"),
+        ({"payload": {"kind": "role", "name": "a", "capabilities": ["x"], "z": 1}}, "unexpected"),
+        ({"payload": {"kind": "note", "data": 1.5}}, "float"),
+        ({"term": "task(t1, x, regionA, mapper)"}, "unknown role"),
+        ({"term": "x", "payload": {}}, "exactly one"),
+        ({}, "exactly one"),
+        ([], "1 to 1000"),
+        ([{"term": "role(a, [b])"}, {"term": "role(a, [c])"}], "already defined (item 1)"),
+        ("not an object", ""),
+    ],
+)
+async def test_malformed_transactions_are_422_with_a_reason(
+    org: httpx.AsyncClient, body: object, needle: str
+) -> None:
+    chain_id = await new_chain(org)
+    r = await org.post(f"/chains/{chain_id}/transactions", json=body, headers=AUTH)
+    assert r.status_code == 422, r.text
+    assert needle in str(r.json()["detail"])
+    assert (await org.get(f"/chains/{chain_id}")).json()["pending"] == 0
+
+
+@pytest.mark.parametrize(
+    ("mission", "needle"),
+    [
+        ({"tasks": [{"id": "t1", "name": "x", "region": "r", "role": "mapper"}]}, "unknown role"),
+        (
+            {
+                "roles": {"m": ["fly"]},
+                "tasks": [{"id": "t1", "name": "x", "region": "nowhere", "role": "m"}],
+            },
+            "unknown region",
+        ),
+        ({"tasks": [{"id": "t1", "name": "x"}]}, "needs a region and a role"),
+        ({"tasks": [{"id": "bad id!", "name": "x", "region": "r", "role": "m"}]}, "not a valid id"),
+        ({"tasks": [{"id": "t4", "name": "x", "type": "CN", "subtasks": []}]}, "needs subtasks"),
+        (
+            {
+                "roles": {"m": ["fly"]},
+                "regions": {"r": [0, 0]},
+                "tasks": [
+                    {"id": "t1", "name": "x", "region": "r", "role": "m"},
+                    {"id": "t1", "name": "y", "region": "r", "role": "m"},
+                ],
+            },
+            "already used",
+        ),
+        ({"regions": {"r": ["a", 0]}}, ""),
+        ({"tasks": [{"id": "t1", "name": "x", "region": "r", "role": "m", "reward": "lots"}]}, ""),
+        ({}, "empty"),
+        ({"terms": ["bid(t1, 5"]}, "position"),
+    ],
+)
+async def test_bad_missions_are_rejected_whole(
+    org: httpx.AsyncClient, mission: dict, needle: str
+) -> None:
+    chain_id = await new_chain(org)
+    r = await org.post(f"/chains/{chain_id}/mission", json=mission, headers=AUTH)
+    assert r.status_code == 422, r.text
+    assert needle in str(r.json()["detail"])
+    state = (await org.get(f"/chains/{chain_id}")).json()
+    assert state["pending"] == 0
+    assert state["roles"] == {}
+
+
+async def test_a_mission_commits_and_reposting_it_is_harmless(org: httpx.AsyncClient) -> None:
+    chain_id = await new_chain(org)
+    mission = {
+        "regions": {"regionA": [0, 0]},
+        "roles": {"mapper": ["fly", "camera"]},
+        "tasks": [
+            {"id": "t2", "name": "takeImage", "region": "regionA", "role": "mapper", "reward": 7.5}
+        ],
+    }
+    r = await org.post(f"/chains/{chain_id}/mission", json=mission, headers=AUTH)
+    assert r.status_code == 202
+    assert len(r.json()["tx_ids"]) == 3
+    again = await org.post(
+        f"/chains/{chain_id}/mission", json={**mission, "tasks": []}, headers=AUTH
+    )
+    assert again.status_code == 422
+    assert "already on the chain" in again.json()["detail"]
+
+    async def committed() -> bool:
+        tx = await org.get(f"/chains/{chain_id}/transactions/{r.json()['tx_ids'][-1]}")
+        return bool(tx.json()["status"] == "committed")
+
+    await eventually(committed, timeout=10)
+    state = (await org.get(f"/chains/{chain_id}")).json()
+    assert state["tasks"][0]["reward_milli"] == 7500
+    allocation = (await org.get(f"/chains/{chain_id}/allocation")).json()
+    assert allocation["status"] == "bidding"
+    assert allocation["tasks"] == {"t2": {"status": "bidding", "robots": [], "done": False}}
+
+
+async def test_reads_of_missing_blocks_and_transactions_are_404(org: httpx.AsyncClient) -> None:
+    chain_id = await new_chain(org)
+    assert (await org.get(f"/chains/{chain_id}/blocks/0")).status_code == 200
+    assert (await org.get(f"/chains/{chain_id}/blocks/5")).status_code == 404
+    assert (await org.get(f"/chains/{chain_id}/blocks/-1")).status_code == 422
+    assert (await org.get(f"/chains/{chain_id}/blocks?from=-3")).status_code == 422
+    assert (await org.get(f"/chains/{chain_id}/transactions/abc")).status_code == 404
+
+
+async def test_create_chain_validation(org: httpx.AsyncClient) -> None:
+    bad_name = await org.post("/chains", json={"name": "has space"}, headers=AUTH)
+    assert bad_name.status_code == 422
+    multi = await org.post(
+        "/chains", json={"name": "c", "validators": ["org", "UAV1"]}, headers=AUTH
+    )
+    assert multi.status_code == 422
+    assert "multi-validator" in multi.json()["detail"]
+    ok = await org.post("/chains", json={"name": "c", "validators": ["org"]}, headers=AUTH)
+    assert ok.status_code == 201
+    assert ok.json()["validators"] == ["org"]
+
+
+async def test_sharing_with_an_unreachable_robot_is_404(org: httpx.AsyncClient) -> None:
+    chain_id = await new_chain(org)
+    r = await org.post(f"/chains/{chain_id}/share", json={"members": ["ghost"]}, headers=AUTH)
+    assert r.status_code == 404
+    assert "ghost" in r.json()["detail"]
+    bad = await org.post(
+        f"/chains/{chain_id}/share", json={"members": [{"name": "x", "key": "zz"}]}, headers=AUTH
+    )
+    assert bad.status_code == 422

@@ -1,0 +1,93 @@
+"""Configuration: file, environment and flags, with clear errors."""
+
+from __future__ import annotations
+
+import stat
+from pathlib import Path
+
+import pytest
+
+from chain.keys import load_or_create_signer
+from flotilla.cluster import EXAMPLES
+from flotilla.config import ConfigError, OrgConfig, RobotConfig, load_config, resolve_token
+from robotd.cli import main as robotd_main
+
+
+def test_the_example_robot_config_loads() -> None:
+    config = load_config(RobotConfig, EXAMPLES / "USV1.toml", env={})
+    assert config.name == "USV1"
+    assert config.capabilities == ["sail", "waterCollector"]
+    assert config.utilities == {"t1": 5.0}
+    assert config.data_dir == EXAMPLES / "var" / "USV1"  # relative to the file
+    assert config.zenoh.connect == ["tcp/127.0.0.1:7447"]
+
+
+def test_env_then_flags_override_the_file() -> None:
+    env = {
+        "FLOTILLA_MAX_TASKS": "3",
+        "FLOTILLA_ZENOH_CONNECT": "tcp/10.0.0.1:7447, tcp/10.0.0.2:7447",
+    }
+    config = load_config(
+        RobotConfig, EXAMPLES / "UAV1.toml", env=env, overrides={"api": "127.0.0.1:9999"}
+    )
+    assert config.max_tasks == 3
+    assert config.zenoh.connect == ["tcp/10.0.0.1:7447", "tcp/10.0.0.2:7447"]
+    assert config.port == 9999
+    flagged = load_config(RobotConfig, EXAMPLES / "UAV1.toml", env=env, overrides={"max_tasks": 1})
+    assert flagged.max_tasks == 1
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        ('name = "bad name"\ndata_dir = "d"', "name"),
+        ('name = "r"\ndata_dir = "d"\nmax_tasks = -1', "max_tasks"),
+        ('name = "r"\ndata_dir = "d"\napi = "nohost"', "host:port"),
+        ('name = "r"\ndata_dir = "d"\nunknown_key = 1', "unknown_key"),
+        ('name = "r"\ndata_dir = "d"\n[zenoh]\nlisten = ["127.0.0.1:7447"]', "Zenoh endpoint"),
+        ('name = "r"\ndata_dir = "d"\norganisations = ["xyz"]', "public key"),
+        ('name = "r"\ndata_dir = "d"\nposition = [1, "a"]', "position"),
+        ('name = "r"\nthis is not toml', "config file"),
+        ('data_dir = "d"', "name"),
+    ],
+)
+def test_bad_config_files_name_the_key(tmp_path: Path, text: str, needle: str) -> None:
+    path = tmp_path / "robot.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=needle):
+        load_config(RobotConfig, path, env={})
+
+
+def test_missing_config_file() -> None:
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(OrgConfig, Path("/nonexistent/org.toml"), env={})
+
+
+def test_cli_exits_2_with_a_message_on_bad_config(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "r.toml"
+    path.write_text('name = "r"\ndata_dir = "d"\nmax_tasks = "many"')
+    assert robotd_main(["--config", str(path)]) == 2
+    assert "max_tasks" in capsys.readouterr().err
+    assert robotd_main(["--config", str(path), "--position", "1,x"]) == 2
+
+
+def test_token_from_config_env_or_generated_file(tmp_path: Path) -> None:
+    config = OrgConfig(name="org", data_dir=tmp_path)
+    assert resolve_token(config.model_copy(update={"api_token": "abc"}), env={}) == "abc"
+    assert resolve_token(config, env={"FLOTILLA_API_TOKEN": "fromenv"}) == "fromenv"
+    generated = resolve_token(config, env={})
+    assert len(generated) >= 32
+    assert resolve_token(config, env={}) == generated  # generated once
+    mode = (tmp_path / "api_token").stat().st_mode
+    assert stat.S_IMODE(mode) == 0o600
+
+
+def test_keys_are_created_0600_and_reloaded(tmp_path: Path) -> None:
+    signer = load_or_create_signer("org", tmp_path)
+    assert stat.S_IMODE((tmp_path / "node.key").stat().st_mode) == 0o600
+    assert load_or_create_signer("org", tmp_path).public_key == signer.public_key
+    (tmp_path / "node.key").chmod(0o644)
+    with pytest.raises(Exception, match="readable by others"):
+        load_or_create_signer("org", tmp_path)

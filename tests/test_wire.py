@@ -1,0 +1,124 @@
+"""Never trust the transport: garbage, forged, replayed and oversized messages sent to real
+daemons over Zenoh are rejected, counted, and change nothing; the daemons keep running."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from dataclasses import replace
+from typing import Any
+
+import httpx
+import pytest
+import zenoh
+
+from chain.encoding import encode
+from chain.model import Block, Commit, CommittedBlock, Tx
+from chain.rules import sign_tx
+from chain.transport import make_config
+from flotilla.cluster import Cluster, eventually, json_of
+from flotilla.demo import run_case_study
+from tests.scenario import actor
+
+TIMEOUT = 60
+
+
+@pytest.fixture
+def attacker(flooding: Cluster) -> Iterator[Any]:
+    """A raw Zenoh session of someone who reached the network but holds no member key."""
+    endpoints = [d.endpoint for d in flooding.daemons.values()]
+    session = zenoh.open(make_config([], endpoints))
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+def metrics(cluster: Cluster, name: str) -> dict[str, int]:
+    return dict(json_of(httpx.get(f"{cluster.daemons[name].url}/health"))["metrics"])
+
+
+def heads(cluster: Cluster, chain_id: str) -> set[tuple[int, str]]:
+    out = set()
+    for d in cluster.daemons.values():
+        s = json_of(httpx.get(f"{d.url}/chains/{chain_id}"))
+        out.add((s["height"], s["head_hash"]))
+    return out
+
+
+def test_bad_messages_are_rejected_counted_and_harmless(flooding: Cluster, attacker: Any) -> None:
+    chain_id = run_case_study(flooding, lambda line: None, timeout=TIMEOUT)["chain_id"]
+    before = heads(flooding, chain_id)
+    assert len(before) == 1
+    blocks = json_of(httpx.get(f"{flooding.daemons['org'].url}/chains/{chain_id}/blocks?limit=500"))
+    committed_bid = next(
+        tx for b in blocks for tx in b["block"]["txs"] if tx["body"]["payload"]["kind"] == "bid"
+    )
+    tx_key = f"flotilla/v1/chain/{chain_id}/tx"
+    block_key = f"flotilla/v1/chain/{chain_id}/block"
+    mallory = actor("mallory")
+    forged = sign_tx(
+        mallory,
+        chain_id,
+        99,
+        {"kind": "bid", "task": "t1", "value_milli": 9_000_000, "robot": "USV1"},
+    )
+    impostor = Tx(chain_id, "USV1", 99, forged.payload, forged.signature)
+    last = CommittedBlock.from_json(blocks[-1])
+    header = replace(
+        last.block.header,
+        height=last.block.height + 1,
+        parent=last.block.block_hash,
+        parent_commit=last.commit.commit_hash,
+        timestamp_ms=last.block.header.timestamp_ms + 1,
+    )
+    # A well-formed next block, with the validator's old signature pasted on.
+    fake_next = CommittedBlock(
+        Block(header, ()),
+        Commit(header.height, 0, header.block_hash, dict(last.commit.signatures)),
+    ).to_json()
+    attacks = [
+        (tx_key, b"\x00\xffgarbage"),
+        (tx_key, json.dumps(committed_bid, indent=2).encode()),  # not canonical
+        (tx_key, b'{"body":' + b"[" * 300_000),  # oversized (the limit is 256 KiB)
+        (tx_key, encode(impostor.to_json())),  # forged signature for USV1
+        (tx_key, encode(forged.to_json())),  # a stranger
+        (tx_key, encode(committed_bid)),  # replay of a committed bid
+        (block_key, b"not a block"),
+        (block_key, encode(fake_next)),  # a block the validator never signed
+        ("flotilla/v1/invite/USV1", b"{}"),
+    ]
+    for key, data in attacks:
+        attacker.put(key, data)
+
+    def all_counted() -> bool:
+        org, usv1 = metrics(flooding, "org"), metrics(flooding, "USV1")
+        return (
+            org.get("rejected-tx", 0) >= 5
+            and org.get("ignored-tx", 0) >= 1
+            and usv1.get("rejected-block", 0) >= 2
+            and usv1.get("rejected-invite", 0) >= 1
+        )
+
+    eventually(all_counted, timeout=TIMEOUT, what="every bad message to be counted")
+    assert heads(flooding, chain_id) == before  # nothing entered any chain
+    org_log, usv1_log = flooding.daemons["org"].logs(), flooding.daemons["USV1"].logs()
+    for reason in ("exceeds", "not in canonical form", "signature", "mallory is not a member"):
+        assert reason in org_log, reason
+    assert "bad vote signature from org" in usv1_log
+    for daemon in flooding.daemons.values():
+        assert daemon.alive()
+    # and the chain still works for its members
+    json_of(
+        flooding.client("org").post(
+            f"/chains/{chain_id}/transactions",
+            json={"payload": {"kind": "note", "data": "still here"}},
+        )
+    )
+    eventually(
+        lambda: (
+            len(h := heads(flooding, chain_id)) == 1 and next(iter(h))[0] > next(iter(before))[0]
+        ),
+        timeout=TIMEOUT,
+        what="every peer to commit the next block",
+    )
