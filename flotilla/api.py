@@ -300,7 +300,8 @@ def controller_router() -> APIRouter:
     @r.get("/chains/{chain_id}/events", summary="perceive: Server-Sent Events")
     async def events(chain_id: str, request: Request, node: NodeDep) -> EventSourceResponse:
         node.replica(chain_id)
-        return EventSourceResponse(stream_percepts(node, request, chain_id))
+        # A comment line every second lets clients notice a dead stream quickly.
+        return EventSourceResponse(stream_percepts(node, request, chain_id), ping=1)
 
     @r.get("/chains/{chain_id}/allocation", summary="The allocation computed from this copy")
     async def allocation(chain_id: str, node: NodeDep) -> dict[str, Any]:

@@ -34,14 +34,16 @@ from flotilla.cluster import (
 PAPER_ALLOCATION = {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}
 
 
-def iter_sse(response: httpx.Response) -> Any:
-    """(event, data) pairs from a text/event-stream response."""
-    event, data = "message", []
+def iter_sse(response: httpx.Response, stop: threading.Event | None = None) -> Any:
+    """(event, data) pairs from a text/event-stream response, until ``stop`` is set."""
+    event, data = "message", list[str]()
     for line in response.iter_lines():
+        if stop is not None and stop.is_set():
+            return
         if not line:
             if data:
                 yield event, "\n".join(data)
-            event, data = "message", []
+            event, data = "message", list[str]()
         elif line.startswith("event:"):
             event = line[6:].strip()
         elif line.startswith("data:"):
@@ -61,9 +63,7 @@ class PerceptPrinter(threading.Thread):
     def run(self) -> None:
         try:
             with self.client.stream("GET", self.url) as response:
-                for event, data in iter_sse(response):
-                    if self.done.is_set():
-                        return
+                for event, data in iter_sse(response, self.done):
                     if event == "hello":
                         self.ready.set()
                     elif event == "transaction":
@@ -73,8 +73,8 @@ class PerceptPrinter(threading.Thread):
 
     def close(self) -> None:
         self.done.set()
+        self.join(5)  # the server pings every second, so the reader notices within one
         self.client.close()
-        self.join(5)
 
     def _print(self, tx: dict[str, Any]) -> None:
         kind = tx["payload"]["kind"]
