@@ -159,6 +159,7 @@ class Node:
         self.commit_hooks: list[CommitHook] = []
         self.listeners: dict[asyncio.Queue[dict[str, Any]], str | None] = {}
         self.peers_alive: set[str] = set()
+        self.left: set[str] = set()  # chains deleted here: never re-joined automatically
         self.log = PeerLog(_log, {"peer": self.name})
         self._wake = asyncio.Event()
         self._tasks: set[asyncio.Task[Any]] = set()
@@ -202,6 +203,8 @@ class Node:
             self.log.warning("stored invitation %s unreadable: %s", chain_id, exc)
             return
         self.invites[chain_id] = invite
+        if meta.get("left"):
+            self.left.add(chain_id)
 
     async def run(self) -> None:
         """Declare the node on the network and run its loops until cancelled."""
@@ -344,6 +347,7 @@ class Node:
         if invite is None:
             raise UnknownChain(f"{self.name} has no invitation to {chain_id}")
         state = genesis_state(invite.genesis)
+        self.left.discard(chain_id)
         rep = Replica(chain_id, state, [state.head_hash])
         self.store.put_chain(chain_id, rep.meta())
         self.store.put_block(chain_id, 0, state.head_hash, encode(invite.genesis.to_json()))
@@ -363,10 +367,17 @@ class Node:
         return rep
 
     def delete(self, local_id: str) -> None:
-        """deleteBlockchain: remove this node's copy (the others keep theirs)."""
+        """deleteBlockchain: remove this node's copy (the others keep theirs).
+
+        An invitation to the chain is kept, so the chain is listed as not joined and can
+        be joined again on purpose, but it is never joined again automatically."""
         self.replica(local_id)
         del self.replicas[local_id]
         self.store.delete_chain(local_id)
+        invite = self.invites.get(local_id)
+        if invite is not None:
+            self.left.add(local_id)
+            self.store.put_chain(local_id, {"invite": invite.raw.hex(), "left": True})
         self.log.info("deleteBlockchain %s", local_id)
 
     def duplicate(self, local_id: str, name: str) -> Replica:
@@ -816,7 +827,7 @@ class Node:
             self.invites[invite.chain_id] = invite
             self.store.put_chain(invite.chain_id, {"invite": data.hex()})
             self.log.info("invited to %s by %s", invite.chain_id, invite.org.name)
-        if self.auto_join:
+        if self.auto_join and invite.chain_id not in self.left:
             self._spawn(self.join(invite.chain_id))
 
     async def pull_invites(self) -> None:

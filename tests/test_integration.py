@@ -199,3 +199,23 @@ def test_bids_by_hand_follow_the_rules(flooding: Cluster) -> None:
     share = Tx.from_json(blocks_of(flooding, "org", chain_id)[1]["block"]["txs"][0])
     assert share.payload["kind"] == "share"
     assert [m["name"] for m in share.payload["members"]] == ["USV1", "UAV1", "UAV2"]
+
+
+def test_a_deleted_chain_stays_deleted_until_joined_again(flooding: Cluster) -> None:
+    result = run_case_study(flooding, lambda line: None, timeout=TIMEOUT)
+    chain_id = result["chain_id"]
+    uav1 = flooding.client("UAV1")
+    assert uav1.delete(f"/chains/{chain_id}").status_code == 200
+    assert uav1.get(f"/chains/{chain_id}").status_code == 404
+    listed = {c["chain_id"]: c for c in json_of(uav1.get("/chains"))}
+    assert listed[chain_id]["joined"] is False
+    # The organisation restarts: UAV1 sees it come back and asks for invitations again,
+    # but does not re-join on its own.
+    flooding.daemons["org"].stop()
+    flooding.start("org")
+    eventually(
+        lambda: "org" in json_of(uav1.get("/health"))["peers"], timeout=TIMEOUT, what="UAV1 to see org again"
+    )
+    assert uav1.get(f"/chains/{chain_id}").status_code == 404
+    joined = json_of(uav1.post(f"/chains/{chain_id}/join"))
+    assert joined["head_hash"] == result["views"]["org"]["head_hash"]

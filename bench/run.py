@@ -1,0 +1,85 @@
+"""``make bench``: Flotilla's benchmarks, each printed beside a baseline measured in the same run.
+
+1. Block verification: ``apply_block`` on blocks of N bids (signature checks, rules, state
+   root) against the baseline of verifying the N Ed25519 signatures alone, the part no
+   implementation can skip.
+2. The case study end to end: tasks posted to ``final`` on all four real daemons (Zenoh,
+   SQLite, HTTP), against the baseline of the same mechanism and chain rules run in memory
+   with no network or disk.
+"""
+
+from __future__ import annotations
+
+import argparse
+import secrets
+import statistics
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from chain.crypto import verify
+from chain.rules import apply_block, build_block, sign_tx
+from flotilla.cluster import flooding_cluster
+from flotilla.demo import run_case_study
+from tests.scenario import CASE_STUDY_PROFILES, ORG, ROBOTS, actor, case_study
+from tests.test_market import run_market
+
+
+def timed(fn: Callable[[], object], repeat: int) -> float:
+    samples = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        fn()
+        samples.append(time.perf_counter() - start)
+    return statistics.median(samples)
+
+
+def bench_blocks(sizes: list[int], repeat: int) -> None:
+    print("1. verify and apply one block of N bids (median of", repeat, "runs)")
+    print(f"{'N':>6} {'apply_block ms':>15} {'sigs only ms':>13} {'µs/tx':>8} {'overhead':>9}")
+    for n in sizes:
+        sc = case_study()
+        robots = [actor(f"R{i}") for i in range(n)]
+        sc.share(*robots)
+        txs = [
+            sign_tx(r, sc.state.chain_id, 1, {"kind": "bid", "task": "t2", "value_milli": 1000 + i, "robot": r.name})
+            for i, r in enumerate(robots)
+        ]
+        block = build_block(sc.state, txs, ORG, timestamp_ms=sc.clock + 10).block
+        state = sc.state
+        apply_s = timed(lambda: apply_block(state, block), repeat)
+        keys = {r.name: r.public_key for r in robots}
+        sigs_s = timed(lambda: [verify(keys[t.sender], t.signature, t.sign_input()) for t in txs], repeat)
+        print(f"{n:>6} {apply_s * 1e3:>15.2f} {sigs_s * 1e3:>13.2f} {apply_s / n * 1e6:>8.1f} {apply_s / sigs_s:>8.2f}x")
+
+
+def bench_case_study(runs: int) -> None:
+    print(f"\n2. the paper's case study, tasks posted -> final everywhere ({runs} runs)")
+    memory = []
+    for _ in range(runs):
+        sc = case_study()
+        start = time.perf_counter()
+        run_market(sc, CASE_STUDY_PROFILES, ROBOTS)
+        memory.append(time.perf_counter() - start)
+    real = []
+    for _ in range(runs):
+        with tempfile.TemporaryDirectory() as base:
+            cluster = flooding_cluster(Path(base), secrets.token_urlsafe(8))
+            with cluster.running():
+                real.append(run_case_study(cluster, lambda line: None)["seconds_to_final"])
+    print(f"{'setting':<36} {'median s':>9} {'min s':>7} {'max s':>7}")
+    print(f"{'in memory (baseline: rules only)':<36} {statistics.median(memory):>9.4f} {min(memory):>7.4f} {max(memory):>7.4f}")
+    print(f"{'4 daemons: Zenoh + SQLite + REST':<36} {statistics.median(real):>9.4f} {min(real):>7.4f} {max(real):>7.4f}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer sizes and runs")
+    args = parser.parse_args()
+    bench_blocks([10, 100] if args.quick else [10, 100, 1000], 3 if args.quick else 7)
+    bench_case_study(2 if args.quick else 5)
+
+
+if __name__ == "__main__":
+    main()
