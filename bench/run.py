@@ -16,9 +16,11 @@ import statistics
 import tempfile
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 from chain.crypto import verify
+from chain.model import Tx
 from chain.rules import apply_block, build_block, sign_tx
 from flotilla.cluster import flooding_cluster
 from flotilla.demo import run_case_study
@@ -35,6 +37,11 @@ def timed(fn: Callable[[], object], repeat: int) -> float:
     return statistics.median(samples)
 
 
+def verify_all(keys: dict[str, str], txs: list[Tx]) -> None:
+    for tx in txs:
+        verify(keys[tx.sender], tx.signature, tx.sign_input())
+
+
 def bench_blocks(sizes: list[int], repeat: int) -> None:
     print("1. verify and apply one block of N bids (median of", repeat, "runs)")
     print(f"{'N':>6} {'apply_block ms':>15} {'sigs only ms':>13} {'µs/tx':>8} {'overhead':>9}")
@@ -43,15 +50,21 @@ def bench_blocks(sizes: list[int], repeat: int) -> None:
         robots = [actor(f"R{i}") for i in range(n)]
         sc.share(*robots)
         txs = [
-            sign_tx(r, sc.state.chain_id, 1, {"kind": "bid", "task": "t2", "value_milli": 1000 + i, "robot": r.name})
+            sign_tx(
+                r,
+                sc.state.chain_id,
+                1,
+                {"kind": "bid", "task": "t2", "value_milli": 1000 + i, "robot": r.name},
+            )
             for i, r in enumerate(robots)
         ]
         block = build_block(sc.state, txs, ORG, timestamp_ms=sc.clock + 10).block
-        state = sc.state
-        apply_s = timed(lambda: apply_block(state, block), repeat)
+        apply_s = timed(partial(apply_block, sc.state, block), repeat)
         keys = {r.name: r.public_key for r in robots}
-        sigs_s = timed(lambda: [verify(keys[t.sender], t.signature, t.sign_input()) for t in txs], repeat)
-        print(f"{n:>6} {apply_s * 1e3:>15.2f} {sigs_s * 1e3:>13.2f} {apply_s / n * 1e6:>8.1f} {apply_s / sigs_s:>8.2f}x")
+        sigs_s = timed(partial(verify_all, keys, txs), repeat)
+        print(
+            f"{n:>6} {apply_s * 1e3:>15.2f} {sigs_s * 1e3:>13.2f} {apply_s / n * 1e6:>8.1f} {apply_s / sigs_s:>8.2f}x"
+        )
 
 
 def bench_case_study(runs: int) -> None:
@@ -69,8 +82,12 @@ def bench_case_study(runs: int) -> None:
             with cluster.running():
                 real.append(run_case_study(cluster, lambda line: None)["seconds_to_final"])
     print(f"{'setting':<36} {'median s':>9} {'min s':>7} {'max s':>7}")
-    print(f"{'in memory (baseline: rules only)':<36} {statistics.median(memory):>9.4f} {min(memory):>7.4f} {max(memory):>7.4f}")
-    print(f"{'4 daemons: Zenoh + SQLite + REST':<36} {statistics.median(real):>9.4f} {min(real):>7.4f} {max(real):>7.4f}")
+    print(
+        f"{'in memory (baseline: rules only)':<36} {statistics.median(memory):>9.4f} {min(memory):>7.4f} {max(memory):>7.4f}"
+    )
+    print(
+        f"{'4 daemons: Zenoh + SQLite + REST':<36} {statistics.median(real):>9.4f} {min(real):>7.4f} {max(real):>7.4f}"
+    )
 
 
 def main() -> None:

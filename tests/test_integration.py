@@ -214,7 +214,9 @@ def test_a_deleted_chain_stays_deleted_until_joined_again(flooding: Cluster) -> 
     flooding.daemons["org"].stop()
     flooding.start("org")
     eventually(
-        lambda: "org" in json_of(uav1.get("/health"))["peers"], timeout=TIMEOUT, what="UAV1 to see org again"
+        lambda: "org" in json_of(uav1.get("/health"))["peers"],
+        timeout=TIMEOUT,
+        what="UAV1 to see org again",
     )
     assert uav1.get(f"/chains/{chain_id}").status_code == 404
     joined = json_of(uav1.post(f"/chains/{chain_id}/join"))
