@@ -460,35 +460,45 @@ class Node:
                     queue.get_nowait()
                     queue.put_nowait({"type": "lagged", "chain": rep.local_id})
 
-    def _percepts(self, rep: Replica, cblock: CommittedBlock) -> None:
+    @staticmethod
+    def percepts(local_id: str, cblock: CommittedBlock) -> list[dict[str, Any]]:
+        """The percepts of one committed block: one per transaction, then the block."""
         block = cblock.block
+        events: list[dict[str, Any]] = []
         for tx in block.txs:
             payload = dict(tx.payload)
-            self._emit(
-                rep,
+            events.append(
                 {
                     "type": "transaction",
-                    "chain": rep.local_id,
+                    "chain": local_id,
                     "height": block.height,
                     "tx_id": tx.tx_id,
                     "sender": tx.sender,
                     "seq": tx.seq,
                     "payload": payload,
                     "term": format_payload(payload),
-                },
+                }
             )
-        self._emit(
-            rep,
+        events.append(
             {
                 "type": "block",
-                "chain": rep.local_id,
+                "chain": local_id,
                 "height": block.height,
                 "hash": block.block_hash,
                 "proposer": block.header.proposer,
                 "timestamp_ms": block.header.timestamp_ms,
                 "txs": len(block.txs),
-            },
+            }
         )
+        return events
+
+    def past_percepts(self, rep: Replica, start: int, stop: int) -> list[dict[str, Any]]:
+        """Percepts of the stored blocks ``start..stop`` (for a client that resumes)."""
+        out: list[dict[str, Any]] = []
+        for row in self.store.blocks(rep.local_id, start, max(stop - start + 1, 0)):
+            cblock = CommittedBlock.from_json(decode(row, max_size=MAX_BLOCK_BYTES))
+            out.extend(self.percepts(rep.local_id, cblock))
+        return out
 
     # --- committing --------------------------------------------------------------------
 
@@ -511,7 +521,8 @@ class Node:
             self.transport.publish(f"{PREFIX}/chain/{rep.chain_id}/block", data)
             self._push_invites(rep, cblock)
         if rep.perceiving:
-            self._percepts(rep, cblock)
+            for event in self.percepts(rep.local_id, cblock):
+                self._emit(rep, event)
             for hook in list(self.commit_hooks):
                 try:
                     hook(rep)
@@ -649,10 +660,8 @@ class Node:
         if len(rep.mempool) >= MAX_MEMPOOL and (tx.sender, tx.seq) not in rep.mempool:
             self._reject("tx", "mempool full")
             return
-        if verdict.admission is Admission.FUTURE:
-            # Held until its predecessors arrive; its signature is already checked.
-            rep.mempool.setdefault((tx.sender, tx.seq), tx)
-            return
+        # A FUTURE transaction (a sequence gap) waits in the mempool for its predecessors;
+        # the producer takes each sender's transactions only in sequence.
         rep.mempool.setdefault((tx.sender, tx.seq), tx)
         self._wake.set()
 

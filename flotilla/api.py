@@ -298,10 +298,18 @@ def controller_router() -> APIRouter:
         return node.find_tx(node.replica(chain_id), tx_id)
 
     @r.get("/chains/{chain_id}/events", summary="perceive: Server-Sent Events")
-    async def events(chain_id: str, request: Request, node: NodeDep) -> EventSourceResponse:
+    async def events(
+        chain_id: str,
+        request: Request,
+        node: NodeDep,
+        start: Annotated[int | None, Query(alias="from", ge=0)] = None,
+    ) -> EventSourceResponse:
+        """One event per committed transaction and block. With ``from=<height>`` the stream
+        first replays the committed blocks from that height, so a client that reconnects
+        misses nothing."""
         node.replica(chain_id)
         # A comment line every second lets clients notice a dead stream quickly.
-        return EventSourceResponse(stream_percepts(node, request, chain_id), ping=1)
+        return EventSourceResponse(stream_percepts(node, request, chain_id, start), ping=1)
 
     @r.get("/chains/{chain_id}/allocation", summary="The allocation computed from this copy")
     async def allocation(chain_id: str, node: NodeDep) -> dict[str, Any]:
@@ -311,11 +319,18 @@ def controller_router() -> APIRouter:
 
 
 async def stream_percepts(
-    node: Node, request: Request, chain_id: str | None
+    node: Node, request: Request, chain_id: str, start: int | None
 ) -> AsyncIterator[dict[str, str]]:
-    queue = node.listen(chain_id)
+    queue = node.listen(chain_id)  # listen first, so nothing falls between replay and live
     try:
         yield {"event": "hello", "data": json.dumps({"peer": node.name, "chain": chain_id})}
+        replayed = -1
+        if start is not None:
+            rep = node.replica(chain_id)
+            replayed = rep.state.height
+            for batch in range(start, replayed + 1, 100):
+                for event in node.past_percepts(rep, batch, min(batch + 99, replayed)):
+                    yield {"event": event["type"], "data": json.dumps(event)}
         while True:
             try:
                 event = await asyncio.wait_for(queue.get(), timeout=15)
@@ -323,6 +338,8 @@ async def stream_percepts(
                 if await request.is_disconnected():
                     return
                 continue
+            if event.get("height", replayed + 1) <= replayed:
+                continue  # already sent in the replay
             yield {"event": event["type"], "data": json.dumps(event)}
             if event["type"] == "lagged":
                 return

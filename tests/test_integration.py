@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 import httpx
 
 from chain.model import Tx
 from flotilla.cluster import Cluster, eventually, json_of
-from flotilla.demo import PAPER_ALLOCATION, run_case_study, wait_final
+from flotilla.demo import PAPER_ALLOCATION, iter_sse, run_case_study, wait_final
 
 TIMEOUT = 60
 
@@ -221,3 +222,54 @@ def test_a_deleted_chain_stays_deleted_until_joined_again(flooding: Cluster) -> 
     assert uav1.get(f"/chains/{chain_id}").status_code == 404
     joined = json_of(uav1.post(f"/chains/{chain_id}/join"))
     assert joined["head_hash"] == result["views"]["org"]["head_hash"]
+
+
+def read_percepts(url: str, until_height: int) -> list[dict[str, Any]]:
+    """Percepts from an SSE stream up to the block at ``until_height``."""
+    events = []
+    with httpx.stream("GET", url, timeout=httpx.Timeout(10, read=30)) as response:
+        assert response.status_code == 200
+        assert response.headers["content-type"].startswith("text/event-stream")
+        for kind, data in iter_sse(response):
+            if kind == "hello":
+                continue
+            event = json.loads(data)
+            events.append(event)
+            if event["type"] == "block" and event["height"] >= until_height:
+                return events
+    raise AssertionError("stream ended early")
+
+
+def test_percepts_replay_the_whole_auction_over_sse(flooding: Cluster) -> None:
+    result = run_case_study(flooding, lambda line: None, timeout=TIMEOUT)
+    chain_id, height = result["chain_id"], result["views"]["org"]["height"]
+    events = read_percepts(
+        f"{flooding.daemons['UAV2'].url}/chains/{chain_id}/events?from=0", height
+    )
+    blocks = [e["height"] for e in events if e["type"] == "block"]
+    assert blocks == list(range(height + 1))
+    terms = [e["term"] for e in events if e["type"] == "transaction" and e["term"]]
+    assert terms.index("role(mapper, [fly, camera])") < terms.index(
+        "task(t2, takeImage, regionA, mapper)"
+    )
+    uav2 = [t for t in terms if t.endswith("UAV2)")]
+    assert uav2 == ["bid(t2, 4, UAV2)", "withdraw(t2, UAV2)", "bid(t3, 3, UAV2)"]
+    assert {"bid(t1, 5, USV1)", "bid(t2, 5, UAV1)"} <= set(terms)
+    # and live: a new transaction reaches a listening robot as a percept
+    org = flooding.client("org")
+    with httpx.stream(
+        "GET",
+        f"{flooding.daemons['USV1'].url}/chains/{chain_id}/events",
+        timeout=httpx.Timeout(10, read=30),
+    ) as response:
+        stream = iter_sse(response)
+        assert next(stream)[0] == "hello"
+        json_of(
+            org.post(
+                f"/chains/{chain_id}/transactions",
+                json={"payload": {"kind": "note", "data": {"level": 3}}},
+            )
+        )
+        kind, data = next(stream)
+        assert kind == "transaction"
+        assert json.loads(data)["payload"] == {"kind": "note", "data": {"level": 3}}

@@ -199,3 +199,46 @@ def test_applying_the_same_chain_is_deterministic(order: list[str], per_block: i
         replay = apply_block(replay, block)
     assert replay == sc.state
     assert replay.state_root == sc.state.state_root
+
+
+def _leaves(obj: object, path: tuple = ()) -> list[tuple]:
+    if isinstance(obj, dict):
+        return [p for k, v in obj.items() for p in _leaves(v, (*path, k))]
+    if isinstance(obj, list):
+        return [p for i, v in enumerate(obj) for p in _leaves(v, (*path, i))]
+    return [path]
+
+
+def _set(obj: object, path: tuple, value: object) -> object:
+    if not path:
+        return value
+    head, rest = path[0], path[1:]
+    if isinstance(obj, dict):
+        return {**obj, head: _set(obj[head], rest, value)}
+    assert isinstance(obj, list)
+    return [_set(v, rest, value) if i == head else v for i, v in enumerate(obj)]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.data())
+def test_any_changed_field_of_a_committed_block_is_rejected(data: st.DataObject) -> None:
+    from chain.exceptions import EncodingError
+
+    sc = case_study()
+    block = _next_block(sc)
+    wire = block.to_json()
+    path = data.draw(st.sampled_from(_leaves(wire)))
+    value = data.draw(
+        st.one_of(st.integers(-3, 10**6), st.text(max_size=70), st.none(), st.booleans())
+    )
+    mutated = _set(wire, path, value)
+    before = sc.state.to_json()
+    if mutated == wire:
+        return
+    try:
+        apply_block(sc.state, CommittedBlock.from_json(mutated))
+    except (EncodingError, InvalidBlock):
+        pass
+    else:
+        raise AssertionError(f"a block with {path} = {value!r} was accepted")
+    assert sc.state.to_json() == before
