@@ -75,18 +75,23 @@ def bench_case_study(runs: int) -> None:
         start = time.perf_counter()
         run_market(sc, CASE_STUDY_PROFILES, ROBOTS)
         memory.append(time.perf_counter() - start)
-    real = []
+    real, chain = [], []
     for _ in range(runs):
         with tempfile.TemporaryDirectory() as base:
             cluster = flooding_cluster(Path(base), secrets.token_urlsafe(8))
             with cluster.running():
-                real.append(run_case_study(cluster, lambda line: None)["seconds_to_final"])
+                result = run_case_study(cluster, lambda line: None)
+                real.append(result["seconds_to_final"])
+                chain.append(result["chain_ms_to_final"] / 1000)
     print(f"{'setting':<36} {'median s':>9} {'min s':>7} {'max s':>7}")
     print(
         f"{'in memory (baseline: rules only)':<36} {statistics.median(memory):>9.4f} {min(memory):>7.4f} {max(memory):>7.4f}"
     )
     print(
-        f"{'4 daemons: Zenoh + SQLite + REST':<36} {statistics.median(real):>9.4f} {min(real):>7.4f} {max(real):>7.4f}"
+        f"{'4 daemons, block timestamps':<36} {statistics.median(chain):>9.4f} {min(chain):>7.4f} {max(chain):>7.4f}"
+    )
+    print(
+        f"{'4 daemons, seen over REST polling':<36} {statistics.median(real):>9.4f} {min(real):>7.4f} {max(real):>7.4f}"
     )
 
 

@@ -89,10 +89,13 @@ class PerceptPrinter(threading.Thread):
 
 
 def wait_final(cluster: Cluster, chain_id: str, timeout: float) -> dict[str, dict[str, Any]]:
+    """Poll every peer until all report the same final allocation at the same head."""
+    clients = {name: cluster.client(name) for name in cluster.daemons}
+
     def probe() -> dict[str, dict[str, Any]] | None:
         views = {}
-        for name in cluster.daemons:
-            response = httpx.get(f"{cluster.daemons[name].url}/chains/{chain_id}/allocation")
+        for name, client in clients.items():
+            response = client.get(f"/chains/{chain_id}/allocation")
             if response.status_code != 200:
                 return None
             views[name] = response.json()
@@ -101,7 +104,7 @@ def wait_final(cluster: Cluster, chain_id: str, timeout: float) -> dict[str, dic
             return views
         return None
 
-    return eventually(probe, timeout=timeout, interval=0.05, what="a final allocation on all peers")
+    return eventually(probe, timeout=timeout, interval=0.01, what="a final allocation on all peers")
 
 
 def run_case_study(
@@ -151,9 +154,18 @@ def run_case_study(
 
         eventually(committed, timeout=timeout, what="the roles to be committed")
         posted = time.monotonic()
-        json_of(org.post(f"/chains/{chain_id}/transactions", json=[{"term": t} for t in tasks]))
+        posted_tasks = json_of(
+            org.post(f"/chains/{chain_id}/transactions", json=[{"term": t} for t in tasks])
+        )
         views = wait_final(cluster, chain_id, timeout)
         elapsed = time.monotonic() - posted
+        task_tx = json_of(org.get(f"/chains/{chain_id}/transactions/{posted_tasks['tx_ids'][0]}"))
+        tasks_block = json_of(org.get(f"/chains/{chain_id}/blocks/{task_tx['height']}"))
+        final_block = json_of(org.get(f"/chains/{chain_id}/blocks/{views['org']['height']}"))
+        chain_ms = (
+            final_block["block"]["header"]["timestamp_ms"]
+            - tasks_block["block"]["header"]["timestamp_ms"]
+        )
     finally:
         printer.close()
     first = views["org"]
@@ -164,8 +176,16 @@ def run_case_study(
     )
     for leaf, robot in first["assignments"].items():
         out(f"  {leaf} -> {robot}   (bid {first['values'][leaf]})")
-    out(f"tasks posted to final on every peer: {elapsed:.2f} s")
-    return {"chain_id": chain_id, "views": views, "seconds_to_final": elapsed}
+    out(
+        f"tasks block to final block: {chain_ms} ms ({views['org']['height'] - task_tx['height']}"
+        f" blocks); tasks posted to final seen on every peer over REST: {elapsed:.2f} s"
+    )
+    return {
+        "chain_id": chain_id,
+        "views": views,
+        "seconds_to_final": elapsed,
+        "chain_ms_to_final": chain_ms,
+    }
 
 
 def main(keep: bool = False) -> int:
