@@ -3,12 +3,15 @@
 Every peer computes this from its own copy of the chain, so once the status is ``final``
 every peer reports the same assignments at the same height.
 
-- A leaf's holder is its highest bidder, ties to the smaller robot name
-  (``chain.rules.get_winner``).
+- ``market`` chains: a unit's holder is its highest bidder, ties to the smaller robot name
+  (``chain.rules.get_winner``); a root counts only when all its units have holders and
+  the CN rule holds (``chain.structure.complete_roots``).
+- ``propose`` chains: the best valid proposal on the chain (verified by every peer when
+  its transaction was applied).
 - ``idle``: no tasks yet. ``final``: every robot member has agreed on the latest change
   (``ChainState.agreed`` holds them all). Otherwise ``bidding``.
-- Task status: while bidding every open task is ``bidding``; once final a task is
-  ``allocated`` when it has a holder (or is done) and ``unallocated`` otherwise.
+- Task status: while bidding, a task is ``allocated`` once done and ``bidding`` otherwise;
+  once final a task is ``allocated`` when all its leaves are, else ``unallocated``.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from dataclasses import dataclass
 
 from chain.model import ChainState
 from chain.rules import get_winner
+from chain.structure import complete_roots
 
 
 @dataclass(frozen=True, slots=True)
@@ -44,36 +48,71 @@ def is_final(state: ChainState) -> bool:
     return bool(state.tasks) and bool(robots) and set(robots) <= state.agreed
 
 
-def get_holders(state: ChainState) -> dict[str, tuple[str, int]]:
-    """Current holder and bid of every leaf that has one (done leaves keep their holder)."""
+def get_unit_holders(state: ChainState) -> dict[str, tuple[str, int]]:
+    """Market chains: the current holder and bid of every unit that has one."""
     holders: dict[str, tuple[str, int]] = {}
-    for leaf in state.leaves:
-        winner = get_winner(state.bids.get(leaf, {}))
-        if winner is not None:
-            holders[leaf] = winner
+    for unit_id, book in state.bids.items():
+        winner = get_winner(book)
+        if winner is not None and unit_id in state.units:
+            holders[unit_id] = winner
     return holders
 
 
+def get_provisional(state: ChainState) -> dict[str, str]:
+    """Who holds each leaf now, before all-or-nothing is applied (market: unit winners)."""
+    if state.strategy == "propose":
+        return dict(state.best.assignments) if state.best is not None else {}
+    out: dict[str, str] = {}
+    for unit_id, (robot, _value) in get_unit_holders(state).items():
+        for leaf in state.units[unit_id].leaves:
+            out[leaf] = robot
+    return out
+
+
+def get_assignments(state: ChainState) -> dict[str, str]:
+    """The valid allocation: whole roots only, every structural rule kept."""
+    return complete_roots(state.tasks, get_provisional(state))
+
+
+def get_leaf_values(state: ChainState, assignments: dict[str, str]) -> dict[str, int]:
+    if state.strategy == "propose":
+        return {
+            leaf: state.declarations[robot].utilities[leaf]
+            for leaf, robot in assignments.items()
+            if robot in state.declarations and leaf in state.declarations[robot].utilities
+        }
+    values: dict[str, int] = {}
+    for unit_id, (_robot, bid) in get_unit_holders(state).items():
+        unit = state.units[unit_id]
+        if all(leaf in assignments for leaf in unit.leaves):
+            # A bundle's bid is split over its leaves (remainder on the first) for display.
+            share, rest = divmod(bid, len(unit.leaves))
+            for i, leaf in enumerate(unit.leaves):
+                values[leaf] = share + (rest if i == 0 else 0)
+    return values
+
+
 def compute_allocation(state: ChainState) -> Allocation:
-    holders = get_holders(state)
     if not state.tasks:
         status = "idle"
     elif is_final(state):
         status = "final"
     else:
         status = "bidding"
-    assignments = {leaf: holders[leaf][0] for leaf in sorted(holders)}
+    provisional = get_provisional(state)
+    final = complete_roots(state.tasks, provisional)
+    shown = final if status == "final" else provisional
+    assignments = {leaf: shown[leaf] for leaf in sorted(shown)}
     tasks: dict[str, TaskStatus] = {}
     for task in state.tasks.values():
         for node in task.walk():
             leaves = [n.id for n in node.leaves()]
-            robots = tuple(sorted({assignments[x] for x in leaves if x in assignments}))
+            robots = tuple(sorted({shown[x] for x in leaves if x in shown}))
             done = all(x in state.done for x in leaves)
-            whole = all(x in assignments for x in leaves)
             if status != "final":
                 node_status = "allocated" if done else "bidding"
             else:
-                node_status = "allocated" if whole else "unallocated"
+                node_status = "allocated" if all(x in final for x in leaves) else "unallocated"
             tasks[node.id] = TaskStatus(node_status, robots, done)
-    values = {leaf: holders[leaf][1] for leaf in sorted(holders)}
-    return Allocation(status, state.height, assignments, tasks, values)
+    values = get_leaf_values(state, shown)
+    return Allocation(status, state.height, assignments, tasks, dict(sorted(values.items())))

@@ -27,6 +27,11 @@ ZERO_HASH = "0" * 64
 PROTOCOL_VERSION = 1
 KIND_ORGANISATION = "organisation"
 KIND_ROBOT = "robot"
+# How a chain allocates (fixed at genesis, so every peer applies the same rules):
+#   propose  robots declare utilities and capacity; any member proposes a whole allocation;
+#            every peer verifies it; the best valid one stands (the default)
+#   market   the paper's auction: bids on units (a leaf, or a DS bundle), outbid -> withdraw
+STRATEGIES = ("propose", "market")
 
 
 def is_name(text: object) -> bool:
@@ -106,13 +111,15 @@ class Tx:
 
 @dataclass(frozen=True, slots=True)
 class Genesis:
-    """What a chain is: its name, creator, validators. The chain id is derived from it."""
+    """What a chain is: its name, creator, validators and allocation strategy. The chain id
+    is derived from it."""
 
     name: str
     creator: Member
     validators: tuple[str, ...]
     created_ms: int
     nonce: str
+    strategy: str = "propose"
 
     def to_json(self) -> dict[str, JsonValue]:
         return {
@@ -121,6 +128,7 @@ class Genesis:
             "validators": list(self.validators),
             "created_ms": self.created_ms,
             "nonce": self.nonce,
+            "strategy": self.strategy,
         }
 
     @property
@@ -129,7 +137,9 @@ class Genesis:
 
     @classmethod
     def from_json(cls, obj: object) -> Genesis:
-        g = _want(obj, {"name", "creator", "validators", "created_ms", "nonce"}, "genesis")
+        g = _want(
+            obj, {"name", "creator", "validators", "created_ms", "nonce", "strategy"}, "genesis"
+        )
         c = _want(g["creator"], {"name", "key", "kind"}, "genesis creator")
         if not is_name(g["name"]) or not is_name(c["name"]) or not isinstance(c["key"], str):
             raise EncodingError("genesis name or creator malformed")
@@ -138,8 +148,10 @@ class Genesis:
             raise EncodingError("genesis validators malformed")
         if not isinstance(g["created_ms"], int) or not isinstance(g["nonce"], str):
             raise EncodingError("genesis created_ms or nonce malformed")
+        if g["strategy"] not in STRATEGIES:
+            raise EncodingError(f"genesis strategy must be one of {list(STRATEGIES)}")
         creator = Member(c["name"], c["key"], str(c["kind"]))
-        return cls(g["name"], creator, tuple(vals), g["created_ms"], g["nonce"])
+        return cls(g["name"], creator, tuple(vals), g["created_ms"], g["nonce"], g["strategy"])
 
 
 HEADER_FIELDS = {
@@ -321,6 +333,37 @@ class Leaf:
 
 
 @dataclass(frozen=True, slots=True)
+class Unit:
+    """What one robot takes whole: an AT leaf outside any DS task, or a maximal DS subtree.
+
+    ``groups`` names, for every CN ancestor, the child the unit lies under: a robot may not
+    hold two units with the same CN node and different children."""
+
+    id: str
+    root: str
+    leaves: tuple[str, ...]
+    groups: tuple[tuple[str, str], ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Declaration:
+    """A robot's published capacity and utilities (strategy ``propose``)."""
+
+    max_tasks: int
+    utilities: Mapping[str, int]
+
+
+@dataclass(frozen=True, slots=True)
+class Best:
+    """The best valid allocation proposed so far (strategy ``propose``)."""
+
+    assignments: Mapping[str, str]
+    value_milli: int
+    proposer: str
+    height: int
+
+
+@dataclass(frozen=True, slots=True)
 class TaskNode:
     """A task of the mission tree (paper §2.1): AT, DS, CN or CM."""
 
@@ -368,8 +411,11 @@ class ChainState:
     roles: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
     tasks: Mapping[str, TaskNode] = field(default_factory=dict)
     leaves: Mapping[str, Leaf] = field(default_factory=dict)
+    units: Mapping[str, Unit] = field(default_factory=dict)
     bids: Mapping[str, Mapping[str, int]] = field(default_factory=dict)
     done: Mapping[str, str] = field(default_factory=dict)
+    declarations: Mapping[str, Declaration] = field(default_factory=dict)
+    best: Best | None = None
     last_change: int = 0
     agreed: frozenset[str] = frozenset()
     tx_count: int = 0
@@ -381,6 +427,10 @@ class ChainState:
     @property
     def creator(self) -> str:
         return self.genesis.creator.name
+
+    @property
+    def strategy(self) -> str:
+        return self.genesis.strategy
 
     def robots(self) -> list[str]:
         return sorted(n for n, m in self.members.items() if m.kind == KIND_ROBOT)
@@ -404,6 +454,18 @@ class ChainState:
             "tasks": [t.to_json() for t in self.tasks.values()],
             "bids": {k: dict(sorted(v.items())) for k, v in sorted(self.bids.items()) if v},
             "done": dict(sorted(self.done.items())),
+            "declarations": {
+                r: {"max_tasks": d.max_tasks, "utilities": dict(sorted(d.utilities.items()))}
+                for r, d in sorted(self.declarations.items())
+            },
+            "best": None
+            if self.best is None
+            else {
+                "assignments": dict(sorted(self.best.assignments.items())),
+                "value_milli": self.best.value_milli,
+                "proposer": self.best.proposer,
+                "height": self.best.height,
+            },
             "last_change": self.last_change,
             "agreed": sorted(self.agreed),
         }

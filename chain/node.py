@@ -224,11 +224,11 @@ class Node:
             tg.create_task(self._producer())
             tg.create_task(self._maintenance())
             for rep in list(self.replicas.values()):
-                self._spawn(self.catch_up(rep))
+                self.spawn(self.catch_up(rep))
             if self.kind == KIND_ROBOT:
-                self._spawn(self.pull_invites())
+                self.spawn(self.pull_invites())
 
-    def _spawn(self, coro: Any) -> None:
+    def spawn(self, coro: Any) -> None:
         if self._tg is None:
             coro.close()
             return
@@ -282,7 +282,9 @@ class Node:
 
     # --- controller actions ------------------------------------------------------------
 
-    def create_chain(self, name: str, validators: list[str] | None = None) -> Replica:
+    def create_chain(
+        self, name: str, validators: list[str] | None = None, strategy: str = "propose"
+    ) -> Replica:
         """createBlockchain: a new chain whose creator is its only member and validator."""
         if self.kind != KIND_ORGANISATION:
             raise Conflict("only an organisation creates chains (robots are invited)")
@@ -294,7 +296,11 @@ class Node:
                 f"[{self.name!r}] (the creator) or omitted"
             )
         cblock = make_genesis(
-            self.signer, name, created_ms=self.clock_ms(), nonce=secrets.token_hex(8)
+            self.signer,
+            name,
+            created_ms=self.clock_ms(),
+            nonce=secrets.token_hex(8),
+            strategy=strategy,
         )
         state = genesis_state(cblock)
         rep = Replica(state.chain_id, state, [state.head_hash])
@@ -675,7 +681,7 @@ class Node:
             self._reject("block", f"undecodable: {exc}")
             return
         if cblock.block.height > rep.state.height + 1:
-            self._spawn(self.catch_up(rep))
+            self.spawn(self.catch_up(rep))
             return
         self.on_block(rep, cblock, live=True)
 
@@ -830,14 +836,14 @@ class Node:
             self._reject("invite", f"organisation {invite.org.name} is not trusted")
             return
         if invite.chain_id in self.replicas:
-            self._spawn(self.catch_up(self.replicas[invite.chain_id]))
+            self.spawn(self.catch_up(self.replicas[invite.chain_id]))
             return
         if invite.chain_id not in self.invites:
             self.invites[invite.chain_id] = invite
             self.store.put_chain(invite.chain_id, {"invite": data.hex()})
             self.log.info("invited to %s by %s", invite.chain_id, invite.org.name)
         if self.auto_join and invite.chain_id not in self.left:
-            self._spawn(self.join(invite.chain_id))
+            self.spawn(self.join(invite.chain_id))
 
     async def pull_invites(self) -> None:
         replies = await self.transport.query(f"{PREFIX}/invites/{self.name}/*", timeout=2.0)
@@ -854,9 +860,9 @@ class Node:
         self.peers_alive.add(peer)
         # A peer came (back): it may hold blocks or invitations we missed.
         for rep in list(self.replicas.values()):
-            self._spawn(self.catch_up(rep))
+            self.spawn(self.catch_up(rep))
         if self.kind == KIND_ROBOT:
-            self._spawn(self.pull_invites())
+            self.spawn(self.pull_invites())
 
     async def _maintenance(self) -> None:
         last_catch_up = time.monotonic()
@@ -874,4 +880,4 @@ class Node:
                 last_catch_up = now
                 for rep in list(self.replicas.values()):
                     if rep.perceiving:
-                        self._spawn(self.catch_up(rep))
+                        self.spawn(self.catch_up(rep))

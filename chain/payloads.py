@@ -9,10 +9,12 @@ refers to) are in ``chain.rules``. Amounts are integers in thousandths (``*_mill
     region    organisation  name, position_milli: [x, y]
     role      organisation  name, capabilities: [str]
     task      organisation  task: a task tree (AT, DS, CN, CM)
-    bid       robot         task (a leaf id), value_milli, robot (= sender)
-    withdraw  robot         task, robot (= sender)
+    bid       robot         task (a unit: leaf or DS id), value_milli, robot (= sender)  [market]
+    withdraw  robot         task, robot (= sender)                                     [market]
+    declare   robot         max_tasks, utilities: {leaf: value_milli}                  [propose]
+    propose   any member    assignments: {leaf: robot}, a whole allocation             [propose]
     agree     robot         basis: the height of the last change the robot has seen
-    done      robot         task, robot (= sender)
+    done      robot         task (a leaf), robot (= sender)
     note      any member    data: any JSON (kept, not interpreted)
 """
 
@@ -26,8 +28,13 @@ from chain.exceptions import EncodingError, InvalidTransaction
 from chain.model import KIND_ROBOT, TaskNode, is_id, is_name
 
 ORG_KINDS = frozenset({"share", "region", "role", "task"})
-ROBOT_KINDS = frozenset({"bid", "withdraw", "agree", "done"})
-ANY_KINDS = frozenset({"note"})
+ROBOT_KINDS = frozenset({"bid", "withdraw", "declare", "agree", "done"})
+ANY_KINDS = frozenset({"note", "propose"})
+STRATEGY_KINDS = {
+    "market": frozenset({"bid", "withdraw"}),
+    "propose": frozenset({"declare", "propose"}),
+}
+MAX_LEAVES_PER_MESSAGE = 20_000
 KINDS = ORG_KINDS | ROBOT_KINDS | ANY_KINDS
 TASK_TYPES = ("AT", "DS", "CN", "CM")
 MAX_TASK_NODES = 2000
@@ -41,6 +48,8 @@ _FIELDS: dict[str, set[str]] = {
     "task": {"task"},
     "bid": {"task", "value_milli", "robot"},
     "withdraw": {"task", "robot"},
+    "declare": {"max_tasks", "utilities"},
+    "propose": {"assignments"},
     "agree": {"basis"},
     "done": {"task", "robot"},
     "note": {"data"},
@@ -115,6 +124,26 @@ def _task_robot(p: dict[str, Any]) -> None:
         raise InvalidTransaction("task or robot malformed")
 
 
+def _declare(p: dict[str, Any]) -> None:
+    if not _is_int(p["max_tasks"]) or not 0 <= p["max_tasks"] <= 10_000:
+        raise InvalidTransaction("declare max_tasks must be an integer from 0 to 10000")
+    utilities = p["utilities"]
+    if not isinstance(utilities, dict) or len(utilities) > MAX_LEAVES_PER_MESSAGE:
+        raise InvalidTransaction("declare utilities must be an object {leaf: value_milli}")
+    for leaf, value in utilities.items():
+        if not is_id(leaf) or not _is_int(value):
+            raise InvalidTransaction(f"declared utility for {leaf!r} malformed")
+
+
+def _propose(p: dict[str, Any]) -> None:
+    assignments = p["assignments"]
+    if not isinstance(assignments, dict) or len(assignments) > MAX_LEAVES_PER_MESSAGE:
+        raise InvalidTransaction("propose assignments must be an object {leaf: robot}")
+    for leaf, robot in assignments.items():
+        if not is_id(leaf) or not is_name(robot):
+            raise InvalidTransaction(f"proposed assignment {leaf!r} -> {robot!r} malformed")
+
+
 def _agree(p: dict[str, Any]) -> None:
     if not _is_int(p["basis"]) or p["basis"] < 0:
         raise InvalidTransaction("agree basis must be a non-negative height")
@@ -136,6 +165,8 @@ _CHECKS = {
     "task": _task,
     "bid": _bid,
     "withdraw": _task_robot,
+    "declare": _declare,
+    "propose": _propose,
     "agree": _agree,
     "done": _task_robot,
     "note": _note,

@@ -29,20 +29,31 @@ from chain.model import (
     KIND_ORGANISATION,
     KIND_ROBOT,
     PROTOCOL_VERSION,
+    STRATEGIES,
     ZERO_HASH,
+    Best,
     Block,
     BlockHeader,
     ChainState,
     Commit,
     CommittedBlock,
+    Declaration,
     Genesis,
     Leaf,
     Member,
     TaskNode,
     Tx,
+    Unit,
     vote_body,
 )
-from chain.payloads import ORG_KINDS, ROBOT_KINDS, parse_task, validate_payload_shape
+from chain.payloads import (
+    ORG_KINDS,
+    ROBOT_KINDS,
+    STRATEGY_KINDS,
+    parse_task,
+    validate_payload_shape,
+)
+from chain.structure import evaluate_proposal, get_units
 
 MAX_TXS_PER_BLOCK = 1000
 MAX_SEQ_AHEAD = 64
@@ -73,10 +84,14 @@ def get_winner(bids: Mapping[str, int]) -> tuple[str, int] | None:
 # --- genesis ---------------------------------------------------------------------------
 
 
-def make_genesis(signer: Signer, name: str, *, created_ms: int, nonce: str) -> CommittedBlock:
+def make_genesis(
+    signer: Signer, name: str, *, created_ms: int, nonce: str, strategy: str = "propose"
+) -> CommittedBlock:
     """The height-0 block of a new chain whose creator (an organisation) is its validator."""
+    if strategy not in STRATEGIES:
+        raise InvalidTransaction(f"strategy must be one of {list(STRATEGIES)}")
     creator = Member(signer.name, signer.public_key, KIND_ORGANISATION)
-    genesis = Genesis(name, creator, (signer.name,), created_ms, nonce)
+    genesis = Genesis(name, creator, (signer.name,), created_ms, nonce, strategy)
     state = _empty_state(genesis)
     header = BlockHeader(
         version=PROTOCOL_VERSION,
@@ -205,8 +220,11 @@ class _Draft:
     roles: dict[str, tuple[str, ...]] = field(default_factory=dict)
     tasks: dict[str, TaskNode] = field(default_factory=dict)
     leaves: dict[str, Leaf] = field(default_factory=dict)
+    units: dict[str, Unit] = field(default_factory=dict)
     bids: dict[str, dict[str, int]] = field(default_factory=dict)
     done: dict[str, str] = field(default_factory=dict)
+    declarations: dict[str, Declaration] = field(default_factory=dict)
+    best: Best | None = None
     last_change: int = 0
     agreed: set[str] = field(default_factory=set)
     tx_count: int = 0
@@ -222,8 +240,11 @@ class _Draft:
             dict(s.roles),
             dict(s.tasks),
             dict(s.leaves),
+            dict(s.units),
             {k: dict(v) for k, v in s.bids.items()},
             dict(s.done),
+            dict(s.declarations),
+            s.best,
             s.last_change,
             set(s.agreed),
             s.tx_count,
@@ -252,8 +273,11 @@ class _Draft:
             roles=self.roles,
             tasks=self.tasks,
             leaves=self.leaves,
+            units=self.units,
             bids={k: v for k, v in self.bids.items() if v},
             done=self.done,
+            declarations=self.declarations,
+            best=self.best,
             last_change=self.last_change,
             agreed=frozenset(self.agreed),
             tx_count=self.tx_count,
@@ -284,6 +308,11 @@ def _apply_tx(d: _Draft, tx: Tx) -> None:
     kind = payload["kind"]
     if kind in ORG_KINDS and tx.sender != d.base.creator:
         raise InvalidTransaction(f"only the organisation {d.base.creator} may post {kind}")
+    for strategy, kinds in STRATEGY_KINDS.items():
+        if kind in kinds and d.base.strategy != strategy:
+            raise InvalidTransaction(
+                f"{kind} belongs to the {strategy} strategy; this chain uses {d.base.strategy}"
+            )
     if kind in ROBOT_KINDS:
         if sender.kind != KIND_ROBOT:
             raise InvalidTransaction(f"only robots may post {kind}")
@@ -326,10 +355,9 @@ def _apply_task(d: _Draft, sender: str, p: dict[str, Any]) -> None:
         d.leaves[leaf.id] = Leaf(
             leaf.id, leaf.name, str(leaf.region), str(leaf.role), leaf.reward_milli, task.id
         )
+    for unit in get_units(task):
+        d.units[unit.id] = unit
     d.changed()
-
-
-SUPPORTED_TASK_TYPES = frozenset({"AT"})
 
 
 def validate_task_refs(
@@ -340,10 +368,6 @@ def validate_task_refs(
 ) -> None:
     """A task tree may be posted when its ids are new and its roles and regions exist."""
     for node in task.walk():
-        if node.type not in SUPPORTED_TASK_TYPES:
-            raise InvalidTransaction(
-                f"task {node.id}: type {node.type} is not allocated yet; only AT tasks are"
-            )
         if node.id in existing_ids:
             raise InvalidTransaction(f"task id {node.id} is already used in this chain")
         if node.type == "AT":
@@ -361,7 +385,12 @@ def _leaf_open(d: _Draft, leaf: str) -> None:
 
 
 def _apply_bid(d: _Draft, sender: str, p: dict[str, Any]) -> None:
-    _leaf_open(d, p["task"])
+    unit = d.units.get(p["task"])
+    if unit is None:
+        hint = " (bid for the DS task that contains it)" if p["task"] in d.leaves else ""
+        raise InvalidTransaction(f"{p['task']} is not a task one robot can bid for{hint}")
+    for leaf in unit.leaves:
+        _leaf_open(d, leaf)
     d.bids.setdefault(p["task"], {})[sender] = p["value_milli"]
     d.changed()
 
@@ -383,11 +412,43 @@ def _apply_agree(d: _Draft, sender: str, p: dict[str, Any]) -> None:
 
 
 def _apply_done(d: _Draft, sender: str, p: dict[str, Any]) -> None:
-    _leaf_open(d, p["task"])
-    winner = get_winner(d.bids.get(p["task"], {}))
-    if winner is None or winner[0] != sender:
-        raise InvalidTransaction(f"{sender} does not hold {p['task']}")
-    d.done[p["task"]] = sender
+    leaf = p["task"]
+    _leaf_open(d, leaf)
+    if d.base.strategy == "propose":
+        holder = d.best.assignments.get(leaf) if d.best is not None else None
+    else:
+        unit = next((u for u in d.units.values() if leaf in u.leaves), None)
+        winner = get_winner(d.bids.get(unit.id, {})) if unit is not None else None
+        holder = winner[0] if winner is not None else None
+    if holder != sender:
+        raise InvalidTransaction(f"{sender} does not hold {leaf}")
+    d.done[leaf] = sender
+    d.changed()
+
+
+def _apply_declare(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    unknown = sorted(set(p["utilities"]) - set(d.leaves))
+    if unknown:
+        raise InvalidTransaction(f"declared utility for unknown task {unknown[0]}")
+    d.declarations[sender] = Declaration(p["max_tasks"], dict(p["utilities"]))
+    if d.best is not None:
+        # The standing allocation is re-valued under the new declaration, or falls.
+        try:
+            value = evaluate_proposal(d.tasks, d.declarations, d.done, d.best.assignments)
+            d.best = replace(d.best, value_milli=value)
+        except InvalidTransaction:
+            d.best = None
+    d.changed()
+
+
+def _apply_propose(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    value = evaluate_proposal(d.tasks, d.declarations, d.done, p["assignments"])
+    standing = d.best.value_milli if d.best is not None else 0
+    if value <= standing:
+        raise InvalidTransaction(
+            f"proposal worth {value} does not beat the standing allocation worth {standing}"
+        )
+    d.best = Best(dict(p["assignments"]), value, sender, d.height)
     d.changed()
 
 
@@ -402,6 +463,8 @@ _APPLY = {
     "task": _apply_task,
     "bid": _apply_bid,
     "withdraw": _apply_withdraw,
+    "declare": _apply_declare,
+    "propose": _apply_propose,
     "agree": _apply_agree,
     "done": _apply_done,
     "note": _apply_note,

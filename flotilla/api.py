@@ -12,7 +12,7 @@ import asyncio
 import json
 import secrets
 from collections.abc import AsyncIterator
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request
 from fastapi.responses import JSONResponse
@@ -92,6 +92,11 @@ class Strict(BaseModel):
 class CreateChain(Strict):
     name: str = Field(examples=["bcTaskAlloc1"])
     validators: list[str] | None = None
+    strategy: Literal["propose", "market"] = Field(
+        default="propose",
+        description="propose: robots declare utilities, verified proposals, best wins "
+        "(default); market: the paper's auction",
+    )
 
 
 class MemberIn(Strict):
@@ -147,6 +152,7 @@ def chain_detail(node: Node, rep: Replica) -> dict[str, Any]:
     out.update(
         {
             "chain": s.chain_id,
+            "strategy": s.strategy,
             "members": [m.to_json() for m in sorted(s.members.values(), key=lambda m: m.name)],
             "validators": list(s.validators),
             "state_root": s.state_root,
@@ -198,7 +204,7 @@ def controller_router() -> APIRouter:
 
     @r.post("/chains", status_code=201, dependencies=Auth, summary="createBlockchain")
     async def create(body: CreateChain, node: NodeDep) -> dict[str, Any]:
-        return chain_detail(node, node.create_chain(body.name, body.validators))
+        return chain_detail(node, node.create_chain(body.name, body.validators, body.strategy))
 
     @r.get("/chains", summary="List joined and invited chains")
     async def list_chains(node: NodeDep) -> list[dict[str, Any]]:

@@ -78,7 +78,18 @@ class PerceptPrinter(threading.Thread):
 
     def _print(self, tx: dict[str, Any]) -> None:
         kind = tx["payload"]["kind"]
-        if kind == "agree":
+        if kind == "declare":
+            utilities = ", ".join(
+                f"{k}: {v / 1000:g}" for k, v in tx["payload"]["utilities"].items()
+            )
+            self.out(
+                f"  block {tx['height']:>2}  {tx['sender']:<5} declares capacity "
+                f"{tx['payload']['max_tasks']}, utilities {{{utilities}}}"
+            )
+        elif kind == "propose":
+            pairs = ", ".join(f"{k}→{v}" for k, v in tx["payload"]["assignments"].items())
+            self.out(f"  block {tx['height']:>2}  {tx['sender']:<5} proposes {{{pairs}}}")
+        elif kind == "agree":
             self.out(
                 f"  block {tx['height']:>2}  {tx['sender']} agrees (basis {tx['payload']['basis']})"
             )
@@ -90,7 +101,9 @@ class PerceptPrinter(threading.Thread):
 
 def wait_final(cluster: Cluster, chain_id: str, timeout: float) -> dict[str, dict[str, Any]]:
     """Poll every peer until all report the same final allocation at the same head."""
-    clients = {name: cluster.client(name) for name in cluster.daemons}
+    clients = {
+        name: httpx.Client(base_url=d.url, timeout=10) for name, d in cluster.daemons.items()
+    }
 
     def probe() -> dict[str, dict[str, Any]] | None:
         views = {}
@@ -104,16 +117,25 @@ def wait_final(cluster: Cluster, chain_id: str, timeout: float) -> dict[str, dic
             return views
         return None
 
-    return eventually(probe, timeout=timeout, interval=0.01, what="a final allocation on all peers")
+    try:
+        return eventually(
+            probe, timeout=timeout, interval=0.01, what="a final allocation on all peers"
+        )
+    finally:
+        for client in clients.values():
+            client.close()
 
 
 def run_case_study(
-    cluster: Cluster, out: Callable[[str], None], timeout: float = 60
+    cluster: Cluster, out: Callable[[str], None], timeout: float = 60, strategy: str = "market"
 ) -> dict[str, Any]:
-    """Play the paper's script on a running cluster; returns the allocation and timings."""
+    """Play the paper's script on a running cluster; returns the allocation and timings.
+
+    The paper's mechanism is the market (bids, outbid, withdraw); ``strategy="propose"``
+    plays the same script under Flotilla's default strategy."""
     org = cluster.client("org")
-    out("createBlockchain(bcTaskAlloc1)")
-    chain = json_of(org.post("/chains", json={"name": "bcTaskAlloc1"}))
+    out(f"createBlockchain(bcTaskAlloc1)   [strategy: {strategy}]")
+    chain = json_of(org.post("/chains", json={"name": "bcTaskAlloc1", "strategy": strategy}))
     chain_id = chain["chain_id"]
     out(f"  -> chain id {chain_id}")
     out(f"shareBlockchain({chain_id[:12]}…, [{', '.join(CASE_STUDY_ROBOTS)}])")
@@ -175,7 +197,7 @@ def run_case_study(
         f"the same on all {len(views)} peers:"
     )
     for leaf, robot in first["assignments"].items():
-        out(f"  {leaf} -> {robot}   (bid {first['values'][leaf]})")
+        out(f"  {leaf} -> {robot}   (value {first['values'][leaf]})")
     out(
         f"tasks block to final block: {chain_ms} ms ({views['org']['height'] - task_tx['height']}"
         f" blocks); tasks posted to final seen on every peer over REST: {elapsed:.2f} s"
@@ -188,7 +210,7 @@ def run_case_study(
     }
 
 
-def main(keep: bool = False) -> int:
+def main(keep: bool = False, strategy: str = "market") -> int:
     started = time.monotonic()
     base = Path(tempfile.mkdtemp(prefix="flotilla-demo-"))
     cluster = flooding_cluster(base, secrets.token_urlsafe(16))
@@ -196,7 +218,9 @@ def main(keep: bool = False) -> int:
     try:
         with cluster.running():
             print(f"  up in {time.monotonic() - started:.2f} s", flush=True)
-            result = run_case_study(cluster, lambda line: print(line, flush=True))
+            result = run_case_study(
+                cluster, lambda line: print(line, flush=True), strategy=strategy
+            )
     except (TimeoutError, RuntimeError) as exc:
         print(f"demo failed: {exc}")
         for daemon in cluster.daemons.values():

@@ -1,7 +1,8 @@
 """orgd's app: the common controller API plus the mission routes.
 
-A mission (SPEC §3) arrives as JSON (regions, roles, tasks) or as the paper's terms and
-becomes one batch of transactions: regions, then roles, then tasks. The batch is checked
+A mission (SPEC §3) arrives as JSON (regions, roles, tasks of any structure: AT, DS, CN,
+CM, nested) or as the paper's terms and becomes one batch of transactions
+(``chain.mission``): regions, then roles, then tasks. The batch is checked
 whole against the chain rules before anything is signed, so a bad mission is a 422 with
 the reason and nothing reaches the chain. Regions and roles already on the chain with the
 same definition are skipped, so posting a mission twice is harmless.
@@ -14,8 +15,8 @@ from typing import Any, Literal
 from fastapi import APIRouter, FastAPI
 from pydantic import Field
 
-from chain.encoding import to_milli
 from chain.exceptions import InvalidTransaction
+from chain.mission import mission_payloads as chain_mission_payloads
 from chain.model import KIND_ORGANISATION
 from chain.node import Node
 from chain.terms import parse_term
@@ -28,7 +29,7 @@ MAX_MISSION_ITEMS = 1000
 
 class TaskIn(Strict):
     id: str
-    name: str
+    name: str | None = None
     type: Literal["AT", "DS", "CN", "CM"] = "AT"
     region: str | None = None
     role: str | None = None
@@ -51,45 +52,19 @@ class TasksIn(Strict):
     tasks: list[TaskIn]
 
 
-def task_payload(task: TaskIn) -> dict[str, Any]:
-    if task.type == "AT":
-        if task.region is None or task.role is None:
-            raise InvalidTransaction(f"task {task.id}: an AT task needs a region and a role")
-        if task.subtasks:
-            raise InvalidTransaction(f"task {task.id}: an AT task has no subtasks")
-        return {
-            "id": task.id,
-            "name": task.name,
-            "type": "AT",
-            "region": task.region,
-            "role": task.role,
-            "reward_milli": to_milli(task.reward),
-        }
-    if not task.subtasks:
-        raise InvalidTransaction(f"task {task.id}: a {task.type} task needs subtasks")
-    if task.region is not None or task.role is not None:
-        raise InvalidTransaction(f"task {task.id}: region and role belong on its AT subtasks")
-    return {
-        "id": task.id,
-        "name": task.name,
-        "type": task.type,
-        "subtasks": [task_payload(s) for s in task.subtasks],
-    }
-
-
 def mission_payloads(node: Node, chain_id: str, mission: MissionIn) -> list[dict[str, Any]]:
     state = node.projected(node.writable(chain_id))
-    payloads: list[dict[str, Any]] = []
-    for name, (x, y) in mission.regions.items():
-        position = [to_milli(x), to_milli(y)]
-        if state.regions.get(name) == tuple(position):
+    body = mission.model_dump(exclude_none=True, exclude={"terms"})
+    payloads = []
+    for payload in chain_mission_payloads(body):
+        kind = payload["kind"]
+        if kind == "region" and state.regions.get(payload["name"]) == tuple(
+            payload["position_milli"]
+        ):
             continue
-        payloads.append({"kind": "region", "name": name, "position_milli": position})
-    for name, caps in mission.roles.items():
-        if state.roles.get(name) == tuple(caps):
+        if kind == "role" and state.roles.get(payload["name"]) == tuple(payload["capabilities"]):
             continue
-        payloads.append({"kind": "role", "name": name, "capabilities": caps})
-    payloads.extend({"kind": "task", "task": task_payload(t)} for t in mission.tasks)
+        payloads.append(payload)
     payloads.extend(parse_term(term) for term in mission.terms)
     if not payloads:
         raise InvalidTransaction("the mission is empty or already on the chain")

@@ -1,19 +1,26 @@
 """The robot's embedded allocator, wired to its node.
 
-After every committed block on a chain the robot is a member of, the chain's ``Allocator``
-gets ``Committed(state, in_flight)`` and answers with transactions to submit (bids,
-withdrawals, agree). ``PATCH /robot`` feeds ``ProfileChanged`` to every allocator, which
-re-plans (a robot whose capacity shrank withdraws its worst tasks).
+After every committed block on a chain the robot is a member of, the chain's allocator
+(``market.Allocator`` or ``propose.Proposer``, as the chain's genesis says) gets
+``Committed(state, in_flight)`` and answers with effects: transactions to submit, or a
+problem to solve. Solving runs in a worker thread (HiGHS releases the event loop) and its
+answer comes back as ``Solved``. ``PATCH /robot`` feeds ``ProfileChanged`` to every
+allocator, which re-plans: a market robot whose capacity shrank withdraws its worst tasks,
+a proposing robot publishes its new capacity and the allocation is re-solved.
 """
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from dataclasses import replace
 from typing import Any
 
-from alloc.allocation import get_holders
-from alloc.market import Allocator, Committed, Effect, ProfileChanged, SubmitTxs
+from alloc.allocation import get_provisional
+from alloc.market import Allocator, Committed, ProfileChanged, SubmitTxs
+from alloc.optimum import solve_optimum
+from alloc.problem import Problem
+from alloc.propose import Proposer, Solve, Solved
 from alloc.utility import RobotProfile, get_playable_roles
 from chain.exceptions import ChainError
 from chain.node import Node, PeerLog, Replica
@@ -25,14 +32,15 @@ class RobotAgent:
     def __init__(self, node: Node, profile: RobotProfile) -> None:
         self.node = node
         self.profile = profile
-        self.allocators: dict[str, Allocator] = {}
+        self.allocators: dict[str, Allocator | Proposer] = {}
         self.log = PeerLog(_log, {"peer": node.name})
         node.commit_hooks.append(self.on_commit)
 
-    def _allocator(self, rep: Replica) -> Allocator:
+    def _allocator(self, rep: Replica) -> Allocator | Proposer:
         alloc = self.allocators.get(rep.local_id)
         if alloc is None:
-            alloc = self.allocators[rep.local_id] = Allocator(self.profile)
+            kind = Proposer if rep.state.strategy == "propose" else Allocator
+            alloc = self.allocators[rep.local_id] = kind(self.profile)
         return alloc
 
     def on_commit(self, rep: Replica) -> None:
@@ -53,11 +61,12 @@ class RobotAgent:
             if rep is None:
                 del self.allocators[local_id]
                 continue
-            alloc.on_event(Committed(rep.state, in_flight=self.node.has_outbox(local_id)))
+            event = Committed(rep.state, in_flight=self.node.has_outbox(local_id))
+            self._execute(rep, alloc.on_event(event))
             self._execute(rep, alloc.on_event(ProfileChanged(self.profile)))
         return self.profile
 
-    def _execute(self, rep: Replica, effects: list[Effect]) -> None:
+    def _execute(self, rep: Replica, effects: list[Any]) -> None:
         for effect in effects:
             if isinstance(effect, SubmitTxs):
                 try:
@@ -66,12 +75,26 @@ class RobotAgent:
                     # The state moved under the plan; the next commit re-plans.
                     self.log.warning("allocator move refused on %s: %s", rep.local_id, exc)
                     self._allocator(rep).in_flight = False
+            elif isinstance(effect, Solve):
+                self.node.spawn(self._solve(rep.local_id, effect.problem))
+
+    async def _solve(self, local_id: str, problem: Problem) -> None:
+        solution = await asyncio.to_thread(solve_optimum, problem)
+        rep = self.node.replicas.get(local_id)
+        alloc = self.allocators.get(local_id)
+        if rep is None or alloc is None:
+            return
+        self.log.info(
+            "solved %s: value %d (%s)", local_id, solution.value_milli,
+            "optimal" if solution.optimal else "best found",
+        )  # fmt: skip
+        self._execute(rep, alloc.on_event(Solved(problem.key, solution.assignments)))
 
     def held(self) -> dict[str, list[str]]:
         out: dict[str, list[str]] = {}
         for local_id, rep in self.node.replicas.items():
-            holders = get_holders(rep.state)
-            mine = [leaf for leaf, (robot, _) in holders.items() if robot == self.node.name]
+            holders = get_provisional(rep.state)
+            mine = [leaf for leaf, robot in holders.items() if robot == self.node.name]
             if mine:
                 out[local_id] = sorted(mine)
         return out

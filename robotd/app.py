@@ -8,7 +8,7 @@ from typing import Any
 from fastapi import APIRouter, FastAPI, Request
 from pydantic import Field, field_validator
 
-from alloc.allocation import get_holders
+from alloc.allocation import get_provisional
 from alloc.utility import RobotProfile
 from chain.exceptions import NotFound
 from chain.model import KIND_ROBOT
@@ -55,8 +55,8 @@ def robot_router() -> APIRouter:
     async def task_done(leaf: str, node: NodeDep) -> dict[str, Any]:
         """Report an allocated atomic task as carried out."""
         for local_id, rep in node.replicas.items():
-            holder = get_holders(rep.state).get(leaf)
-            if holder and holder[0] == node.name and leaf not in rep.state.done:
+            holder = get_provisional(rep.state).get(leaf)
+            if holder == node.name and leaf not in rep.state.done:
                 payload = {"kind": "done", "task": leaf, "robot": node.name}
                 return {"chain_id": local_id, "tx_ids": node.submit(local_id, [payload])}
         raise NotFound(f"{node.name} holds no open task {leaf}")

@@ -1,25 +1,12 @@
-"""Named actors and scenario builders for the pure-logic tests (no sockets, no disk).
-
-``Scenario`` plays the validator's part in memory: it signs transactions for the named
-actors with the right sequence numbers and commits them into blocks with the real rules.
-"""
+"""Named actors and scenario builders for the pure-logic tests (no sockets, no disk)."""
 
 from __future__ import annotations
 
-import hashlib
-from dataclasses import dataclass, field
-from typing import Any
-
 from alloc.utility import RobotProfile
 from chain.crypto import Signer
-from chain.model import ChainState, CommittedBlock, Tx
-from chain.rules import apply_block, build_block, genesis_state, make_genesis, sign_tx
+from chain.memory import MemoryLog, actor
+from chain.rules import genesis_state, make_genesis
 from chain.terms import parse_term
-
-
-def actor(name: str) -> Signer:
-    return Signer.from_seed(name, hashlib.sha256(f"flotilla-test/{name}".encode()).digest())
-
 
 ORG = actor("org")
 USV1 = actor("USV1")
@@ -45,45 +32,27 @@ CASE_STUDY_PROFILES = {
 }
 
 
-@dataclass
-class Scenario:
-    genesis: CommittedBlock
-    state: ChainState
-    blocks: list[CommittedBlock] = field(default_factory=list)
-    seqs: dict[str, int] = field(default_factory=dict)
-    clock: int = 1_000
+class Scenario(MemoryLog):
+    """The in-memory log with the case study's organisation and the paper's notation."""
 
     @classmethod
-    def new(cls, name: str = "bcTaskAlloc1") -> Scenario:
-        genesis = make_genesis(ORG, name, created_ms=1_000, nonce="00")
-        return cls(genesis, genesis_state(genesis))
-
-    def tx(self, signer: Signer, payload: dict[str, Any]) -> Tx:
-        seq = self.seqs.get(signer.name, 0) + 1
-        self.seqs[signer.name] = seq
-        return sign_tx(signer, self.state.chain_id, seq, payload)
-
-    def commit(self, txs: list[Tx]) -> CommittedBlock:
-        self.clock += 10
-        proposal = build_block(self.state, txs, ORG, timestamp_ms=self.clock)
-        if proposal.rejected:
-            raise AssertionError(f"rejected: {[(t.payload, r) for t, r in proposal.rejected]}")
-        self.state = apply_block(self.state, proposal.block)
-        self.blocks.append(proposal.block)
-        return proposal.block
-
-    def share(self, *robots: Signer) -> None:
-        members = [{"name": r.name, "key": r.public_key, "kind": "robot"} for r in robots]
-        self.commit([self.tx(ORG, {"kind": "share", "members": members})])
+    def new(cls, name: str = "bcTaskAlloc1", *, strategy: str = "market") -> Scenario:  # type: ignore[override]
+        genesis = make_genesis(ORG, name, created_ms=1_000, nonce="00", strategy=strategy)
+        return cls(ORG, genesis, genesis_state(genesis))
 
     def post_terms(self, terms: list[str]) -> None:
-        self.commit([self.tx(ORG, parse_term(t)) for t in terms])
+        self.post([parse_term(t) for t in terms])
 
 
-def case_study(*, shared: tuple[Signer, ...] = (USV1, UAV1, UAV2)) -> Scenario:
+def case_study(
+    *, shared: tuple[Signer, ...] = (USV1, UAV1, UAV2), strategy: str = "market"
+) -> Scenario:
     """The paper's chain after share, roles and tasks (blocks 1 to 3)."""
-    sc = Scenario.new()
+    sc = Scenario.new(strategy=strategy)
     sc.share(*shared)
     sc.post_terms(CASE_STUDY_SETUP)
     sc.post_terms(CASE_STUDY_TASKS)
     return sc
+
+
+__all__ = ["ORG", "ROBOTS", "UAV1", "UAV2", "USV1", "Scenario", "actor", "case_study"]

@@ -40,10 +40,17 @@ GOLDEN_TX_SIG = (
     "39c835bd65cdfc66f4e8e41f91cb2ad4f82b89320d98fdfbceb68c7df4bc6308"
 )
 GOLDEN_USV1_KEY = "c083e9e607fafb46b3d3ad66730ad02ac06230089f0d2106d8efc16e0a4666d7"
-GOLDEN_GENESIS = (
-    "bcTaskAlloc1-775107cac95236e676ba1a1c",
-    "098a91902de6e6bf25400e554411ddc40ac5529fb987c859803b7f3acd9cc78a",
-)
+# The genesis carries the allocation strategy (since issue 3): one vector per strategy.
+GOLDEN_GENESIS = {
+    "market": (
+        "bcTaskAlloc1-7b55d659602d4088f1ecf718",
+        "491d660da49630cf2bda823d70f5b3945103ffce6cec42ac9c9aaa421f2bbe28",
+    ),
+    "propose": (
+        "bcTaskAlloc1-ec4571153f6f4f170f32bf45",
+        "6b7a8503ef04eff23e7c9f4cf19de59e893a93fa8b23a94ab98ca03d159671cf",
+    ),
+}
 
 
 def test_golden_value_bytes_and_hash() -> None:
@@ -60,10 +67,11 @@ def test_golden_transaction_sign_input_id_and_signature() -> None:
     verify(GOLDEN_USV1_KEY, GOLDEN_TX_SIG, GOLDEN_TX_INPUT)
 
 
-def test_golden_genesis() -> None:
-    genesis = Scenario.new().genesis
+@pytest.mark.parametrize("strategy", ["market", "propose"])
+def test_golden_genesis(strategy: str) -> None:
+    genesis = Scenario.new(strategy=strategy).genesis
     assert genesis.block.genesis is not None
-    assert (genesis.block.genesis.chain_id, genesis.block.block_hash) == GOLDEN_GENESIS
+    assert (genesis.block.genesis.chain_id, genesis.block.block_hash) == GOLDEN_GENESIS[strategy]
 
 
 def test_golden_merkle_roots() -> None:

@@ -73,7 +73,12 @@ def test_admission_accepts_ignores_holds_and_rejects() -> None:
         (UAV1, parse_term("task(t9, x, regionA, mapper)"), "only the organisation"),
         (ORG, BID_T1, "only robots"),
         (UAV1, BID_T1, "only as itself"),
-        (USV1, {**BID_T1, "task": "t42"}, "no atomic task"),
+        (USV1, {**BID_T1, "task": "t42"}, "not a task one robot can bid for"),
+        (
+            USV1,
+            {"kind": "declare", "max_tasks": 1, "utilities": {}},
+            "belongs to the propose strategy",
+        ),
         (USV1, {**BID_T1, "value_milli": 0}, "positive"),
         (USV1, {**BID_T1, "extra": 1}, "unexpected"),
         (USV1, {"kind": "mint", "amount": 1}, "unknown payload kind"),
@@ -93,23 +98,32 @@ def test_transactions_that_break_a_rule(signer: object, payload: dict, reason: s
     assert admit_tx(sc.state, tx).admission is Admission.REJECT
 
 
-def test_compound_tasks_are_refused_until_supported() -> None:
+def test_compound_tasks_become_units() -> None:
     sc = case_study()
     payload = {
         "kind": "task",
         "task": {
-            "id": "t4",
-            "name": "surveyLevee",
-            "type": "CN",
+            "id": "t4", "name": "surveyLevee", "type": "CN",
             "subtasks": [
                 {"id": "t4.1", "name": "takeImage", "type": "AT", "region": "regionB",
                  "role": "mapper", "reward_milli": 8000},
+                {"id": "t4.2", "name": "sweep", "type": "DS", "subtasks": [
+                    {"id": "t4.2.1", "name": "takeImage", "type": "AT", "region": "regionB",
+                     "role": "mapper", "reward_milli": 8000},
+                    {"id": "t4.2.2", "name": "takeImage", "type": "AT", "region": "regionA",
+                     "role": "mapper", "reward_milli": 8000}]},
             ],
         },
     }  # fmt: skip
-    tx = sc.tx(ORG, payload)
-    with pytest.raises(InvalidTransaction, match="only AT"):
-        apply_tx(sc.state, tx, sc.state.height + 1)
+    sc.commit([sc.tx(ORG, payload)])
+    units = sc.state.units
+    assert units["t4.1"].leaves == ("t4.1",)
+    assert units["t4.2"].leaves == ("t4.2.1", "t4.2.2")
+    assert units["t4.2"].groups == (("t4", "t4.2"),)
+    assert "t4.2.1" not in units  # inside a DS: bid for the bundle
+    bid_leaf = sc.tx(UAV1, {"kind": "bid", "task": "t4.2.1", "value_milli": 1, "robot": "UAV1"})
+    with pytest.raises(InvalidTransaction, match="DS task that contains it"):
+        apply_tx(sc.state, bid_leaf, sc.state.height + 1)
 
 
 def test_build_block_leaves_out_invalid_transactions_and_reports_them() -> None:

@@ -1,0 +1,82 @@
+"""An allocation problem as every solver sees it: task trees, robots' capacities and
+utilities (in thousandths), and leaves already done.
+
+``Problem.from_state`` reads it off a ``propose`` chain (the robots' declarations);
+``Problem.from_profiles`` builds it from robot profiles, as the simulator, ``flotilla
+optimum`` and the benchmarks do. ``value`` and ``check`` use the chain's own rules
+(``chain.structure.evaluate_proposal``), so a solver's answer is judged exactly as the
+peers judge a proposal.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from functools import cached_property
+
+from alloc.utility import RobotProfile, compute_utility
+from chain.encoding import hash_value
+from chain.model import ChainState, Declaration, TaskNode, Unit
+from chain.structure import evaluate_proposal, get_units
+
+
+@dataclass(frozen=True)
+class Problem:
+    tasks: Mapping[str, TaskNode]
+    declarations: Mapping[str, Declaration]
+    done: Mapping[str, str] = field(default_factory=dict)
+
+    @classmethod
+    def from_state(cls, state: ChainState) -> Problem:
+        return cls(dict(state.tasks), dict(state.declarations), dict(state.done))
+
+    @classmethod
+    def from_profiles(cls, state: ChainState, profiles: Mapping[str, RobotProfile]) -> Problem:
+        return cls(
+            dict(state.tasks),
+            {name: declaration_of(p, state) for name, p in profiles.items()},
+            dict(state.done),
+        )
+
+    @cached_property
+    def key(self) -> str:
+        """A hash that changes whenever anything a solver reads changes."""
+        return hash_value(
+            {
+                "tasks": [t.to_json() for t in self.tasks.values()],
+                "declarations": {
+                    r: [d.max_tasks, dict(sorted(d.utilities.items()))]
+                    for r, d in sorted(self.declarations.items())
+                },
+                "done": dict(sorted(self.done.items())),
+            }
+        )
+
+    @cached_property
+    def units(self) -> list[Unit]:
+        return [u for task in self.tasks.values() for u in get_units(task)]
+
+    def unit_value(self, robot: str, unit: Unit) -> int | None:
+        """The robot's declared value for a whole unit, None if it cannot play a leaf."""
+        utilities = self.declarations[robot].utilities
+        if any(leaf not in utilities for leaf in unit.leaves):
+            return None
+        return sum(utilities[leaf] for leaf in unit.leaves)
+
+    def open_size(self, unit: Unit) -> int:
+        return sum(1 for leaf in unit.leaves if leaf not in self.done)
+
+    def value(self, assignments: Mapping[str, str]) -> int:
+        """The value of a valid allocation; raises InvalidTransaction when it is not valid."""
+        return evaluate_proposal(self.tasks, self.declarations, self.done, assignments)
+
+
+def declaration_of(profile: RobotProfile, state: ChainState) -> Declaration:
+    """What a robot publishes on a ``propose`` chain: its capacity and its utility for every
+    leaf it can play."""
+    utilities = {}
+    for leaf in state.leaves.values():
+        u = compute_utility(profile, leaf, state)
+        if u is not None:
+            utilities[leaf.id] = u
+    return Declaration(profile.max_tasks, utilities)

@@ -1,0 +1,125 @@
+"""Task structure rules (paper §2.1, SPEC §3): what makes an allocation valid.
+
+    AT  an atomic leaf, played by one robot that can play its role
+    DS  every leaf below it by one robot (its subtasks are AT or DS)
+    CN  each direct child by different robots (the children's robot sets are disjoint)
+    CM  children to one up to M robots, no constraint
+A root task counts only when every leaf in it is allocated (all or nothing), and a robot
+holds at most ``max_tasks`` leaves at once (leaves it has done no longer count).
+
+``get_units`` cuts a root into the pieces one robot takes whole; ``validate_assignment``
+checks the structure of a whole allocation; ``evaluate_proposal`` adds capacity and the
+robots' declared utilities, and returns the value every peer computes the same way.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Mapping
+
+from chain.exceptions import InvalidTransaction
+from chain.model import Declaration, TaskNode, Unit
+
+
+def get_units(root: TaskNode) -> list[Unit]:
+    units: list[Unit] = []
+
+    def walk(node: TaskNode, groups: tuple[tuple[str, str], ...]) -> None:
+        if node.type in ("AT", "DS"):
+            leaves = tuple(n.id for n in node.leaves())
+            units.append(Unit(node.id, root.id, leaves, groups))
+            return
+        for child in node.subtasks:
+            inner = (*groups, (node.id, child.id)) if node.type == "CN" else groups
+            walk(child, inner)
+
+    walk(root, ())
+    return units
+
+
+def validate_assignment(tasks: Mapping[str, TaskNode], assignments: Mapping[str, str]) -> None:
+    """Raise ``InvalidTransaction`` unless ``assignments`` (leaf -> robot) respects every
+    root's structure: all or nothing, DS one robot, CN disjoint children."""
+    leaf_root: dict[str, TaskNode] = {}
+    for task in tasks.values():
+        for leaf in task.leaves():
+            leaf_root[leaf.id] = task
+    unknown = sorted(set(assignments) - set(leaf_root))
+    if unknown:
+        raise InvalidTransaction(f"no atomic task {unknown[0]} in this chain")
+    touched = {leaf_root[leaf].id: leaf_root[leaf] for leaf in assignments}
+    for root in touched.values():
+        missing = [leaf.id for leaf in root.leaves() if leaf.id not in assignments]
+        if missing:
+            raise InvalidTransaction(
+                f"task {root.id} is allocated in part (all or nothing): {missing[0]} has no robot"
+            )
+        _check_node(root, assignments)
+
+
+def _robots_of(node: TaskNode, assignments: Mapping[str, str]) -> set[str]:
+    return {assignments[leaf.id] for leaf in node.leaves()}
+
+
+def _check_node(node: TaskNode, assignments: Mapping[str, str]) -> None:
+    if node.type == "DS" and len(_robots_of(node, assignments)) != 1:
+        raise InvalidTransaction(f"DS task {node.id} must be done by one robot")
+    if node.type == "CN":
+        seen: dict[str, str] = {}
+        for child in node.subtasks:
+            for robot in _robots_of(child, assignments):
+                if robot in seen:
+                    raise InvalidTransaction(
+                        f"CN task {node.id}: {robot} plays both {seen[robot]} and {child.id}"
+                    )
+                seen[robot] = child.id
+    if node.type != "DS":
+        for child in node.subtasks:
+            _check_node(child, assignments)
+
+
+def evaluate_proposal(
+    tasks: Mapping[str, TaskNode],
+    declarations: Mapping[str, Declaration],
+    done: Mapping[str, str],
+    assignments: Mapping[str, str],
+) -> int:
+    """The value (thousandths) of a proposed allocation, or ``InvalidTransaction``.
+
+    Valid when the structure holds, every robot declared a utility for each leaf it gets
+    (so it can play it), no robot exceeds its declared capacity, and done leaves stay with
+    the robot that did them."""
+    validate_assignment(tasks, assignments)
+    for leaf, robot in done.items():
+        if assignments.get(leaf) != robot:
+            raise InvalidTransaction(f"task {leaf} was done by {robot} and stays with it")
+    load: dict[str, int] = defaultdict(int)
+    value = 0
+    for leaf, robot in assignments.items():
+        declaration = declarations.get(robot)
+        if declaration is None or leaf not in declaration.utilities:
+            raise InvalidTransaction(f"{robot} has not declared a utility for {leaf}")
+        value += declaration.utilities[leaf]
+        if leaf not in done:
+            load[robot] += 1
+    for robot, held in sorted(load.items()):
+        if held > declarations[robot].max_tasks:
+            raise InvalidTransaction(
+                f"{robot} would hold {held} tasks, its capacity is {declarations[robot].max_tasks}"
+            )
+    return value
+
+
+def complete_roots(tasks: Mapping[str, TaskNode], assignments: Mapping[str, str]) -> dict[str, str]:
+    """The part of a leaf -> robot map whose roots are whole and valid (the rest dropped)."""
+    out: dict[str, str] = {}
+    for root in tasks.values():
+        part = {leaf.id: assignments[leaf.id] for leaf in root.leaves() if leaf.id in assignments}
+        if len(part) != len(root.leaves()):
+            continue
+        try:
+            _check_node(root, part)
+        except InvalidTransaction:
+            continue
+        out.update(part)
+    return out

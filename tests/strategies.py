@@ -1,0 +1,43 @@
+"""Hypothesis strategies for random missions and robots."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from hypothesis import strategies as st
+
+from chain.model import Declaration, TaskNode
+from chain.payloads import parse_task
+
+ROLES = {"mapper": ["fly", "camera"], "collector": ["sail", "waterCollector"]}
+
+
+@st.composite
+def task_trees(draw: st.DrawFn, prefix: str, depth: int = 0, parent: str = "") -> dict[str, Any]:
+    """A random task tree in payload form (ids ``prefix``, ``prefix.1``, ...)."""
+    leaf = {"id": prefix, "name": "job", "type": "AT", "region": "regionA",
+            "role": draw(st.sampled_from(sorted(ROLES))), "reward_milli": draw(st.integers(0, 9)) * 1000}  # fmt: skip
+    if depth >= 2:
+        return leaf
+    kinds = ["AT", "DS", "CN", "CM"] if parent != "DS" else ["AT", "DS"]
+    ttype = draw(st.sampled_from(kinds))
+    if ttype == "AT":
+        return leaf
+    n = draw(st.integers(1, 3))
+    children = [draw(task_trees(f"{prefix}.{i + 1}", depth + 1, ttype)) for i in range(n)]
+    return {"id": prefix, "name": "job", "type": ttype, "subtasks": children}
+
+
+@st.composite
+def problems(
+    draw: st.DrawFn, max_roots: int = 3, max_robots: int = 3
+) -> tuple[dict[str, TaskNode], dict[str, Declaration]]:
+    roots = [draw(task_trees(f"t{i}")) for i in range(draw(st.integers(1, max_roots)))]
+    tasks = {r["id"]: parse_task(r) for r in roots}
+    leaves = [leaf.id for t in tasks.values() for leaf in t.leaves()]
+    declarations = {}
+    for r in range(draw(st.integers(1, max_robots))):
+        playable = draw(st.lists(st.sampled_from(leaves), unique=True)) if leaves else []
+        utilities = {leaf: draw(st.integers(-3, 6)) * 1000 for leaf in playable}
+        declarations[f"R{r}"] = Declaration(draw(st.integers(0, 4)), utilities)
+    return tasks, declarations

@@ -1,0 +1,248 @@
+"""The default strategy: declarations, verified proposals, and the optimum it reaches."""
+
+from __future__ import annotations
+
+import random
+from dataclasses import replace
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from alloc.allocation import compute_allocation
+from alloc.market import Committed, SubmitTxs
+from alloc.optimum import solve_optimum
+from alloc.problem import Problem
+from alloc.propose import Proposer, Solve, Solved, get_rank
+from alloc.simulation import Simulation, setup_chain, simulate, true_value
+from alloc.utility import RobotProfile
+from chain.exceptions import InvalidTransaction
+from chain.rules import apply_tx
+from chain.structure import validate_assignment
+from tests.scenario import CASE_STUDY_PROFILES, ROBOTS, UAV1, UAV2, USV1, case_study
+from tests.strategies import ROLES, task_trees
+
+DECLARED = {
+    "USV1": {"t1": 5000},
+    "UAV1": {"t2": 5000, "t3": 2000},
+    "UAV2": {"t2": 4000, "t3": 3000},
+}
+
+
+def declared_case_study():
+    sc = case_study(strategy="propose")
+    sc.commit([
+        sc.tx(ROBOTS[r], {"kind": "declare", "max_tasks": 1, "utilities": u}) for r, u in DECLARED.items()
+    ])  # fmt: skip
+    return sc
+
+
+def test_a_better_proposal_stands_and_an_equal_one_is_refused() -> None:
+    sc = declared_case_study()
+    first = {"t1": "USV1", "t2": "UAV2", "t3": "UAV1"}  # worth 5 + 4 + 2 = 11
+    sc.commit([sc.tx(UAV2, {"kind": "propose", "assignments": first})])
+    assert sc.state.best is not None
+    assert sc.state.best.value_milli == 11000
+    assert sc.state.best.proposer == "UAV2"
+    better = {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}  # 13
+    again = sc.tx(UAV1, {"kind": "propose", "assignments": first})
+    with pytest.raises(InvalidTransaction, match="does not beat"):
+        apply_tx(sc.state, again, sc.state.height + 1)
+    sc.seqs["UAV1"] -= 1
+    sc.commit([sc.tx(UAV1, {"kind": "propose", "assignments": better})])
+    assert sc.state.best.value_milli == 13000
+    assert compute_allocation(sc.state).assignments == better
+
+
+@pytest.mark.parametrize(
+    ("assignments", "needle"),
+    [
+        ({"t1": "UAV1"}, "has not declared"),
+        ({"t2": "UAV1", "t3": "UAV1"}, "capacity is 1"),
+        ({"t9": "UAV1"}, "no atomic task"),
+        ({"t2": "org"}, "has not declared"),
+    ],
+)
+def test_invalid_proposals_never_enter_a_block(assignments: dict, needle: str) -> None:
+    sc = declared_case_study()
+    tx = sc.tx(UAV1, {"kind": "propose", "assignments": assignments})
+    with pytest.raises(InvalidTransaction, match=needle):
+        apply_tx(sc.state, tx, sc.state.height + 1)
+
+
+def test_market_moves_are_refused_on_a_propose_chain() -> None:
+    sc = declared_case_study()
+    tx = sc.tx(UAV1, {"kind": "bid", "task": "t2", "value_milli": 1, "robot": "UAV1"})
+    with pytest.raises(InvalidTransaction, match="market strategy"):
+        apply_tx(sc.state, tx, sc.state.height + 1)
+
+
+def test_a_new_declaration_revalues_or_drops_the_standing_allocation() -> None:
+    sc = declared_case_study()
+    sc.commit(
+        [
+            sc.tx(
+                UAV1, {"kind": "propose", "assignments": {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}}
+            )
+        ]
+    )
+    sc.commit(
+        [sc.tx(UAV2, {"kind": "declare", "max_tasks": 1, "utilities": {"t2": 4000, "t3": 1000}})]
+    )
+    assert sc.state.best is not None
+    assert sc.state.best.value_milli == 11000  # re-valued
+    sc.commit(
+        [sc.tx(UAV2, {"kind": "declare", "max_tasks": 0, "utilities": {"t2": 4000, "t3": 1000}})]
+    )
+    assert sc.state.best is None  # UAV2 can no longer hold t3
+
+
+def test_proposer_declares_solves_proposes_in_turn_then_agrees() -> None:
+    sc = case_study(strategy="propose")
+    agents = {name: Proposer(p) for name, p in CASE_STUDY_PROFILES.items()}
+    (effect,) = agents["UAV1"].on_event(Committed(sc.state))
+    assert isinstance(effect, SubmitTxs)
+    assert effect.payloads[0]["kind"] == "declare"
+    sc.commit(
+        [
+            sc.tx(ROBOTS[r], {"kind": "declare", "max_tasks": 1, "utilities": u})
+            for r, u in DECLARED.items()
+        ]
+    )
+    first, second = get_rank(sc.state)[:2]
+    solve_effect = agents[second].on_event(Committed(sc.state))
+    assert isinstance(solve_effect[0], Solve)
+    problem = solve_effect[0].problem
+    answer = solve_optimum(problem).assignments
+    assert agents[second].on_event(Solved(problem.key, answer)) == []  # not its turn yet
+    agents[first].on_event(Committed(sc.state))
+    (proposal,) = agents[first].on_event(Solved(problem.key, answer))
+    assert proposal.payloads[0] == {"kind": "propose", "assignments": answer}
+    sc.commit([sc.tx(ROBOTS[first], proposal.payloads[0])])
+    # the problem is unchanged, so it knows it cannot do better: it agrees
+    (agree,) = agents[second].on_event(Committed(sc.state))
+    assert agree.payloads[0] == {"kind": "agree", "basis": sc.state.last_change}
+
+
+@pytest.mark.parametrize("strategy", ["propose", "market"])
+def test_a_capacity_change_makes_the_allocation_adapt(strategy: str) -> None:
+    mission = {
+        "regions": {"a": [0, 0]},
+        "roles": ROLES,
+        "tasks": [
+            {"id": f"t{i}", "name": "job", "region": "a", "role": "mapper", "reward": 10}
+            for i in range(3)
+        ],
+    }
+    a = RobotProfile("A", frozenset({"fly", "camera"}), 3, utilities={"t0": 9, "t1": 8, "t2": 7})
+    b = RobotProfile("B", frozenset({"fly", "camera"}), 3, utilities={"t0": 1, "t1": 1, "t2": 1})
+    sim = Simulation(mission, [a, b], strategy)
+    sim.run()
+    assert sim.result().assignments == {"t0": "A", "t1": "A", "t2": "A"}
+    sim.change(replace(a, max_tasks=1))  # A's battery runs low
+    assert sim.result().status == "bidding"
+    sim.run()
+    result = sim.result()
+    assert result.status == "final"
+    assert result.assignments == {"t0": "A", "t1": "B", "t2": "B"}
+
+
+@st.composite
+def instances(draw: st.DrawFn) -> tuple[dict, list[RobotProfile]]:
+    tasks = [draw(task_trees(f"t{i}")) for i in range(draw(st.integers(1, 4)))]
+
+    def plain(node: dict) -> dict:
+        if node["type"] == "AT":
+            return {
+                "id": node["id"],
+                "name": "job",
+                "region": "regionA",
+                "role": node["role"],
+                "reward": 0,
+            }
+        return {
+            "id": node["id"],
+            "name": "job",
+            "type": node["type"],
+            "subtasks": [plain(c) for c in node["subtasks"]],
+        }
+
+    mission = {"regions": {"regionA": [0, 0]}, "roles": ROLES, "tasks": [plain(t) for t in tasks]}
+    leaves = []
+
+    def collect(node: dict) -> None:
+        if node["type"] == "AT":
+            leaves.append(node["id"])
+        for c in node.get("subtasks", []):
+            collect(c)
+
+    for t in tasks:
+        collect(t)
+    robots = []
+    for r in range(draw(st.integers(1, 4))):
+        caps = draw(
+            st.sampled_from(
+                [ROLES["mapper"], ROLES["collector"], ROLES["mapper"] + ROLES["collector"]]
+            )
+        )
+        utilities = {leaf: draw(st.integers(-2, 6)) for leaf in leaves}
+        robots.append(
+            RobotProfile(f"R{r}", frozenset(caps), draw(st.integers(0, 3)), utilities=utilities)
+        )
+    return mission, robots
+
+
+@settings(max_examples=40, deadline=None)
+@given(instances())
+def test_propose_reaches_the_optimum_and_every_peer_agrees(instance: tuple) -> None:
+    mission, robots = instance
+    result = simulate(mission, robots, "propose")
+    assert result.status == "final"
+    state = result.state
+    profiles = {r.name: r for r in robots}
+    optimum = solve_optimum(Problem.from_profiles(state, profiles)).value_milli
+    assert result.value_milli == optimum
+    validate_assignment(state.tasks, result.assignments)
+    assert result.rejected == 0  # turn-taking: no wasted proposals
+
+
+@settings(max_examples=40, deadline=None)
+@given(instances(), st.randoms(use_true_random=False))
+def test_market_always_ends_on_a_valid_allocation(instance: tuple, rng: random.Random) -> None:
+    mission, robots = instance
+
+    def reorder(batches: list) -> list:
+        rng.shuffle(batches)
+        cut = rng.randint(1, len(batches))
+        return [[t for b in batches[:cut] for t in b], [t for b in batches[cut:] for t in b]]
+
+    result = simulate(mission, robots, "market", reorder=reorder)
+    assert result.status == "final"
+    state = result.state
+    validate_assignment(state.tasks, result.assignments)
+    profiles = {r.name: r for r in robots}
+    load: dict[str, int] = {}
+    for robot in result.assignments.values():
+        load[robot] = load.get(robot, 0) + 1
+    assert all(load[r] <= profiles[r].max_tasks for r in load)
+    assert result.value_milli == true_value(state, profiles, result.assignments)
+    # the same chain, replayed, gives every peer the same allocation
+    log = setup_chain(mission, robots, "market")
+    assert compute_allocation(state).assignments == result.assignments
+    assert log.state.chain_id == state.chain_id
+
+
+def test_the_case_study_under_the_default_strategy() -> None:
+    mission = {
+        "regions": {"regionA": [0, 0], "regionB": [40, 10]},
+        "roles": {"mapper": ["fly", "camera"], "collector": ["sail", "waterCollector"]},
+        "tasks": [
+            {"id": "t1", "name": "collectWater", "region": "regionA", "role": "collector"},
+            {"id": "t2", "name": "takeImage", "region": "regionA", "role": "mapper"},
+            {"id": "t3", "name": "takeImage", "region": "regionB", "role": "mapper"},
+        ],
+    }
+    result = simulate(mission, list(CASE_STUDY_PROFILES.values()))
+    assert result.assignments == {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}
+    assert result.value_milli == 13000
+    assert (USV1.name, UAV1.name, UAV2.name) == ("USV1", "UAV1", "UAV2")

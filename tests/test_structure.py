@@ -1,0 +1,77 @@
+"""Task structure rules: units, all or nothing, DS, CN, capacity, declarations, done."""
+
+from __future__ import annotations
+
+import pytest
+
+from chain.exceptions import InvalidTransaction
+from chain.model import Declaration
+from chain.payloads import parse_task
+from chain.structure import complete_roots, evaluate_proposal, get_units, validate_assignment
+
+
+def at(tid: str, role: str = "mapper") -> dict:
+    return {"id": tid, "name": "job", "type": "AT", "region": "r", "role": role, "reward_milli": 0}
+
+
+LEVEE = parse_task({"id": "t4", "name": "surveyLevee", "type": "CN", "subtasks": [
+    at("t4.1"),
+    {"id": "t4.2", "name": "sweep", "type": "DS", "subtasks": [at("t4.2.1"), at("t4.2.2")]},
+    {"id": "t4.3", "name": "spread", "type": "CM", "subtasks": [at("t4.3.1"), at("t4.3.2")]},
+]})  # fmt: skip
+TASKS = {"t4": LEVEE, "t1": parse_task(at("t1"))}
+ALL = {"t4.1": "A", "t4.2.1": "B", "t4.2.2": "B", "t4.3.1": "C", "t4.3.2": "D"}
+
+
+def test_units_and_their_cn_groups() -> None:
+    units = {u.id: u for u in get_units(LEVEE)}
+    assert set(units) == {"t4.1", "t4.2", "t4.3.1", "t4.3.2"}
+    assert units["t4.2"].leaves == ("t4.2.1", "t4.2.2")
+    assert units["t4.3.1"].groups == (("t4", "t4.3"),)
+    assert all(u.root == "t4" for u in units.values())
+
+
+def test_a_valid_allocation_passes() -> None:
+    validate_assignment(TASKS, ALL)
+    validate_assignment(
+        TASKS, {**ALL, "t4.3.1": "C", "t4.3.2": "C", "t1": "A"}
+    )  # CM: one robot is fine
+
+
+@pytest.mark.parametrize(
+    ("change", "needle"),
+    [
+        ({"t4.2.2": "E"}, "DS task t4.2 must be done by one robot"),
+        ({"t4.3.1": "A"}, "CN task t4: A plays both"),
+        ({"t4.2.1": "C", "t4.2.2": "C"}, "CN task t4: C plays both"),
+        ({"t9": "A"}, "no atomic task t9"),
+    ],
+)
+def test_structural_violations(change: dict, needle: str) -> None:
+    with pytest.raises(InvalidTransaction, match=needle):
+        validate_assignment(TASKS, {**ALL, **change})
+
+
+def test_all_or_nothing() -> None:
+    partial = {k: v for k, v in ALL.items() if k != "t4.3.2"}
+    with pytest.raises(InvalidTransaction, match="in part"):
+        validate_assignment(TASKS, partial)
+    assert complete_roots(TASKS, {**partial, "t1": "Z"}) == {"t1": "Z"}
+    assert complete_roots(TASKS, {**ALL, "t4.3.1": "A"}) == {}
+
+
+def test_proposals_need_declarations_capacity_and_keep_done_work() -> None:
+    full = {leaf: 1000 for leaf in ALL}
+    declarations = {r: Declaration(2, full) for r in "ABCD"}
+    assert evaluate_proposal(TASKS, declarations, {}, ALL) == 5000
+    with pytest.raises(InvalidTransaction, match="has not declared"):
+        evaluate_proposal(TASKS, {**declarations, "D": Declaration(2, {})}, {}, ALL)
+    with pytest.raises(InvalidTransaction, match="capacity is 1"):
+        evaluate_proposal(TASKS, {**declarations, "B": Declaration(1, full)}, {}, ALL)
+    # a done leaf does not use capacity, and must stay with the robot that did it
+    assert (
+        evaluate_proposal(TASKS, {**declarations, "B": Declaration(1, full)}, {"t4.2.1": "B"}, ALL)
+        == 5000
+    )
+    with pytest.raises(InvalidTransaction, match="stays with it"):
+        evaluate_proposal(TASKS, declarations, {"t4.1": "C"}, ALL)
