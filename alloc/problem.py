@@ -25,10 +25,13 @@ class Problem:
     tasks: Mapping[str, TaskNode]
     declarations: Mapping[str, Declaration]
     done: Mapping[str, str] = field(default_factory=dict)
+    label: str | None = None
 
     @classmethod
     def from_state(cls, state: ChainState) -> Problem:
-        return cls(dict(state.tasks), dict(state.declarations), dict(state.done))
+        # The chain records the height at which the problem last changed: a cheap key.
+        label = f"{state.chain_id}@{state.problem_height}"
+        return cls(dict(state.tasks), dict(state.declarations), dict(state.done), label)
 
     @classmethod
     def from_profiles(cls, state: ChainState, profiles: Mapping[str, RobotProfile]) -> Problem:
@@ -40,7 +43,9 @@ class Problem:
 
     @cached_property
     def key(self) -> str:
-        """A hash that changes whenever anything a solver reads changes."""
+        """Changes whenever anything a solver reads changes."""
+        if self.label is not None:
+            return self.label
         return hash_value(
             {
                 "tasks": [t.to_json() for t in self.tasks.values()],

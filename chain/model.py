@@ -417,6 +417,7 @@ class ChainState:
     declarations: Mapping[str, Declaration] = field(default_factory=dict)
     best: Best | None = None
     last_change: int = 0
+    problem_height: int = 0
     agreed: frozenset[str] = frozenset()
     tx_count: int = 0
 
@@ -467,6 +468,7 @@ class ChainState:
                 "height": self.best.height,
             },
             "last_change": self.last_change,
+            "problem_height": self.problem_height,
             "agreed": sorted(self.agreed),
         }
 

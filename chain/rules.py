@@ -226,6 +226,7 @@ class _Draft:
     declarations: dict[str, Declaration] = field(default_factory=dict)
     best: Best | None = None
     last_change: int = 0
+    problem_height: int = 0
     agreed: set[str] = field(default_factory=set)
     tx_count: int = 0
 
@@ -246,6 +247,7 @@ class _Draft:
             dict(s.declarations),
             s.best,
             s.last_change,
+            s.problem_height,
             set(s.agreed),
             s.tx_count,
         )
@@ -256,9 +258,13 @@ class _Draft:
             ids.update(n.id for n in task.walk())
         return ids
 
-    def changed(self) -> None:
+    def changed(self, *, problem: bool = False) -> None:
+        """The allocation may change: agreements are void. ``problem``: what a solver reads
+        (tasks, declarations, done work) changed too."""
         self.last_change = self.height
         self.agreed.clear()
+        if problem:
+            self.problem_height = self.height
 
     def freeze(self, head_hash: str, timestamp_ms: int, head_commit: str) -> ChainState:
         return replace(
@@ -279,6 +285,7 @@ class _Draft:
             declarations=self.declarations,
             best=self.best,
             last_change=self.last_change,
+            problem_height=self.problem_height,
             agreed=frozenset(self.agreed),
             tx_count=self.tx_count,
         )
@@ -357,7 +364,7 @@ def _apply_task(d: _Draft, sender: str, p: dict[str, Any]) -> None:
         )
     for unit in get_units(task):
         d.units[unit.id] = unit
-    d.changed()
+    d.changed(problem=True)
 
 
 def validate_task_refs(
@@ -423,7 +430,7 @@ def _apply_done(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     if holder != sender:
         raise InvalidTransaction(f"{sender} does not hold {leaf}")
     d.done[leaf] = sender
-    d.changed()
+    d.changed(problem=True)
 
 
 def _apply_declare(d: _Draft, sender: str, p: dict[str, Any]) -> None:
@@ -438,7 +445,7 @@ def _apply_declare(d: _Draft, sender: str, p: dict[str, Any]) -> None:
             d.best = replace(d.best, value_milli=value)
         except InvalidTransaction:
             d.best = None
-    d.changed()
+    d.changed(problem=True)
 
 
 def _apply_propose(d: _Draft, sender: str, p: dict[str, Any]) -> None:

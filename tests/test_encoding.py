@@ -44,11 +44,11 @@ GOLDEN_USV1_KEY = "c083e9e607fafb46b3d3ad66730ad02ac06230089f0d2106d8efc16e0a466
 GOLDEN_GENESIS = {
     "market": (
         "bcTaskAlloc1-7b55d659602d4088f1ecf718",
-        "491d660da49630cf2bda823d70f5b3945103ffce6cec42ac9c9aaa421f2bbe28",
+        "c7a2e50f387c1afd4c24e47473d315eee0fa59f73d713662d3ec429740574907",
     ),
     "propose": (
         "bcTaskAlloc1-ec4571153f6f4f170f32bf45",
-        "6b7a8503ef04eff23e7c9f4cf19de59e893a93fa8b23a94ab98ca03d159671cf",
+        "73bcad3b5ce54534713a7b2c4c9acb927e54c712c6f525f7272640c810b6d6bc",
     ),
 }
 

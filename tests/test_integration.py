@@ -7,8 +7,13 @@ from typing import Any
 
 import httpx
 
+from alloc.optimum import solve_optimum
+from alloc.problem import Problem
+from alloc.simulation import setup_chain
+from alloc.utility import RobotProfile
 from chain.model import Tx
-from flotilla.cluster import Cluster, eventually, json_of
+from flotilla.cluster import EXAMPLES, Cluster, eventually, json_of
+from flotilla.config import RobotConfig, load_config
 from flotilla.demo import PAPER_ALLOCATION, iter_sse, run_case_study, wait_final
 
 TIMEOUT = 60
@@ -273,3 +278,66 @@ def test_percepts_replay_the_whole_auction_over_sse(flooding: Cluster) -> None:
         kind, data = next(stream)
         assert kind == "transaction"
         assert json.loads(data)["payload"] == {"kind": "note", "data": {"level": 3}}
+
+
+def optimum_for(mission: dict, capacities: dict[str, int]) -> dict[str, str]:
+    """The optimum for the example robots' configs (with these capacities)."""
+    robots = []
+    for name in ("USV1", "UAV1", "UAV2"):
+        c = load_config(RobotConfig, EXAMPLES / f"{name}.toml", env={})
+        robots.append(
+            RobotProfile(
+                name,
+                frozenset(c.capabilities),
+                capacities[name],
+                c.position,
+                c.cost_per_unit,
+                c.utilities,
+            )
+        )
+    state = setup_chain(mission, robots, "propose").state
+    return solve_optimum(Problem.from_profiles(state, {r.name: r for r in robots})).assignments
+
+
+def test_structured_mission_under_the_default_strategy_adapts_to_capacity(
+    flooding: Cluster,
+) -> None:
+    org = flooding.client("org")
+    chain = json_of(org.post("/chains", json={"name": "flood2"}))
+    assert chain["strategy"] == "propose"
+    chain_id = chain["chain_id"]
+    eventually(
+        lambda: org.post(f"/chains/{chain_id}/share", json={"members": ["USV1", "UAV1", "UAV2"]}).status_code == 200,
+        timeout=TIMEOUT, interval=0.2, what="share",
+    )  # fmt: skip
+    instance = json.loads((EXAMPLES / "instance.json").read_text())
+    mission = {k: instance[k] for k in ("regions", "roles", "tasks")}
+    json_of(org.post(f"/chains/{chain_id}/mission", json=mission))
+    views = wait_final(flooding, chain_id, TIMEOUT)
+    expected = optimum_for(mission, {"USV1": 1, "UAV1": 1, "UAV2": 1})
+    assert views["org"]["assignments"] == expected
+    assert views["org"]["tasks"]["t5"]["status"] == "unallocated"  # a DS of two needs capacity 2
+
+    usv1 = flooding.client("USV1")
+    json_of(usv1.patch("/robot", json={"max_tasks": 3}))
+    eventually(
+        lambda: json_of(org.get(f"/chains/{chain_id}/allocation"))["assignments"].get("t5.1") == "USV1",
+        timeout=TIMEOUT, what="the allocation to use USV1's new capacity",
+    )  # fmt: skip
+    views = wait_final(flooding, chain_id, TIMEOUT)
+    expected = optimum_for(mission, {"USV1": 3, "UAV1": 1, "UAV2": 1})
+    assert views["UAV2"]["assignments"] == expected
+    assert expected["t5.1"] == expected["t5.2"] == "USV1"  # DS: one robot
+    assert json_of(usv1.get("/robot"))["tasks"][chain_id] == sorted(
+        l for l, r in expected.items() if r == "USV1"
+    )
+
+    json_of(usv1.patch("/robot", json={"max_tasks": 1}))
+    eventually(
+        lambda: "t5.1" not in json_of(org.get(f"/chains/{chain_id}/allocation"))["assignments"],
+        timeout=TIMEOUT, what="the allocation to drop what USV1 can no longer hold",
+    )  # fmt: skip
+    views = wait_final(flooding, chain_id, TIMEOUT)
+    assert views["USV1"]["assignments"] == optimum_for(mission, {"USV1": 1, "UAV1": 1, "UAV2": 1})
+    bad = usv1.patch("/robot", json={"max_tasks": -1})
+    assert bad.status_code == 422

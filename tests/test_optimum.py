@@ -80,3 +80,20 @@ def test_bad_instance_files_exit_2(
     for command in ("optimum", "simulate"):
         assert flotilla_main([command, str(path)]) == 2
         assert needle in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("strategy", ["propose", "market"])
+def test_simulate_cli_prints_the_contract_shape(
+    strategy: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert flotilla_main(["simulate", str(EXAMPLES / "instance.json"), "--strategy", strategy]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["status"] == "final"
+    assert isinstance(out["rounds"], int)
+    assert out["transactions"] > 0
+    assert set(out["assignments"]) <= {"t1", "t2", "t3", "t4.1", "t4.2", "t5.1", "t5.2"}
+    assert flotilla_main(["optimum", str(EXAMPLES / "instance.json")]) == 0
+    optimum = json.loads(capsys.readouterr().out)
+    assert out["value"] <= optimum["value"]
+    if strategy == "propose":
+        assert out["value"] == optimum["value"]
