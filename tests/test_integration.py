@@ -329,7 +329,7 @@ def test_structured_mission_under_the_default_strategy_adapts_to_capacity(
     assert views["UAV2"]["assignments"] == expected
     assert expected["t5.1"] == expected["t5.2"] == "USV1"  # DS: one robot
     assert json_of(usv1.get("/robot"))["tasks"][chain_id] == sorted(
-        l for l, r in expected.items() if r == "USV1"
+        leaf for leaf, r in expected.items() if r == "USV1"
     )
 
     json_of(usv1.patch("/robot", json={"max_tasks": 1}))
