@@ -7,7 +7,8 @@ spelling per string. Signed data never holds floats: amounts are integers in fix
 that a message has exactly one byte form and one hash.
 
 Sign inputs start with a domain tag (``flotilla/v1/tx``, ``flotilla/v1/block``,
-``flotilla/v1/vote``, ``flotilla/v1/peer``, ``flotilla/v1/invite``) and a NUL byte, so that
+``flotilla/v1/vote``, ``flotilla/v1/peer``, ``flotilla/v1/invite``, ``flotilla/v1/status``)
+and a NUL byte, so that
 a signature over one kind of message can never be replayed as another.
 """
 
@@ -31,6 +32,7 @@ TAG_BLOCK = b"flotilla/v1/block"
 TAG_VOTE = b"flotilla/v1/vote"
 TAG_PEER = b"flotilla/v1/peer"
 TAG_INVITE = b"flotilla/v1/invite"
+TAG_STATUS = b"flotilla/v1/status"
 
 
 def _check(value: JsonValue, depth: int = 0) -> None:

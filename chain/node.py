@@ -21,6 +21,8 @@ Key expressions (``<id>`` a chain id, ``<name>`` a daemon name):
     flotilla/v1/chain/<id>/tx              transactions
     flotilla/v1/chain/<id>/block           committed blocks
     flotilla/v1/chain/<id>/blocks/<name>   catch-up by height: ?from=<h>;limit=<n>
+    flotilla/v1/status/<name>              a robot's signed status (capabilities, capacity,
+                                           position) for the operators' page, every 5 s
 
 Every message from the wire is decoded canonically, size-limited and verified; anything
 else is rejected, logged and counted in ``Node.metrics``, and the node keeps running.
@@ -38,8 +40,9 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
+from alloc.allocation import compute_allocation
 from chain.crypto import Signer, verify
-from chain.encoding import TAG_INVITE, TAG_PEER, decode, encode, sign_input
+from chain.encoding import TAG_INVITE, TAG_PEER, TAG_STATUS, decode, encode, sign_input
 from chain.exceptions import (
     ChainError,
     Conflict,
@@ -85,6 +88,7 @@ CATCH_UP_BATCH = 64
 RESEND_AFTER_S = 1.0
 MAINTENANCE_EVERY_S = 1.0
 CATCH_UP_EVERY_S = 3.0
+STATUS_EVERY_S = 5.0
 MAX_FUTURE_DRIFT_MS = 30_000
 BATCH_WINDOW_S = 0.005
 
@@ -113,6 +117,7 @@ class Replica:
     mempool: dict[tuple[str, int], Tx] = field(default_factory=dict)
     lock: asyncio.Lock = field(default_factory=asyncio.Lock)
     txs: dict[str, int] = field(default_factory=dict)  # tx id -> height
+    history: list[dict[str, Any]] = field(default_factory=list)  # allocation changes
 
     @property
     def chain_id(self) -> str:
@@ -131,6 +136,21 @@ class Invite:
 
 
 CommitHook = Callable[[Replica], None]
+StatusProvider = Callable[[], dict[str, Any]]
+
+
+def record_history(rep: Replica) -> None:
+    """Append the allocation to the chain's history when it differs from the last entry."""
+    a = compute_allocation(rep.state)
+    entry = {
+        "height": a.height,
+        "status": a.status,
+        "assignments": a.assignments,
+        "value_milli": a.value_milli,
+    }
+    last = rep.history[-1] if rep.history else None
+    if last is None or (last["status"], last["assignments"]) != (a.status, a.assignments):
+        rep.history.append(entry)
 
 
 class Node:
@@ -160,6 +180,8 @@ class Node:
         self.listeners: dict[asyncio.Queue[dict[str, Any]], str | None] = {}
         self.peers_alive: set[str] = set()
         self.left: set[str] = set()  # chains deleted here: never re-joined automatically
+        self.fleet: dict[str, dict[str, Any]] = {}  # robot name -> latest verified status
+        self.status_provider: StatusProvider | None = None
         self.log = PeerLog(_log, {"peer": self.name})
         self._wake = asyncio.Event()
         self._tasks: set[asyncio.Task[Any]] = set()
@@ -187,6 +209,7 @@ class Node:
                     rep.state = apply_block(rep.state, cblock)
                     rep.hashes.append(rep.state.head_hash)
                     self._index(rep, cblock)
+                    record_history(rep)
             except ChainError as exc:
                 self.log.error("chain %s in the store does not verify: %s", local_id, exc)
                 continue
@@ -217,6 +240,9 @@ class Node:
             t.serve(f"{PREFIX}/invites/*/{self.name}", self._serve_invites)
         else:
             t.subscribe(f"{PREFIX}/invite/{self.name}", self._on_invite_message)
+        t.subscribe(f"{PREFIX}/status/*", self._on_status_message)
+        if self.kind == KIND_ROBOT:
+            t.serve(f"{PREFIX}/status/{self.name}", self._serve_status)
         t.watch_liveliness(f"{PREFIX}/alive/*", self._on_liveliness)
         t.declare_token(f"{PREFIX}/alive/{self.name}")
         async with asyncio.TaskGroup() as tg:
@@ -227,6 +253,7 @@ class Node:
                 self.spawn(self.catch_up(rep))
             if self.kind == KIND_ROBOT:
                 self.spawn(self.pull_invites())
+            self.spawn(self.pull_statuses())
 
     def spawn(self, coro: Any) -> None:
         if self._tg is None:
@@ -519,6 +546,7 @@ class Node:
         rep.state = state
         rep.hashes.append(state.head_hash)
         self._index(rep, cblock)
+        record_history(rep)
         self._settle_outbox(rep)
         for tx in cblock.block.txs:
             rep.mempool.pop((tx.sender, tx.seq), None)
@@ -858,17 +886,70 @@ class Node:
         if peer == self.name or peer in self.peers_alive:
             return
         self.peers_alive.add(peer)
-        # A peer came (back): it may hold blocks or invitations we missed.
+        # A peer came (back): it may hold blocks, invitations or a status we missed.
         for rep in list(self.replicas.values()):
             self.spawn(self.catch_up(rep))
+        self.spawn(self.pull_statuses())
         if self.kind == KIND_ROBOT:
             self.spawn(self.pull_invites())
 
+    # --- robot status (for the operators' page) ------------------------------------------
+
+    def status_bytes(self) -> bytes | None:
+        if self.status_provider is None:
+            return None
+        body = {"name": self.name, "key": self.signer.public_key, **self.status_provider()}
+        signature = self.signer.sign(sign_input(TAG_STATUS, body))
+        return encode({"status": body, "signature": signature})
+
+    def publish_status(self) -> None:
+        data = self.status_bytes()
+        if data is not None:
+            self.transport.publish(f"{PREFIX}/status/{self.name}", data)
+            self._on_status_message(f"{PREFIX}/status/{self.name}", data)
+
+    def _serve_status(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
+        data = self.status_bytes()
+        return [] if data is None else [(f"{PREFIX}/status/{self.name}", data)]
+
+    def _known_key(self, name: str) -> str | None:
+        for rep in self.replicas.values():
+            member = rep.state.members.get(name)
+            if member is not None:
+                return member.key
+        return None
+
+    def _on_status_message(self, key: str, data: bytes) -> None:
+        try:
+            obj = decode(data, max_size=MAX_SMALL_BYTES)
+            if not isinstance(obj, dict) or set(obj) != {"status", "signature"}:
+                raise EncodingError("status malformed")
+            body = obj["status"]
+            if not isinstance(body, dict) or not is_name(body.get("name")):
+                raise EncodingError("status body malformed")
+            verify(str(body.get("key")), obj["signature"], sign_input(TAG_STATUS, body))
+        except (ChainError, InvalidSignature) as exc:
+            self._reject("status", str(exc))
+            return
+        known = self._known_key(body["name"])
+        if known is not None and known != body["key"]:
+            self._reject("status", f"status for {body['name']} signed by a key not its own")
+            return
+        self.fleet[body["name"]] = dict(body)
+
+    async def pull_statuses(self) -> None:
+        for _key, data in await self.transport.query(f"{PREFIX}/status/*", timeout=2.0):
+            self._on_status_message(_key, data)
+
     async def _maintenance(self) -> None:
         last_catch_up = time.monotonic()
+        last_status = 0.0
         while True:
             await asyncio.sleep(MAINTENANCE_EVERY_S)
             now = time.monotonic()
+            if now - last_status >= STATUS_EVERY_S:
+                last_status = now
+                self.publish_status()
             for rep in list(self.replicas.values()):
                 if self.is_validator(rep) or rep.private:
                     continue

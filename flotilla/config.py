@@ -84,6 +84,22 @@ class OrgConfig(DaemonConfig):
     pass
 
 
+class HookConfig(BaseModel):
+    """What to run when the robot's allocated tasks change (its new desires)."""
+
+    model_config = ConfigDict(extra="forbid")
+    command: str | None = None  # run with the change as JSON on stdin
+    url: str | None = None  # POSTed the change as JSON
+    timeout: float = Field(default=10.0, gt=0, le=300)
+
+    @field_validator("url")
+    @classmethod
+    def _url(cls, value: str | None) -> str | None:
+        if value is not None and not re.match(r"^https?://", value):
+            raise ValueError("hook url must start with http:// or https://")
+        return value
+
+
 class RobotConfig(DaemonConfig):
     api: str = "127.0.0.1:8100"
     capabilities: list[str] = Field(default_factory=list)
@@ -93,6 +109,8 @@ class RobotConfig(DaemonConfig):
     utilities: dict[str, float] = Field(default_factory=dict)
     organisations: list[str] = Field(default_factory=list)
     auto_join: bool = True
+    publish_status: bool = True
+    hook: HookConfig = Field(default_factory=HookConfig)
 
     @field_validator("position")
     @classmethod

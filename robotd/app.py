@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import asyncio
+import json
 import math
+from collections.abc import AsyncIterator
 from typing import Any
 
 from fastapi import APIRouter, FastAPI, Request
 from pydantic import Field, field_validator
+from sse_starlette.sse import EventSourceResponse
 
 from alloc.allocation import get_provisional
 from alloc.utility import RobotProfile
@@ -43,6 +47,13 @@ def robot_router() -> APIRouter:
     async def get_robot(request: Request) -> dict[str, Any]:
         return get_agent(request).describe()
 
+    @r.get("/robot/events", summary="The robot's allocated tasks as they change (SSE)")
+    async def robot_events(request: Request) -> EventSourceResponse:
+        """One ``tasks`` event per change of this robot's tasks or of the allocation's
+        status (bidding, final), starting with the current state of every chain."""
+        agent = get_agent(request)
+        return EventSourceResponse(stream_desires(agent, request), ping=1)
+
     @r.patch("/robot", dependencies=Auth, summary="Change capacity or position at run time")
     async def patch_robot(body: RobotPatch, request: Request) -> dict[str, Any]:
         agent = get_agent(request)
@@ -64,6 +75,25 @@ def robot_router() -> APIRouter:
     return r
 
 
+async def stream_desires(agent: RobotAgent, request: Request) -> AsyncIterator[dict[str, str]]:
+    queue = agent.listen()
+    try:
+        yield {
+            "event": "hello",
+            "data": json.dumps({"robot": agent.node.name, "now": agent.current_desires()}),
+        }
+        while True:
+            try:
+                event = await asyncio.wait_for(queue.get(), timeout=15)
+            except TimeoutError:
+                if await request.is_disconnected():
+                    return
+                continue
+            yield {"event": event["type"], "data": json.dumps(event)}
+    finally:
+        agent.listeners.discard(queue)
+
+
 def profile_of(config: RobotConfig) -> RobotProfile:
     return RobotProfile(
         name=config.name,
@@ -77,7 +107,9 @@ def profile_of(config: RobotConfig) -> RobotProfile:
 
 def create_robot_app(config: RobotConfig) -> FastAPI:
     def setup(app: FastAPI, node: Node) -> None:
-        agent = RobotAgent(node, profile_of(config))
+        agent = RobotAgent(
+            node, profile_of(config), hook=config.hook, publish_status=config.publish_status
+        )
         app.state.agent = agent
         agent.kick()
 

@@ -147,6 +147,57 @@ async def test_malformed_transactions_are_422_with_a_reason(
         ({"tasks": [{"id": "t1", "name": "x", "region": "r", "role": "m", "reward": "lots"}]}, ""),
         ({}, "empty"),
         ({"terms": ["bid(t1, 5"]}, "position"),
+        (
+            {
+                "roles": {"m": ["fly"]},
+                "regions": {"r": [0, 0]},
+                "tasks": [
+                    {
+                        "id": "t5",
+                        "type": "DS",
+                        "subtasks": [
+                            {
+                                "id": "t5.1",
+                                "type": "CN",
+                                "subtasks": [{"id": "t5.1.1", "region": "r", "role": "m"}],
+                            }
+                        ],
+                    }
+                ],
+            },
+            "DS task's subtasks must be AT or DS",
+        ),
+        (
+            {
+                "roles": {"m": ["fly"]},
+                "regions": {"r": [0, 0]},
+                "tasks": [
+                    {
+                        "id": "t6",
+                        "type": "CM",
+                        "subtasks": [
+                            {"id": "t6.1", "region": "r", "role": "m"},
+                            {"id": "t6.1", "region": "r", "role": "m"},
+                        ],
+                    }
+                ],
+            },
+            "appears twice",
+        ),
+        (
+            {
+                "tasks": [
+                    {
+                        "id": "t7",
+                        "type": "CN",
+                        "region": "r",
+                        "subtasks": [{"id": "t7.1", "region": "r", "role": "m"}],
+                    }
+                ]
+            },
+            "belong on its AT subtasks",
+        ),
+        ({"tasks": [{"id": "t8", "type": "XX", "subtasks": []}]}, ""),
     ],
 )
 async def test_bad_missions_are_rejected_whole(
