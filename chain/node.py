@@ -912,7 +912,7 @@ class Node:
         data = self.status_bytes()
         return [] if data is None else [(f"{PREFIX}/status/{self.name}", data)]
 
-    def _known_key(self, name: str) -> str | None:
+    def known_key(self, name: str) -> str | None:
         for rep in self.replicas.values():
             member = rep.state.members.get(name)
             if member is not None:
@@ -931,7 +931,7 @@ class Node:
         except (ChainError, InvalidSignature) as exc:
             self._reject("status", str(exc))
             return
-        known = self._known_key(body["name"])
+        known = self.known_key(body["name"])
         if known is not None and known != body["key"]:
             self._reject("status", f"status for {body['name']} signed by a key not its own")
             return

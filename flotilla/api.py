@@ -167,6 +167,34 @@ def chain_detail(node: Node, rep: Replica) -> dict[str, Any]:
     return out
 
 
+def fleet_json(node: Node) -> list[dict[str, Any]]:
+    names = set(node.fleet)
+    chains: dict[str, list[str]] = {}
+    for local_id, rep in node.replicas.items():
+        for member in rep.state.members.values():
+            if member.kind == KIND_ROBOT:
+                names.add(member.name)
+                chains.setdefault(member.name, []).append(local_id)
+    out = []
+    for name in sorted(names):
+        status = node.fleet.get(name, {})
+        position = status.get("position_milli")
+        cost = status.get("cost_per_unit_milli")
+        out.append(
+            {
+                "name": name,
+                "online": name in node.peers_alive or name == node.name,
+                "key": status.get("key") or node.known_key(name),
+                "capabilities": status.get("capabilities"),
+                "max_tasks": status.get("max_tasks"),
+                "position": [from_milli(c) for c in position] if position else None,
+                "cost_per_unit": from_milli(cost) if cost is not None else None,
+                "chains": sorted(chains.get(name, [])),
+            }
+        )
+    return out
+
+
 def allocation_json(rep: Replica) -> dict[str, Any]:
     a = compute_allocation(rep.state)
     return {
@@ -316,6 +344,17 @@ def controller_router() -> APIRouter:
         node.replica(chain_id)
         # A comment line every second lets clients notice a dead stream quickly.
         return EventSourceResponse(stream_percepts(node, request, chain_id, start), ping=1)
+
+    @r.get("/chains/{chain_id}/history", summary="How the allocation changed, block by block")
+    async def history(chain_id: str, node: NodeDep) -> list[dict[str, Any]]:
+        return [
+            {**entry, "value": from_milli(entry["value_milli"])}
+            for entry in node.replica(chain_id).history
+        ]
+
+    @r.get("/fleet", summary="Robots this daemon knows: online, capabilities, capacity, position")
+    async def fleet(node: NodeDep) -> list[dict[str, Any]]:
+        return fleet_json(node)
 
     @r.get("/chains/{chain_id}/allocation", summary="The allocation computed from this copy")
     async def allocation(chain_id: str, node: NodeDep) -> dict[str, Any]:

@@ -14,8 +14,11 @@ import logging
 import sys
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
+from pathlib import Path
 
 from fastapi import APIRouter, FastAPI
+from fastapi.responses import FileResponse
+from fastapi.staticfiles import StaticFiles
 
 from chain.keys import load_or_create_signer
 from chain.node import Node
@@ -25,6 +28,7 @@ from flotilla.api import controller_router, install_error_handlers
 from flotilla.config import DaemonConfig, resolve_token
 
 log = logging.getLogger("flotilla.daemon")
+WEB = Path(__file__).resolve().parent / "web"
 
 Setup = Callable[[FastAPI, Node], None]
 
@@ -91,6 +95,13 @@ def create_app(
     )
     install_error_handlers(app)
     app.include_router(controller_router())
+    app.mount("/static", StaticFiles(directory=WEB), name="static")
+
+    @app.get("/", include_in_schema=False)
+    async def mission_page() -> FileResponse:
+        """The live mission page (read-only; it only reads the API)."""
+        return FileResponse(WEB / "index.html")
+
     for router in routers:
         app.include_router(router)
     return app

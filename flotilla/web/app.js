@@ -1,0 +1,258 @@
+// Flotilla's live mission page: plain JavaScript, no build step, no external assets.
+// It reads the daemon's REST API and follows the chain's percepts over Server-Sent Events
+// (GET /chains/{id}/events?from=0 replays the chain, then stays live).
+"use strict";
+
+const $ = (sel) => document.querySelector(sel);
+const el = (tag, attrs = {}, ...children) => {
+  const node = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs)) {
+    if (k === "class") node.className = v;
+    else if (k.startsWith("data-")) node.setAttribute(k, v);
+    else if (k === "onclick") node.addEventListener("click", v);
+    else node[k] = v;
+  }
+  for (const c of children) node.append(c instanceof Node ? c : document.createTextNode(String(c)));
+  return node;
+};
+const svg = (tag, attrs = {}, text) => {
+  const node = document.createElementNS("http://www.w3.org/2000/svg", tag);
+  for (const [k, v] of Object.entries(attrs)) node.setAttribute(k, v);
+  if (text !== undefined) node.textContent = text;
+  return node;
+};
+const short = (hash) => (hash ? hash.slice(0, 12) + "…" : "");
+const milli = (v) => (v / 1000).toString();
+
+const page = {
+  chain: null, source: null, detail: null, allocation: null, fleet: [], history: [],
+  blocks: new Map(), feed: [], refreshTimer: null, selectedBlock: null,
+};
+
+async function getJSON(url) {
+  const response = await fetch(url, { cache: "no-store" });
+  if (!response.ok) throw new Error(`${url}: ${response.status}`);
+  return response.json();
+}
+
+async function start() {
+  const health = await getJSON("/health");
+  $("#peer").textContent = `${health.name} · ${health.kind}`;
+  document.title = `Flotilla — ${health.name}`;
+  $("#chain-select").addEventListener("change", (e) => selectChain(e.target.value));
+  await loadChains();
+  setInterval(refreshFleet, 3000); // online/offline comes from Zenoh liveliness, not the chain
+}
+
+async function loadChains() {
+  const chains = (await getJSON("/chains")).filter((c) => c.joined);
+  const select = $("#chain-select");
+  const known = new Set([...select.options].map((o) => o.value));
+  for (const c of chains) {
+    if (!known.has(c.chain_id)) {
+      select.append(el("option", { value: c.chain_id }, `${c.name} (${c.chain_id.slice(-8)})${c.private ? " · copy" : ""}`));
+    }
+  }
+  $("#empty").hidden = chains.length > 0;
+  if (!chains.length) { setTimeout(loadChains, 1500); return; }
+  const wanted = new URLSearchParams(location.search).get("chain");
+  const pick = chains.find((c) => c.chain_id === wanted) || chains[chains.length - 1];
+  if (page.chain === null) { select.value = pick.chain_id; selectChain(pick.chain_id); }
+  setTimeout(loadChains, 5000); // new chains appear in the picker on their own
+}
+
+function selectChain(id) {
+  if (page.source) page.source.close();
+  Object.assign(page, { chain: id, detail: null, allocation: null, history: [], blocks: new Map(), feed: [], selectedBlock: null });
+  $("#block-panel").hidden = true;
+  renderFeed(); renderBlocks();
+  const url = new URL(location.href); url.searchParams.set("chain", id); history.replaceState(null, "", url);
+  const source = new EventSource(`/chains/${encodeURIComponent(id)}/events?from=0`);
+  page.source = source;
+  source.addEventListener("open", () => { $("#live").textContent = "● live"; });
+  source.addEventListener("error", () => { $("#live").textContent = "○ reconnecting"; });
+  source.addEventListener("transaction", (e) => {
+    page.feed.push(JSON.parse(e.data));
+    if (page.feed.length > 300) page.feed.shift();
+    renderFeedSoon();
+  });
+  source.addEventListener("block", (e) => {
+    const b = JSON.parse(e.data);
+    page.blocks.set(b.height, b);
+    scheduleRefresh();
+  });
+  scheduleRefresh();
+}
+
+function scheduleRefresh() {
+  if (page.refreshTimer) return;
+  page.refreshTimer = setTimeout(async () => {
+    page.refreshTimer = null;
+    const id = page.chain;
+    try {
+      const [detail, allocation, hist] = await Promise.all([
+        getJSON(`/chains/${id}`), getJSON(`/chains/${id}/allocation`), getJSON(`/chains/${id}/history`),
+      ]);
+      if (id !== page.chain) return;
+      Object.assign(page, { detail, allocation, history: hist });
+      await refreshFleet();
+      renderAll();
+    } catch (err) { console.warn(err); }
+  }, 80);
+}
+
+let feedTimer = null;
+function renderFeedSoon() { if (!feedTimer) feedTimer = setTimeout(() => { feedTimer = null; renderFeed(); }, 60); }
+
+async function refreshFleet() {
+  try { page.fleet = await getJSON("/fleet"); renderFleet(); renderMap(); } catch (err) { console.warn(err); }
+}
+
+function renderAll() {
+  const a = page.allocation;
+  const status = $("#status");
+  status.textContent = a.status;
+  status.className = `badge ${a.status}`;
+  $("#height").textContent = `height ${a.height} · head ${short(a.head_hash)} · ${page.detail.strategy}`;
+  $("#value").textContent = a.status === "final" ? `value of the allocation: ${a.value}` : "";
+  renderFleet(); renderTasks(); renderMap(); renderHistory(); renderBlocks(); renderFeed();
+}
+
+function playable(robot) {
+  if (!page.detail || !robot.capabilities) return [];
+  const caps = new Set(robot.capabilities);
+  return Object.entries(page.detail.roles).filter(([, need]) => need.every((c) => caps.has(c))).map(([r]) => r);
+}
+
+function holdings(name) {
+  const a = page.allocation;
+  return a ? Object.entries(a.assignments).filter(([, r]) => r === name).map(([leaf]) => leaf) : [];
+}
+
+function renderFleet() {
+  const body = $("#fleet tbody");
+  body.replaceChildren();
+  const members = page.detail ? new Set(page.detail.members.map((m) => m.name)) : null;
+  for (const robot of page.fleet) {
+    if (members && !members.has(robot.name)) continue;
+    body.append(el("tr", { "data-robot": robot.name },
+      el("td", {}, el("span", { class: `dot ${robot.online ? "on" : ""}`, title: robot.online ? "online" : "offline" })),
+      el("td", { class: "holder" }, robot.name),
+      el("td", {}, (robot.capabilities || ["?"]).join(", ")),
+      el("td", {}, playable(robot).join(", ") || "–"),
+      el("td", {}, robot.max_tasks ?? "?"),
+      el("td", { class: "holds" }, holdings(robot.name).join(", ") || "–")));
+  }
+}
+
+function renderTasks() {
+  const list = $("#tasks");
+  list.replaceChildren();
+  const a = page.allocation;
+  const node = (t) => {
+    const s = a.tasks[t.id] || { status: "bidding", robots: [] };
+    const bits = [el("span", { class: "type" }, t.type), " ", el("b", {}, t.id), " ", t.name, " "];
+    if (t.type === "AT") bits.push(el("span", { class: "muted" }, `${t.role} @ ${t.region} `));
+    bits.push(el("span", { class: `badge ${s.status}` }, s.done ? "done" : s.status), " ");
+    bits.push(el("span", { class: "holder" }, s.robots.length ? "→ " + s.robots.join(", ") : ""));
+    const item = el("li", { "data-task": t.id }, ...bits);
+    if (t.subtasks) item.append(el("ul", {}, ...t.subtasks.map(node)));
+    return item;
+  };
+  for (const t of page.detail.tasks) list.append(node(t));
+  if (!page.detail.tasks.length) list.append(el("li", { class: "muted" }, "no tasks posted yet"));
+}
+
+function renderMap() {
+  const map = $("#map");
+  map.replaceChildren();
+  if (!page.detail) return;
+  const regions = Object.entries(page.detail.regions);
+  const robots = page.fleet.filter((r) => r.position);
+  const points = [...regions.map(([, p]) => p), ...robots.map((r) => r.position)];
+  if (!points.length) { map.append(svg("text", { x: 10, y: 20 }, "no regions or positions yet")); return; }
+  const xs = points.map((p) => p[0]), ys = points.map((p) => p[1]);
+  const [x0, x1, y0, y1] = [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
+  const sx = (x) => 40 + (x1 > x0 ? (x - x0) / (x1 - x0) : 0.5) * 300;
+  const sy = (y) => 255 - (y1 > y0 ? (y - y0) / (y1 - y0) : 0.5) * 220;
+  const where = Object.fromEntries(regions);
+  const leaves = {};
+  const walk = (t) => { if (t.type === "AT") leaves[t.id] = t; (t.subtasks || []).forEach(walk); };
+  page.detail.tasks.forEach(walk);
+  for (const robot of robots) {
+    for (const leaf of holdings(robot.name)) {
+      const region = where[leaves[leaf]?.region];
+      if (region) map.append(svg("line", { class: "link", x1: sx(robot.position[0]), y1: sy(robot.position[1]), x2: sx(region[0]), y2: sy(region[1]) }));
+    }
+  }
+  for (const [name, [x, y]] of regions) {
+    map.append(svg("rect", { class: "region", x: sx(x) - 9, y: sy(y) - 9, width: 18, height: 18, rx: 3 }));
+    map.append(svg("text", { x: sx(x) - 9, y: sy(y) + 22 }, name));
+  }
+  for (const robot of robots) {
+    const [x, y] = robot.position;
+    map.append(svg("circle", { class: `robot ${robot.online ? "" : "off"}`, cx: sx(x), cy: sy(y), r: 6, "data-robot": robot.name }));
+    map.append(svg("text", { x: sx(x) + 8, y: sy(y) - 8 }, robot.name));
+  }
+}
+
+function renderFeed() {
+  const feed = $("#feed");
+  feed.replaceChildren();
+  for (const tx of page.feed.slice(-120).reverse()) {
+    const kind = tx.payload.kind;
+    let text = tx.term;
+    if (kind === "agree") text = `agree (basis ${tx.payload.basis})`;
+    else if (kind === "declare") text = `declare(capacity ${tx.payload.max_tasks}, ${Object.keys(tx.payload.utilities).length} utilities)`;
+    else if (kind === "propose") text = `propose(${Object.entries(tx.payload.assignments).map(([l, r]) => `${l}→${r}`).join(", ")})`;
+    else if (kind === "share") text = `share(${tx.payload.members.map((m) => m.name).join(", ")})`;
+    else if (!text) text = kind;
+    feed.append(el("li", { class: kind, "data-kind": kind }, `#${tx.height} ${tx.sender}: ${text}`));
+  }
+}
+
+function renderHistory() {
+  const body = $("#history tbody");
+  body.replaceChildren();
+  for (const h of [...page.history].reverse()) {
+    const pairs = Object.entries(h.assignments).map(([l, r]) => `${l}→${r}`).join(", ") || "–";
+    body.append(el("tr", {}, el("td", {}, h.height), el("td", {}, el("span", { class: `badge ${h.status}` }, h.status)),
+      el("td", { class: "mono" }, pairs), el("td", {}, h.value)));
+  }
+}
+
+function renderBlocks() {
+  const body = $("#blocks tbody");
+  body.replaceChildren();
+  const heights = [...page.blocks.keys()].sort((a, b) => b - a).slice(0, 200);
+  for (const h of heights) {
+    const b = page.blocks.get(h);
+    const row = el("tr", { class: `clickable ${page.selectedBlock === h ? "selected" : ""}`, "data-height": h, onclick: () => showBlock(h) },
+      el("td", {}, h), el("td", { class: "mono" }, short(b.hash)), el("td", {}, b.proposer), el("td", {}, b.txs),
+      el("td", { class: "muted" }, new Date(b.timestamp_ms).toLocaleTimeString()));
+    body.append(row);
+  }
+}
+
+async function showBlock(height) {
+  page.selectedBlock = height;
+  renderBlocks();
+  const data = await getJSON(`/chains/${page.chain}/blocks/${height}`);
+  const header = data.block.header;
+  const box = $("#block-detail");
+  $("#block-panel").hidden = false;
+  const rows = Object.entries(header).map(([k, v]) => el("tr", {}, el("th", {}, k), el("td", { class: "mono" }, String(v))));
+  const signers = Object.keys(data.commit.signatures).join(", ");
+  const txs = data.block.txs.map((tx) => el("tr", {},
+    el("td", {}, tx.body.sender), el("td", {}, tx.body.seq), el("td", {}, tx.body.payload.kind),
+    el("td", { class: "mono" }, JSON.stringify(tx.body.payload).slice(0, 160)),
+    el("td", { class: "mono" }, short(tx.signature))));
+  box.replaceChildren(
+    el("p", {}, el("b", {}, `block ${height}`), " · hash ", el("span", { class: "mono" }, data.commit.block)),
+    el("table", {}, ...rows),
+    el("p", {}, el("b", {}, "signed by: "), signers, el("span", { class: "muted" }, " (commit certificate)")),
+    el("table", {}, el("thead", {}, el("tr", {}, ...["sender", "seq", "kind", "payload", "signature"].map((t) => el("th", {}, t)))), ...txs));
+  box.scrollIntoView({ block: "nearest" });
+}
+
+start().catch((err) => { $("#peer").textContent = `cannot reach the daemon: ${err}`; });

@@ -1,0 +1,102 @@
+"""The live mission page in headless Chromium (Debian's chromium, driven by Playwright):
+it shows the case study's allocation as it happens, with no reload."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from flotilla.cluster import CASE_STUDY_ROBOTS, EXAMPLES, Cluster, eventually, json_of, read_terms
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync"]  # fmt: skip
+
+if not Path(CHROMIUM).exists():
+    if os.environ.get("CI"):
+        raise RuntimeError("CI needs Debian's chromium for the page tests (.ci/run installs it)")
+    pytest.skip("chromium is not installed (apt-get install chromium)", allow_module_level=True)
+
+from playwright.sync_api import Page, expect, sync_playwright  # noqa: E402
+
+TIMEOUT_MS = 30_000
+
+
+@pytest.fixture
+def browser() -> Iterator[Any]:
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+def shared_chain(cluster: Cluster) -> str:
+    org = cluster.client("org")
+    chain_id: str = json_of(
+        org.post("/chains", json={"name": "bcTaskAlloc1", "strategy": "market"})
+    )["chain_id"]
+    eventually(
+        lambda: org.post(f"/chains/{chain_id}/share", json={"members": list(CASE_STUDY_ROBOTS)}).status_code == 200,
+        timeout=30, interval=0.2, what="share",
+    )  # fmt: skip
+    return chain_id
+
+
+def test_the_page_follows_the_case_study_live(
+    flooding: Cluster, browser: Any, tmp_path: Path
+) -> None:
+    chain_id = shared_chain(flooding)
+    page: Page = browser.new_page(viewport={"width": 1400, "height": 1100})
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.goto(f"{flooding.daemons['org'].url}/")
+    expect(page.locator("#live")).to_have_text("● live", timeout=TIMEOUT_MS)
+    expect(page.locator("#status")).to_have_text("idle", timeout=TIMEOUT_MS)
+    for robot in CASE_STUDY_ROBOTS:
+        expect(page.locator(f"#fleet tr[data-robot='{robot}'] .dot.on")).to_be_visible(
+            timeout=TIMEOUT_MS
+        )
+
+    # The organisation posts the mission while the page is open: no reload from here on.
+    org = flooding.client("org")
+    terms = read_terms(EXAMPLES / "mission.terms")
+    json_of(org.post(f"/chains/{chain_id}/transactions", json=[{"term": t} for t in terms]))
+    expect(page.locator("#status")).to_have_text("final", timeout=TIMEOUT_MS)
+    expect(page.locator("#fleet tr[data-robot='USV1']")).to_contain_text("collector")
+    expect(page.locator("#fleet tr[data-robot='USV1'] .holds")).to_have_text("t1")
+    for leaf, robot in {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}.items():
+        expect(page.locator(f"#tasks li[data-task='{leaf}'] > .holder")).to_have_text(f"→ {robot}")
+        expect(page.locator(f"#tasks li[data-task='{leaf}'] > .badge")).to_have_text("allocated")
+    feed = page.locator("#feed")
+    for term in ("bid(t2, 5, UAV1)", "bid(t2, 4, UAV2)", "withdraw(t2, UAV2)", "bid(t3, 3, UAV2)"):
+        expect(feed).to_contain_text(term)
+    expect(page.locator("#history tbody tr").first).to_contain_text("final")
+    expect(page.locator("#map circle[data-robot='UAV2']")).to_be_attached()
+
+    # The block explorer: the block with UAV2's withdrawal, and who signed it.
+    height = page.locator("#feed li[data-kind='withdraw']").inner_text().split()[0].lstrip("#")
+    page.locator(f"#blocks tr[data-height='{height}']").click()
+    detail = page.locator("#block-detail")
+    expect(detail).to_contain_text("signed by: org")
+    expect(detail).to_contain_text('"kind":"withdraw"')
+    page.screenshot(path=str(tmp_path / "mission-page.png"), full_page=True)
+    assert errors == []
+
+
+def test_a_robot_serves_the_same_page_read_only(flooding: Cluster, browser: Any) -> None:
+    chain_id = shared_chain(flooding)
+    json_of(flooding.client("org").post(f"/chains/{chain_id}/transactions",
+                                        json=[{"term": t} for t in read_terms(EXAMPLES / "mission.terms")]))  # fmt: skip
+    page: Page = browser.new_page()
+    page.goto(f"{flooding.daemons['UAV2'].url}/?chain={chain_id}")
+    expect(page.locator("#peer")).to_contain_text("UAV2 · robot", timeout=TIMEOUT_MS)
+    expect(page.locator("#status")).to_have_text("final", timeout=TIMEOUT_MS)
+    expect(page.locator("#tasks li[data-task='t3'] > .holder")).to_have_text("→ UAV2")
+    assert page.locator("form, button").count() == 0  # nothing on the page writes
