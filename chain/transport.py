@@ -28,7 +28,13 @@ QueryHandler = Callable[[str, dict[str, str]], list[tuple[str, bytes]]]
 LivelinessHandler = Callable[[str, bool], None]
 
 
-def make_config(listen: list[str], connect: list[str], *, multicast: bool = False) -> Any:
+def make_config(
+    listen: list[str],
+    connect: list[str],
+    *,
+    multicast: bool = False,
+    tls: dict[str, Any] | None = None,
+) -> Any:
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps("peer"))
     conf.insert_json5("listen/endpoints", json.dumps(listen))
@@ -37,6 +43,8 @@ def make_config(listen: list[str], connect: list[str], *, multicast: bool = Fals
     conf.insert_json5("scouting/delay", json.dumps(0))
     # Detect a frozen peer within about a second instead of ten.
     conf.insert_json5("transport/link/tx/lease", json.dumps(1000))
+    for key, value in (tls or {}).items():
+        conf.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
     return conf
 
 
@@ -51,8 +59,15 @@ def parse_parameters(text: str) -> dict[str, str]:
 
 
 class ZenohTransport:
-    def __init__(self, listen: list[str], connect: list[str], *, multicast: bool = False) -> None:
-        self._config = make_config(listen, connect, multicast=multicast)
+    def __init__(
+        self,
+        listen: list[str],
+        connect: list[str],
+        *,
+        multicast: bool = False,
+        tls: dict[str, Any] | None = None,
+    ) -> None:
+        self._config = make_config(listen, connect, multicast=multicast, tls=tls)
         self._session: Any = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._declared: list[Any] = []

@@ -1,20 +1,55 @@
-"""``flotilla``: the command-line client."""
+"""``flotilla``: the command-line client.
+
+    flotilla demo                          the paper's case study on four daemons
+    flotilla chains [create|show|share|delete|join]
+    flotilla tx CHAIN TERM...              insertTransaction (the paper's terms or --payload)
+    flotilla mission post CHAIN FILE       a mission as JSON, TOML or terms
+    flotilla watch CHAIN                   a live table of tasks and holders
+    flotilla simulate FILE / optimum FILE  in memory, no daemons
+    flotilla bench [--quality]             the benchmarks (from a source checkout)
+    flotilla keys show|generate DATA_DIR   a daemon's Ed25519 key
+    flotilla certs --out DIR NAME...       a CA and certificates for Zenoh TLS
+
+Exit codes: 0 done, 1 the daemon refused or the work failed, 2 bad usage or input,
+3 the daemon cannot be reached.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from flotilla.client import Client
+
+DEFAULT_URL = "http://127.0.0.1:8000"
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="flotilla",
         description="Flotilla: decentralised task allocation for robots over a blockchain.",
+        epilog="Daemon commands use --url (env FLOTILLA_URL) and --token (env FLOTILLA_API_TOKEN).",
     )
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def daemon_command(name: str, help: str) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help)
+        p.add_argument(
+            "--url", default=os.environ.get("FLOTILLA_URL", DEFAULT_URL), help="daemon API"
+        )
+        p.add_argument("--token", default=os.environ.get("FLOTILLA_API_TOKEN"), help="bearer token")
+        p.add_argument(
+            "--token-file", type=Path, help="read the token from a file (<data_dir>/api_token)"
+        )
+        return p
+
     demo = sub.add_parser("demo", help="run the paper's flooding case study on four daemons")
     demo.add_argument("--keep", action="store_true", help="keep the daemons' data directories")
     demo.add_argument(
@@ -23,6 +58,33 @@ def main(argv: Sequence[str] | None = None) -> int:
         default="market",
         help="market: the paper's auction (default here); propose: Flotilla's default",
     )
+
+    chains = daemon_command("chains", help="list, create, show, share, join or delete chains")
+    chains.add_argument("action", nargs="?", default="list",
+                        choices=["list", "create", "show", "share", "join", "delete"])  # fmt: skip
+    chains.add_argument(
+        "args", nargs="*", help="create NAME | show CHAIN | share CHAIN ROBOT... | ..."
+    )
+    chains.add_argument("--strategy", choices=["propose", "market"], default="propose")
+
+    tx = daemon_command("tx", help="insertTransaction: one or more terms, or --payload JSON")
+    tx.add_argument("chain")
+    tx.add_argument("terms", nargs="*", help='e.g. "bid(t1, 5, USV1)"')
+    tx.add_argument("--payload", action="append", default=[], help="a JSON payload (repeatable)")
+
+    mission = daemon_command("mission", help="post a mission (JSON, TOML or a file of terms)")
+    mission.add_argument("action", choices=["post"])
+    mission.add_argument("chain")
+    mission.add_argument("file", type=Path)
+
+    watch = daemon_command("watch", help="a live table of the chain's tasks and holders")
+    watch.add_argument("chain")
+    watch.add_argument("--once", action="store_true", help="print the table once and exit")
+    watch.add_argument(
+        "--until-final", action="store_true", help="exit 0 once the allocation is final"
+    )
+    watch.add_argument("--timeout", type=float, help="give up after this many seconds (exit 1)")
+
     sim = sub.add_parser(
         "simulate",
         help="run the allocation mechanism on an instance file, in memory (no network)",
@@ -38,11 +100,61 @@ def main(argv: Sequence[str] | None = None) -> int:
     opt.add_argument("file", type=Path)
     opt.add_argument("--greedy", action="store_true", help="the sequential greedy instead")
     opt.add_argument("--time-limit", type=float, default=60.0, help="seconds for HiGHS")
-    args = parser.parse_args(argv)
-    if args.command == "demo":
-        from flotilla.demo import main as demo_main
 
-        return demo_main(keep=args.keep, strategy=args.strategy)
+    bench = sub.add_parser("bench", help="run the benchmarks (needs a source checkout)")
+    bench.add_argument("--quality", action="store_true", help="allocation quality vs the optimum")
+    bench.add_argument("--quick", action="store_true", help="fewer sizes and runs")
+
+    keys = sub.add_parser("keys", help="show or create a daemon's Ed25519 key")
+    keys.add_argument("action", choices=["show", "generate"])
+    keys.add_argument("data_dir", type=Path)
+    keys.add_argument("--name", default="daemon", help="only labels the output")
+
+    certs = sub.add_parser("certs", help="make a CA and per-daemon certificates for Zenoh TLS")
+    certs.add_argument("names", nargs="+", help="daemon names, e.g. org USV1 UAV1 UAV2")
+    certs.add_argument("--out", type=Path, required=True, help="directory for the PEM files")
+    certs.add_argument(
+        "--host", action="append", default=[], help="extra DNS name or IP (repeatable)"
+    )
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except KeyboardInterrupt:
+        return 130
+
+
+def run(args: argparse.Namespace) -> int:
+    from flotilla.client import CliError
+
+    try:
+        if args.command == "demo":
+            from flotilla.demo import main as demo_main
+
+            return demo_main(keep=args.keep, strategy=args.strategy)
+        if args.command in ("simulate", "optimum"):
+            return run_offline(args)
+        if args.command == "bench":
+            return run_bench(args)
+        if args.command == "keys":
+            return run_keys(args)
+        if args.command == "certs":
+            from flotilla.certs import make_certs
+
+            for path in make_certs(args.out, args.names, args.host):
+                print(path)
+            return 0
+        return run_daemon_command(args)
+    except CliError as exc:
+        print(f"flotilla {args.command}: {exc}", file=sys.stderr)
+        return exc.code
+
+
+def run_offline(args: argparse.Namespace) -> int:
     from flotilla.instances import InstanceError, run_optimum, run_simulation
 
     try:
@@ -54,6 +166,120 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"flotilla {args.command}: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(result, indent=2))
+    return 0
+
+
+def run_bench(args: argparse.Namespace) -> int:
+    from flotilla.client import CliError
+
+    root = Path(__file__).resolve().parent.parent
+    if not (root / "bench" / "run.py").exists():
+        raise CliError("the benchmarks live in bench/ of a source checkout", 2)
+    module = "bench.quality" if args.quality else "bench.run"
+    extra = (
+        (["--instances", "5", "--robots", "5", "20", "35"] if args.quality else ["--quick"])
+        if args.quick
+        else []
+    )
+    return subprocess.call([sys.executable, "-m", module, *extra], cwd=root)
+
+
+def run_keys(args: argparse.Namespace) -> int:
+    from chain.exceptions import ChainError
+    from chain.keys import KEY_FILE, load_or_create_signer
+    from flotilla.client import CliError
+
+    path = args.data_dir / KEY_FILE
+    if args.action == "show" and not path.exists():
+        raise CliError(f"no key in {args.data_dir} (flotilla keys generate {args.data_dir})", 1)
+    try:
+        signer = load_or_create_signer(args.name, args.data_dir)
+    except (ChainError, OSError) as exc:
+        raise CliError(str(exc), 1) from exc
+    print(signer.public_key)
+    return 0
+
+
+def run_daemon_command(args: argparse.Namespace) -> int:
+    from flotilla.client import Client, CliError, cmd_chains_list, cmd_watch, load_mission
+
+    token = args.token
+    if args.token_file is not None:
+        try:
+            token = args.token_file.read_text().strip()
+        except OSError as exc:
+            raise CliError(f"cannot read the token: {exc}", 2) from exc
+    client = Client(args.url, token)
+    out = print
+    try:
+        if args.command == "chains":
+            return run_chains(client, args)
+        if args.command == "tx":
+            items = [{"term": t} for t in args.terms]
+            for text in args.payload:
+                try:
+                    items.append({"payload": json.loads(text)})
+                except json.JSONDecodeError as exc:
+                    raise CliError(f"--payload is not JSON: {exc}", 2) from exc
+            if not items:
+                raise CliError("give at least one term or --payload", 2)
+            chain_id = client.resolve(args.chain)
+            result = client.request("POST", f"/chains/{chain_id}/transactions", json=items)
+            for tx_id in result["tx_ids"]:
+                out(tx_id)
+            return 0
+        if args.command == "mission":
+            body = load_mission(args.file)
+            chain_id = client.resolve(args.chain)
+            result = client.request("POST", f"/chains/{chain_id}/mission", json=body)
+            out(f"posted {len(result['tx_ids'])} transactions to {chain_id}")
+            return 0
+        if args.command == "watch":
+            return cmd_watch(
+                client,
+                args.chain,
+                out,
+                once=args.once,
+                until_final=args.until_final,
+                timeout=args.timeout,
+            )
+        cmd_chains_list(client, out)
+        return 0
+    finally:
+        client.close()
+
+
+def run_chains(client: Client, args: argparse.Namespace) -> int:
+    from flotilla.client import CliError, cmd_chains_list
+
+    need = {"create": 1, "show": 1, "join": 1, "delete": 1}
+    if args.action in need and len(args.args) != need[args.action]:
+        raise CliError(f"chains {args.action} takes one argument", 2)
+    if args.action == "share" and len(args.args) < 2:
+        raise CliError("chains share CHAIN ROBOT [ROBOT...]", 2)
+    if args.action == "list":
+        cmd_chains_list(client, print)
+    elif args.action == "create":
+        result = client.request(
+            "POST", "/chains", json={"name": args.args[0], "strategy": args.strategy}
+        )
+        print(result["chain_id"])
+    elif args.action == "show":
+        print(
+            json.dumps(client.request("GET", f"/chains/{client.resolve(args.args[0])}"), indent=2)
+        )
+    elif args.action == "share":
+        chain_id = client.resolve(args.args[0])
+        result = client.request(
+            "POST", f"/chains/{chain_id}/share", json={"members": args.args[1:]}
+        )
+        print(f"shared {chain_id} with {', '.join(result['members'])}")
+    elif args.action == "join":
+        print(client.request("POST", f"/chains/{args.args[0]}/join")["chain_id"])
+    elif args.action == "delete":
+        chain_id = client.resolve(args.args[0])
+        client.request("DELETE", f"/chains/{chain_id}")
+        print(f"deleted {chain_id} here")
     return 0
 
 

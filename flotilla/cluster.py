@@ -69,6 +69,7 @@ class Daemon:
     proc: subprocess.Popen[bytes] | None = None
     log: IO[bytes] | None = None
     extra_args: list[str] = field(default_factory=list)
+    scheme: str = "tcp"  # "tls" for Zenoh over TLS (then the host is localhost)
 
     @property
     def url(self) -> str:
@@ -76,7 +77,8 @@ class Daemon:
 
     @property
     def endpoint(self) -> str:
-        return f"tcp/127.0.0.1:{self.zenoh_port}"
+        host = "localhost" if self.scheme == "tls" else "127.0.0.1"
+        return f"{self.scheme}/{host}:{self.zenoh_port}"
 
     def command(self) -> list[str]:
         cmd = [
@@ -134,9 +136,11 @@ class Cluster:
         self.daemons: dict[str, Daemon] = {}
         self._clients: list[httpx.Client] = []
 
-    def add(self, name: str, kind: str, config: Path, connect_to: str | None = None) -> Daemon:
+    def add(
+        self, name: str, kind: str, config: Path, connect_to: str | None = None, scheme: str = "tcp"
+    ) -> Daemon:
         connect = [self.daemons[connect_to].endpoint] if connect_to else []
-        daemon = Daemon(name, kind, config, self.base / name, connect=connect)
+        daemon = Daemon(name, kind, config, self.base / name, connect=connect, scheme=scheme)
         self.daemons[name] = daemon
         return daemon
 

@@ -32,11 +32,31 @@ class ConfigError(Exception):
     pass
 
 
+class TlsConfig(BaseModel):
+    """Zenoh TLS (endpoints ``tls/host:port``); make the files with ``flotilla certs``."""
+
+    model_config = ConfigDict(extra="forbid")
+    root_ca_certificate: Path
+    listen_certificate: Path | None = None
+    listen_private_key: Path | None = None
+    connect_certificate: Path | None = None
+    connect_private_key: Path | None = None
+    enable_mtls: bool = False
+
+    def zenoh_settings(self) -> dict[str, object]:
+        return {
+            k: str(v) if isinstance(v, Path) else v
+            for k, v in self.model_dump().items()
+            if v is not None
+        }
+
+
 class ZenohConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     listen: list[str] = Field(default_factory=list)
     connect: list[str] = Field(default_factory=list)
     multicast: bool = False
+    tls: TlsConfig | None = None
 
     @field_validator("listen", "connect")
     @classmethod
@@ -198,6 +218,11 @@ def load_config(
     data = _merge(data, {k: v for k, v in (overrides or {}).items() if v is not None})
     if path is not None and "data_dir" in data and not Path(data["data_dir"]).is_absolute():
         data["data_dir"] = str(Path(path).parent / data["data_dir"])
+    tls = data.get("zenoh", {}).get("tls") if isinstance(data.get("zenoh"), dict) else None
+    if path is not None and isinstance(tls, dict):
+        for key, value in tls.items():
+            if isinstance(value, str) and key != "enable_mtls" and not Path(value).is_absolute():
+                tls[key] = str(Path(path).parent / value)
     try:
         return cls.model_validate(data)
     except ValidationError as exc:

@@ -56,8 +56,9 @@ def create_app(
         app.state.api_token = resolve_token(config)
         signer = load_or_create_signer(config.name, config.data_dir)
         store = SqliteStore(config.data_dir / "chains.sqlite3")
+        tls = config.zenoh.tls.zenoh_settings() if config.zenoh.tls else None
         transport = ZenohTransport(
-            config.zenoh.listen, config.zenoh.connect, multicast=config.zenoh.multicast
+            config.zenoh.listen, config.zenoh.connect, multicast=config.zenoh.multicast, tls=tls
         )
         await transport.open()
         try:

@@ -34,8 +34,11 @@ from flotilla.cluster import (
 PAPER_ALLOCATION = {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}
 
 
-def iter_sse(response: httpx.Response, stop: threading.Event | None = None) -> Any:
-    """(event, data) pairs from a text/event-stream response, until ``stop`` is set."""
+def iter_sse(
+    response: httpx.Response, stop: threading.Event | None = None, *, pings: bool = False
+) -> Any:
+    """(event, data) pairs from a text/event-stream response, until ``stop`` is set; with
+    ``pings`` the server's keep-alive comments come through as ("ping", "")."""
     event, data = "message", list[str]()
     for line in response.iter_lines():
         if stop is not None and stop.is_set():
@@ -43,7 +46,10 @@ def iter_sse(response: httpx.Response, stop: threading.Event | None = None) -> A
         if not line:
             if data:
                 yield event, "\n".join(data)
-            event, data = "message", list[str]()
+            event, data = "message", []
+        elif line.startswith(":"):
+            if pings:
+                yield "ping", ""
         elif line.startswith("event:"):
             event = line[6:].strip()
         elif line.startswith("data:"):

@@ -10,7 +10,7 @@ import threading
 from collections.abc import Iterator
 from http.server import BaseHTTPRequestHandler, HTTPServer
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import httpx
 import pytest
@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 class Receiver(BaseHTTPRequestHandler):
-    events: list[dict[str, Any]] = []
+    events: ClassVar[list[dict[str, Any]]] = []
 
     def do_POST(self) -> None:
         Receiver.events.append(json.loads(self.rfile.read(int(self.headers["content-length"]))))
@@ -53,7 +53,9 @@ def hooked(tmp_path: Path, webhook: str) -> Iterator[tuple[Cluster, Path]]:
     log = tmp_path / "uav2-tasks.jsonl"
     config = tmp_path / "UAV2.toml"
     hook = f'command = "{sys.executable} {ROOT / "examples/hooks/log_tasks.py"} {log}"\nurl = "{webhook}"\n'
-    config.write_text((EXAMPLES / "UAV2.toml").read_text().replace("[zenoh]", f"[hook]\n{hook}\n[zenoh]"))
+    config.write_text(
+        (EXAMPLES / "UAV2.toml").read_text().replace("[zenoh]", f"[hook]\n{hook}\n[zenoh]")
+    )
     cluster = Cluster(tmp_path / "cluster", secrets.token_urlsafe(16))
     cluster.add("org", "orgd", EXAMPLES / "org.toml")
     for robot in CASE_STUDY_ROBOTS:
@@ -104,6 +106,15 @@ def test_robot_events_and_hooks_follow_the_robots_tasks(hooked: tuple[Cluster, P
         return bool(lines) and json.loads(lines[-1])["status"] == "final"
 
     eventually(hook_saw_final, timeout=30, what="the hook command to see the final allocation")
-    eventually(lambda: Receiver.events and Receiver.events[-1]["status"] == "final", timeout=30, what="the webhook")
+    eventually(
+        lambda: Receiver.events and Receiver.events[-1]["status"] == "final",
+        timeout=30,
+        what="the webhook",
+    )
     assert [t["id"] for t in Receiver.events[-1]["tasks"]] == ["t3"]
-    assert json_of(httpx.get(f"{cluster.daemons['UAV2'].url}/health"))["metrics"].get("rejected-status", 0) == 0
+    assert (
+        json_of(httpx.get(f"{cluster.daemons['UAV2'].url}/health"))["metrics"].get(
+            "rejected-status", 0
+        )
+        == 0
+    )

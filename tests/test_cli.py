@@ -1,0 +1,154 @@
+"""The ``flotilla`` command line against real daemons: commands, errors and exit codes."""
+
+from __future__ import annotations
+
+import os
+import secrets
+import subprocess
+import sys
+from pathlib import Path
+
+from cryptography import x509
+
+from flotilla.cluster import CASE_STUDY_ROBOTS, EXAMPLES, Cluster, free_port
+from flotilla.demo import PAPER_ALLOCATION
+
+FLOTILLA = [str(Path(sys.executable).parent / "flotilla")]
+
+
+def cli(
+    *args: str, url: str | None = None, token: str | None = None, timeout: float = 120
+) -> subprocess.CompletedProcess[str]:
+    env = {k: v for k, v in os.environ.items() if k not in ("FLOTILLA_URL", "FLOTILLA_API_TOKEN")}
+    if url:
+        env["FLOTILLA_URL"] = url
+    if token:
+        env["FLOTILLA_API_TOKEN"] = token
+    return subprocess.run(
+        [*FLOTILLA, *args], capture_output=True, text=True, env=env, timeout=timeout, check=False
+    )
+
+
+def test_the_case_study_from_the_command_line(flooding: Cluster) -> None:
+    url, token = flooding.daemons["org"].url, flooding.token
+    created = cli("chains", "create", "bcTaskAlloc1", "--strategy", "market", url=url, token=token)
+    assert created.returncode == 0, created.stderr
+    chain_id = created.stdout.strip()
+    for _ in range(100):  # the robots' peer cards may take a moment to be reachable
+        shared = cli("chains", "share", "bcTaskAlloc1", *CASE_STUDY_ROBOTS, url=url, token=token)
+        if shared.returncode == 0:
+            break
+    assert shared.returncode == 0, shared.stderr
+    posted = cli(
+        "mission", "post", "bcTaskAlloc1", str(EXAMPLES / "mission.terms"), url=url, token=token
+    )
+    assert posted.returncode == 0, posted.stderr
+    assert "posted 7 transactions" in posted.stdout
+    watched = cli(
+        "watch", chain_id, "--until-final", "--timeout", "60", url=flooding.daemons["UAV1"].url
+    )
+    assert watched.returncode == 0, watched.stderr
+    last = watched.stdout.strip().split("\n\n")[-1]
+    assert "final at height" in last
+    for leaf, robot in PAPER_ALLOCATION.items():
+        assert any(
+            line.split()[0] == leaf and line.split()[-1] == robot for line in last.splitlines()[3:]
+        )
+    listed = cli("chains", url=url)
+    assert chain_id in listed.stdout
+    assert "bcTaskAlloc1" in listed.stdout
+    note = cli(
+        "tx", "bcTaskAlloc1", "--payload", '{"kind": "note", "data": "hi"}', url=url, token=token
+    )
+    assert note.returncode == 0
+    assert len(note.stdout.strip()) == 64
+
+
+def test_errors_are_clear_and_exit_codes_distinct(flooding: Cluster) -> None:
+    url = flooding.daemons["org"].url
+    no_token = cli("chains", "create", "x", url=url)
+    assert no_token.returncode == 1
+    assert "401" in no_token.stderr
+    assert "FLOTILLA_API_TOKEN" in no_token.stderr
+    bad_term = cli("tx", "nope", "bid(t1 5)", url=url, token=flooding.token)
+    assert bad_term.returncode == 1
+    assert "no chain 'nope'" in bad_term.stderr
+    unreachable = cli("chains", url=f"http://127.0.0.1:{free_port()}")
+    assert unreachable.returncode == 3
+    assert "cannot reach" in unreachable.stderr
+    usage = cli("chains", "share", "onlyone", url=url)
+    assert usage.returncode == 2
+    missing = cli("mission", "post", "x", "/nonexistent.json", url=url, token=flooding.token)
+    assert missing.returncode == 2
+    created = cli("chains", "create", "c1", url=url, token=flooding.token)
+    syntax = cli("tx", created.stdout.strip(), "bid(t1 5)", url=url, token=flooding.token)
+    assert syntax.returncode == 1
+    assert "position" in syntax.stderr
+
+
+def test_help_lists_every_command() -> None:
+    out = cli("--help").stdout
+    for command in (
+        "demo",
+        "chains",
+        "tx",
+        "mission",
+        "watch",
+        "simulate",
+        "optimum",
+        "bench",
+        "keys",
+        "certs",
+    ):
+        assert command in out
+    assert cli("nonsense").returncode == 2
+
+
+def test_keys(tmp_path: Path) -> None:
+    assert cli("keys", "show", str(tmp_path)).returncode == 1
+    made = cli("keys", "generate", str(tmp_path))
+    assert made.returncode == 0
+    assert cli("keys", "show", str(tmp_path)).stdout == made.stdout
+    assert oct((tmp_path / "node.key").stat().st_mode & 0o777) == "0o600"
+
+
+def test_certs_make_a_verifiable_chain(tmp_path: Path) -> None:
+    out = tmp_path / "certs"
+    assert cli("certs", "--out", str(out), "org", "USV1", "--host", "10.1.2.3").returncode == 0
+    ca = x509.load_pem_x509_certificate((out / "ca.pem").read_bytes())
+    cert = x509.load_pem_x509_certificate((out / "USV1.pem").read_bytes())
+    cert.verify_directly_issued_by(ca)
+    names = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert "USV1" in names.get_values_for_type(x509.DNSName)
+    assert oct((out / "USV1.key").stat().st_mode & 0o777) == "0o600"
+
+
+def test_daemons_talk_over_zenoh_tls(tmp_path: Path) -> None:
+    certs = tmp_path / "certs"
+    assert cli("certs", "--out", str(certs), "org", "USV1").returncode == 0
+    configs = {}
+    for name in ("org", "USV1"):
+        text = (EXAMPLES / f"{name}.toml").read_text()
+        tls = (
+            f'[zenoh.tls]\nroot_ca_certificate = "{certs / "ca.pem"}"\n'
+            f'listen_certificate = "{certs / f"{name}.pem"}"\nlisten_private_key = "{certs / f"{name}.key"}"\n'
+        )
+        configs[name] = tmp_path / f"{name}.toml"
+        configs[name].write_text(text + "\n" + tls)
+    cluster = Cluster(tmp_path / "run", secrets.token_urlsafe(8))
+    cluster.add("org", "orgd", configs["org"], scheme="tls")
+    cluster.add("USV1", "robotd", configs["USV1"], connect_to="org", scheme="tls")
+    with cluster.running():
+        url, token = cluster.daemons["org"].url, cluster.token
+        chain_id = cli("chains", "create", "secure", url=url, token=token).stdout.strip()
+        for _ in range(100):
+            shared = cli("chains", "share", chain_id, "USV1", url=url, token=token)
+            if shared.returncode == 0:
+                break
+        assert shared.returncode == 0, shared.stderr
+        usv1 = cluster.daemons["USV1"].url
+        for _ in range(100):
+            if cli("chains", "show", chain_id, url=usv1).returncode == 0:
+                break
+        assert '"member": true' in cli("chains", "show", chain_id, url=usv1).stdout
+    assert "tls/localhost" in " ".join(cluster.daemons["USV1"].command())
