@@ -11,6 +11,8 @@ $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[dev]'
+	@# The Compose file schema, for tests/test_containers.py (docker-compose 1.29 ships it).
+	$(BIN)/python -m pip download -q --no-deps -d $(VENV)/cache docker-compose==1.29.2
 	@touch $(STAMP)
 
 demo: $(STAMP)

@@ -1,7 +1,6 @@
 # The paper's flooding case study, one container per daemon on its own network.
 # Zenoh endpoints are explicit and use the service names (multicast scouting is off).
 # The API token comes from FLOTILLA_API_TOKEN (set it in your shell or an .env file).
-name: flotilla
 
 x-daemon: &daemon
   build: .
