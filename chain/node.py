@@ -96,11 +96,12 @@ _log = logging.getLogger("flotilla.node")
 
 
 class PeerLog(logging.LoggerAdapter):  # type: ignore[type-arg]
-    """Prefixes every record with the daemon's name, so logs of several peers can be merged."""
+    """Attaches the daemon's name to every record (``record.peer``), so logs of several
+    peers can be merged and filtered."""
 
     def process(self, msg: Any, kwargs: Any) -> tuple[Any, Any]:
-        extra = self.extra or {}
-        return f"[{extra.get('peer')}] {msg}", kwargs
+        kwargs.setdefault("extra", {}).update(self.extra or {})
+        return msg, kwargs
 
 
 @dataclass

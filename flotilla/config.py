@@ -75,6 +75,7 @@ class DaemonConfig(BaseModel):
     zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
     api_token: str | None = None
     log_level: str = "info"
+    log_format: str = Field(default="text", pattern="^(text|json)$")
 
     @field_validator("api")
     @classmethod

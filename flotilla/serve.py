@@ -27,12 +27,13 @@ def common_parser(prog: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--zenoh-connect", action="append", help="Zenoh endpoint to connect to")
     p.add_argument("--api-token", help="bearer token (else FLOTILLA_API_TOKEN, else generated)")
     p.add_argument("--log-level", choices=["debug", "info", "warning", "error"])
+    p.add_argument("--log-format", choices=["text", "json"], help="json: one object per line")
     return p
 
 
 def overrides_of(args: argparse.Namespace, extra: Sequence[str] = ()) -> dict[str, Any]:
     out: dict[str, Any] = {}
-    for key in ("name", "data_dir", "api", "api_token", "log_level", *extra):
+    for key in ("name", "data_dir", "api", "api_token", "log_level", "log_format", *extra):
         value = getattr(args, key, None)
         if value is not None:
             out[key] = value
@@ -63,7 +64,7 @@ def serve(
     except (ConfigError, ValueError) as exc:
         print(f"{parser.prog}: {exc}", file=sys.stderr)
         return 2
-    configure_logging(config.log_level)
+    configure_logging(config.log_level, config.log_format, config.name)
     app = make_app(config)
     server = uvicorn.Server(
         uvicorn.Config(

@@ -91,3 +91,20 @@ def test_keys_are_created_0600_and_reloaded(tmp_path: Path) -> None:
     (tmp_path / "node.key").chmod(0o644)
     with pytest.raises(Exception, match="readable by others"):
         load_or_create_signer("org", tmp_path)
+
+
+def test_json_logs_name_the_peer(tmp_path: Path) -> None:
+    import json
+    import secrets
+
+    from flotilla.cluster import Cluster
+
+    cluster = Cluster(tmp_path, secrets.token_urlsafe(8))
+    org = cluster.add("org", "orgd", EXAMPLES / "org.toml")
+    org.extra_args = ["--log-format", "json"]
+    with cluster.running():
+        pass
+    lines = [json.loads(line) for line in org.logs().splitlines() if line.startswith("{")]
+    assert lines, org.logs()
+    assert all(entry["peer"] == "org" for entry in lines)
+    assert any("organisation org up" in entry["msg"] for entry in lines)

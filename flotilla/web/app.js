@@ -206,6 +206,7 @@ function renderFeed() {
     else if (kind === "declare") text = `declare(capacity ${tx.payload.max_tasks}, ${Object.keys(tx.payload.utilities).length} utilities)`;
     else if (kind === "propose") text = `propose(${Object.entries(tx.payload.assignments).map(([l, r]) => `${l}→${r}`).join(", ")})`;
     else if (kind === "share") text = `share(${tx.payload.members.map((m) => m.name).join(", ")})`;
+    else if (kind === "task" && !text) text = `task(${tx.payload.task.id}, ${tx.payload.task.type} of ${tx.payload.task.subtasks.length})`;
     else if (!text) text = kind;
     feed.append(el("li", { class: kind, "data-kind": kind }, `#${tx.height} ${tx.sender}: ${text}`));
   }
