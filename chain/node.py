@@ -187,6 +187,7 @@ class Node:
         self._wake = asyncio.Event()
         self._tasks: set[asyncio.Task[Any]] = set()
         self._tg: asyncio.TaskGroup | None = None
+        self._early: list[Any] = []  # spawned before run() began
 
     # --- lifecycle ---------------------------------------------------------------------
 
@@ -248,6 +249,9 @@ class Node:
         t.declare_token(f"{PREFIX}/alive/{self.name}")
         async with asyncio.TaskGroup() as tg:
             self._tg = tg
+            for coro in self._early:
+                self.spawn(coro)
+            self._early.clear()
             tg.create_task(self._producer())
             tg.create_task(self._maintenance())
             for rep in list(self.replicas.values()):
@@ -257,12 +261,21 @@ class Node:
             self.spawn(self.pull_statuses())
 
     def spawn(self, coro: Any) -> None:
+        """Run a coroutine in the node's task group (held until ``run`` starts it)."""
         if self._tg is None:
-            coro.close()
+            self._early.append(coro)
             return
-        task = self._tg.create_task(coro)
+        task = self._tg.create_task(self._guarded(coro))
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
+
+    async def _guarded(self, coro: Any) -> None:
+        # One failed background job (a catch-up, a solve) must not take the node down.
+        try:
+            await coro
+        except Exception:
+            self.metrics["task-errors"] += 1
+            self.log.exception("background task failed")
 
     # --- lookups -----------------------------------------------------------------------
 
@@ -635,7 +648,11 @@ class Node:
             await asyncio.sleep(BATCH_WINDOW_S)  # let a burst of transactions share a block
             for rep in list(self.replicas.values()):
                 if rep.mempool and self.is_validator(rep):
-                    self._produce(rep)
+                    try:
+                        self._produce(rep)
+                    except ChainError:  # e.g. the disk refused the block: retry on next wake
+                        self.metrics["task-errors"] += 1
+                        self.log.exception("could not produce a block on %s", rep.local_id)
 
     def _produce(self, rep: Replica) -> None:
         state = rep.state

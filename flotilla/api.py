@@ -363,6 +363,20 @@ def controller_router() -> APIRouter:
     return r
 
 
+async def queued_events(
+    queue: asyncio.Queue[dict[str, Any]], request: Request
+) -> AsyncIterator[dict[str, Any]]:
+    """Events from a listener's queue until the client goes away (checked when idle)."""
+    while True:
+        try:
+            event = await asyncio.wait_for(queue.get(), timeout=15)
+        except TimeoutError:
+            if await request.is_disconnected():
+                return
+            continue
+        yield event
+
+
 async def stream_percepts(
     node: Node, request: Request, chain_id: str, start: int | None
 ) -> AsyncIterator[dict[str, str]]:
@@ -376,13 +390,7 @@ async def stream_percepts(
             for batch in range(start, replayed + 1, 100):
                 for event in node.past_percepts(rep, batch, min(batch + 99, replayed)):
                     yield {"event": event["type"], "data": json.dumps(event)}
-        while True:
-            try:
-                event = await asyncio.wait_for(queue.get(), timeout=15)
-            except TimeoutError:
-                if await request.is_disconnected():
-                    return
-                continue
+        async for event in queued_events(queue, request):
             if event.get("height", replayed + 1) <= replayed:
                 continue  # already sent in the replay
             yield {"event": event["type"], "data": json.dumps(event)}

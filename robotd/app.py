@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import json
 import math
 from collections.abc import AsyncIterator
@@ -17,7 +16,7 @@ from alloc.utility import RobotProfile
 from chain.exceptions import NotFound
 from chain.model import KIND_ROBOT
 from chain.node import Node
-from flotilla.api import Auth, NodeDep, Strict
+from flotilla.api import Auth, NodeDep, Strict, queued_events
 from flotilla.config import RobotConfig
 from flotilla.daemon import create_app
 from robotd.agent import RobotAgent
@@ -82,13 +81,7 @@ async def stream_desires(agent: RobotAgent, request: Request) -> AsyncIterator[d
             "event": "hello",
             "data": json.dumps({"robot": agent.node.name, "now": agent.current_desires()}),
         }
-        while True:
-            try:
-                event = await asyncio.wait_for(queue.get(), timeout=15)
-            except TimeoutError:
-                if await request.is_disconnected():
-                    return
-                continue
+        async for event in queued_events(queue, request):
             yield {"event": event["type"], "data": json.dumps(event)}
     finally:
         agent.listeners.discard(queue)
