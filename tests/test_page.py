@@ -55,8 +55,11 @@ def test_the_page_follows_the_case_study_live(
     chain_id = shared_chain(flooding)
     page: Page = browser.new_page(viewport={"width": 1400, "height": 1100})
     errors: list[str] = []
+    requested: list[str] = []
     page.on("pageerror", lambda exc: errors.append(str(exc)))
-    page.goto(f"{flooding.daemons['org'].url}/")
+    page.on("request", lambda request: requested.append(request.url))
+    origin = flooding.daemons["org"].url
+    page.goto(f"{origin}/")
     expect(page.locator("#live")).to_have_text("● live", timeout=TIMEOUT_MS)
     expect(page.locator("#status")).to_have_text("idle", timeout=TIMEOUT_MS)
     for robot in CASE_STUDY_ROBOTS:
@@ -88,6 +91,8 @@ def test_the_page_follows_the_case_study_live(
     expect(detail).to_contain_text('"kind":"withdraw"')
     page.screenshot(path=str(tmp_path / "mission-page.png"), full_page=True)
     assert errors == []
+    outside = [url for url in requested if not url.startswith(origin) and not url.startswith("data:")]
+    assert outside == []  # every asset comes from the daemon: the page works offline
 
 
 def test_a_robot_serves_the_same_page_read_only(flooding: Cluster, browser: Any) -> None:
