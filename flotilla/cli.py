@@ -21,6 +21,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -66,6 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
         "args", nargs="*", help="create NAME | show CHAIN | share CHAIN ROBOT... | ..."
     )
     chains.add_argument("--strategy", choices=["propose", "market"], default="propose")
+    chains.add_argument(
+        "--wait", type=float, default=15.0, help="share: seconds to wait for robots to be reachable"
+    )
 
     tx = daemon_command("tx", help="insertTransaction: one or more terms, or --payload JSON")
     tx.add_argument("chain")
@@ -270,9 +274,17 @@ def run_chains(client: Client, args: argparse.Namespace) -> int:
         )
     elif args.action == "share":
         chain_id = client.resolve(args.args[0])
-        result = client.request(
-            "POST", f"/chains/{chain_id}/share", json={"members": args.args[1:]}
-        )
+        deadline = time.monotonic() + args.wait
+        while True:  # a robot that is still starting is not reachable yet: wait a little
+            try:
+                result = client.request(
+                    "POST", f"/chains/{chain_id}/share", json={"members": args.args[1:]}
+                )
+                break
+            except CliError as exc:
+                if "not reachable" not in str(exc) or time.monotonic() > deadline:
+                    raise
+                time.sleep(0.5)
         print(f"shared {chain_id} with {', '.join(result['members'])}")
     elif args.action == "join":
         print(client.request("POST", f"/chains/{args.args[0]}/join")["chain_id"])

@@ -34,10 +34,9 @@ def test_the_case_study_from_the_command_line(flooding: Cluster) -> None:
     created = cli("chains", "create", "bcTaskAlloc1", "--strategy", "market", url=url, token=token)
     assert created.returncode == 0, created.stderr
     chain_id = created.stdout.strip()
-    for _ in range(100):  # the robots' peer cards may take a moment to be reachable
-        shared = cli("chains", "share", "bcTaskAlloc1", *CASE_STUDY_ROBOTS, url=url, token=token)
-        if shared.returncode == 0:
-            break
+    shared = cli(
+        "chains", "share", "bcTaskAlloc1", *CASE_STUDY_ROBOTS, "--wait", "30", url=url, token=token
+    )
     assert shared.returncode == 0, shared.stderr
     posted = cli(
         "mission", "post", "bcTaskAlloc1", str(EXAMPLES / "mission.terms"), url=url, token=token
@@ -78,6 +77,10 @@ def test_errors_are_clear_and_exit_codes_distinct(flooding: Cluster) -> None:
     assert "cannot reach" in unreachable.stderr
     usage = cli("chains", "share", "onlyone", url=url)
     assert usage.returncode == 2
+    created = cli("chains", "create", "c0", url=url, token=flooding.token).stdout.strip()
+    ghost = cli("chains", "share", created, "ghost", "--wait", "1", url=url, token=flooding.token)
+    assert ghost.returncode == 1
+    assert "ghost is not reachable" in ghost.stderr
     missing = cli("mission", "post", "x", "/nonexistent.json", url=url, token=flooding.token)
     assert missing.returncode == 2
     created = cli("chains", "create", "c1", url=url, token=flooding.token)
@@ -141,10 +144,7 @@ def test_daemons_talk_over_zenoh_tls(tmp_path: Path) -> None:
     with cluster.running():
         url, token = cluster.daemons["org"].url, cluster.token
         chain_id = cli("chains", "create", "secure", url=url, token=token).stdout.strip()
-        for _ in range(100):
-            shared = cli("chains", "share", chain_id, "USV1", url=url, token=token)
-            if shared.returncode == 0:
-                break
+        shared = cli("chains", "share", chain_id, "USV1", "--wait", "30", url=url, token=token)
         assert shared.returncode == 0, shared.stderr
         usv1 = cluster.daemons["USV1"].url
         for _ in range(100):

@@ -156,10 +156,7 @@ def test_the_compose_topology_runs_the_case_study_across_namespaces(
                 break
         created = operator("chains", "create", "bcTaskAlloc1", "--strategy", "market")
         assert created.returncode == 0, created.stderr + (tmp_path / "org.log").read_text()
-        for _ in range(200):
-            shared = operator("chains", "share", "bcTaskAlloc1", "USV1", "UAV1", "UAV2")
-            if shared.returncode == 0:
-                break
+        shared = operator("chains", "share", "bcTaskAlloc1", "USV1", "UAV1", "UAV2", "--wait", "60")
         assert shared.returncode == 0, shared.stderr
         assert (
             operator(

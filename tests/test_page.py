@@ -91,7 +91,9 @@ def test_the_page_follows_the_case_study_live(
     expect(detail).to_contain_text('"kind":"withdraw"')
     page.screenshot(path=str(tmp_path / "mission-page.png"), full_page=True)
     assert errors == []
-    outside = [url for url in requested if not url.startswith(origin) and not url.startswith("data:")]
+    outside = [
+        url for url in requested if not url.startswith(origin) and not url.startswith("data:")
+    ]
     assert outside == []  # every asset comes from the daemon: the page works offline
 
 

@@ -246,3 +246,24 @@ def test_the_case_study_under_the_default_strategy() -> None:
     assert result.assignments == {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}
     assert result.value_milli == 13000
     assert (USV1.name, UAV1.name, UAV2.name) == ("USV1", "UAV1", "UAV2")
+
+
+@pytest.mark.parametrize("strategy", ["propose", "market"])
+def test_a_position_change_makes_the_allocation_adapt(strategy: str) -> None:
+    mission = {
+        "regions": {"north": [0, 100], "south": [0, 0]},
+        "roles": ROLES,
+        "tasks": [
+            {"id": "n1", "name": "photo", "region": "north", "role": "mapper", "reward": 120}
+        ],
+    }
+    a = RobotProfile("A", frozenset({"fly", "camera"}), 1, position=(0.0, 90.0))
+    b = RobotProfile("B", frozenset({"fly", "camera"}), 1, position=(0.0, 10.0))
+    sim = Simulation(mission, [a, b], strategy)
+    sim.run()
+    assert sim.result().assignments == {"n1": "A"}
+    sim.change(replace(a, position=(0.0, -50.0)))  # A flies away: B is nearer now
+    sim.run()
+    result = sim.result()
+    assert result.status == "final"
+    assert result.assignments == {"n1": "B"}
