@@ -16,6 +16,9 @@ PURE = [
     "chain/rules.py",
     "chain/terms.py",
     "chain/exceptions.py",
+    "chain/structure.py",
+    "chain/mission.py",
+    "chain/memory.py",
     *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "alloc").glob("*.py")),
 ]
 FORBIDDEN = {
