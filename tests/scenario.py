@@ -25,6 +25,15 @@ CASE_STUDY_TASKS = [
     "task(t2, takeImage, regionA, mapper)",
     "task(t3, takeImage, regionB, mapper)",
 ]
+CASE_STUDY_MISSION = {  # the same, as a mission in JSON (no rewards: the utilities decide)
+    "regions": {"regionA": [0, 0], "regionB": [40, 10]},
+    "roles": {"mapper": ["fly", "camera"], "collector": ["sail", "waterCollector"]},
+    "tasks": [
+        {"id": "t1", "name": "collectWater", "region": "regionA", "role": "collector"},
+        {"id": "t2", "name": "takeImage", "region": "regionA", "role": "mapper"},
+        {"id": "t3", "name": "takeImage", "region": "regionB", "role": "mapper"},
+    ],
+}
 CASE_STUDY_PROFILES = {
     "USV1": RobotProfile("USV1", frozenset({"sail", "waterCollector"}), 1, utilities={"t1": 5}),
     "UAV1": RobotProfile("UAV1", frozenset({"fly", "camera"}), 1, utilities={"t2": 5, "t3": 2}),
@@ -55,4 +64,14 @@ def case_study(
     return sc
 
 
-__all__ = ["ORG", "ROBOTS", "UAV1", "UAV2", "USV1", "Scenario", "actor", "case_study"]
+__all__ = [
+    "CASE_STUDY_MISSION",
+    "ORG",
+    "ROBOTS",
+    "UAV1",
+    "UAV2",
+    "USV1",
+    "Scenario",
+    "actor",
+    "case_study",
+]

@@ -15,6 +15,7 @@ from chain.model import Tx
 from flotilla.cluster import EXAMPLES, Cluster, eventually, json_of
 from flotilla.config import RobotConfig, load_config
 from flotilla.demo import PAPER_ALLOCATION, iter_sse, run_case_study, wait_final
+from tests.scenario import CASE_STUDY_MISSION
 
 TIMEOUT = 60
 
@@ -105,15 +106,7 @@ def test_a_robot_shared_after_the_auction_began_catches_up_and_takes_part(
         interval=0.2,
         what="share",
     )
-    mission = {
-        "regions": {"regionA": [0, 0], "regionB": [40, 10]},
-        "roles": {"mapper": ["fly", "camera"], "collector": ["sail", "waterCollector"]},
-        "tasks": [
-            {"id": "t1", "name": "collectWater", "region": "regionA", "role": "collector"},
-            {"id": "t2", "name": "takeImage", "region": "regionA", "role": "mapper"},
-            {"id": "t3", "name": "takeImage", "region": "regionB", "role": "mapper"},
-        ],
-    }
+    mission = CASE_STUDY_MISSION
     json_of(org.post(f"/chains/{chain_id}/mission", json=mission))
     without_usv1 = Cluster(flooding.base, flooding.token)
     without_usv1.daemons = {k: v for k, v in flooding.daemons.items() if k != "USV1"}

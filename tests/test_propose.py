@@ -14,12 +14,20 @@ from alloc.market import Committed, SubmitTxs
 from alloc.optimum import solve_optimum
 from alloc.problem import Problem
 from alloc.propose import Proposer, Solve, Solved, get_rank
-from alloc.simulation import Simulation, setup_chain, simulate, true_value
+from alloc.simulation import Simulation, simulate, true_value
 from alloc.utility import RobotProfile
 from chain.exceptions import InvalidTransaction
-from chain.rules import apply_tx
+from chain.rules import apply_block, apply_tx, genesis_state
 from chain.structure import validate_assignment
-from tests.scenario import CASE_STUDY_PROFILES, ROBOTS, UAV1, UAV2, USV1, case_study
+from tests.scenario import (
+    CASE_STUDY_MISSION,
+    CASE_STUDY_PROFILES,
+    ROBOTS,
+    UAV1,
+    UAV2,
+    USV1,
+    case_study,
+)
 from tests.strategies import ROLES, task_trees
 
 DECLARED = {
@@ -216,7 +224,9 @@ def test_market_always_ends_on_a_valid_allocation(instance: tuple, rng: random.R
         cut = rng.randint(1, len(batches))
         return [[t for b in batches[:cut] for t in b], [t for b in batches[cut:] for t in b]]
 
-    result = simulate(mission, robots, "market", reorder=reorder)
+    sim = Simulation(mission, robots, "market", reorder=reorder)
+    sim.run()
+    result = sim.result()
     assert result.status == "final"
     state = result.state
     validate_assignment(state.tasks, result.assignments)
@@ -226,22 +236,16 @@ def test_market_always_ends_on_a_valid_allocation(instance: tuple, rng: random.R
         load[robot] = load.get(robot, 0) + 1
     assert all(load[r] <= profiles[r].max_tasks for r in load)
     assert result.value_milli == true_value(state, profiles, result.assignments)
-    # the same chain, replayed, gives every peer the same allocation
-    log = setup_chain(mission, robots, "market")
-    assert compute_allocation(state).assignments == result.assignments
-    assert log.state.chain_id == state.chain_id
+    # the same chain, replayed from its genesis as another peer would, gives the same allocation
+    replay = genesis_state(sim.log.genesis)
+    for block in sim.log.blocks:
+        replay = apply_block(replay, block)
+    assert replay.state_root == state.state_root
+    assert compute_allocation(replay) == compute_allocation(state)
 
 
 def test_the_case_study_under_the_default_strategy() -> None:
-    mission = {
-        "regions": {"regionA": [0, 0], "regionB": [40, 10]},
-        "roles": {"mapper": ["fly", "camera"], "collector": ["sail", "waterCollector"]},
-        "tasks": [
-            {"id": "t1", "name": "collectWater", "region": "regionA", "role": "collector"},
-            {"id": "t2", "name": "takeImage", "region": "regionA", "role": "mapper"},
-            {"id": "t3", "name": "takeImage", "region": "regionB", "role": "mapper"},
-        ],
-    }
+    mission = CASE_STUDY_MISSION
     result = simulate(mission, list(CASE_STUDY_PROFILES.values()))
     assert result.assignments == {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}
     assert result.value_milli == 13000
