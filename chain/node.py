@@ -671,7 +671,10 @@ class Node:
             return
         proposal = build_block(state, candidates, self.signer, timestamp_ms=self.clock_ms())
         for tx, reason in proposal.rejected:
-            rep.mempool.pop((tx.sender, tx.seq), None)
+            # The sender drops its later transactions too and re-signs from this sequence
+            # number on, so those still waiting here are obsolete.
+            for key in [k for k in rep.mempool if k[0] == tx.sender and k[1] >= tx.seq]:
+                del rep.mempool[key]
             self._reject("tx", f"{tx.sender}#{tx.seq} left out of block: {reason}")
         if proposal.block.block.txs:
             self._commit(rep, proposal.block, proposal.state)

@@ -27,6 +27,7 @@ from typing import Any
 import httpx
 
 from alloc.allocation import compute_allocation, get_provisional
+from alloc.greedy import solve_greedy
 from alloc.market import Allocator, Committed, ProfileChanged, SubmitTxs
 from alloc.optimum import solve_optimum
 from alloc.problem import Problem
@@ -207,16 +208,21 @@ class RobotAgent:
                 self.node.spawn(self._solve(rep.local_id, effect.problem))
 
     async def _solve(self, local_id: str, problem: Problem) -> None:
-        solution = await asyncio.to_thread(solve_optimum, problem)
+        try:
+            solution = await asyncio.to_thread(solve_optimum, problem)
+            assignments = solution.assignments
+            self.log.info(
+                "solved %s: value %d (%s)", local_id, solution.value_milli,
+                "optimal" if solution.optimal else "best found",
+            )  # fmt: skip
+        except Exception:  # the solver failed: fall back, never leave the allocator waiting
+            self.log.exception("solver failed on %s; using the greedy allocation", local_id)
+            assignments = solve_greedy(problem)
         rep = self.node.replicas.get(local_id)
         alloc = self.allocators.get(local_id)
         if rep is None or alloc is None:
             return
-        self.log.info(
-            "solved %s: value %d (%s)", local_id, solution.value_milli,
-            "optimal" if solution.optimal else "best found",
-        )  # fmt: skip
-        self._execute(rep, alloc.on_event(Solved(problem.key, solution.assignments)))
+        self._execute(rep, alloc.on_event(Solved(problem.key, assignments)))
 
     def held(self) -> dict[str, list[str]]:
         out: dict[str, list[str]] = {}
