@@ -57,6 +57,7 @@ class RobotAgent:
         self.hook = hook or HookConfig()
         self.listeners: set[asyncio.Queue[dict[str, Any]]] = set()
         self.desires: dict[str, tuple[str, tuple[str, ...]]] = {}  # chain -> (status, tasks)
+        self._hook_queue: asyncio.Queue[dict[str, Any]] | None = None
         node.commit_hooks.append(self.on_commit)
         if publish_status:
             node.status_provider = self.status
@@ -132,7 +133,22 @@ class RobotAgent:
             except asyncio.QueueFull:
                 self.listeners.discard(queue)
         if self.hook.command or self.hook.url:
-            self.node.spawn(self._run_hook(event))
+            if self._hook_queue is None:
+                self._hook_queue = asyncio.Queue(maxsize=1000)
+                self.node.spawn(self._hook_worker(self._hook_queue))
+            try:
+                self._hook_queue.put_nowait(event)
+            except asyncio.QueueFull:
+                self.log.warning("hook is %d changes behind; dropping one", 1000)
+
+    async def _hook_worker(self, queue: asyncio.Queue[dict[str, Any]]) -> None:
+        # One change at a time, in order: the robot's software sees the last state last.
+        while True:
+            event = await queue.get()
+            try:
+                await self._run_hook(event)
+            except Exception:  # a broken hook must not stop the next ones
+                self.log.exception("hook failed")
 
     async def _run_hook(self, event: dict[str, Any]) -> None:
         data = json.dumps(event).encode()
