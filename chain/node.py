@@ -64,6 +64,7 @@ from chain.model import (
 )
 from chain.payloads import validate_payload_shape
 from chain.rules import (
+    MAX_BLOCK_BYTES,
     Admission,
     admit_tx,
     apply_block,
@@ -81,7 +82,6 @@ from chain.transport import ZenohTransport
 
 PREFIX = "flotilla/v1"
 MAX_TX_BYTES = 256 * 1024
-MAX_BLOCK_BYTES = 8 * 1024 * 1024
 MAX_SMALL_BYTES = 64 * 1024
 MAX_MEMPOOL = 10_000
 CATCH_UP_BATCH = 64
@@ -465,6 +465,11 @@ class Node:
         for i, payload in enumerate(payloads):
             validate_payload_shape(payload)
             tx = sign_tx(self.signer, rep.chain_id, seq + 1 + i, payload)
+            size = len(encode(tx.to_json()))
+            if size > MAX_TX_BYTES:
+                raise InvalidTransaction(
+                    f"transaction of {size} bytes exceeds the {MAX_TX_BYTES} peers accept"
+                )
             try:
                 projected = apply_tx(projected, tx, projected.height + 1)
             except InvalidTransaction as exc:

@@ -23,7 +23,7 @@ from enum import Enum
 from typing import Any
 
 from chain.crypto import Signer, verify
-from chain.encoding import TAG_VOTE, hash_value, merkle_root, sign_input
+from chain.encoding import TAG_VOTE, encode, hash_value, merkle_root, sign_input
 from chain.exceptions import EncodingError, InvalidBlock, InvalidSignature, InvalidTransaction
 from chain.model import (
     KIND_ORGANISATION,
@@ -56,6 +56,8 @@ from chain.payloads import (
 from chain.structure import evaluate_proposal, get_units
 
 MAX_TXS_PER_BLOCK = 1000
+MAX_BLOCK_BYTES = 8 * 1024 * 1024  # what every peer accepts on the wire
+BLOCK_TX_BYTES = MAX_BLOCK_BYTES - 64 * 1024  # room left for the header and the certificate
 MAX_SEQ_AHEAD = 64
 
 
@@ -505,23 +507,29 @@ def build_block(
 ) -> Proposal:
     """Order valid candidates into the next block, signed by ``signer`` (the proposer).
 
-    Candidates are applied in order; one that fails is left out and reported. The block
-    timestamp is at least the parent's plus one."""
+    Candidates are applied in order; one that fails is left out and reported; the block
+    stops short of ``MAX_TXS_PER_BLOCK`` transactions and ``BLOCK_TX_BYTES`` bytes (the rest
+    waits for the next). The block timestamp is at least the parent's plus one."""
     height = state.height + 1
     if get_proposer(state.validators, height, 0) != signer.name:
         raise InvalidBlock(f"{signer.name} is not the proposer at height {height}")
     draft = _Draft.of(state, height)
     included: list[Tx] = []
     rejected: list[tuple[Tx, str]] = []
+    size = 0
     for tx in candidates:
         if len(included) >= MAX_TXS_PER_BLOCK:
             break
+        tx_bytes = len(encode(tx.to_json()))
+        if size + tx_bytes > BLOCK_TX_BYTES:
+            break  # the rest waits for the next block: a block no peer accepts helps nobody
         try:
             _apply_tx(draft, tx)
         except InvalidTransaction as exc:
             rejected.append((tx, str(exc)))
             continue
         included.append(tx)
+        size += tx_bytes
     ts = max(timestamp_ms, state.head_timestamp_ms + 1)
     after = draft.freeze(ZERO_HASH, ts, ZERO_HASH)
     header = BlockHeader(

@@ -273,3 +273,17 @@ async def test_sharing_with_an_unreachable_robot_is_404(org: httpx.AsyncClient) 
         f"/chains/{chain_id}/share", json={"members": [{"name": "x", "key": "zz"}]}, headers=AUTH
     )
     assert bad.status_code == 422
+
+
+async def test_a_transaction_too_big_for_the_wire_is_refused(org: httpx.AsyncClient) -> None:
+    chain_id = await new_chain(org)
+    notes = [{"payload": {"kind": "note", "data": "x" * 16_000}}]
+    assert (await org.post(f"/chains/{chain_id}/transactions", json=notes, headers=AUTH)).status_code == 202
+    leaves = [
+        {"id": f"{'a' * 55}{i:05d}", "name": "b" * 64, "type": "AT", "region": "c" * 64, "role": "d" * 64, "reward_milli": 0}
+        for i in range(1500)
+    ]  # a well-formed task tree of about 450 KB
+    big = {"kind": "task", "task": {"id": "big", "name": "n", "type": "CM", "subtasks": leaves}}
+    r = await org.post(f"/chains/{chain_id}/transactions", json={"payload": big}, headers=AUTH)
+    assert r.status_code == 422
+    assert "peers accept" in r.json()["detail"]

@@ -256,3 +256,20 @@ def test_any_changed_field_of_a_committed_block_is_rejected(data: st.DataObject)
     else:
         raise AssertionError(f"a block with {path} = {value!r} was accepted")
     assert sc.state.to_json() == before
+
+
+def test_blocks_stay_under_the_size_every_peer_accepts() -> None:
+    from chain.encoding import encode
+    from chain.rules import MAX_BLOCK_BYTES
+
+    sc = case_study()
+    blob = "x" * 15_000
+    txs = [sc.tx(ORG, {"kind": "note", "data": blob}) for _ in range(600)]  # ≈ 9 MB in all
+    first = build_block(sc.state, txs, ORG, timestamp_ms=sc.clock + 10)
+    assert 0 < len(first.block.block.txs) < 600
+    assert first.rejected == ()
+    assert len(encode(first.block.to_json())) <= MAX_BLOCK_BYTES
+    state = apply_block(sc.state, first.block)
+    rest = txs[len(first.block.block.txs) :]
+    second = build_block(state, rest, ORG, timestamp_ms=sc.clock + 20)
+    assert len(second.block.block.txs) == len(rest)
