@@ -14,13 +14,13 @@ import secrets
 from collections.abc import AsyncIterator
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request
+from fastapi import APIRouter, Depends, FastAPI, HTTPException, Path, Query, Request
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from sse_starlette.sse import EventSourceResponse
 
 from alloc.allocation import compute_allocation
-from chain.encoding import from_milli
+from chain.encoding import MAX_INT, from_milli
 from chain.exceptions import (
     ChainError,
     Conflict,
@@ -316,15 +316,15 @@ def controller_router() -> APIRouter:
     async def blocks(
         chain_id: str,
         node: NodeDep,
-        start: Annotated[int, Query(alias="from", ge=0)] = 0,
+        start: Annotated[int, Query(alias="from", ge=0, le=MAX_INT)] = 0,
         limit: Annotated[int, Query(ge=1, le=500)] = 100,
     ) -> list[dict[str, Any]]:
         return node.read_blocks(node.replica(chain_id), start, limit)
 
     @r.get("/chains/{chain_id}/blocks/{height}", summary="Read one block")
-    async def block(chain_id: str, height: int, node: NodeDep) -> dict[str, Any]:
-        if height < 0:
-            raise HTTPException(422, detail="height must be >= 0")
+    async def block(
+        chain_id: str, height: Annotated[int, Path(ge=0, le=MAX_INT)], node: NodeDep
+    ) -> dict[str, Any]:
         return node.read_block(node.replica(chain_id), height)
 
     @r.get("/chains/{chain_id}/transactions/{tx_id}", summary="Read one transaction")
@@ -336,7 +336,7 @@ def controller_router() -> APIRouter:
         chain_id: str,
         request: Request,
         node: NodeDep,
-        start: Annotated[int | None, Query(alias="from", ge=0)] = None,
+        start: Annotated[int | None, Query(alias="from", ge=0, le=MAX_INT)] = None,
     ) -> EventSourceResponse:
         """One event per committed transaction and block. With ``from=<height>`` the stream
         first replays the committed blocks from that height, so a client that reconnects

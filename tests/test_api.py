@@ -249,6 +249,10 @@ async def test_reads_of_missing_blocks_and_transactions_are_404(org: httpx.Async
     assert (await org.get(f"/chains/{chain_id}/blocks/-1")).status_code == 422
     assert (await org.get(f"/chains/{chain_id}/blocks?from=-3")).status_code == 422
     assert (await org.get(f"/chains/{chain_id}/transactions/abc")).status_code == 404
+    # found by schemathesis: heights beyond SQLite's integers were a 500
+    assert (await org.get(f"/chains/{chain_id}/blocks/{2**70}")).status_code == 422
+    assert (await org.get(f"/chains/{chain_id}/blocks?from={2**70}")).status_code == 422
+    assert (await org.get(f"/chains/{chain_id}/blocks?from={2**53 - 1}")).json() == []
 
 
 async def test_create_chain_validation(org: httpx.AsyncClient) -> None:
@@ -278,9 +282,18 @@ async def test_sharing_with_an_unreachable_robot_is_404(org: httpx.AsyncClient) 
 async def test_a_transaction_too_big_for_the_wire_is_refused(org: httpx.AsyncClient) -> None:
     chain_id = await new_chain(org)
     notes = [{"payload": {"kind": "note", "data": "x" * 16_000}}]
-    assert (await org.post(f"/chains/{chain_id}/transactions", json=notes, headers=AUTH)).status_code == 202
+    assert (
+        await org.post(f"/chains/{chain_id}/transactions", json=notes, headers=AUTH)
+    ).status_code == 202
     leaves = [
-        {"id": f"{'a' * 55}{i:05d}", "name": "b" * 64, "type": "AT", "region": "c" * 64, "role": "d" * 64, "reward_milli": 0}
+        {
+            "id": f"{'a' * 55}{i:05d}",
+            "name": "b" * 64,
+            "type": "AT",
+            "region": "c" * 64,
+            "role": "d" * 64,
+            "reward_milli": 0,
+        }
         for i in range(1500)
     ]  # a well-formed task tree of about 450 KB
     big = {"kind": "task", "task": {"id": "big", "name": "n", "type": "CM", "subtasks": leaves}}
