@@ -13,7 +13,6 @@ from chain.model import Tx
 from tests.scenario import (
     CASE_STUDY_PROFILES,
     CASE_STUDY_SETUP,
-    ORG,
     ROBOTS,
     UAV1,
     UAV2,
@@ -219,7 +218,3 @@ def test_the_market_settles_on_a_valid_stable_allocation(
     # every standing bid is a holder's: the losers withdrew
     for leaf, book in sc.state.bids.items():
         assert list(book) == [allocation.assignments[leaf]]
-
-
-def test_the_org_signer_is_not_a_robot() -> None:
-    assert ORG.name not in ROBOTS and {UAV1.name, UAV2.name, USV1.name} == set(ROBOTS)

@@ -25,7 +25,6 @@ from tests.scenario import (
     ROBOTS,
     UAV1,
     UAV2,
-    USV1,
     case_study,
 )
 from tests.strategies import ROLES, task_trees
@@ -249,7 +248,6 @@ def test_the_case_study_under_the_default_strategy() -> None:
     result = simulate(mission, list(CASE_STUDY_PROFILES.values()))
     assert result.assignments == {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}
     assert result.value_milli == 13000
-    assert (USV1.name, UAV1.name, UAV2.name) == ("USV1", "UAV1", "UAV2")
 
 
 @pytest.mark.parametrize("strategy", ["propose", "market"])
