@@ -97,13 +97,15 @@ def test_json_logs_name_the_peer(tmp_path: Path) -> None:
     import json
     import secrets
 
+    import httpx
+
     from flotilla.cluster import Cluster
 
     cluster = Cluster(tmp_path, secrets.token_urlsafe(8))
     org = cluster.add("org", "orgd", EXAMPLES / "org.toml")
     org.extra_args = ["--log-format", "json"]
     with cluster.running():
-        pass
+        assert httpx.get(f"{org.url}/health").json()["name"] == "org"
     lines = [json.loads(line) for line in org.logs().splitlines() if line.startswith("{")]
     assert lines, org.logs()
     assert all(entry["peer"] == "org" for entry in lines)
