@@ -69,11 +69,6 @@ def get_provisional(state: ChainState) -> dict[str, str]:
     return out
 
 
-def get_assignments(state: ChainState) -> dict[str, str]:
-    """The valid allocation: whole roots only, every structural rule kept."""
-    return complete_roots(state.tasks, get_provisional(state))
-
-
 def get_leaf_values(state: ChainState, assignments: dict[str, str]) -> dict[str, int]:
     if state.strategy == "propose":
         return {

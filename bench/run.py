@@ -19,13 +19,13 @@ from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 
+from alloc.simulation import Simulation
 from chain.crypto import verify
 from chain.model import Tx
 from chain.rules import apply_block, build_block, sign_tx
 from flotilla.cluster import flooding_cluster
 from flotilla.demo import run_case_study
-from tests.scenario import CASE_STUDY_PROFILES, ORG, ROBOTS, actor, case_study
-from tests.test_market import run_market
+from tests.scenario import CASE_STUDY_MISSION, CASE_STUDY_PROFILES, ORG, actor, case_study
 
 
 def timed(fn: Callable[[], object], repeat: int) -> float:
@@ -71,9 +71,9 @@ def bench_case_study(runs: int) -> None:
     print(f"\n2. the paper's case study, tasks posted -> final everywhere ({runs} runs)")
     memory = []
     for _ in range(runs):
-        sc = case_study()
+        sim = Simulation(CASE_STUDY_MISSION, list(CASE_STUDY_PROFILES.values()), "market")
         start = time.perf_counter()
-        run_market(sc, CASE_STUDY_PROFILES, ROBOTS)
+        sim.run()
         memory.append(time.perf_counter() - start)
     real, chain = [], []
     for _ in range(runs):

@@ -436,12 +436,6 @@ class ChainState:
     def robots(self) -> list[str]:
         return sorted(n for n, m in self.members.items() if m.kind == KIND_ROBOT)
 
-    def node_ids(self) -> set[str]:
-        ids: set[str] = set()
-        for task in self.tasks.values():
-            ids.update(n.id for n in task.walk())
-        return ids
-
     def to_json(self) -> dict[str, JsonValue]:
         """Everything the state root commits to (the head hash excepted: it names the block
         whose header carries the root)."""

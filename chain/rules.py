@@ -94,21 +94,25 @@ def make_genesis(
         raise InvalidTransaction(f"strategy must be one of {list(STRATEGIES)}")
     creator = Member(signer.name, signer.public_key, KIND_ORGANISATION)
     genesis = Genesis(name, creator, (signer.name,), created_ms, nonce, strategy)
+    return _seal(signer, Block(compute_genesis_header(genesis), (), genesis))
+
+
+def compute_genesis_header(genesis: Genesis) -> BlockHeader:
+    """The one header a genesis can have: everything in it follows from the genesis."""
     state = _empty_state(genesis)
-    header = BlockHeader(
+    return BlockHeader(
         version=PROTOCOL_VERSION,
         chain_id=genesis.chain_id,
         height=0,
         round=0,
         parent=ZERO_HASH,
-        timestamp_ms=created_ms,
-        proposer=signer.name,
+        timestamp_ms=genesis.created_ms,
+        proposer=genesis.creator.name,
         validators_hash=compute_validators_hash(state.members, genesis.validators),
         tx_root=hash_value(genesis.to_json()),
         state_root=state.state_root,
         parent_commit=ZERO_HASH,
     )
-    return _seal(signer, Block(header, (), genesis))
 
 
 def _empty_state(genesis: Genesis) -> ChainState:
@@ -136,23 +140,10 @@ def validate_genesis(cblock: CommittedBlock, chain_id: str) -> None:
         raise InvalidBlock("only single-validator chains (the creator) are supported")
     if genesis.creator.kind != KIND_ORGANISATION:
         raise InvalidBlock("the creator of a chain is an organisation")
-    state = _empty_state(genesis)
-    expected = BlockHeader(
-        PROTOCOL_VERSION,
-        chain_id,
-        0,
-        0,
-        ZERO_HASH,
-        genesis.created_ms,
-        genesis.creator.name,
-        compute_validators_hash(state.members, genesis.validators),
-        hash_value(genesis.to_json()),
-        state.state_root,
-        ZERO_HASH,
-    )
-    if block.header != expected:
+    if block.header != compute_genesis_header(genesis):
         raise InvalidBlock("genesis header does not match its genesis")
-    validate_commit(state.members, genesis.validators, chain_id, block, cblock.commit)
+    members = _empty_state(genesis).members
+    validate_commit(members, genesis.validators, chain_id, block, cblock.commit)
 
 
 def genesis_state(cblock: CommittedBlock) -> ChainState:

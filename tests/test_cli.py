@@ -10,7 +10,7 @@ from pathlib import Path
 
 from cryptography import x509
 
-from flotilla.cluster import CASE_STUDY_ROBOTS, EXAMPLES, Cluster, free_port
+from flotilla.cluster import CASE_STUDY_ROBOTS, EXAMPLES, Cluster, eventually, free_port
 from flotilla.demo import PAPER_ALLOCATION
 
 FLOTILLA = [str(Path(sys.executable).parent / "flotilla")]
@@ -147,8 +147,8 @@ def test_daemons_talk_over_zenoh_tls(tmp_path: Path) -> None:
         shared = cli("chains", "share", chain_id, "USV1", "--wait", "30", url=url, token=token)
         assert shared.returncode == 0, shared.stderr
         usv1 = cluster.daemons["USV1"].url
-        for _ in range(100):
-            if cli("chains", "show", chain_id, url=usv1).returncode == 0:
-                break
-        assert '"member": true' in cli("chains", "show", chain_id, url=usv1).stdout
+        eventually(
+            lambda: '"member": true' in cli("chains", "show", chain_id, url=usv1).stdout,
+            timeout=60, interval=0.2, what="USV1 to join over TLS",
+        )  # fmt: skip
     assert "tls/localhost" in " ".join(cluster.daemons["USV1"].command())

@@ -24,6 +24,8 @@ import jsonschema
 import pytest
 import yaml
 
+from flotilla.cluster import eventually
+
 ROOT = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
 COMPOSE = yaml.safe_load((ROOT / "compose.yaml").read_text())
@@ -151,9 +153,10 @@ def test_the_compose_topology_runs_the_case_study_across_namespaces(
                 env=env, capture_output=True, text=True, timeout=90, check=False,
             )  # fmt: skip
 
-        for _ in range(200):  # the daemons start; the operator polls the API by service name
-            if operator("chains").returncode == 0:
-                break
+        # the daemons start; the operator polls the API by service name
+        eventually(
+            lambda: operator("chains").returncode == 0, timeout=60, interval=0.2, what="orgd's API"
+        )
         created = operator("chains", "create", "bcTaskAlloc1", "--strategy", "market")
         assert created.returncode == 0, created.stderr + (tmp_path / "org.log").read_text()
         shared = operator("chains", "share", "bcTaskAlloc1", "USV1", "UAV1", "UAV2", "--wait", "60")
