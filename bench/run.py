@@ -19,13 +19,14 @@ from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 
+from alloc.case_study import CASE_STUDY_MISSION, CASE_STUDY_PROFILES, case_study_log
 from alloc.simulation import Simulation
 from chain.crypto import verify
+from chain.memory import actor
 from chain.model import Tx
 from chain.rules import apply_block, build_block, sign_tx
 from flotilla.cluster import flooding_cluster
 from flotilla.demo import run_case_study
-from tests.scenario import CASE_STUDY_MISSION, CASE_STUDY_PROFILES, ORG, actor, case_study
 
 
 def timed(fn: Callable[[], object], repeat: int) -> float:
@@ -46,7 +47,7 @@ def bench_blocks(sizes: list[int], repeat: int) -> None:
     print("1. verify and apply one block of N bids (median of", repeat, "runs)")
     print(f"{'N':>6} {'apply_block ms':>15} {'sigs only ms':>13} {'µs/tx':>8} {'overhead':>9}")
     for n in sizes:
-        sc = case_study()
+        sc = case_study_log()
         robots = [actor(f"R{i}") for i in range(n)]
         sc.share(*robots)
         txs = [
@@ -58,7 +59,7 @@ def bench_blocks(sizes: list[int], repeat: int) -> None:
             )
             for i, r in enumerate(robots)
         ]
-        block = build_block(sc.state, txs, ORG, timestamp_ms=sc.clock + 10).block
+        block = build_block(sc.state, txs, sc.org, timestamp_ms=sc.clock + 10).block
         apply_s = timed(partial(apply_block, sc.state, block), repeat)
         keys = {r.name: r.public_key for r in robots}
         sigs_s = timed(partial(verify_all, keys, txs), repeat)

@@ -1,21 +1,335 @@
-"""An in-memory ordered log: the chain rules without network or disk.
+"""Everything in memory: the twins of the store and the transport, and an ordered log.
 
-``MemoryLog`` plays the validator: it signs transactions for named actors with their next
-sequence numbers and orders them into blocks with the real ``build_block`` and
-``apply_block``. Keys are derived from the actors' names (``actor``), so a run is exactly
-reproducible. The simulator and the pure-logic tests drive the allocation mechanism over
-it; the daemons run the same rules over Zenoh and SQLite.
+- ``MemoryStore`` keeps what ``chain.store.SqliteStore`` keeps, in dicts. It outlives the
+  node that uses it, so a simulated crash loses only what the node held in memory; writes
+  can be made to fail (``fail_writes``), as a full disk does.
+- ``MemoryNetwork`` connects ``MemoryTransport``s in one process. Nothing is delivered at
+  once: every sample, query and reply is handed to a ``Scheduler`` with a delay that a
+  ``Links`` policy chooses (no delay; or the simulator's seeded delays, losses, duplicates
+  and partitions). Each delivery names the daemon it runs on (``owner``), so a simulator
+  can hold a frozen daemon's work back and discard a crashed one's. Liveliness tokens are
+  seen by every daemon the links say can reach their owner (``refresh`` after a change).
+- ``MemoryLog`` plays the validator for the allocation simulator and the pure-logic tests:
+  it signs transactions for named actors with their next sequence numbers and orders them
+  into blocks with the real ``build_block`` and ``apply_block``. Keys are derived from the
+  actors' names (``actor``), so a run is exactly reproducible.
+
+Nothing here reads a clock or draws a random number: time and chance are the scheduler's
+and the links' (arguments), so a simulation replays exactly from its seed.
 """
 
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 from chain.crypto import Signer
+from chain.exceptions import StorageError
 from chain.model import ChainState, CommittedBlock, Tx
 from chain.rules import apply_block, build_block, genesis_state, make_genesis, sign_tx
+from chain.transport import LivelinessHandler, QueryHandler, RepliesHandler, SampleHandler
+from chain.wire import key_intersects, parse_parameters
+
+# --- the store ---------------------------------------------------------------------------
+
+
+@dataclass
+class MemoryStore:
+    """A ``BlockStore`` in dicts."""
+
+    meta: dict[str, dict[str, Any]] = field(default_factory=dict)
+    rows: dict[str, dict[int, tuple[str, bytes]]] = field(default_factory=dict)
+    log: dict[tuple[str, int], list[bytes]] = field(default_factory=dict)
+    kv: dict[str, str] = field(default_factory=dict)
+    fail_writes: bool = False
+    closed: bool = False
+
+    def _write(self) -> None:
+        if self.closed:
+            raise StorageError("store is closed")
+        if self.fail_writes:
+            raise StorageError("database or disk is full")
+
+    def put_chain(self, local_id: str, meta: dict[str, Any]) -> None:
+        self._write()
+        self.meta[local_id] = dict(meta)
+
+    def chains(self) -> dict[str, dict[str, Any]]:
+        return {k: dict(v) for k, v in sorted(self.meta.items())}
+
+    def delete_chain(self, local_id: str) -> None:
+        self._write()
+        self.meta.pop(local_id, None)
+        self.rows.pop(local_id, None)
+        for key in [k for k in self.log if k[0] == local_id]:
+            del self.log[key]
+
+    def put_block(self, local_id: str, height: int, block_hash: str, data: bytes) -> None:
+        self._write()
+        rows = self.rows.setdefault(local_id, {})
+        if height in rows:
+            raise StorageError(f"UNIQUE constraint failed: block {height} of {local_id}")
+        rows[height] = (block_hash, bytes(data))
+
+    def blocks(self, local_id: str, start: int = 0, limit: int = -1) -> list[bytes]:
+        rows = self.rows.get(local_id, {})
+        out = [rows[h][1] for h in sorted(rows) if h >= start]
+        return out if limit < 0 else out[:limit]
+
+    def copy_blocks(self, source: str, target: str) -> None:
+        self._write()
+        rows = self.rows.setdefault(target, {})
+        clash = set(rows) & set(self.rows.get(source, {}))
+        if clash:
+            raise StorageError(f"UNIQUE constraint failed: block {min(clash)} of {target}")
+        rows.update(self.rows.get(source, {}))
+
+    def append_wal(self, local_id: str, height: int, records: list[bytes]) -> None:
+        self._write()
+        self.log.setdefault((local_id, height), []).extend(bytes(r) for r in records)
+
+    def wal(self, local_id: str, height: int) -> list[bytes]:
+        return list(self.log.get((local_id, height), []))
+
+    def prune_wal(self, local_id: str, below: int) -> None:
+        self._write()
+        for key in [k for k in self.log if k[0] == local_id and k[1] < below]:
+            del self.log[key]
+
+    def get(self, key: str) -> str | None:
+        return self.kv.get(key)
+
+    def set(self, key: str, value: str) -> None:
+        self._write()
+        self.kv[key] = value
+
+    def close(self) -> None:
+        self.closed = True
+
+    def reopen(self) -> MemoryStore:
+        """The same data, as a restarted daemon finds it."""
+        self.closed = False
+        return self
+
+
+# --- the network -------------------------------------------------------------------------
+
+
+class Scheduler(Protocol):
+    def call_later(self, delay_ms: int, fn: Callable[[], None], *, owner: str | None) -> None:
+        """Run ``fn`` after ``delay_ms`` on the thread of daemon ``owner``."""
+
+
+class Links(Protocol):
+    def delays(self, src: str, dst: str) -> list[int]:
+        """Delays of the copies of one message from ``src`` to ``dst``: [] when it is
+        lost, several when it is duplicated."""
+
+    def reachable(self, a: str, b: str) -> bool:
+        """Whether ``a`` and ``b`` see each other (liveliness, queries)."""
+
+
+class PerfectLinks:
+    def delays(self, src: str, dst: str) -> list[int]:
+        return [0]
+
+    def reachable(self, a: str, b: str) -> bool:
+        return True
+
+
+@dataclass
+class _Query:
+    on_replies: RepliesHandler
+    replies: list[tuple[str, bytes]] = field(default_factory=list)
+    waiting: int = 0
+    done: bool = False
+
+
+class MemoryNetwork:
+    def __init__(self, scheduler: Scheduler, links: Links | None = None) -> None:
+        self.scheduler = scheduler
+        self.links: Links = links or PerfectLinks()
+        self.transports: dict[str, MemoryTransport] = {}
+        self.sent = 0
+
+    def attach(self, name: str) -> MemoryTransport:
+        old = self.transports.get(name)
+        if old is not None:
+            old.close()
+        transport = MemoryTransport(self, name)
+        self.transports[name] = transport
+        return transport
+
+    def _peers(self) -> list[MemoryTransport]:
+        return [self.transports[n] for n in sorted(self.transports)]
+
+    def _copies(self, src: str, dst: str) -> list[int]:
+        return [0] if src == dst else self.links.delays(src, dst)
+
+    def _later(self, delay: int, fn: Callable[[], None], owner: str) -> None:
+        self.scheduler.call_later(delay, fn, owner=owner)
+
+    def publish(self, src: MemoryTransport, key: str, data: bytes) -> None:
+        for dst in self._peers():
+            handlers = [h for expr, h in dst.subscriptions if key_intersects(expr, key)]
+            if not handlers:
+                continue
+            for delay in self._copies(src.name, dst.name):
+                self.sent += 1
+                self._later(delay, _deliver(dst, handlers, key, data), dst.name)
+
+    def query(
+        self, src: MemoryTransport, selector: str, on_replies: RepliesHandler, timeout_ms: int
+    ) -> None:
+        expr, _, text = selector.partition("?")
+        params = parse_parameters(text)
+        pending = _Query(on_replies)
+        targets = []
+        for dst in self._peers():
+            if dst is not src and not self.links.reachable(src.name, dst.name):
+                continue
+            for queryable_expr, handler in dst.queryables:
+                if key_intersects(queryable_expr, expr):
+                    targets.append((dst, handler))
+        pending.waiting = len(targets)
+
+        def finish() -> None:
+            if not pending.done:
+                pending.done = True
+                pending.on_replies(list(pending.replies))
+
+        for dst, handler in targets:
+            delays = self._copies(src.name, dst.name)
+            if not delays:
+                continue  # the query is lost: the timeout answers for this peer
+            self._later(delays[0], self._answer(src, dst, handler, expr, params, pending), dst.name)
+        if not targets:
+            self._later(0, finish, src.name)
+        self._later(timeout_ms, finish, src.name)
+
+    def _answer(
+        self,
+        src: MemoryTransport,
+        dst: MemoryTransport,
+        handler: QueryHandler,
+        expr: str,
+        params: dict[str, str],
+        pending: _Query,
+    ) -> Callable[[], None]:
+        def run() -> None:
+            if dst.closed:
+                return
+            replies = handler(expr, params)
+            delays = self._copies(dst.name, src.name)
+            if not delays:
+                return
+
+            def arrive() -> None:
+                if pending.done or src.closed:
+                    return
+                pending.replies.extend(replies)
+                pending.waiting -= 1
+                if pending.waiting == 0:
+                    pending.done = True
+                    pending.on_replies(list(pending.replies))
+
+            self._later(delays[0], arrive, src.name)
+
+        return run
+
+    def refresh(self) -> None:
+        """Tell every liveliness watcher what it can see now (after a change of links,
+        tokens or daemons)."""
+        for watcher in self._peers():
+            for expr, handler, seen in watcher.watchers:
+                now = {
+                    token
+                    for owner in self._peers()
+                    if owner is watcher or self.links.reachable(watcher.name, owner.name)
+                    for token in owner.tokens
+                    if key_intersects(expr, token)
+                }
+                for token in sorted(now - seen):
+                    self._later(0, _live(watcher, handler, token, True), watcher.name)
+                for token in sorted(seen - now):
+                    self._later(0, _live(watcher, handler, token, False), watcher.name)
+                seen.clear()
+                seen.update(now)
+
+
+def _deliver(
+    dst: MemoryTransport, handlers: list[SampleHandler], key: str, data: bytes
+) -> Callable[[], None]:
+    def run() -> None:
+        if not dst.closed:
+            for handler in handlers:
+                handler(key, data)
+
+    return run
+
+
+def _live(
+    dst: MemoryTransport, handler: LivelinessHandler, token: str, alive: bool
+) -> Callable[[], None]:
+    def run() -> None:
+        if not dst.closed:
+            handler(token, alive)
+
+    return run
+
+
+class MemoryTransport:
+    """One daemon's ``Transport`` on a ``MemoryNetwork``."""
+
+    def __init__(self, network: MemoryNetwork, name: str) -> None:
+        self.network = network
+        self.name = name
+        self.subscriptions: list[tuple[str, SampleHandler]] = []
+        self.queryables: list[tuple[str, QueryHandler]] = []
+        self.tokens: set[str] = set()
+        self.watchers: list[tuple[str, LivelinessHandler, set[str]]] = []
+        self.closed = False
+
+    def publish(self, key: str, data: bytes) -> None:
+        if not self.closed:
+            self.network.publish(self, key, data)
+
+    def subscribe(self, key_expr: str, handler: SampleHandler) -> None:
+        self.subscriptions.append((key_expr, handler))
+
+    def serve(self, key_expr: str, handler: QueryHandler) -> None:
+        self.queryables.append((key_expr, handler))
+
+    def query(self, selector: str, on_replies: RepliesHandler, *, timeout_ms: int) -> None:
+        if self.closed:
+            return
+        self.network.query(self, selector, on_replies, timeout_ms)
+
+    def declare_token(self, key: str) -> None:
+        self.tokens.add(key)
+        self.network.refresh()
+
+    def watch_liveliness(self, key_expr: str, handler: LivelinessHandler) -> None:
+        self.watchers.append((key_expr, handler, set()))
+        self.network.refresh()
+
+    def close(self) -> None:
+        """The daemon is gone (stopped or crashed): nothing more reaches it or leaves it."""
+        if self.closed:
+            return
+        self.closed = True
+        self.subscriptions.clear()
+        self.queryables.clear()
+        self.tokens.clear()
+        self.watchers.clear()
+        if self.network.transports.get(self.name) is self:
+            del self.network.transports[self.name]
+        self.network.refresh()
+
+
+# --- the ordered log ---------------------------------------------------------------------
 
 
 def actor(name: str) -> Signer:

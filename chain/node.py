@@ -1,48 +1,35 @@
-"""The blockchain controller of one daemon (paper section 3.3): the shell around the rules.
+"""The blockchain controller of one daemon (paper section 3.3): a thin shell around the rules.
 
-A ``Node`` owns the daemon's chains (``Replica``), its store and its transport. It carries
-out the controller actions (create, share, join, stop perceiving, delete, duplicate,
-insert transaction), replicates over Zenoh and emits percepts.
+A ``Node`` owns the daemon's chains (``Replica``) and carries out the controller actions
+(create, share, join, stop perceiving, delete, duplicate, insert transaction). It is
+driven by events and touches the world only through what it is given: a ``BlockStore``, a
+``Transport``, a ``Clock`` and a source of random bytes. So the same node runs in the
+daemons (SQLite, Zenoh, the asyncio loop) and in the simulator (all in memory, virtual
+time) unchanged. Every handler runs on one thread, one at a time.
 
 How a transaction travels: the sender signs it with its next sequence number, keeps it in
-its outbox and publishes it on ``flotilla/v1/chain/<id>/tx`` (again every second until it
-is committed). The validator admits it (``chain.rules.admit_tx``) into its mempool, orders
-what it has into a block (``build_block``), writes the block to disk, then publishes it on
-``.../block``. Every peer verifies a block (``apply_block``) before storing it. A peer that
-missed blocks (late join, restart, partition, lost message) fetches them by height from the
-others' queryables ``.../blocks/<peer>``; it does so when it joins, when a block arrives
-ahead of its head, when a peer appears, and every few seconds.
+its outbox and publishes it (again every second until it is committed). A validator
+admits it (``chain.rules.admit_tx``) into its mempool and orders what it has into a block
+(``build_block``), writes the block to disk, then publishes it. Every peer verifies a block
+(``apply_block``) before it stores it; one that missed blocks catches up (``chain.sync``).
+Percepts reach the layers above through ``observers``: ``(replica, block, live)`` after
+every block adopted; ``live`` is False while the store is reloaded and while the chain is
+not perceived (stopPerceivingBlockchain), so only bookkeeping follows then.
 
-Key expressions (``<id>`` a chain id, ``<name>`` a daemon name):
-    flotilla/v1/peer/<name>                signed peer card (name, public key, kind)
-    flotilla/v1/alive/<name>               liveliness token
-    flotilla/v1/invite/<robot>             an organisation's invitation, pushed
-    flotilla/v1/invites/<robot>/<org>      the same, pulled (queryable on the organisation)
-    flotilla/v1/chain/<id>/tx              transactions
-    flotilla/v1/chain/<id>/block           committed blocks
-    flotilla/v1/chain/<id>/blocks/<name>   catch-up by height: ?from=<h>;limit=<n>
-    flotilla/v1/status/<name>              a robot's signed status (capabilities, capacity,
-                                           position) for the operators' page, every 5 s
-
-Every message from the wire is decoded canonically, size-limited and verified; anything
-else is rejected, logged and counted in ``Node.metrics``, and the node keeps running.
+Every message from the wire is decoded by ``chain.wire`` and verified; anything else is
+rejected, logged and counted in ``Node.metrics``, and the node keeps running.
 """
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 import logging
-import secrets
-import time
 from collections import Counter
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
 from typing import Any
 
-from alloc.allocation import compute_allocation
-from chain.crypto import Signer, verify
-from chain.encoding import TAG_INVITE, TAG_PEER, TAG_STATUS, decode, encode, sign_input
+from chain.clock import Clock, Timer
+from chain.crypto import Signer
+from chain.encoding import encode
 from chain.exceptions import (
     ChainError,
     Conflict,
@@ -51,20 +38,15 @@ from chain.exceptions import (
     InvalidSignature,
     InvalidTransaction,
     NotFound,
+    StorageError,
     UnknownChain,
 )
-from chain.model import (
-    KIND_ORGANISATION,
-    KIND_ROBOT,
-    ChainState,
-    CommittedBlock,
-    Member,
-    Tx,
-    is_name,
-)
+from chain.invites import Invite, card_bytes, invite_bytes, parse_card, parse_invite, trusts
+from chain.model import KIND_ORGANISATION, KIND_ROBOT, ChainState, CommittedBlock, Member, Tx
+from chain.model import is_name as is_valid_name
 from chain.payloads import validate_payload_shape
+from chain.replica import Replica
 from chain.rules import (
-    MAX_BLOCK_BYTES,
     Admission,
     admit_tx,
     apply_block,
@@ -76,23 +58,32 @@ from chain.rules import (
     sign_tx,
     validate_commit,
 )
-from chain.store import SqliteStore
-from chain.terms import format_payload
-from chain.transport import ZenohTransport
+from chain.store import BlockStore
+from chain.sync import Done, Syncer
+from chain.transport import Transport
+from chain.wire import (
+    MAX_TX_BYTES,
+    PREFIX,
+    Kind,
+    chain_of_key,
+    decode_message,
+    key_alive,
+    key_chain,
+    key_invite,
+    key_invites,
+    key_peer,
+    last_part,
+)
 
-PREFIX = "flotilla/v1"
-MAX_TX_BYTES = 256 * 1024
-MAX_SMALL_BYTES = 64 * 1024
-MAX_MEMPOOL = 10_000
-CATCH_UP_BATCH = 64
-RESEND_AFTER_S = 1.0
-MAINTENANCE_EVERY_S = 1.0
-CATCH_UP_EVERY_S = 3.0
-STATUS_EVERY_S = 5.0
+RESEND_AFTER_MS = 1000
+TICK_MS = 1000
+CATCH_UP_EVERY_MS = 3000
 MAX_FUTURE_DRIFT_MS = 30_000
-BATCH_WINDOW_S = 0.005
+BATCH_WINDOW_MS = 5
 
 _log = logging.getLogger("flotilla.node")
+
+Observer = Callable[[Replica, CommittedBlock, bool], None]
 
 
 class PeerLog(logging.LoggerAdapter):  # type: ignore[type-arg]
@@ -104,90 +95,50 @@ class PeerLog(logging.LoggerAdapter):  # type: ignore[type-arg]
         return msg, kwargs
 
 
-@dataclass
-class Replica:
-    """One chain as this node holds it."""
-
-    local_id: str
-    state: ChainState
-    hashes: list[str]
-    perceiving: bool = True
-    private: bool = False
-    source: str | None = None
-    outbox: dict[int, tuple[Tx, float]] = field(default_factory=dict)
-    mempool: dict[tuple[str, int], Tx] = field(default_factory=dict)
-    lock: asyncio.Lock = field(default_factory=asyncio.Lock)
-    txs: dict[str, int] = field(default_factory=dict)  # tx id -> height
-    history: list[dict[str, Any]] = field(default_factory=list)  # allocation changes
-
-    @property
-    def chain_id(self) -> str:
-        return self.state.chain_id
-
-    def meta(self) -> dict[str, Any]:
-        return {"perceiving": self.perceiving, "private": self.private, "source": self.source}
-
-
-@dataclass(frozen=True)
-class Invite:
-    chain_id: str
-    org: Member
-    genesis: CommittedBlock
-    raw: bytes
-
-
-CommitHook = Callable[[Replica], None]
-StatusProvider = Callable[[], dict[str, Any]]
-
-
-def record_history(rep: Replica) -> None:
-    """Append the allocation to the chain's history when it differs from the last entry."""
-    a = compute_allocation(rep.state)
-    entry = {
-        "height": a.height,
-        "status": a.status,
-        "assignments": a.assignments,
-        "value_milli": a.value_milli,
-    }
-    last = rep.history[-1] if rep.history else None
-    if last is None or (last["status"], last["assignments"]) != (a.status, a.assignments):
-        rep.history.append(entry)
-
-
 class Node:
     def __init__(
         self,
         *,
         signer: Signer,
         kind: str,
-        store: SqliteStore,
-        transport: ZenohTransport,
+        store: BlockStore,
+        transport: Transport,
+        clock: Clock,
+        random_bytes: Callable[[int], bytes],
         trusted_orgs: Iterable[str] = (),
         auto_join: bool = True,
-        clock_ms: Callable[[], int] | None = None,
+        strict: bool = False,
     ) -> None:
         self.signer = signer
         self.name = signer.name
         self.kind = kind
         self.store = store
         self.transport = transport
+        self.clock = clock
+        self.random_bytes = random_bytes
         self.trusted_orgs = set(trusted_orgs)
         self.auto_join = auto_join
-        self.clock_ms = clock_ms or (lambda: int(time.time() * 1000))
+        self.strict = strict  # the simulator: a handler that raises is a bug, not noise
         self.replicas: dict[str, Replica] = {}
         self.invites: dict[str, Invite] = {}
         self.metrics: Counter[str] = Counter()
-        self.commit_hooks: list[CommitHook] = []
-        self.listeners: dict[asyncio.Queue[dict[str, Any]], str | None] = {}
+        self.observers: list[Observer] = []
         self.peers_alive: set[str] = set()
+        self.peer_watchers: list[Callable[[str, bool], None]] = []  # (peer, alive) on change
         self.left: set[str] = set()  # chains deleted here: never re-joined automatically
-        self.fleet: dict[str, dict[str, Any]] = {}  # robot name -> latest verified status
-        self.status_provider: StatusProvider | None = None
         self.log = PeerLog(_log, {"peer": self.name})
-        self._wake = asyncio.Event()
-        self._tasks: set[asyncio.Task[Any]] = set()
-        self._tg: asyncio.TaskGroup | None = None
-        self._early: list[Any] = []  # spawned before run() began
+        self.syncer = Syncer(
+            self.name,
+            store,
+            transport,
+            lookup=self.replicas.get,
+            adopt=lambda rep, cblock: self.on_block(rep, cblock, fresh=False),
+            reject=self._reject,
+            on_round=self._synced,
+        )
+        self._timers: set[Timer] = set()
+        self._running = False
+        self._last_catch_up = 0
 
     # --- lifecycle ---------------------------------------------------------------------
 
@@ -201,17 +152,12 @@ class Node:
             if not rows:
                 continue
             try:
-                state = genesis_state(
-                    CommittedBlock.from_json(decode(rows[0], max_size=MAX_BLOCK_BYTES))
-                )
-                hashes = [state.head_hash]
-                rep = Replica(local_id, state, hashes)
+                genesis = decode_message(Kind.BLOCK, rows[0])
+                state = genesis_state(genesis)
+                rep = Replica(local_id, state, [state.head_hash], genesis.commit)
                 for row in rows[1:]:
-                    cblock = CommittedBlock.from_json(decode(row, max_size=MAX_BLOCK_BYTES))
-                    rep.state = apply_block(rep.state, cblock)
-                    rep.hashes.append(rep.state.head_hash)
-                    self._index(rep, cblock)
-                    record_history(rep)
+                    cblock = decode_message(Kind.BLOCK, row)
+                    self._adopt(rep, cblock, apply_block(rep.state, cblock), live=False)
             except ChainError as exc:
                 self.log.error("chain %s in the store does not verify: %s", local_id, exc)
                 continue
@@ -223,7 +169,7 @@ class Node:
 
     def _load_invite(self, chain_id: str, meta: dict[str, Any]) -> None:
         try:
-            invite = self._parse_invite(bytes.fromhex(meta["invite"]))
+            invite = parse_invite(bytes.fromhex(meta["invite"]), self.name)
         except (ChainError, ValueError, KeyError) as exc:
             self.log.warning("stored invitation %s unreadable: %s", chain_id, exc)
             return
@@ -231,51 +177,76 @@ class Node:
         if meta.get("left"):
             self.left.add(chain_id)
 
-    async def run(self) -> None:
-        """Declare the node on the network and run its loops until cancelled."""
+    def start(self) -> None:
+        """Declare the node on the network and start its periodic work."""
         t = self.transport
-        t.serve(f"{PREFIX}/peer/{self.name}", self._serve_card)
-        t.subscribe(f"{PREFIX}/chain/*/tx", self._on_tx_message)
-        t.subscribe(f"{PREFIX}/chain/*/block", self._on_block_message)
-        t.serve(f"{PREFIX}/chain/*/blocks/{self.name}", self._serve_blocks)
+        t.serve(key_peer(self.name), self._guard(self._serve_card))
+        t.subscribe(key_chain("*", "tx"), self._guard(self._on_tx_message))
+        t.subscribe(key_chain("*", "block"), self._guard(self._on_block_message))
+        t.serve(key_chain("*", f"blocks/{self.name}"), self._guard(self.syncer.serve))
         if self.kind == KIND_ORGANISATION:
-            t.serve(f"{PREFIX}/invites/*/{self.name}", self._serve_invites)
+            t.serve(key_invites("*", self.name), self._guard(self._serve_invites))
         else:
-            t.subscribe(f"{PREFIX}/invite/{self.name}", self._on_invite_message)
-        t.subscribe(f"{PREFIX}/status/*", self._on_status_message)
+            t.subscribe(key_invite(self.name), self._guard(self._on_invite_message))
+        t.watch_liveliness(key_alive("*"), self._guard(self._on_liveliness))
+        t.declare_token(key_alive(self.name))
+        self._running = True
+        self._last_catch_up = self.clock.now_ms()
+        self.later(TICK_MS, self._tick)
+        for rep in list(self.replicas.values()):
+            self.sync(rep)
         if self.kind == KIND_ROBOT:
-            t.serve(f"{PREFIX}/status/{self.name}", self._serve_status)
-        t.watch_liveliness(f"{PREFIX}/alive/*", self._on_liveliness)
-        t.declare_token(f"{PREFIX}/alive/{self.name}")
-        async with asyncio.TaskGroup() as tg:
-            self._tg = tg
-            for coro in self._early:
-                self.spawn(coro)
-            self._early.clear()
-            tg.create_task(self._producer())
-            tg.create_task(self._maintenance())
+            self.pull_invites()
+
+    def stop(self) -> None:
+        self._running = False
+        for timer in list(self._timers):
+            timer.cancel()
+        self._timers.clear()
+
+    def later(self, delay_ms: int, fn: Callable[[], None]) -> None:
+        """Run ``fn`` on the node's thread after ``delay_ms`` (not once the node stopped)."""
+        holder: list[Timer] = []
+
+        def run() -> None:
+            if holder:
+                self._timers.discard(holder[0])
+            if self._running:
+                self._guard(fn)()
+
+        timer = self.clock.call_later(delay_ms, run)
+        holder.append(timer)
+        self._timers.add(timer)
+
+    def _guard(self, fn: Callable[..., Any]) -> Callable[..., Any]:
+        """A handler that fails is logged and counted; the node keeps running."""
+
+        def run(*args: Any) -> Any:
+            try:
+                return fn(*args)
+            except Exception:
+                if self.strict:
+                    raise
+                self.metrics["task-errors"] += 1
+                self.log.exception("handler %s failed", getattr(fn, "__name__", fn))
+                return []
+
+        return run
+
+    def _tick(self) -> None:
+        now = self.clock.now_ms()
+        for rep in list(self.replicas.values()):
+            if rep.private:
+                continue
+            for seq, (tx, sent) in list(rep.outbox.items()):
+                if now - sent >= RESEND_AFTER_MS:
+                    rep.outbox[seq] = (tx, now)
+                    self._send_tx(rep, tx)
+        if now - self._last_catch_up >= CATCH_UP_EVERY_MS:
+            self._last_catch_up = now
             for rep in list(self.replicas.values()):
-                self.spawn(self.catch_up(rep))
-            if self.kind == KIND_ROBOT:
-                self.spawn(self.pull_invites())
-            self.spawn(self.pull_statuses())
-
-    def spawn(self, coro: Any) -> None:
-        """Run a coroutine in the node's task group (held until ``run`` starts it)."""
-        if self._tg is None:
-            self._early.append(coro)
-            return
-        task = self._tg.create_task(self._guarded(coro))
-        self._tasks.add(task)
-        task.add_done_callback(self._tasks.discard)
-
-    async def _guarded(self, coro: Any) -> None:
-        # One failed background job (a catch-up, a solve) must not take the node down.
-        try:
-            await coro
-        except Exception:
-            self.metrics["task-errors"] += 1
-            self.log.exception("background task failed")
+                self.sync(rep)
+        self.later(TICK_MS, self._tick)
 
     # --- lookups -----------------------------------------------------------------------
 
@@ -298,15 +269,25 @@ class Node:
         rep = self.replicas.get(local_id)
         return bool(rep and rep.outbox)
 
+    def known_key(self, name: str) -> str | None:
+        for rep in self.replicas.values():
+            member = rep.state.members.get(name)
+            if member is not None:
+                return member.key
+        return None
+
     def read_block(self, rep: Replica, height: int) -> dict[str, Any]:
         rows = self.store.blocks(rep.local_id, height, 1)
         if not rows or height > rep.state.height:
             raise NotFound(f"no block {height} in {rep.local_id} (height {rep.state.height})")
-        return dict(decode(rows[0], max_size=MAX_BLOCK_BYTES))
+        return dict(decode_message(Kind.BLOCK, rows[0]).to_json())
 
     def read_blocks(self, rep: Replica, start: int, limit: int) -> list[dict[str, Any]]:
+        return [b.to_json() for b in self.stored_blocks(rep, start, limit)]
+
+    def stored_blocks(self, rep: Replica, start: int, limit: int) -> list[CommittedBlock]:
         rows = self.store.blocks(rep.local_id, start, limit)
-        return [dict(decode(row, max_size=MAX_BLOCK_BYTES)) for row in rows]
+        return [decode_message(Kind.BLOCK, row) for row in rows]
 
     def find_tx(self, rep: Replica, tx_id: str) -> dict[str, Any]:
         height = rep.txs.get(tx_id)
@@ -315,10 +296,10 @@ class Node:
             if pending:
                 return {"tx_id": tx_id, "status": "pending", "tx": pending[0].to_json()}
             raise NotFound(f"no transaction {tx_id} in {rep.local_id}")
-        block = self.read_block(rep, height)
-        for tx in block["block"]["txs"]:
-            if Tx.from_json(tx).tx_id == tx_id:
-                return {"tx_id": tx_id, "status": "committed", "height": height, "tx": tx}
+        cblock = self.stored_blocks(rep, height, 1)[0]
+        for tx in cblock.block.txs:
+            if tx.tx_id == tx_id:
+                return {"tx_id": tx_id, "status": "committed", "height": height, "tx": tx.to_json()}
         raise NotFound(f"transaction {tx_id} not found in block {height}")
 
     # --- controller actions ------------------------------------------------------------
@@ -329,7 +310,7 @@ class Node:
         """createBlockchain: a new chain whose creator is its only member and validator."""
         if self.kind != KIND_ORGANISATION:
             raise Conflict("only an organisation creates chains (robots are invited)")
-        if not is_name(name):
+        if not is_valid_name(name):
             raise InvalidTransaction(f"chain name {name!r} must match [A-Za-z0-9_-]{{1,64}}")
         if validators not in (None, [], [self.name]):
             raise InvalidTransaction(
@@ -339,42 +320,19 @@ class Node:
         cblock = make_genesis(
             self.signer,
             name,
-            created_ms=self.clock_ms(),
-            nonce=secrets.token_hex(8),
+            created_ms=self.clock.now_ms(),
+            nonce=self.random_bytes(8).hex(),
             strategy=strategy,
         )
         state = genesis_state(cblock)
-        rep = Replica(state.chain_id, state, [state.head_hash])
+        rep = Replica(state.chain_id, state, [state.head_hash], cblock.commit)
         self.store.put_chain(rep.local_id, rep.meta())
         self.store.put_block(rep.local_id, 0, state.head_hash, encode(cblock.to_json()))
         self.replicas[rep.local_id] = rep
         self.log.info("createBlockchain %s", rep.local_id)
         return rep
 
-    async def resolve_member(self, name: str, timeout: float = 2.0) -> Member:
-        """A robot's public key from its signed peer card; two keys for one name is refused."""
-        if not is_name(name):
-            raise InvalidTransaction(f"member name {name!r} is not a valid name")
-        replies = await self.transport.query(f"{PREFIX}/peer/{name}", timeout=timeout)
-        found: dict[str, Member] = {}
-        for _key, data in replies:
-            try:
-                card = self._parse_card(data)
-            except ChainError as exc:
-                self._reject("peer-card", str(exc))
-                continue
-            if card.name == name:
-                found[card.key] = card
-        if not found:
-            raise NotFound(f"robot {name} is not reachable: its public key is unknown")
-        if len(found) > 1:
-            raise Conflict(f"two different keys claim the name {name}")
-        member = next(iter(found.values()))
-        if member.kind != KIND_ROBOT:
-            raise Conflict(f"{name} is a {member.kind}, not a robot")
-        return member
-
-    async def share(self, local_id: str, members: list[Member]) -> list[str]:
+    def share(self, local_id: str, members: list[Member]) -> list[str]:
         """shareBlockchain: add robots as members (one transaction); invitations follow the
         commit."""
         rep = self.writable(local_id)
@@ -386,31 +344,34 @@ class Node:
         payload = {"kind": "share", "members": [m.to_json() for m in new]}
         return self.submit(local_id, [payload])
 
-    async def join(self, chain_id: str) -> Replica:
-        """joinBlockchain: take an invitation, fetch the chain from the peers."""
-        if chain_id in self.replicas:
-            return self.replicas[chain_id]
-        invite = self.invites.get(chain_id)
-        if invite is None:
-            raise UnknownChain(f"{self.name} has no invitation to {chain_id}")
-        state = genesis_state(invite.genesis)
-        self.left.discard(chain_id)
-        rep = Replica(chain_id, state, [state.head_hash])
-        self.store.put_chain(chain_id, rep.meta())
-        self.store.put_block(chain_id, 0, state.head_hash, encode(invite.genesis.to_json()))
-        self.replicas[chain_id] = rep
-        self.log.info("joinBlockchain %s (invited by %s)", chain_id, invite.org.name)
-        await self.catch_up(rep)
+    def join(self, chain_id: str, done: Done | None = None) -> Replica:
+        """joinBlockchain: take an invitation, fetch the chain from the peers (``done``
+        when the first catch-up ends)."""
+        rep = self.replicas.get(chain_id)
+        if rep is None:
+            invite = self.invites.get(chain_id)
+            if invite is None:
+                raise UnknownChain(f"{self.name} has no invitation to {chain_id}")
+            state = genesis_state(invite.genesis)
+            self.left.discard(chain_id)
+            rep = Replica(chain_id, state, [state.head_hash], invite.genesis.commit)
+            self.store.put_chain(chain_id, rep.meta())
+            self.store.put_block(chain_id, 0, state.head_hash, encode(invite.genesis.to_json()))
+            self.replicas[chain_id] = rep
+            self.log.info("joinBlockchain %s (invited by %s)", chain_id, invite.org.name)
+        self.sync(rep, done)
         return rep
 
-    async def set_perceiving(self, local_id: str, perceiving: bool) -> Replica:
-        """stopPerceivingBlockchain (false) and its resumption (true)."""
+    def set_perceiving(self, local_id: str, perceiving: bool, done: Done | None = None) -> Replica:
+        """stopPerceivingBlockchain (false) and its resumption (true, then a catch-up)."""
         rep = self.replica(local_id)
         rep.perceiving = perceiving
         self.store.put_chain(local_id, rep.meta())
         self.log.info("perceiving %s: %s", local_id, perceiving)
         if perceiving:
-            await self.catch_up(rep)
+            self.sync(rep, done)
+        elif done is not None:
+            done(0)
         return rep
 
     def delete(self, local_id: str) -> None:
@@ -430,11 +391,13 @@ class Node:
     def duplicate(self, local_id: str, name: str) -> Replica:
         """duplicateBlockchain: a private, read-only copy of the chain as it is now."""
         rep = self.replica(local_id)
-        if not is_name(name):
+        if not is_valid_name(name):
             raise InvalidTransaction(f"copy name {name!r} must match [A-Za-z0-9_-]{{1,64}}")
         if name in self.replicas or name in self.invites:
             raise Conflict(f"a chain named {name} already exists here")
-        copy = Replica(name, rep.state, list(rep.hashes), perceiving=False, private=True)
+        copy = Replica(
+            name, rep.state, list(rep.hashes), rep.head_commit, perceiving=False, private=True
+        )
         copy.source = rep.local_id
         copy.txs = dict(rep.txs)
         self.store.put_chain(name, copy.meta())
@@ -447,8 +410,10 @@ class Node:
         """The committed state with this node's own pending transactions applied."""
         state = rep.state
         for tx, _ in sorted(rep.outbox.values(), key=lambda item: item[0].seq):
-            with contextlib.suppress(InvalidTransaction):
+            try:
                 state = apply_tx(state, tx, state.height + 1)
+            except InvalidTransaction:
+                continue
         return state
 
     def submit(self, local_id: str, payloads: list[dict[str, Any]]) -> list[str]:
@@ -476,7 +441,7 @@ class Node:
                 where = f" (item {i})" if len(payloads) > 1 else ""
                 raise InvalidTransaction(f"{exc}{where}") from exc
             txs.append(tx)
-        now = time.monotonic()
+        now = self.clock.now_ms()
         for tx in txs:
             rep.outbox[tx.seq] = (tx, now)
             self._send_tx(rep, tx)
@@ -484,103 +449,54 @@ class Node:
 
     def _send_tx(self, rep: Replica, tx: Tx) -> None:
         if self.is_validator(rep):
-            rep.mempool[(tx.sender, tx.seq)] = tx
-            self._wake.set()
+            rep.mempool.add(tx)
+            self._wake(rep)
         else:
-            self.transport.publish(f"{PREFIX}/chain/{rep.chain_id}/tx", encode(tx.to_json()))
+            self.transport.publish(key_chain(rep.chain_id, "tx"), encode(tx.to_json()))
 
-    # --- percepts ----------------------------------------------------------------------
+    def sync(self, rep: Replica, done: Done | None = None) -> None:
+        """Catch up ``rep`` from the peers (validators produce, they need not)."""
+        if self.is_validator(rep):
+            if done is not None:
+                done(0)
+            return
+        self.syncer.sync(rep, done)
 
-    def listen(self, local_id: str | None) -> asyncio.Queue[dict[str, Any]]:
-        queue: asyncio.Queue[dict[str, Any]] = asyncio.Queue(maxsize=1000)
-        self.listeners[queue] = local_id
-        return queue
-
-    def unlisten(self, queue: asyncio.Queue[dict[str, Any]]) -> None:
-        self.listeners.pop(queue, None)
-
-    def _emit(self, rep: Replica, event: dict[str, Any]) -> None:
-        for queue, chain in list(self.listeners.items()):
-            if chain not in (None, rep.local_id):
-                continue
-            try:
-                queue.put_nowait(event)
-            except asyncio.QueueFull:
-                self.metrics["percepts-dropped"] += 1
-                self.listeners.pop(queue, None)
-                with contextlib.suppress(asyncio.QueueFull):
-                    queue.get_nowait()
-                    queue.put_nowait({"type": "lagged", "chain": rep.local_id})
-
-    @staticmethod
-    def percepts(local_id: str, cblock: CommittedBlock) -> list[dict[str, Any]]:
-        """The percepts of one committed block: one per transaction, then the block."""
-        block = cblock.block
-        events: list[dict[str, Any]] = []
-        for tx in block.txs:
-            payload = dict(tx.payload)
-            events.append(
-                {
-                    "type": "transaction",
-                    "chain": local_id,
-                    "height": block.height,
-                    "tx_id": tx.tx_id,
-                    "sender": tx.sender,
-                    "seq": tx.seq,
-                    "payload": payload,
-                    "term": format_payload(payload),
-                }
-            )
-        events.append(
-            {
-                "type": "block",
-                "chain": local_id,
-                "height": block.height,
-                "hash": block.block_hash,
-                "proposer": block.header.proposer,
-                "timestamp_ms": block.header.timestamp_ms,
-                "txs": len(block.txs),
-            }
+    def _synced(self, rep: Replica, adopted: int) -> None:
+        self.log.info(
+            "caught up %d block(s) on %s, height %d", adopted, rep.local_id, rep.state.height
         )
-        return events
-
-    def past_percepts(self, rep: Replica, start: int, stop: int) -> list[dict[str, Any]]:
-        """Percepts of the stored blocks ``start..stop`` (for a client that resumes)."""
-        out: list[dict[str, Any]] = []
-        for row in self.store.blocks(rep.local_id, start, max(stop - start + 1, 0)):
-            cblock = CommittedBlock.from_json(decode(row, max_size=MAX_BLOCK_BYTES))
-            out.extend(self.percepts(rep.local_id, cblock))
-        return out
 
     # --- committing --------------------------------------------------------------------
 
-    def _index(self, rep: Replica, cblock: CommittedBlock) -> None:
+    def _adopt(
+        self, rep: Replica, cblock: CommittedBlock, state: ChainState, *, live: bool
+    ) -> None:
+        """Take a verified block as the new head (in memory), and tell the observers."""
+        rep.state = state
+        rep.hashes.append(state.head_hash)
+        rep.head_commit = cblock.commit
         for tx in cblock.block.txs:
             rep.txs[tx.tx_id] = cblock.block.height
+        rep.mempool.prune(state)
+        self._settle_outbox(rep)
+        for observer in list(self.observers):
+            try:
+                observer(rep, cblock, live)
+            except Exception:  # a percept consumer must not stop replication
+                if self.strict:
+                    raise
+                self.log.exception("observer failed on %s", rep.local_id)
 
     def _commit(self, rep: Replica, cblock: CommittedBlock, state: ChainState) -> None:
         """Store, adopt and announce a verified block (the store first: never lose it)."""
         data = encode(cblock.to_json())
         self.store.put_block(rep.local_id, cblock.block.height, cblock.block.block_hash, data)
-        rep.state = state
-        rep.hashes.append(state.head_hash)
-        self._index(rep, cblock)
-        record_history(rep)
-        self._settle_outbox(rep)
-        for tx in cblock.block.txs:
-            rep.mempool.pop((tx.sender, tx.seq), None)
         self.metrics["blocks-committed"] += 1
+        self._adopt(rep, cblock, state, live=rep.perceiving)
         if self.is_validator(rep):
-            self.transport.publish(f"{PREFIX}/chain/{rep.chain_id}/block", data)
+            self.transport.publish(key_chain(rep.chain_id, "block"), data)
             self._push_invites(rep, cblock)
-        if rep.perceiving:
-            for event in self.percepts(rep.local_id, cblock):
-                self._emit(rep, event)
-            for hook in list(self.commit_hooks):
-                try:
-                    hook(rep)
-                except Exception:  # a percept consumer must not stop replication
-                    self.log.exception("commit hook failed on %s", rep.local_id)
 
     def _settle_outbox(self, rep: Replica) -> None:
         """Drop own transactions that are committed; drop the rest if the first can no
@@ -603,8 +519,9 @@ class Node:
             self.metrics["tx-dropped"] += len(rep.outbox)
             rep.outbox.clear()
 
-    def on_block(self, rep: Replica, cblock: CommittedBlock, *, live: bool) -> bool:
-        """Verify and adopt a block that extends the head; True when adopted."""
+    def on_block(self, rep: Replica, cblock: CommittedBlock, *, fresh: bool) -> bool:
+        """Verify and adopt a block that extends the head; True when adopted. A ``fresh``
+        block (just announced, not fetched) may not claim a time far ahead of ours."""
         height = cblock.block.height
         if height <= rep.state.height:
             if height < len(rep.hashes) and rep.hashes[height] != cblock.block.block_hash:
@@ -612,7 +529,8 @@ class Node:
             return False
         if height > rep.state.height + 1:
             return False
-        if live and cblock.block.header.timestamp_ms > self.clock_ms() + MAX_FUTURE_DRIFT_MS:
+        drift = cblock.block.header.timestamp_ms - self.clock.now_ms()
+        if fresh and drift > MAX_FUTURE_DRIFT_MS:
             self._reject("block", f"block {height} timestamp too far in the future")
             return False
         try:
@@ -620,7 +538,12 @@ class Node:
         except InvalidBlock as exc:
             self._reject("block", f"{rep.local_id} block {height}: {exc}")
             return False
-        self._commit(rep, cblock, state)
+        try:
+            self._commit(rep, cblock, state)
+        except StorageError as exc:
+            self.metrics["task-errors"] += 1
+            self.log.error("could not store block %d of %s: %s", height, rep.local_id, exc)
+            return False
         return True
 
     def _check_fork(self, rep: Replica, cblock: CommittedBlock) -> None:
@@ -644,47 +567,39 @@ class Node:
             encode(cblock.to_json()).decode(),
         )
 
-    # --- block production (validators) -------------------------------------------------
+    # --- block production (the validator) ---------------------------------------------
 
-    async def _producer(self) -> None:
-        while True:
-            await self._wake.wait()
-            self._wake.clear()
-            await asyncio.sleep(BATCH_WINDOW_S)  # let a burst of transactions share a block
-            for rep in list(self.replicas.values()):
-                if rep.mempool and self.is_validator(rep):
-                    try:
-                        self._produce(rep)
-                    except ChainError:  # e.g. the disk refused the block: retry on next wake
-                        self.metrics["task-errors"] += 1
-                        self.log.exception("could not produce a block on %s", rep.local_id)
+    def _wake(self, rep: Replica) -> None:
+        if not rep.producing:
+            rep.producing = True
+            self.later(BATCH_WINDOW_MS, lambda: self._produce(rep))  # a burst shares a block
 
     def _produce(self, rep: Replica) -> None:
+        rep.producing = False
+        if self.replicas.get(rep.local_id) is not rep or not self.is_validator(rep):
+            return
         state = rep.state
         if get_proposer(state.validators, state.height + 1, 0) != self.name:
             return
-        expected = dict(state.seqs)
-        candidates: list[Tx] = []
-        for (sender, seq), tx in sorted(rep.mempool.items(), key=lambda kv: kv[0][1]):
-            if seq <= state.seqs.get(sender, 0):
-                del rep.mempool[(sender, seq)]
-                continue
-            if seq == expected.get(sender, 0) + 1:
-                candidates.append(tx)
-                expected[sender] = seq
+        candidates = rep.mempool.candidates(state)
         if not candidates:
             return
-        proposal = build_block(state, candidates, self.signer, timestamp_ms=self.clock_ms())
+        proposal = build_block(state, candidates, self.signer, timestamp_ms=self.clock.now_ms())
         for tx, reason in proposal.rejected:
             # The sender drops its later transactions too and re-signs from this sequence
             # number on, so those still waiting here are obsolete.
-            for key in [k for k in rep.mempool if k[0] == tx.sender and k[1] >= tx.seq]:
-                del rep.mempool[key]
+            rep.mempool.drop_from(tx.sender, tx.seq)
             self._reject("tx", f"{tx.sender}#{tx.seq} left out of block: {reason}")
         if proposal.block.block.txs:
-            self._commit(rep, proposal.block, proposal.state)
-        if rep.mempool:
-            self._wake.set()
+            try:
+                self._commit(rep, proposal.block, proposal.state)
+            except StorageError as exc:  # e.g. the disk is full: retried on the next wake
+                self.metrics["task-errors"] += 1
+                self.log.error("could not store block on %s: %s", rep.local_id, exc)
+                self.later(TICK_MS, lambda: self._wake(rep))
+                return
+        if rep.mempool.candidates(rep.state):
+            self._wake(rep)
 
     # --- wire handlers -----------------------------------------------------------------
 
@@ -693,10 +608,8 @@ class Node:
         self.log.warning("rejected %s: %s", what, reason)
 
     def _chain_of(self, key: str) -> Replica | None:
-        parts = key.split("/")
-        if len(parts) < 4:
-            return None
-        rep = self.replicas.get(parts[3])
+        chain_id = chain_of_key(key)
+        rep = self.replicas.get(chain_id) if chain_id is not None else None
         if rep is None or rep.private:
             return None
         return rep
@@ -706,7 +619,7 @@ class Node:
         if rep is None or not self.is_validator(rep):
             return
         try:
-            tx = Tx.from_json(decode(data, max_size=MAX_TX_BYTES))
+            tx = decode_message(Kind.TX, data)
         except EncodingError as exc:
             self._reject("tx", f"undecodable: {exc}")
             return
@@ -717,274 +630,128 @@ class Node:
         if verdict.admission is Admission.IGNORE:
             self.metrics["ignored-tx"] += 1
             return
-        if len(rep.mempool) >= MAX_MEMPOOL and (tx.sender, tx.seq) not in rep.mempool:
-            self._reject("tx", "mempool full")
-            return
         # A FUTURE transaction (a sequence gap) waits in the mempool for its predecessors;
         # the producer takes each sender's transactions only in sequence.
-        rep.mempool.setdefault((tx.sender, tx.seq), tx)
-        self._wake.set()
+        if not rep.mempool.add(tx):
+            self._reject("tx", "mempool full")
+            return
+        self._wake(rep)
 
     def _on_block_message(self, key: str, data: bytes) -> None:
         rep = self._chain_of(key)
         if rep is None or self.is_validator(rep) or not rep.perceiving:
             return
         try:
-            cblock = CommittedBlock.from_json(decode(data, max_size=MAX_BLOCK_BYTES))
+            cblock = decode_message(Kind.BLOCK, data)
         except EncodingError as exc:
             self._reject("block", f"undecodable: {exc}")
             return
         if cblock.block.height > rep.state.height + 1:
-            self.spawn(self.catch_up(rep))
+            self.sync(rep)
             return
-        self.on_block(rep, cblock, live=True)
-
-    def _serve_blocks(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
-        rep = self._chain_of(key)
-        if rep is None:
-            return []
-        try:
-            start = max(int(params.get("from", "0")), 0)
-            limit = min(max(int(params.get("limit", str(CATCH_UP_BATCH))), 1), CATCH_UP_BATCH)
-        except ValueError:
-            self._reject("query", f"bad catch-up parameters {params}")
-            return []
-        reply_key = f"{PREFIX}/chain/{rep.chain_id}/blocks/{self.name}"
-        return [(reply_key, row) for row in self.store.blocks(rep.local_id, start, limit)]
-
-    async def catch_up(self, rep: Replica) -> int:
-        """Fetch and adopt the blocks this node is missing; returns how many it adopted."""
-        if rep.private or self.is_validator(rep):
-            return 0
-        adopted = 0
-        async with rep.lock:
-            for _ in range(10_000):  # bounded: each round must adopt something
-                if rep.local_id not in self.replicas or not rep.perceiving:
-                    break
-                start = rep.state.height + 1
-                selector = (
-                    f"{PREFIX}/chain/{rep.chain_id}/blocks/*?from={start};limit={CATCH_UP_BATCH}"
-                )
-                replies = await self.transport.query(selector, timeout=3.0)
-                by_height: dict[int, list[CommittedBlock]] = {}
-                for _key, data in replies:
-                    try:
-                        cblock = CommittedBlock.from_json(decode(data, max_size=MAX_BLOCK_BYTES))
-                    except EncodingError as exc:
-                        self._reject("block", f"catch-up reply undecodable: {exc}")
-                        continue
-                    by_height.setdefault(cblock.block.height, []).append(cblock)
-                progressed = False
-                while rep.state.height + 1 in by_height:
-                    options = by_height.pop(rep.state.height + 1)
-                    if not any(self.on_block(rep, c, live=False) for c in options):
-                        break
-                    progressed = True
-                    adopted += 1
-                if not progressed:
-                    break
-        if adopted:
-            self.log.info(
-                "caught up %d block(s) on %s, height %d", adopted, rep.local_id, rep.state.height
-            )
-        return adopted
+        self.on_block(rep, cblock, fresh=True)
 
     # --- peers and invitations ---------------------------------------------------------
 
-    def card(self) -> bytes:
-        body = {"name": self.name, "key": self.signer.public_key, "kind": self.kind}
-        signature = self.signer.sign(sign_input(TAG_PEER, body))
-        return encode({"card": body, "signature": signature})
-
     def _serve_card(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
-        return [(f"{PREFIX}/peer/{self.name}", self.card())]
-
-    @staticmethod
-    def _parse_card(data: bytes) -> Member:
-        obj = decode(data, max_size=MAX_SMALL_BYTES)
-        if not isinstance(obj, dict) or set(obj) != {"card", "signature"}:
-            raise EncodingError("peer card malformed")
-        body = obj["card"]
-        if not isinstance(body, dict) or set(body) != {"name", "key", "kind"}:
-            raise EncodingError("peer card body malformed")
-        verify(body["key"], obj["signature"], sign_input(TAG_PEER, body))
-        if not is_name(body["name"]) or body["kind"] not in (KIND_ROBOT, KIND_ORGANISATION):
-            raise EncodingError("peer card name or kind malformed")
-        return Member(body["name"], body["key"], body["kind"])
+        return [(key_peer(self.name), card_bytes(self.signer, self.kind))]
 
     def _invite_bytes(self, rep: Replica, robot: str) -> bytes:
         genesis = self.store.blocks(rep.local_id, 0, 1)[0]
-        body = {
-            "chain": rep.chain_id,
-            "robot": robot,
-            "org": {"name": self.name, "key": self.signer.public_key},
-            "genesis": decode(genesis, max_size=MAX_BLOCK_BYTES),
-        }
-        return encode({"invite": body, "signature": self.signer.sign(sign_input(TAG_INVITE, body))})
+        return invite_bytes(self.signer, rep.chain_id, robot, genesis)
 
     def _push_invites(self, rep: Replica, cblock: CommittedBlock) -> None:
         for tx in cblock.block.txs:
             if tx.payload.get("kind") == "share":
                 for m in tx.payload["members"]:
-                    key = f"{PREFIX}/invite/{m['name']}"
-                    self.transport.publish(key, self._invite_bytes(rep, m["name"]))
+                    self.transport.publish(
+                        key_invite(m["name"]), self._invite_bytes(rep, m["name"])
+                    )
 
     def _serve_invites(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
         parts = key.split("/")
         robot = parts[3] if len(parts) > 3 else ""
-        if not is_name(robot):
+        if not is_valid_name(robot):
             return []
         out = []
         for rep in self.replicas.values():
             if rep.private or rep.state.creator != self.name:
                 continue
-            if robot in rep.state.members and rep.state.members[robot].kind == KIND_ROBOT:
-                reply_key = f"{PREFIX}/invites/{robot}/{self.name}"
-                out.append((reply_key, self._invite_bytes(rep, robot)))
+            member = rep.state.members.get(robot)
+            if member is not None and member.kind == KIND_ROBOT:
+                out.append((key_invites(robot, self.name), self._invite_bytes(rep, robot)))
         return out
-
-    def _parse_invite(self, data: bytes) -> Invite:
-        obj = decode(data, max_size=MAX_BLOCK_BYTES)
-        if not isinstance(obj, dict) or set(obj) != {"invite", "signature"}:
-            raise EncodingError("invitation malformed")
-        body = obj["invite"]
-        if not isinstance(body, dict) or set(body) != {"chain", "robot", "org", "genesis"}:
-            raise EncodingError("invitation body malformed")
-        org = body["org"]
-        if not isinstance(org, dict) or set(org) != {"name", "key"}:
-            raise EncodingError("invitation org malformed")
-        verify(org["key"], obj["signature"], sign_input(TAG_INVITE, body))
-        if body["robot"] != self.name:
-            raise InvalidBlock(f"invitation is for {body['robot']}, not {self.name}")
-        genesis = CommittedBlock.from_json(body["genesis"])
-        genesis_state(genesis)  # verifies the genesis block and its certificate
-        creator = genesis.block.genesis.creator if genesis.block.genesis else None
-        if creator is None or (creator.name, creator.key) != (org["name"], org["key"]):
-            raise InvalidBlock("invitation comes from someone other than the chain's creator")
-        if genesis.block.genesis is None or genesis.block.genesis.chain_id != body["chain"]:
-            raise InvalidBlock("invitation chain id does not match its genesis")
-        return Invite(
-            body["chain"], Member(org["name"], org["key"], KIND_ORGANISATION), genesis, data
-        )
-
-    def _trusts(self, org: Member) -> bool:
-        if self.trusted_orgs:
-            return org.key in self.trusted_orgs
-        first = self.store.get("trusted_org")
-        if first is None:
-            self.store.set("trusted_org", org.key)
-            self.log.info("trusting organisation %s (%s…) on first use", org.name, org.key[:16])
-            return True
-        return first == org.key
 
     def _on_invite_message(self, key: str, data: bytes) -> None:
         self._take_invite(data)
 
     def _take_invite(self, data: bytes) -> None:
         try:
-            invite = self._parse_invite(data)
+            invite = parse_invite(data, self.name)
         except (ChainError, InvalidSignature) as exc:
             self._reject("invite", str(exc))
             return
-        if not self._trusts(invite.org):
+        trusted, first = trusts(invite.org, self.trusted_orgs, self.store)
+        if first:
+            self.log.info(
+                "trusting organisation %s (%s…) on first use", invite.org.name, invite.org.key[:16]
+            )
+        if not trusted:
             self._reject("invite", f"organisation {invite.org.name} is not trusted")
             return
         if invite.chain_id in self.replicas:
-            self.spawn(self.catch_up(self.replicas[invite.chain_id]))
+            self.sync(self.replicas[invite.chain_id])
             return
         if invite.chain_id not in self.invites:
             self.invites[invite.chain_id] = invite
             self.store.put_chain(invite.chain_id, {"invite": data.hex()})
             self.log.info("invited to %s by %s", invite.chain_id, invite.org.name)
         if self.auto_join and invite.chain_id not in self.left:
-            self.spawn(self.join(invite.chain_id))
+            self.join(invite.chain_id)
 
-    async def pull_invites(self) -> None:
-        replies = await self.transport.query(f"{PREFIX}/invites/{self.name}/*", timeout=2.0)
+    def pull_invites(self) -> None:
+        def take(replies: list[tuple[str, bytes]]) -> None:
+            for _key, data in replies:
+                self._take_invite(data)
+
+        self.transport.query(f"{PREFIX}/invites/{self.name}/*", self._guard(take), timeout_ms=2000)
+
+    def members_from_cards(self, name: str, replies: list[tuple[str, bytes]]) -> Member:
+        """The robot ``name`` from the peer cards that answered for it; two keys for one
+        name is refused."""
+        found: dict[str, Member] = {}
         for _key, data in replies:
-            self._take_invite(data)
+            try:
+                card = parse_card(data)
+            except (ChainError, InvalidSignature) as exc:
+                self._reject("peer-card", str(exc))
+                continue
+            if card.name == name:
+                found[card.key] = card
+        if not found:
+            raise NotFound(f"robot {name} is not reachable: its public key is unknown")
+        if len(found) > 1:
+            raise Conflict(f"two different keys claim the name {name}")
+        member = next(iter(found.values()))
+        if member.kind != KIND_ROBOT:
+            raise Conflict(f"{name} is a {member.kind}, not a robot")
+        return member
 
     def _on_liveliness(self, key: str, alive: bool) -> None:
-        peer = key.rsplit("/", 1)[-1]
+        peer = last_part(key)
         if not alive:
-            self.peers_alive.discard(peer)
+            if peer in self.peers_alive:
+                self.peers_alive.discard(peer)
+                for watch in list(self.peer_watchers):
+                    watch(peer, False)
             return
         if peer == self.name or peer in self.peers_alive:
             return
         self.peers_alive.add(peer)
-        # A peer came (back): it may hold blocks, invitations or a status we missed.
+        for watch in list(self.peer_watchers):
+            watch(peer, True)
+        # A peer came (back): it may hold blocks or invitations we missed.
         for rep in list(self.replicas.values()):
-            self.spawn(self.catch_up(rep))
-        self.spawn(self.pull_statuses())
+            self.sync(rep)
         if self.kind == KIND_ROBOT:
-            self.spawn(self.pull_invites())
-
-    # --- robot status (for the operators' page) ------------------------------------------
-
-    def status_bytes(self) -> bytes | None:
-        if self.status_provider is None:
-            return None
-        body = {"name": self.name, "key": self.signer.public_key, **self.status_provider()}
-        signature = self.signer.sign(sign_input(TAG_STATUS, body))
-        return encode({"status": body, "signature": signature})
-
-    def publish_status(self) -> None:
-        data = self.status_bytes()
-        if data is not None:
-            self.transport.publish(f"{PREFIX}/status/{self.name}", data)
-            self._on_status_message(f"{PREFIX}/status/{self.name}", data)
-
-    def _serve_status(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
-        data = self.status_bytes()
-        return [] if data is None else [(f"{PREFIX}/status/{self.name}", data)]
-
-    def known_key(self, name: str) -> str | None:
-        for rep in self.replicas.values():
-            member = rep.state.members.get(name)
-            if member is not None:
-                return member.key
-        return None
-
-    def _on_status_message(self, key: str, data: bytes) -> None:
-        try:
-            obj = decode(data, max_size=MAX_SMALL_BYTES)
-            if not isinstance(obj, dict) or set(obj) != {"status", "signature"}:
-                raise EncodingError("status malformed")
-            body = obj["status"]
-            if not isinstance(body, dict) or not is_name(body.get("name")):
-                raise EncodingError("status body malformed")
-            verify(str(body.get("key")), obj["signature"], sign_input(TAG_STATUS, body))
-        except (ChainError, InvalidSignature) as exc:
-            self._reject("status", str(exc))
-            return
-        known = self.known_key(body["name"])
-        if known is not None and known != body["key"]:
-            self._reject("status", f"status for {body['name']} signed by a key not its own")
-            return
-        self.fleet[body["name"]] = dict(body)
-
-    async def pull_statuses(self) -> None:
-        for _key, data in await self.transport.query(f"{PREFIX}/status/*", timeout=2.0):
-            self._on_status_message(_key, data)
-
-    async def _maintenance(self) -> None:
-        last_catch_up = time.monotonic()
-        last_status = 0.0
-        while True:
-            await asyncio.sleep(MAINTENANCE_EVERY_S)
-            now = time.monotonic()
-            if now - last_status >= STATUS_EVERY_S:
-                last_status = now
-                self.publish_status()
-            for rep in list(self.replicas.values()):
-                if self.is_validator(rep) or rep.private:
-                    continue
-                for seq, (tx, sent) in list(rep.outbox.items()):
-                    if now - sent >= RESEND_AFTER_S:
-                        rep.outbox[seq] = (tx, now)
-                        self._send_tx(rep, tx)
-            if now - last_catch_up >= CATCH_UP_EVERY_S:
-                last_catch_up = now
-                for rep in list(self.replicas.values()):
-                    if rep.perceiving:
-                        self.spawn(self.catch_up(rep))
+            self.pull_invites()

@@ -1,18 +1,28 @@
-"""The chain store: committed blocks and per-chain metadata in SQLite.
+"""The chain store: committed blocks, the vote log and per-chain metadata.
 
-One file (``<data_dir>/chains.sqlite3``) in WAL mode. Blocks are kept as their canonical
-JSON bytes, keyed by (chain, height); a block is written before it is announced, so a
-restarted daemon never loses what it committed. sqlite3 errors become ``StorageError``.
+``BlockStore`` is the seam: the node needs nothing else from a disk. ``SqliteStore`` is
+the real one: one file (``<data_dir>/chains.sqlite3``) in WAL mode with ``synchronous =
+FULL``, so a call that returned is on disk. Its in-memory twin is
+``chain.memory.MemoryStore``; both pass the same contract test (``tests/test_store.py``).
+
+What the node relies on:
+- a block is written once per (chain, height), before it is announced, so a restarted
+  daemon never loses what it committed (a second write of a height is a ``StorageError``);
+- the vote log (``append_wal``) is durable before the votes it holds are sent, so a
+  restarted validator never signs two different things at one height and round;
+- every failure of the medium is a ``StorageError`` (sqlite3 errors are translated here).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import sqlite3
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from chain.exceptions import StorageError
 
@@ -28,11 +38,46 @@ CREATE TABLE IF NOT EXISTS blocks (
     data     BLOB NOT NULL,
     PRIMARY KEY (local_id, height)
 );
+CREATE TABLE IF NOT EXISTS wal (
+    local_id TEXT NOT NULL,
+    height   INTEGER NOT NULL,
+    n        INTEGER NOT NULL,
+    data     BLOB NOT NULL,
+    PRIMARY KEY (local_id, height, n)
+);
 CREATE TABLE IF NOT EXISTS kv (
     key   TEXT PRIMARY KEY,
     value TEXT NOT NULL
 );
 """
+
+
+class BlockStore(Protocol):
+    """What a node keeps on disk."""
+
+    def put_chain(self, local_id: str, meta: dict[str, Any]) -> None: ...
+
+    def chains(self) -> dict[str, dict[str, Any]]: ...
+
+    def delete_chain(self, local_id: str) -> None: ...
+
+    def put_block(self, local_id: str, height: int, block_hash: str, data: bytes) -> None: ...
+
+    def blocks(self, local_id: str, start: int = 0, limit: int = -1) -> list[bytes]: ...
+
+    def copy_blocks(self, source: str, target: str) -> None: ...
+
+    def append_wal(self, local_id: str, height: int, records: list[bytes]) -> None: ...
+
+    def wal(self, local_id: str, height: int) -> list[bytes]: ...
+
+    def prune_wal(self, local_id: str, below: int) -> None: ...
+
+    def get(self, key: str) -> str | None: ...
+
+    def set(self, key: str, value: str) -> None: ...
+
+    def close(self) -> None: ...
 
 
 class SqliteStore:
@@ -44,6 +89,9 @@ class SqliteStore:
             self._db.executescript(SCHEMA)
         except sqlite3.Error as exc:
             raise StorageError(f"cannot open chain store {path}: {exc}") from exc
+        for suffix in ("", "-wal", "-shm"):  # the chains are the members' business only
+            with contextlib.suppress(FileNotFoundError):
+                os.chmod(f"{path}{suffix}", 0o600)
 
     @contextmanager
     def _tx(self) -> Iterator[sqlite3.Connection]:
@@ -54,6 +102,12 @@ class SqliteStore:
         except sqlite3.Error as exc:
             if self._db.in_transaction:
                 self._db.execute("ROLLBACK")
+            raise StorageError(str(exc)) from exc
+
+    def _read(self, sql: str, args: tuple[Any, ...]) -> list[Any]:
+        try:
+            return list(self._db.execute(sql, args))
+        except sqlite3.Error as exc:
             raise StorageError(str(exc)) from exc
 
     def close(self) -> None:
@@ -68,15 +122,13 @@ class SqliteStore:
             )
 
     def chains(self) -> dict[str, dict[str, Any]]:
-        try:
-            rows = self._db.execute("SELECT local_id, meta FROM chains ORDER BY local_id")
-            return {lid: json.loads(meta) for lid, meta in rows}
-        except sqlite3.Error as exc:
-            raise StorageError(str(exc)) from exc
+        rows = self._read("SELECT local_id, meta FROM chains ORDER BY local_id", ())
+        return {lid: json.loads(meta) for lid, meta in rows}
 
     def delete_chain(self, local_id: str) -> None:
         with self._tx() as db:
             db.execute("DELETE FROM blocks WHERE local_id = ?", (local_id,))
+            db.execute("DELETE FROM wal WHERE local_id = ?", (local_id,))
             db.execute("DELETE FROM chains WHERE local_id = ?", (local_id,))
 
     def put_block(self, local_id: str, height: int, block_hash: str, data: bytes) -> None:
@@ -95,22 +147,38 @@ class SqliteStore:
             )
 
     def blocks(self, local_id: str, start: int = 0, limit: int = -1) -> list[bytes]:
-        try:
-            rows = self._db.execute(
-                "SELECT data FROM blocks WHERE local_id = ? AND height >= ? "
-                "ORDER BY height LIMIT ?",
-                (local_id, start, limit),
+        rows = self._read(
+            "SELECT data FROM blocks WHERE local_id = ? AND height >= ? ORDER BY height LIMIT ?",
+            (local_id, start, limit),
+        )
+        return [bytes(row[0]) for row in rows]
+
+    def append_wal(self, local_id: str, height: int, records: list[bytes]) -> None:
+        with self._tx() as db:
+            row = db.execute(
+                "SELECT COALESCE(MAX(n), -1) FROM wal WHERE local_id = ? AND height = ?",
+                (local_id, height),
+            ).fetchone()
+            first = int(row[0]) + 1
+            db.executemany(
+                "INSERT INTO wal(local_id, height, n, data) VALUES(?, ?, ?, ?)",
+                [(local_id, height, first + i, data) for i, data in enumerate(records)],
             )
-            return [bytes(row[0]) for row in rows]
-        except sqlite3.Error as exc:
-            raise StorageError(str(exc)) from exc
+
+    def wal(self, local_id: str, height: int) -> list[bytes]:
+        rows = self._read(
+            "SELECT data FROM wal WHERE local_id = ? AND height = ? ORDER BY n",
+            (local_id, height),
+        )
+        return [bytes(row[0]) for row in rows]
+
+    def prune_wal(self, local_id: str, below: int) -> None:
+        with self._tx() as db:
+            db.execute("DELETE FROM wal WHERE local_id = ? AND height < ?", (local_id, below))
 
     def get(self, key: str) -> str | None:
-        try:
-            row = self._db.execute("SELECT value FROM kv WHERE key = ?", (key,)).fetchone()
-        except sqlite3.Error as exc:
-            raise StorageError(str(exc)) from exc
-        return None if row is None else str(row[0])
+        rows = self._read("SELECT value FROM kv WHERE key = ?", (key,))
+        return None if not rows else str(rows[0][0])
 
     def set(self, key: str, value: str) -> None:
         with self._tx() as db:

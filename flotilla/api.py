@@ -11,7 +11,7 @@ from __future__ import annotations
 import asyncio
 import json
 import secrets
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Path, Query, Request
@@ -32,9 +32,14 @@ from chain.exceptions import (
     TermSyntaxError,
     UnknownChain,
 )
-from chain.model import KIND_ROBOT, Member
-from chain.node import Node, Replica
+from chain.model import KIND_ROBOT, Member, is_name
+from chain.node import Node
+from chain.replica import Replica
 from chain.terms import parse_term
+from chain.wire import key_peer
+from flotilla.aio import query, until_done
+from flotilla.fleet import Fleet
+from flotilla.percepts import History, Percepts
 
 MAX_BATCH = 1000
 
@@ -78,7 +83,25 @@ def require_token(request: Request) -> None:
         )
 
 
+def get_percepts(request: Request) -> Percepts:
+    percepts: Percepts = request.app.state.percepts
+    return percepts
+
+
+def get_history(request: Request) -> History:
+    history: History = request.app.state.history
+    return history
+
+
+def get_fleet(request: Request) -> Fleet:
+    fleet: Fleet = request.app.state.fleet
+    return fleet
+
+
 NodeDep = Annotated[Node, Depends(get_node)]
+PerceptsDep = Annotated[Percepts, Depends(get_percepts)]
+HistoryDep = Annotated[History, Depends(get_history)]
+FleetDep = Annotated[Fleet, Depends(get_fleet)]
 Auth = [Depends(require_token)]
 
 
@@ -167,8 +190,8 @@ def chain_detail(node: Node, rep: Replica) -> dict[str, Any]:
     return out
 
 
-def fleet_json(node: Node) -> list[dict[str, Any]]:
-    names = set(node.fleet)
+def fleet_json(node: Node, fleet: Fleet) -> list[dict[str, Any]]:
+    names = set(fleet.statuses)
     chains: dict[str, list[str]] = {}
     for local_id, rep in node.replicas.items():
         for member in rep.state.members.values():
@@ -177,7 +200,7 @@ def fleet_json(node: Node) -> list[dict[str, Any]]:
                 chains.setdefault(member.name, []).append(local_id)
     out = []
     for name in sorted(names):
-        status = node.fleet.get(name, {})
+        status = fleet.statuses.get(name, {})
         position = status.get("position_milli")
         cost = status.get("cost_per_unit_milli")
         out.append(
@@ -263,13 +286,19 @@ def controller_router() -> APIRouter:
             if isinstance(item, MemberIn):
                 members.append(Member(item.name, item.key, KIND_ROBOT))
             else:
-                members.append(await node.resolve_member(item))
-        tx_ids = await node.share(chain_id, members)
+                members.append(await resolve_member(node, item))
+        tx_ids = node.share(chain_id, members)
         return {"chain_id": chain_id, "tx_ids": tx_ids, "members": [m.name for m in members]}
 
     @r.post("/chains/{chain_id}/join", dependencies=Auth, summary="joinBlockchain")
     async def join(chain_id: str, node: NodeDep) -> dict[str, Any]:
-        return chain_detail(node, await node.join(chain_id))
+        if chain_id not in node.replicas:
+
+            def start(done: Callable[[int], None]) -> None:
+                node.join(chain_id, done)
+
+            await until_done(start)
+        return chain_detail(node, node.replica(chain_id))
 
     @r.post(
         "/chains/{chain_id}/perceiving",
@@ -277,7 +306,11 @@ def controller_router() -> APIRouter:
         summary="stopPerceivingBlockchain (false) / resume (true)",
     )
     async def perceiving(chain_id: str, body: PerceivingRequest, node: NodeDep) -> dict[str, Any]:
-        return chain_summary(node, await node.set_perceiving(chain_id, body.perceiving))
+        def start(done: Callable[[int], None]) -> None:
+            node.set_perceiving(chain_id, body.perceiving, done)
+
+        await until_done(start)
+        return chain_summary(node, node.replica(chain_id))
 
     @r.delete("/chains/{chain_id}", dependencies=Auth, summary="deleteBlockchain")
     async def delete(chain_id: str, node: NodeDep) -> dict[str, Any]:
@@ -336,6 +369,7 @@ def controller_router() -> APIRouter:
         chain_id: str,
         request: Request,
         node: NodeDep,
+        percepts: PerceptsDep,
         start: Annotated[int | None, Query(alias="from", ge=0, le=MAX_INT)] = None,
     ) -> EventSourceResponse:
         """One event per committed transaction and block. With ``from=<height>`` the stream
@@ -343,18 +377,20 @@ def controller_router() -> APIRouter:
         misses nothing."""
         node.replica(chain_id)
         # A comment line every second lets clients notice a dead stream quickly.
-        return EventSourceResponse(stream_percepts(node, request, chain_id, start), ping=1)
+        return EventSourceResponse(
+            stream_percepts(node, percepts, request, chain_id, start), ping=1
+        )
 
     @r.get("/chains/{chain_id}/history", summary="How the allocation changed, block by block")
-    async def history(chain_id: str, node: NodeDep) -> list[dict[str, Any]]:
+    async def history(chain_id: str, node: NodeDep, history: HistoryDep) -> list[dict[str, Any]]:
         return [
             {**entry, "value": from_milli(entry["value_milli"])}
-            for entry in node.replica(chain_id).history
+            for entry in history.of(node.replica(chain_id))
         ]
 
     @r.get("/fleet", summary="Robots this daemon knows: online, capabilities, capacity, position")
-    async def fleet(node: NodeDep) -> list[dict[str, Any]]:
-        return fleet_json(node)
+    async def fleet(node: NodeDep, fleet: FleetDep) -> list[dict[str, Any]]:
+        return fleet_json(node, fleet)
 
     @r.get("/chains/{chain_id}/allocation", summary="The allocation computed from this copy")
     async def allocation(chain_id: str, node: NodeDep) -> dict[str, Any]:
@@ -377,10 +413,17 @@ async def queued_events(
         yield event
 
 
+async def resolve_member(node: Node, name: str, timeout_ms: int = 2000) -> Member:
+    """A robot's public key from its signed peer card, asked over the network."""
+    if not is_name(name):
+        raise InvalidTransaction(f"member name {name!r} is not a valid name")
+    return node.members_from_cards(name, await query(node.transport, key_peer(name), timeout_ms))
+
+
 async def stream_percepts(
-    node: Node, request: Request, chain_id: str, start: int | None
+    node: Node, percepts: Percepts, request: Request, chain_id: str, start: int | None
 ) -> AsyncIterator[dict[str, str]]:
-    queue = node.listen(chain_id)  # listen first, so nothing falls between replay and live
+    queue = percepts.listen(chain_id)  # listen first, so nothing falls between replay and live
     try:
         yield {"event": "hello", "data": json.dumps({"peer": node.name, "chain": chain_id})}
         replayed = -1
@@ -388,7 +431,7 @@ async def stream_percepts(
             rep = node.replica(chain_id)
             replayed = rep.state.height
             for batch in range(start, replayed + 1, 100):
-                for event in node.past_percepts(rep, batch, min(batch + 99, replayed)):
+                for event in percepts.past(rep, batch, min(batch + 99, replayed)):
                     yield {"event": event["type"], "data": json.dumps(event)}
         async for event in queued_events(queue, request):
             if event.get("height", replayed + 1) <= replayed:
@@ -397,4 +440,4 @@ async def stream_percepts(
             if event["type"] == "lagged":
                 return
     finally:
-        node.unlisten(queue)
+        percepts.unlisten(queue)

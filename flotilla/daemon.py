@@ -8,10 +8,9 @@ daemons in one process.
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 import json
 import logging
+import secrets
 import sys
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
@@ -21,17 +20,21 @@ from fastapi import APIRouter, FastAPI
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
+from chain.clock import LoopClock
 from chain.keys import load_or_create_signer
 from chain.node import Node
 from chain.store import SqliteStore
-from chain.transport import ZenohTransport
+from chain.zenoh_transport import ZenohTransport
+from flotilla.aio import TaskSet
 from flotilla.api import controller_router, install_error_handlers
 from flotilla.config import DaemonConfig, resolve_token
+from flotilla.fleet import Fleet
+from flotilla.percepts import History, Percepts
 
 log = logging.getLogger("flotilla.daemon")
 WEB = Path(__file__).resolve().parent / "web"
 
-Setup = Callable[[FastAPI, Node], None]
+Setup = Callable[[FastAPI, Node, TaskSet], None]
 
 
 class _PeerDefault(logging.Filter):
@@ -97,30 +100,38 @@ def create_app(
             config.zenoh.listen, config.zenoh.connect, multicast=config.zenoh.multicast, tls=tls
         )
         await transport.open()
+        tasks: TaskSet | None = None
+        node: Node | None = None
         try:
             node = Node(
                 signer=signer,
                 kind=kind,
                 store=store,
                 transport=transport,
+                clock=LoopClock(),
+                random_bytes=secrets.token_bytes,
                 trusted_orgs=trusted_orgs,
                 auto_join=auto_join,
             )
-            node.load()
+            tasks = TaskSet(node.log, node.metrics)
             app.state.node = node
+            app.state.percepts = Percepts(node, node.metrics)
+            app.state.history = History(node)
+            app.state.fleet = Fleet(node)
+            node.load()
             if setup is not None:
-                setup(app, node)
-            runner = asyncio.create_task(node.run(), name=f"node-{config.name}")
+                setup(app, node, tasks)
+            node.start()
+            app.state.fleet.start()
             node.log.info(
                 "%s %s up, api %s, key %s", kind, config.name, config.api, signer.public_key
             )
-            try:
-                yield
-            finally:
-                runner.cancel()
-                with contextlib.suppress(asyncio.CancelledError):
-                    await runner
+            yield
         finally:
+            if node is not None:
+                node.stop()
+            if tasks is not None:
+                await tasks.close()
             await transport.close()
             store.close()
 

@@ -21,6 +21,7 @@ from typing import Any
 
 import httpx
 
+from alloc.case_study import PAPER_ALLOCATION
 from flotilla.cluster import (
     CASE_STUDY_ROBOTS,
     EXAMPLES,
@@ -30,8 +31,6 @@ from flotilla.cluster import (
     json_of,
     read_terms,
 )
-
-PAPER_ALLOCATION = {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}
 
 
 def iter_sse(

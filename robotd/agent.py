@@ -35,8 +35,12 @@ from alloc.propose import Proposer, Solve, Solved
 from alloc.utility import RobotProfile, get_playable_roles
 from chain.encoding import to_milli
 from chain.exceptions import ChainError
-from chain.node import Node, PeerLog, Replica
+from chain.model import CommittedBlock
+from chain.node import Node, PeerLog
+from chain.replica import Replica
+from flotilla.aio import TaskSet
 from flotilla.config import HookConfig
+from flotilla.fleet import Fleet
 
 _log = logging.getLogger("flotilla.robot")
 
@@ -46,11 +50,15 @@ class RobotAgent:
         self,
         node: Node,
         profile: RobotProfile,
+        tasks: TaskSet,
+        fleet: Fleet,
         *,
         hook: HookConfig | None = None,
         publish_status: bool = True,
     ) -> None:
         self.node = node
+        self.tasks = tasks
+        self.fleet = fleet
         self.profile = profile
         self.allocators: dict[str, Allocator | Proposer] = {}
         self.log = PeerLog(_log, {"peer": node.name})
@@ -58,9 +66,9 @@ class RobotAgent:
         self.listeners: set[asyncio.Queue[dict[str, Any]]] = set()
         self.desires: dict[str, tuple[str, tuple[str, ...]]] = {}  # chain -> (status, tasks)
         self._hook_queue: asyncio.Queue[dict[str, Any]] | None = None
-        node.commit_hooks.append(self.on_commit)
+        node.observers.append(self.on_block)
         if publish_status:
-            node.status_provider = self.status
+            fleet.provider = self.status
 
     def _allocator(self, rep: Replica) -> Allocator | Proposer:
         alloc = self.allocators.get(rep.local_id)
@@ -68,6 +76,10 @@ class RobotAgent:
             kind = Proposer if rep.state.strategy == "propose" else Allocator
             alloc = self.allocators[rep.local_id] = kind(self.profile)
         return alloc
+
+    def on_block(self, rep: Replica, cblock: CommittedBlock, live: bool) -> None:
+        if live:
+            self.on_commit(rep)
 
     def on_commit(self, rep: Replica) -> None:
         if rep.private or self.node.name not in rep.state.members:
@@ -135,7 +147,7 @@ class RobotAgent:
         if self.hook.command or self.hook.url:
             if self._hook_queue is None:
                 self._hook_queue = asyncio.Queue(maxsize=1000)
-                self.node.spawn(self._hook_worker(self._hook_queue))
+                self.tasks.spawn(self._hook_worker(self._hook_queue))
             try:
                 self._hook_queue.put_nowait(event)
             except asyncio.QueueFull:
@@ -200,7 +212,7 @@ class RobotAgent:
 
     def update(self, **changes: Any) -> RobotProfile:
         self.profile = replace(self.profile, **changes)
-        self.node.publish_status()
+        self.fleet.publish()
         for local_id, alloc in list(self.allocators.items()):
             rep = self.node.replicas.get(local_id)
             if rep is None:
@@ -221,7 +233,7 @@ class RobotAgent:
                     self.log.warning("allocator move refused on %s: %s", rep.local_id, exc)
                     self._allocator(rep).in_flight = False
             elif isinstance(effect, Solve):
-                self.node.spawn(self._solve(rep.local_id, effect.problem))
+                self.tasks.spawn(self._solve(rep.local_id, effect.problem))
 
     async def _solve(self, local_id: str, problem: Problem) -> None:
         try:

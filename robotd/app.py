@@ -16,6 +16,7 @@ from alloc.utility import RobotProfile
 from chain.exceptions import NotFound
 from chain.model import KIND_ROBOT
 from chain.node import Node
+from flotilla.aio import TaskSet
 from flotilla.api import Auth, NodeDep, Strict, queued_events
 from flotilla.config import RobotConfig
 from flotilla.daemon import create_app
@@ -99,9 +100,14 @@ def profile_of(config: RobotConfig) -> RobotProfile:
 
 
 def create_robot_app(config: RobotConfig) -> FastAPI:
-    def setup(app: FastAPI, node: Node) -> None:
+    def setup(app: FastAPI, node: Node, tasks: TaskSet) -> None:
         agent = RobotAgent(
-            node, profile_of(config), hook=config.hook, publish_status=config.publish_status
+            node,
+            profile_of(config),
+            tasks,
+            app.state.fleet,
+            hook=config.hook,
+            publish_status=config.publish_status,
         )
         app.state.agent = agent
         agent.kick()

@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
-from alloc.utility import RobotProfile
+from alloc.case_study import (
+    CASE_STUDY_MISSION,
+    CASE_STUDY_PROFILES,
+    CASE_STUDY_SETUP,
+    CASE_STUDY_TASKS,
+)
 from chain.crypto import Signer
 from chain.memory import MemoryLog, actor
 from chain.rules import genesis_state, make_genesis
@@ -13,32 +18,6 @@ USV1 = actor("USV1")
 UAV1 = actor("UAV1")
 UAV2 = actor("UAV2")
 ROBOTS = {s.name: s for s in (USV1, UAV1, UAV2)}
-
-CASE_STUDY_SETUP = [
-    "region(regionA, [0, 0])",
-    "region(regionB, [40, 10])",
-    "role(mapper, [fly, camera])",
-    "role(collector, [sail, waterCollector])",
-]
-CASE_STUDY_TASKS = [
-    "task(t1, collectWater, regionA, collector)",
-    "task(t2, takeImage, regionA, mapper)",
-    "task(t3, takeImage, regionB, mapper)",
-]
-CASE_STUDY_MISSION = {  # the same, as a mission in JSON (no rewards: the utilities decide)
-    "regions": {"regionA": [0, 0], "regionB": [40, 10]},
-    "roles": {"mapper": ["fly", "camera"], "collector": ["sail", "waterCollector"]},
-    "tasks": [
-        {"id": "t1", "name": "collectWater", "region": "regionA", "role": "collector"},
-        {"id": "t2", "name": "takeImage", "region": "regionA", "role": "mapper"},
-        {"id": "t3", "name": "takeImage", "region": "regionB", "role": "mapper"},
-    ],
-}
-CASE_STUDY_PROFILES = {
-    "USV1": RobotProfile("USV1", frozenset({"sail", "waterCollector"}), 1, utilities={"t1": 5}),
-    "UAV1": RobotProfile("UAV1", frozenset({"fly", "camera"}), 1, utilities={"t2": 5, "t3": 2}),
-    "UAV2": RobotProfile("UAV2", frozenset({"fly", "camera"}), 1, utilities={"t2": 4, "t3": 3}),
-}
 
 
 class Scenario(MemoryLog):
@@ -66,6 +45,9 @@ def case_study(
 
 __all__ = [
     "CASE_STUDY_MISSION",
+    "CASE_STUDY_PROFILES",
+    "CASE_STUDY_SETUP",
+    "CASE_STUDY_TASKS",
     "ORG",
     "ROBOTS",
     "UAV1",

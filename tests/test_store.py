@@ -1,42 +1,97 @@
-"""The SQLite chain store: what is written survives a reopen; failures are StorageError."""
+"""The chain store contract, run over both stores (SQLite and its in-memory twin): what is
+written is read back, a height is written once, failures are ``StorageError``; and what
+only a file shows (surviving a reopen, an unopenable path, its mode)."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from chain.exceptions import StorageError
-from chain.store import SqliteStore
+from chain.memory import MemoryStore
+from chain.store import BlockStore, SqliteStore
 
 
-def test_blocks_and_meta_survive_reopening(tmp_path: Path) -> None:
-    path = tmp_path / "chains.sqlite3"
-    store = SqliteStore(path)
+@pytest.fixture(params=["sqlite", "memory"])
+def store(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[BlockStore]:
+    s: BlockStore = (
+        SqliteStore(tmp_path / "s.sqlite3") if request.param == "sqlite" else MemoryStore()
+    )
+    yield s
+    s.close()
+
+
+def test_blocks_meta_and_keys_read_back(store: BlockStore) -> None:
     store.put_chain("c1", {"perceiving": True})
     for h in range(5):
         store.put_block("c1", h, f"hash{h}", f"block{h}".encode())
     store.set("trusted_org", "abc")
-    store.close()
-    again = SqliteStore(path)
-    assert again.chains() == {"c1": {"perceiving": True}}
-    assert again.blocks("c1") == [f"block{h}".encode() for h in range(5)]
-    assert again.blocks("c1", 3, 1) == [b"block3"]
-    assert again.get("trusted_org") == "abc"
-    again.copy_blocks("c1", "copy")
-    assert again.blocks("copy", 4) == [b"block4"]
-    again.delete_chain("c1")
-    assert again.blocks("c1") == []
-    again.close()
+    assert store.chains() == {"c1": {"perceiving": True}}
+    assert store.blocks("c1") == [f"block{h}".encode() for h in range(5)]
+    assert store.blocks("c1", 3, 1) == [b"block3"]
+    assert store.blocks("c1", 3) == [b"block3", b"block4"]
+    assert store.blocks("nope") == []
+    assert store.get("trusted_org") == "abc"
+    assert store.get("missing") is None
+    store.put_chain("c1", {"perceiving": False})
+    assert store.chains() == {"c1": {"perceiving": False}}
+    store.copy_blocks("c1", "copy")
+    assert store.blocks("copy", 4) == [b"block4"]
+    store.delete_chain("c1")
+    assert store.blocks("c1") == [] and "c1" not in store.chains()
+    assert store.blocks("copy", 0, 1) == [b"block0"]
 
 
-def test_a_height_is_written_once(tmp_path: Path) -> None:
-    store = SqliteStore(tmp_path / "s.sqlite3")
+def test_a_height_is_written_once(store: BlockStore) -> None:
     store.put_block("c1", 0, "h", b"x")
     with pytest.raises(StorageError):
         store.put_block("c1", 0, "other", b"y")
     assert store.blocks("c1") == [b"x"]
+
+
+def test_the_vote_log_keeps_order_per_height_and_prunes(store: BlockStore) -> None:
+    store.append_wal("c1", 5, [b"a", b"b"])
+    store.append_wal("c1", 5, [b"c"])
+    store.append_wal("c1", 6, [b"d"])
+    store.append_wal("c2", 5, [b"other chain"])
+    assert store.wal("c1", 5) == [b"a", b"b", b"c"]
+    assert store.wal("c1", 6) == [b"d"]
+    store.prune_wal("c1", 6)
+    assert store.wal("c1", 5) == [] and store.wal("c1", 6) == [b"d"]
+    assert store.wal("c2", 5) == [b"other chain"]
+    store.delete_chain("c2")
+    assert store.wal("c2", 5) == []
+
+
+def test_sqlite_survives_reopening_and_is_private(tmp_path: Path) -> None:
+    path = tmp_path / "chains.sqlite3"
+    store = SqliteStore(path)
+    store.put_chain("c1", {"perceiving": True})
+    store.put_block("c1", 0, "h0", b"block0")
+    store.append_wal("c1", 1, [b"vote"])
     store.close()
+    again = SqliteStore(path)
+    assert again.chains() == {"c1": {"perceiving": True}}
+    assert again.blocks("c1") == [b"block0"]
+    assert again.wal("c1", 1) == [b"vote"]
+    again.close()
+    assert path.stat().st_mode & 0o077 == 0
+
+
+def test_memory_store_outlives_its_node_and_can_fail_like_a_full_disk() -> None:
+    store = MemoryStore()
+    store.put_block("c1", 0, "h0", b"block0")
+    store.close()
+    with pytest.raises(StorageError):
+        store.put_block("c1", 1, "h1", b"block1")
+    again = store.reopen()
+    assert again.blocks("c1") == [b"block0"]
+    again.fail_writes = True
+    with pytest.raises(StorageError, match="full"):
+        again.append_wal("c1", 1, [b"vote"])
+    assert again.wal("c1", 1) == []
 
 
 def test_an_unopenable_store_is_a_storage_error(tmp_path: Path) -> None:

@@ -15,7 +15,7 @@ import zenoh
 from chain.encoding import encode
 from chain.model import Block, Commit, CommittedBlock, Tx
 from chain.rules import sign_tx
-from chain.transport import make_config
+from chain.zenoh_transport import make_config
 from flotilla.cluster import Cluster, eventually, json_of
 from flotilla.demo import run_case_study
 from tests.scenario import actor

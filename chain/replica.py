@@ -1,0 +1,42 @@
+"""One chain as one daemon holds it: the committed state and what is on its way.
+
+``state`` is the ledger state after the head block; ``hashes`` the block hashes by height
+(to spot a second certified block at a height: a safety violation); ``head_commit`` the
+certificate this daemon holds for its head (the next block carries one as its
+``last_commit``). ``outbox`` holds this daemon's own transactions until a block includes
+them (resent meanwhile); ``mempool`` holds everyone's, on validators.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from chain.mempool import Mempool
+from chain.model import ChainState, Commit, Tx
+from chain.sync import Done
+
+
+@dataclass
+class Replica:
+    local_id: str
+    state: ChainState
+    hashes: list[str]
+    head_commit: Commit
+    perceiving: bool = True
+    private: bool = False
+    source: str | None = None
+    outbox: dict[int, tuple[Tx, int]] = field(default_factory=dict)  # seq -> (tx, sent at ms)
+    mempool: Mempool = field(default_factory=Mempool)
+    txs: dict[str, int] = field(default_factory=dict)  # tx id -> height
+    syncing: bool = False
+    sync_adopted: int = 0
+    sync_waiters: list[Done] = field(default_factory=list)
+    producing: bool = False
+
+    @property
+    def chain_id(self) -> str:
+        return self.state.chain_id
+
+    def meta(self) -> dict[str, Any]:
+        return {"perceiving": self.perceiving, "private": self.private, "source": self.source}

@@ -1,0 +1,118 @@
+"""Catch-up: a peer that missed blocks fetches them by height from the others.
+
+Every daemon serves the blocks it holds on ``flotilla/v1/chain/<id>/blocks/<name>``
+(``?from=<h>;limit=<n>``, at most ``CATCH_UP_BATCH`` a reply). A daemon behind asks all of
+them at once for the blocks after its head, adopts what extends its chain (each block is
+verified with its commit certificate before it is stored, by ``adopt``), and asks again
+while it makes progress. It does so when it joins, when a message shows it is behind,
+when a peer appears, and every few seconds; one round runs at a time per chain, and
+whoever asked while it ran is told when it ends.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+from chain.exceptions import EncodingError
+from chain.model import CommittedBlock
+from chain.store import BlockStore
+from chain.transport import Transport
+from chain.wire import CATCH_UP_BATCH, Kind, blocks_selector, decode_message, key_chain
+
+if TYPE_CHECKING:
+    from chain.replica import Replica
+
+QUERY_TIMEOUT_MS = 3000
+
+Adopt = Callable[["Replica", CommittedBlock], bool]
+Reject = Callable[[str, str], None]
+Done = Callable[[int], None]
+
+
+class Syncer:
+    def __init__(
+        self,
+        name: str,
+        store: BlockStore,
+        transport: Transport,
+        *,
+        lookup: Callable[[str], Replica | None],
+        adopt: Adopt,
+        reject: Reject,
+        on_round: Callable[[Replica, int], None] | None = None,
+    ) -> None:
+        self.name = name
+        self.store = store
+        self.transport = transport
+        self.lookup = lookup
+        self.adopt = adopt
+        self.reject = reject
+        self.on_round = on_round
+
+    def serve(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
+        """Answer a catch-up query with the stored blocks it asks for."""
+        parts = key.split("/")
+        rep = self.lookup(parts[3]) if len(parts) > 3 else None
+        if rep is None or rep.private:
+            return []
+        try:
+            start = max(int(params.get("from", "0")), 0)
+            limit = min(max(int(params.get("limit", str(CATCH_UP_BATCH))), 1), CATCH_UP_BATCH)
+        except ValueError:
+            self.reject("query", f"bad catch-up parameters {params}")
+            return []
+        reply_key = key_chain(rep.chain_id, f"blocks/{self.name}")
+        return [(reply_key, row) for row in self.store.blocks(rep.local_id, start, limit)]
+
+    def sync(self, rep: Replica, done: Done | None = None) -> None:
+        """Fetch and adopt the blocks ``rep`` is missing; ``done(adopted)`` at the end."""
+        if done is not None:
+            rep.sync_waiters.append(done)
+        if rep.syncing:
+            return
+        if rep.private or not rep.perceiving:
+            self._finish(rep)
+            return
+        rep.syncing = True
+        rep.sync_adopted = 0
+        self._ask(rep)
+
+    def _ask(self, rep: Replica) -> None:
+        selector = blocks_selector(rep.chain_id, rep.state.height + 1)
+        self.transport.query(
+            selector, lambda replies: self._on_replies(rep, replies), timeout_ms=QUERY_TIMEOUT_MS
+        )
+
+    def _on_replies(self, rep: Replica, replies: list[tuple[str, bytes]]) -> None:
+        if self.lookup(rep.local_id) is not rep or not rep.perceiving:
+            self._finish(rep)
+            return
+        by_height: dict[int, list[CommittedBlock]] = {}
+        for _key, data in replies:
+            try:
+                cblock = decode_message(Kind.BLOCK, data)
+            except EncodingError as exc:
+                self.reject("block", f"catch-up reply undecodable: {exc}")
+                continue
+            by_height.setdefault(cblock.block.height, []).append(cblock)
+        progressed = False
+        while rep.state.height + 1 in by_height:
+            options = by_height.pop(rep.state.height + 1)
+            if not any(self.adopt(rep, c) for c in options):
+                break
+            progressed = True
+            rep.sync_adopted += 1
+        if progressed:
+            self._ask(rep)
+        else:
+            self._finish(rep)
+
+    def _finish(self, rep: Replica) -> None:
+        rep.syncing = False
+        adopted, rep.sync_adopted = rep.sync_adopted, 0
+        waiters, rep.sync_waiters = rep.sync_waiters, []
+        if self.on_round is not None and adopted:
+            self.on_round(rep, adopted)
+        for done in waiters:
+            done(adopted)

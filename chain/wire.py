@@ -1,0 +1,148 @@
+"""What travels on the wire: key expressions, size limits and one decoder per message kind.
+
+Every message a daemon receives is decoded here and nowhere else: it is size-limited
+before parsing, must be canonical JSON (``chain.encoding.decode``) and must have the shape
+of its kind; anything else is an ``EncodingError`` (the sender's fault), which the node
+logs and counts. Signatures and chain rules are checked after decoding, by the modules
+that own them.
+
+Key expressions (``<id>`` a chain id, ``<name>`` a daemon name):
+    flotilla/v1/peer/<name>                signed peer card (name, public key, kind)
+    flotilla/v1/alive/<name>               liveliness token
+    flotilla/v1/invite/<robot>             an organisation's invitation, pushed
+    flotilla/v1/invites/<robot>/<org>      the same, pulled (queryable on the organisation)
+    flotilla/v1/chain/<id>/tx              transactions
+    flotilla/v1/chain/<id>/consensus       proposals and votes among the validators
+    flotilla/v1/chain/<id>/block           committed blocks (with their certificate)
+    flotilla/v1/chain/<id>/blocks/<name>   catch-up by height: ?from=<h>;limit=<n>
+    flotilla/v1/status/<name>              a robot's signed status for the operators' page
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from enum import Enum
+from typing import Any
+
+from chain.encoding import decode
+from chain.exceptions import EncodingError
+from chain.model import CommittedBlock, Tx
+
+PREFIX = "flotilla/v1"
+MAX_TX_BYTES = 256 * 1024
+MAX_SMALL_BYTES = 64 * 1024
+MAX_BLOCK_BYTES = 8 * 1024 * 1024  # what every peer accepts (chain.rules keeps blocks below)
+MAX_CONSENSUS_BYTES = MAX_BLOCK_BYTES + MAX_SMALL_BYTES  # a proposal carries its block
+CATCH_UP_BATCH = 64
+
+
+def key_peer(name: str) -> str:
+    return f"{PREFIX}/peer/{name}"
+
+
+def key_alive(name: str) -> str:
+    return f"{PREFIX}/alive/{name}"
+
+
+def key_invite(robot: str) -> str:
+    return f"{PREFIX}/invite/{robot}"
+
+
+def key_invites(robot: str, org: str) -> str:
+    return f"{PREFIX}/invites/{robot}/{org}"
+
+
+def key_status(name: str) -> str:
+    return f"{PREFIX}/status/{name}"
+
+
+def key_chain(chain_id: str, channel: str) -> str:
+    """``channel`` is ``tx``, ``consensus``, ``block`` or ``blocks/<name>``."""
+    return f"{PREFIX}/chain/{chain_id}/{channel}"
+
+
+def blocks_selector(chain_id: str, start: int, limit: int = CATCH_UP_BATCH) -> str:
+    return f"{key_chain(chain_id, 'blocks/*')}?from={start};limit={limit}"
+
+
+def chain_of_key(key: str) -> str | None:
+    """The chain id in ``flotilla/v1/chain/<id>/...``, or None."""
+    parts = key.split("/")
+    if len(parts) < 5 or parts[:3] != ["flotilla", "v1", "chain"]:
+        return None
+    return parts[3]
+
+
+def last_part(key: str) -> str:
+    return key.rsplit("/", 1)[-1]
+
+
+def parse_parameters(text: str) -> dict[str, str]:
+    """Selector parameters ``a=1;b=2`` as a dict (the last of a repeated name wins)."""
+    out = {}
+    for part in text.split(";"):
+        if part:
+            name, _, value = part.partition("=")
+            out[name] = value
+    return out
+
+
+class Kind(Enum):
+    """Every kind of message a daemon accepts."""
+
+    TX = "tx"
+    BLOCK = "block"
+    CARD = "card"
+    INVITE = "invite"
+    STATUS = "status"
+
+
+LIMITS = {
+    Kind.TX: MAX_TX_BYTES,
+    Kind.BLOCK: MAX_BLOCK_BYTES,
+    Kind.CARD: MAX_SMALL_BYTES,
+    Kind.INVITE: MAX_BLOCK_BYTES,  # it carries the chain's genesis block
+    Kind.STATUS: MAX_SMALL_BYTES,
+}
+
+
+def _signed(field: str) -> Callable[[Any], dict[str, Any]]:
+    def parse(obj: Any) -> dict[str, Any]:
+        if not isinstance(obj, dict) or set(obj) != {field, "signature"}:
+            raise EncodingError(f"{field} message must be {{{field}, signature}}")
+        if not isinstance(obj[field], dict) or not isinstance(obj["signature"], str):
+            raise EncodingError(f"{field} message malformed")
+        return obj
+
+    return parse
+
+
+_PARSERS: dict[Kind, Callable[[Any], Any]] = {
+    Kind.TX: Tx.from_json,
+    Kind.BLOCK: CommittedBlock.from_json,
+    Kind.CARD: _signed("card"),
+    Kind.INVITE: _signed("invite"),
+    Kind.STATUS: _signed("status"),
+}
+
+
+def decode_message(kind: Kind, data: bytes) -> Any:
+    """Decode one message of ``kind``: its size first, then canonical JSON, then its shape."""
+    return _PARSERS[kind](decode(data, max_size=LIMITS[kind]))
+
+
+def key_intersects(a: str, b: str) -> bool:
+    """Whether two key expressions share a key (``*`` is one chunk, ``**`` any number)."""
+    return _intersects(tuple(a.split("/")), tuple(b.split("/")))
+
+
+def _intersects(a: tuple[str, ...], b: tuple[str, ...]) -> bool:
+    if not a or not b:
+        return all(c == "**" for c in a + b)
+    if a[0] == "**":
+        return _intersects(a[1:], b) or _intersects(a, b[1:])
+    if b[0] == "**":
+        return _intersects(a, b[1:]) or _intersects(a[1:], b)
+    if a[0] == "*" or b[0] == "*" or a[0] == b[0]:
+        return _intersects(a[1:], b[1:])
+    return False

@@ -1,0 +1,148 @@
+"""The real transport: Zenoh (``chain.transport.Transport`` over eclipse-zenoh).
+
+Zenoh's Python API is synchronous and runs callbacks on its own threads, so every callback
+here only hands its sample, query or replies to the asyncio loop (``call_soon_threadsafe``);
+all handling happens on the loop. Opening and closing run in worker threads. Multicast
+scouting is off: peers are reached through explicit endpoints, and gossip completes the
+mesh (every peer listens on an address the others can reach).
+
+The session is always closed (``close``), else a declared callback keeps the interpreter
+from exiting.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from chain.transport import LivelinessHandler, QueryHandler, RepliesHandler, SampleHandler
+from chain.wire import parse_parameters
+
+log = logging.getLogger("flotilla.transport")
+
+
+def make_config(
+    listen: list[str],
+    connect: list[str],
+    *,
+    multicast: bool = False,
+    tls: dict[str, Any] | None = None,
+) -> Any:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("peer"))
+    conf.insert_json5("listen/endpoints", json.dumps(listen))
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
+    conf.insert_json5("scouting/delay", json.dumps(0))
+    # Detect a frozen peer within about a second instead of ten.
+    conf.insert_json5("transport/link/tx/lease", json.dumps(1000))
+    for key, value in (tls or {}).items():
+        conf.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
+    return conf
+
+
+class ZenohTransport:
+    def __init__(
+        self,
+        listen: list[str],
+        connect: list[str],
+        *,
+        multicast: bool = False,
+        tls: dict[str, Any] | None = None,
+    ) -> None:
+        self._config = make_config(listen, connect, multicast=multicast, tls=tls)
+        self._session: Any = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._declared: list[Any] = []
+
+    async def open(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._session = await asyncio.to_thread(zenoh.open, self._config)
+
+    async def close(self) -> None:
+        session, self._session = self._session, None
+        if session is None:
+            return
+        for item in self._declared:
+            try:
+                item.undeclare()
+            except Exception as exc:  # already gone with the session: nothing to free
+                log.debug("undeclare failed: %s", exc)
+        self._declared.clear()
+        await asyncio.to_thread(session.close)
+
+    def _post(self, fn: Callable[..., None], *args: Any) -> None:
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            # The loop may close between the check and the call.
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(fn, *args)
+
+    def publish(self, key: str, data: bytes) -> None:
+        if self._session is not None:
+            self._session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def subscribe(self, key_expr: str, handler: SampleHandler) -> None:
+        def on_sample(sample: Any) -> None:
+            self._post(handler, str(sample.key_expr), sample.payload.to_bytes())
+
+        self._declared.append(self._session.declare_subscriber(key_expr, on_sample))
+
+    def serve(self, key_expr: str, handler: QueryHandler) -> None:
+        def answer(query: Any) -> None:
+            try:
+                params = parse_parameters(str(query.parameters))
+                for key, data in handler(str(query.key_expr), params):
+                    query.reply(key, data)
+            except Exception as exc:  # a bad query must not kill the queryable
+                log.warning("query %s failed: %s", query.key_expr, exc)
+            finally:
+                query.drop()
+
+        def on_query(query: Any) -> None:
+            self._post(answer, query)
+
+        self._declared.append(self._session.declare_queryable(key_expr, on_query))
+
+    def query(self, selector: str, on_replies: RepliesHandler, *, timeout_ms: int) -> None:
+        session = self._session
+        if session is None:
+            self._post(on_replies, [])
+            return
+        replies: list[tuple[str, bytes]] = []
+        lock = threading.Lock()
+
+        def on_reply(reply: Any) -> None:
+            if reply.ok is not None:
+                with lock:
+                    replies.append((str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
+
+        def on_done() -> None:
+            with lock:
+                got = list(replies)
+            self._post(on_replies, got)
+
+        session.get(
+            selector,
+            zenoh.handlers.Callback(on_reply, on_done),
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=timeout_ms / 1000,
+        )
+
+    def declare_token(self, key: str) -> None:
+        self._declared.append(self._session.liveliness().declare_token(key))
+
+    def watch_liveliness(self, key_expr: str, handler: LivelinessHandler) -> None:
+        def on_sample(sample: Any) -> None:
+            alive = sample.kind == zenoh.SampleKind.PUT
+            self._post(handler, str(sample.key_expr), alive)
+
+        sub = self._session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
+        self._declared.append(sub)

@@ -1,0 +1,122 @@
+"""Percepts (paper section 3.3): one event per committed transaction and block.
+
+``Percepts`` watches the node (it is one of its observers) and hands every percept of a
+perceived chain to the listeners' queues (the SSE streams of ``GET /chains/{id}/events``).
+A listener that falls 1000 events behind is told it lagged and dropped, never waited for.
+``past`` rebuilds the percepts of stored blocks, so a client that resumes from a height
+misses nothing. ``History`` keeps how each chain's allocation changed, block by block.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from collections import Counter
+from typing import Any
+
+from alloc.allocation import compute_allocation
+from chain.model import CommittedBlock
+from chain.node import Node
+from chain.replica import Replica
+from chain.terms import format_payload
+
+QUEUE_SIZE = 1000
+
+
+def percepts_of(local_id: str, cblock: CommittedBlock) -> list[dict[str, Any]]:
+    """The percepts of one committed block: one per transaction, then the block."""
+    block = cblock.block
+    events: list[dict[str, Any]] = []
+    for tx in block.txs:
+        payload = dict(tx.payload)
+        events.append(
+            {
+                "type": "transaction",
+                "chain": local_id,
+                "height": block.height,
+                "tx_id": tx.tx_id,
+                "sender": tx.sender,
+                "seq": tx.seq,
+                "payload": payload,
+                "term": format_payload(payload),
+            }
+        )
+    events.append(
+        {
+            "type": "block",
+            "chain": local_id,
+            "height": block.height,
+            "hash": block.block_hash,
+            "proposer": block.header.proposer,
+            "timestamp_ms": block.header.timestamp_ms,
+            "txs": len(block.txs),
+        }
+    )
+    return events
+
+
+class Percepts:
+    def __init__(self, node: Node, metrics: Counter[str]) -> None:
+        self.node = node
+        self.metrics = metrics
+        self.listeners: dict[asyncio.Queue[dict[str, Any]], str | None] = {}
+        node.observers.append(self.on_block)
+
+    def listen(self, local_id: str | None) -> asyncio.Queue[dict[str, Any]]:
+        queue: asyncio.Queue[dict[str, Any]] = asyncio.Queue(maxsize=QUEUE_SIZE)
+        self.listeners[queue] = local_id
+        return queue
+
+    def unlisten(self, queue: asyncio.Queue[dict[str, Any]]) -> None:
+        self.listeners.pop(queue, None)
+
+    def on_block(self, rep: Replica, cblock: CommittedBlock, live: bool) -> None:
+        if live:
+            for event in percepts_of(rep.local_id, cblock):
+                self._emit(rep.local_id, event)
+
+    def _emit(self, local_id: str, event: dict[str, Any]) -> None:
+        for queue, chain in list(self.listeners.items()):
+            if chain not in (None, local_id):
+                continue
+            try:
+                queue.put_nowait(event)
+            except asyncio.QueueFull:
+                self.metrics["percepts-dropped"] += 1
+                self.listeners.pop(queue, None)
+                with contextlib.suppress(asyncio.QueueFull):
+                    queue.get_nowait()
+                    queue.put_nowait({"type": "lagged", "chain": local_id})
+
+    def past(self, rep: Replica, start: int, stop: int) -> list[dict[str, Any]]:
+        """Percepts of the stored blocks ``start..stop`` (for a client that resumes)."""
+        out: list[dict[str, Any]] = []
+        for cblock in self.node.stored_blocks(rep, start, max(stop - start + 1, 0)):
+            out.extend(percepts_of(rep.local_id, cblock))
+        return out
+
+
+class History:
+    """How each chain's allocation changed: an entry whenever its status or assignments
+    differ from the last one (kept in memory, rebuilt when the store is reloaded)."""
+
+    def __init__(self, node: Node) -> None:
+        self.entries: dict[str, list[dict[str, Any]]] = {}
+        node.observers.append(self.on_block)
+
+    def on_block(self, rep: Replica, cblock: CommittedBlock, live: bool) -> None:
+        a = compute_allocation(rep.state)
+        entries = self.entries.setdefault(rep.local_id, [])
+        last = entries[-1] if entries else None
+        if last is None or (last["status"], last["assignments"]) != (a.status, a.assignments):
+            entries.append(
+                {
+                    "height": a.height,
+                    "status": a.status,
+                    "assignments": a.assignments,
+                    "value_milli": a.value_milli,
+                }
+            )
+
+    def of(self, rep: Replica) -> list[dict[str, Any]]:
+        return list(self.entries.get(rep.local_id, []))
