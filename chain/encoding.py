@@ -7,9 +7,9 @@ spelling per string. Signed data never holds floats: amounts are integers in fix
 that a message has exactly one byte form and one hash.
 
 Sign inputs start with a domain tag (``flotilla/v1/tx``, ``flotilla/v1/block``,
-``flotilla/v1/vote``, ``flotilla/v1/peer``, ``flotilla/v1/invite``, ``flotilla/v1/status``)
-and a NUL byte, so that
-a signature over one kind of message can never be replayed as another.
+``flotilla/v1/proposal``, ``flotilla/v1/prevote``, ``flotilla/v1/vote`` (a precommit),
+``flotilla/v1/peer``, ``flotilla/v1/invite``, ``flotilla/v1/status``) and a NUL byte, so
+that a signature over one kind of message can never be replayed as another.
 """
 
 from __future__ import annotations
@@ -29,7 +29,9 @@ JsonValue = Any
 MAX_INT = 2**53 - 1
 TAG_TX = b"flotilla/v1/tx"
 TAG_BLOCK = b"flotilla/v1/block"
-TAG_VOTE = b"flotilla/v1/vote"
+TAG_VOTE = b"flotilla/v1/vote"  # a precommit: what a commit certificate is made of
+TAG_PREVOTE = b"flotilla/v1/prevote"
+TAG_PROPOSAL = b"flotilla/v1/proposal"
 TAG_PEER = b"flotilla/v1/peer"
 TAG_INVITE = b"flotilla/v1/invite"
 TAG_STATUS = b"flotilla/v1/status"

@@ -24,7 +24,7 @@ BlockHash = NewType("BlockHash", str)
 NAME_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 ID_RE = re.compile(r"^[A-Za-z0-9_.:-]{1,64}$")
 ZERO_HASH = "0" * 64
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2  # 2: blocks carry the certificate of their parent (last_commit)
 KIND_ORGANISATION = "organisation"
 KIND_ROBOT = "robot"
 # How a chain allocates (fixed at genesis, so every peer applies the same rules):
@@ -58,6 +58,13 @@ class Member:
 
     def to_json(self) -> dict[str, str]:
         return {"name": self.name, "key": self.key, "kind": self.kind}
+
+
+def _member(obj: object, what: str) -> Member:
+    m = _want(obj, {"name", "key", "kind"}, what)
+    if not is_name(m["name"]) or not isinstance(m["key"], str) or not isinstance(m["kind"], str):
+        raise EncodingError(f"{what} malformed")
+    return Member(m["name"], m["key"], m["kind"])
 
 
 @dataclass(frozen=True, slots=True)
@@ -111,8 +118,9 @@ class Tx:
 
 @dataclass(frozen=True, slots=True)
 class Genesis:
-    """What a chain is: its name, creator, validators and allocation strategy. The chain id
-    is derived from it."""
+    """What a chain is: its name, creator, first members, validators and allocation
+    strategy. The chain id is derived from it. ``members`` are the robots named when the
+    chain is created (those among its first validators), with their keys."""
 
     name: str
     creator: Member
@@ -120,11 +128,13 @@ class Genesis:
     created_ms: int
     nonce: str
     strategy: str = "propose"
+    members: tuple[Member, ...] = ()
 
     def to_json(self) -> dict[str, JsonValue]:
         return {
             "name": self.name,
             "creator": self.creator.to_json(),
+            "members": [m.to_json() for m in self.members],
             "validators": list(self.validators),
             "created_ms": self.created_ms,
             "nonce": self.nonce,
@@ -138,11 +148,16 @@ class Genesis:
     @classmethod
     def from_json(cls, obj: object) -> Genesis:
         g = _want(
-            obj, {"name", "creator", "validators", "created_ms", "nonce", "strategy"}, "genesis"
+            obj,
+            {"name", "creator", "members", "validators", "created_ms", "nonce", "strategy"},
+            "genesis",
         )
-        c = _want(g["creator"], {"name", "key", "kind"}, "genesis creator")
-        if not is_name(g["name"]) or not is_name(c["name"]) or not isinstance(c["key"], str):
-            raise EncodingError("genesis name or creator malformed")
+        creator = _member(g["creator"], "genesis creator")
+        if not is_name(g["name"]):
+            raise EncodingError("genesis name malformed")
+        if not isinstance(g["members"], list):
+            raise EncodingError("genesis members must be a list")
+        members = tuple(_member(m, "genesis member") for m in g["members"])
         vals = g["validators"]
         if not isinstance(vals, list) or not vals or not all(is_name(v) for v in vals):
             raise EncodingError("genesis validators malformed")
@@ -150,8 +165,15 @@ class Genesis:
             raise EncodingError("genesis created_ms or nonce malformed")
         if g["strategy"] not in STRATEGIES:
             raise EncodingError(f"genesis strategy must be one of {list(STRATEGIES)}")
-        creator = Member(c["name"], c["key"], str(c["kind"]))
-        return cls(g["name"], creator, tuple(vals), g["created_ms"], g["nonce"], g["strategy"])
+        return cls(
+            g["name"],
+            creator,
+            tuple(vals),
+            g["created_ms"],
+            g["nonce"],
+            g["strategy"],
+            members,
+        )
 
 
 HEADER_FIELDS = {
@@ -262,15 +284,22 @@ class Commit:
         return cls(c["height"], c["round"], c["block"], dict(sigs))
 
 
-def vote_body(chain_id: str, height: int, round_: int, block_hash: str) -> dict[str, JsonValue]:
+def vote_body(
+    chain_id: str, height: int, round_: int, block_hash: str | None
+) -> dict[str, JsonValue]:
     return {"chain": chain_id, "height": height, "round": round_, "block": block_hash}
 
 
 @dataclass(frozen=True, slots=True)
 class Block:
+    """A header, its transactions, and the certificate of its parent (``last_commit``,
+    whose hash the header holds as ``parent_commit``); the genesis block has a genesis
+    instead."""
+
     header: BlockHeader
     txs: tuple[Tx, ...]
     genesis: Genesis | None = None
+    last_commit: Commit | None = None
 
     @property
     def height(self) -> int:
@@ -287,21 +316,23 @@ class Block:
         }
         if self.genesis is not None:
             out["genesis"] = self.genesis.to_json()
+        if self.last_commit is not None:
+            out["last_commit"] = self.last_commit.to_json()
         return out
 
     @classmethod
     def from_json(cls, obj: object) -> Block:
-        if not isinstance(obj, dict) or not {"header", "txs"} <= set(obj) <= {
-            "header",
-            "txs",
-            "genesis",
-        }:
-            raise EncodingError("block must have header, txs and optionally genesis")
+        if not isinstance(obj, dict) or set(obj) not in (
+            {"header", "txs", "genesis"},
+            {"header", "txs", "last_commit"},
+        ):
+            raise EncodingError("block must have header, txs and a genesis or a last_commit")
         if not isinstance(obj["txs"], list):
             raise EncodingError("block txs must be a list")
         genesis = Genesis.from_json(obj["genesis"]) if "genesis" in obj else None
+        last = Commit.from_json(obj["last_commit"]) if "last_commit" in obj else None
         txs = tuple(Tx.from_json(t) for t in obj["txs"])
-        return cls(BlockHeader.from_json(obj["header"]), txs, genesis)
+        return cls(BlockHeader.from_json(obj["header"]), txs, genesis, last)
 
 
 @dataclass(frozen=True, slots=True)
@@ -397,16 +428,26 @@ class TaskNode:
 
 @dataclass(frozen=True, slots=True)
 class ChainState:
-    """The ledger state after a block: what every honest peer derives from the same chain."""
+    """The ledger state after a block: what every honest peer derives from the same chain.
+
+    ``validators`` sign the next block, ``last_validators`` signed the head;
+    ``pending_validators`` is a change of the set and the height it takes effect at.
+    ``head_commit`` is the certificate this peer holds for the head: any quorum of
+    precommits will do, so peers may hold different ones, and it is not part of the state
+    root (the next block carries the one its proposer held)."""
 
     chain_id: str
     genesis: Genesis
     height: int
     head_hash: str
     head_timestamp_ms: int
-    head_commit: str
+    head_commit: Commit
     members: Mapping[str, Member]
     seqs: Mapping[str, int]
+    validators: tuple[str, ...] = ()
+    last_validators: tuple[str, ...] = ()
+    pending_validators: tuple[int, tuple[str, ...]] | None = None
+    evidence: frozenset[tuple[str, int, int, str]] = frozenset()
     regions: Mapping[str, tuple[int, int]] = field(default_factory=dict)
     roles: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
     tasks: Mapping[str, TaskNode] = field(default_factory=dict)
@@ -420,10 +461,6 @@ class ChainState:
     problem_height: int = 0
     agreed: frozenset[str] = frozenset()
     tx_count: int = 0
-
-    @property
-    def validators(self) -> tuple[str, ...]:
-        return self.genesis.validators
 
     @property
     def creator(self) -> str:
@@ -444,6 +481,12 @@ class ChainState:
             "height": self.height,
             "members": [m.to_json() for m in sorted(self.members.values(), key=_by_name)],
             "seqs": dict(sorted(self.seqs.items())),
+            "validators": list(self.validators),
+            "last_validators": list(self.last_validators),
+            "pending_validators": None
+            if self.pending_validators is None
+            else [self.pending_validators[0], list(self.pending_validators[1])],
+            "evidence": [list(e) for e in sorted(self.evidence)],
             "regions": {k: list(v) for k, v in sorted(self.regions.items())},
             "roles": {k: list(v) for k, v in sorted(self.roles.items())},
             "tasks": [t.to_json() for t in self.tasks.values()],

@@ -8,10 +8,12 @@ daemons (SQLite, Zenoh, the asyncio loop) and in the simulator (all in memory, v
 time) unchanged. Every handler runs on one thread, one at a time.
 
 How a transaction travels: the sender signs it with its next sequence number, keeps it in
-its outbox and publishes it (again every second until it is committed). A validator
-admits it (``chain.rules.admit_tx``) into its mempool and orders what it has into a block
-(``build_block``), writes the block to disk, then publishes it. Every peer verifies a block
-(``apply_block``) before it stores it; one that missed blocks catches up (``chain.sync``).
+its outbox and publishes it (again every second until it is committed). Every validator
+admits it (``chain.rules.admit_tx``) into its mempool; the validators agree on the next
+block by consensus (``chain.engine`` runs ``chain.consensus``), and each one that decides
+writes the block with its certificate to disk, then publishes it. Every other peer
+verifies a block (``apply_block``) before it stores it; one that missed blocks catches up
+(``chain.sync``).
 Percepts reach the layers above through ``observers``: ``(replica, block, live)`` after
 every block adopted; ``live`` is False while the store is reloaded and while the chain is
 not perceived (stopPerceivingBlockchain), so only bookkeeping follows then.
@@ -28,8 +30,10 @@ from collections.abc import Callable, Iterable
 from typing import Any
 
 from chain.clock import Clock, Timer
+from chain.consensus import Timeouts, describe
 from chain.crypto import Signer
 from chain.encoding import encode
+from chain.engine import Engine
 from chain.exceptions import (
     ChainError,
     Conflict,
@@ -51,9 +55,7 @@ from chain.rules import (
     admit_tx,
     apply_block,
     apply_tx,
-    build_block,
     genesis_state,
-    get_proposer,
     make_genesis,
     sign_tx,
     validate_commit,
@@ -61,6 +63,7 @@ from chain.rules import (
 from chain.store import BlockStore
 from chain.sync import Done, Syncer
 from chain.transport import Transport
+from chain.wal import VoteLog
 from chain.wire import (
     MAX_TX_BYTES,
     PREFIX,
@@ -79,7 +82,6 @@ RESEND_AFTER_MS = 1000
 TICK_MS = 1000
 CATCH_UP_EVERY_MS = 3000
 MAX_FUTURE_DRIFT_MS = 30_000
-BATCH_WINDOW_MS = 5
 
 _log = logging.getLogger("flotilla.node")
 
@@ -108,6 +110,7 @@ class Node:
         trusted_orgs: Iterable[str] = (),
         auto_join: bool = True,
         strict: bool = False,
+        timeouts: Timeouts | None = None,
     ) -> None:
         self.signer = signer
         self.name = signer.name
@@ -133,9 +136,10 @@ class Node:
             transport,
             lookup=self.replicas.get,
             adopt=lambda rep, cblock: self.on_block(rep, cblock, fresh=False),
-            reject=self._reject,
+            reject=self.reject,
             on_round=self._synced,
         )
+        self.engine = Engine(self, timeouts)
         self._timers: set[Timer] = set()
         self._running = False
         self._last_catch_up = 0
@@ -154,7 +158,7 @@ class Node:
             try:
                 genesis = decode_message(Kind.BLOCK, rows[0])
                 state = genesis_state(genesis)
-                rep = Replica(local_id, state, [state.head_hash], genesis.commit)
+                rep = Replica(local_id, state, [state.head_hash], signers=[(state.creator,)])
                 for row in rows[1:]:
                     cblock = decode_message(Kind.BLOCK, row)
                     self._adopt(rep, cblock, apply_block(rep.state, cblock), live=False)
@@ -183,6 +187,7 @@ class Node:
         t.serve(key_peer(self.name), self._guard(self._serve_card))
         t.subscribe(key_chain("*", "tx"), self._guard(self._on_tx_message))
         t.subscribe(key_chain("*", "block"), self._guard(self._on_block_message))
+        t.subscribe(key_chain("*", "consensus"), self._guard(self._on_consensus_message))
         t.serve(key_chain("*", f"blocks/{self.name}"), self._guard(self.syncer.serve))
         if self.kind == KIND_ORGANISATION:
             t.serve(key_invites("*", self.name), self._guard(self._serve_invites))
@@ -194,6 +199,7 @@ class Node:
         self._last_catch_up = self.clock.now_ms()
         self.later(TICK_MS, self._tick)
         for rep in list(self.replicas.values()):
+            self.engine.start_height(rep)
             self.sync(rep)
         if self.kind == KIND_ROBOT:
             self.pull_invites()
@@ -242,6 +248,7 @@ class Node:
                 if now - sent >= RESEND_AFTER_MS:
                     rep.outbox[seq] = (tx, now)
                     self._send_tx(rep, tx)
+            self.engine.tick(rep)
         if now - self._last_catch_up >= CATCH_UP_EVERY_MS:
             self._last_catch_up = now
             for rep in list(self.replicas.values()):
@@ -263,7 +270,12 @@ class Node:
         return rep
 
     def is_validator(self, rep: Replica) -> bool:
+        """Whether this daemon validates the next block of ``rep``."""
         return self.name in rep.state.validators and not rep.private
+
+    def consensus(self, rep: Replica) -> dict[str, Any] | None:
+        """Where this validator's consensus on the next block stands (None: not one)."""
+        return None if rep.machine is None else describe(rep.machine)
 
     def has_outbox(self, local_id: str) -> bool:
         rep = self.replicas.get(local_id)
@@ -305,31 +317,42 @@ class Node:
     # --- controller actions ------------------------------------------------------------
 
     def create_chain(
-        self, name: str, validators: list[str] | None = None, strategy: str = "propose"
+        self,
+        name: str,
+        validators: list[str] | None = None,
+        strategy: str = "propose",
+        members: list[Member] | None = None,
     ) -> Replica:
-        """createBlockchain: a new chain whose creator is its only member and validator."""
+        """createBlockchain: a new chain. Its validators (default: this organisation) are
+        members from the first block; robots among them are given in ``members`` (with
+        their keys) and invited at once."""
         if self.kind != KIND_ORGANISATION:
             raise Conflict("only an organisation creates chains (robots are invited)")
         if not is_valid_name(name):
             raise InvalidTransaction(f"chain name {name!r} must match [A-Za-z0-9_-]{{1,64}}")
-        if validators not in (None, [], [self.name]):
-            raise InvalidTransaction(
-                "multi-validator chains are not supported yet: validators must be "
-                f"[{self.name!r}] (the creator) or omitted"
-            )
+        robots = {m.name: m for m in members or []}
+        chosen = list(dict.fromkeys(validators or [self.name]))
+        missing = [v for v in chosen if v != self.name and v not in robots]
+        if missing:
+            raise NotFound(f"validator {missing[0]} is not a known robot")
         cblock = make_genesis(
             self.signer,
             name,
             created_ms=self.clock.now_ms(),
             nonce=self.random_bytes(8).hex(),
             strategy=strategy,
+            validators=tuple(chosen),
+            members=tuple(robots[v] for v in chosen if v in robots),
         )
         state = genesis_state(cblock)
-        rep = Replica(state.chain_id, state, [state.head_hash], cblock.commit)
+        rep = Replica(state.chain_id, state, [state.head_hash], signers=[(state.creator,)])
         self.store.put_chain(rep.local_id, rep.meta())
         self.store.put_block(rep.local_id, 0, state.head_hash, encode(cblock.to_json()))
         self.replicas[rep.local_id] = rep
-        self.log.info("createBlockchain %s", rep.local_id)
+        self.log.info("createBlockchain %s, validators %s", rep.local_id, ", ".join(chosen))
+        for member in cblock.block.genesis.members if cblock.block.genesis else ():
+            self.transport.publish(key_invite(member.name), self._invite_bytes(rep, member.name))
+        self.engine.start_height(rep)
         return rep
 
     def share(self, local_id: str, members: list[Member]) -> list[str]:
@@ -354,11 +377,12 @@ class Node:
                 raise UnknownChain(f"{self.name} has no invitation to {chain_id}")
             state = genesis_state(invite.genesis)
             self.left.discard(chain_id)
-            rep = Replica(chain_id, state, [state.head_hash], invite.genesis.commit)
+            rep = Replica(chain_id, state, [state.head_hash], signers=[(state.creator,)])
             self.store.put_chain(chain_id, rep.meta())
             self.store.put_block(chain_id, 0, state.head_hash, encode(invite.genesis.to_json()))
             self.replicas[chain_id] = rep
             self.log.info("joinBlockchain %s (invited by %s)", chain_id, invite.org.name)
+            self.engine.start_height(rep)
         self.sync(rep, done)
         return rep
 
@@ -395,9 +419,8 @@ class Node:
             raise InvalidTransaction(f"copy name {name!r} must match [A-Za-z0-9_-]{{1,64}}")
         if name in self.replicas or name in self.invites:
             raise Conflict(f"a chain named {name} already exists here")
-        copy = Replica(
-            name, rep.state, list(rep.hashes), rep.head_commit, perceiving=False, private=True
-        )
+        copy = Replica(name, rep.state, list(rep.hashes), perceiving=False, private=True)
+        copy.signers = list(rep.signers)
         copy.source = rep.local_id
         copy.txs = dict(rep.txs)
         self.store.put_chain(name, copy.meta())
@@ -450,16 +473,12 @@ class Node:
     def _send_tx(self, rep: Replica, tx: Tx) -> None:
         if self.is_validator(rep):
             rep.mempool.add(tx)
-            self._wake(rep)
-        else:
+            self.engine.wake(rep)
+        if len(rep.state.validators) > 1 or not self.is_validator(rep):
             self.transport.publish(key_chain(rep.chain_id, "tx"), encode(tx.to_json()))
 
     def sync(self, rep: Replica, done: Done | None = None) -> None:
-        """Catch up ``rep`` from the peers (validators produce, they need not)."""
-        if self.is_validator(rep):
-            if done is not None:
-                done(0)
-            return
+        """Catch up ``rep`` from the peers."""
         self.syncer.sync(rep, done)
 
     def _synced(self, rep: Replica, adopted: int) -> None:
@@ -475,7 +494,7 @@ class Node:
         """Take a verified block as the new head (in memory), and tell the observers."""
         rep.state = state
         rep.hashes.append(state.head_hash)
-        rep.head_commit = cblock.commit
+        rep.signers.append(state.last_validators)
         for tx in cblock.block.txs:
             rep.txs[tx.tx_id] = cblock.block.height
         rep.mempool.prune(state)
@@ -488,15 +507,36 @@ class Node:
                     raise
                 self.log.exception("observer failed on %s", rep.local_id)
 
-    def _commit(self, rep: Replica, cblock: CommittedBlock, state: ChainState) -> None:
-        """Store, adopt and announce a verified block (the store first: never lose it)."""
+    def _commit(
+        self, rep: Replica, cblock: CommittedBlock, state: ChainState, *, announce: bool = False
+    ) -> None:
+        """Store, adopt and (``announce``) publish a verified block (the store first: never
+        lose it), then start the next height."""
         data = encode(cblock.to_json())
         self.store.put_block(rep.local_id, cblock.block.height, cblock.block.block_hash, data)
         self.metrics["blocks-committed"] += 1
         self._adopt(rep, cblock, state, live=rep.perceiving)
-        if self.is_validator(rep):
+        if announce:
             self.transport.publish(key_chain(rep.chain_id, "block"), data)
+        if rep.state.creator == self.name:
             self._push_invites(rep, cblock)
+        self.engine.start_height(rep)
+
+    def decided(self, rep: Replica, cblock: CommittedBlock, state: ChainState) -> None:
+        """The validators decided the next block (``chain.engine``)."""
+        try:
+            self._commit(rep, cblock, state, announce=True)
+        except StorageError as exc:  # e.g. the disk is full: the block comes back by sync
+            self.metrics["task-errors"] += 1
+            self.log.error(
+                "could not store block %d of %s: %s", cblock.block.height, rep.local_id, exc
+            )
+            self.engine.start_height(rep)
+            return
+        try:
+            VoteLog(self.store, rep.local_id).decided(cblock.block.height)
+        except StorageError as exc:
+            self.log.warning("could not prune the vote log of %s: %s", rep.local_id, exc)
 
     def _settle_outbox(self, rep: Replica) -> None:
         """Drop own transactions that are committed; drop the rest if the first can no
@@ -531,12 +571,12 @@ class Node:
             return False
         drift = cblock.block.header.timestamp_ms - self.clock.now_ms()
         if fresh and drift > MAX_FUTURE_DRIFT_MS:
-            self._reject("block", f"block {height} timestamp too far in the future")
+            self.reject("block", f"block {height} timestamp too far in the future")
             return False
         try:
             state = apply_block(rep.state, cblock)
         except InvalidBlock as exc:
-            self._reject("block", f"{rep.local_id} block {height}: {exc}")
+            self.reject("block", f"{rep.local_id} block {height}: {exc}")
             return False
         try:
             self._commit(rep, cblock, state)
@@ -547,12 +587,19 @@ class Node:
         return True
 
     def _check_fork(self, rep: Replica, cblock: CommittedBlock) -> None:
+        height = cblock.block.height
         try:
             validate_commit(
-                rep.state.members, rep.state.validators, rep.chain_id, cblock.block, cblock.commit
+                rep.state.members,
+                rep.signers[height],
+                rep.chain_id,
+                height,
+                cblock.block.block_hash,
+                cblock.commit,
+                min_round=cblock.block.header.round,
             )
         except InvalidBlock:
-            self._reject("block", f"stale block {cblock.block.height} with a bad certificate")
+            self.reject("block", f"stale block {cblock.block.height} with a bad certificate")
             return
         self.metrics["safety-violations"] += 1
         self.log.critical(
@@ -567,43 +614,9 @@ class Node:
             encode(cblock.to_json()).decode(),
         )
 
-    # --- block production (the validator) ---------------------------------------------
-
-    def _wake(self, rep: Replica) -> None:
-        if not rep.producing:
-            rep.producing = True
-            self.later(BATCH_WINDOW_MS, lambda: self._produce(rep))  # a burst shares a block
-
-    def _produce(self, rep: Replica) -> None:
-        rep.producing = False
-        if self.replicas.get(rep.local_id) is not rep or not self.is_validator(rep):
-            return
-        state = rep.state
-        if get_proposer(state.validators, state.height + 1, 0) != self.name:
-            return
-        candidates = rep.mempool.candidates(state)
-        if not candidates:
-            return
-        proposal = build_block(state, candidates, self.signer, timestamp_ms=self.clock.now_ms())
-        for tx, reason in proposal.rejected:
-            # The sender drops its later transactions too and re-signs from this sequence
-            # number on, so those still waiting here are obsolete.
-            rep.mempool.drop_from(tx.sender, tx.seq)
-            self._reject("tx", f"{tx.sender}#{tx.seq} left out of block: {reason}")
-        if proposal.block.block.txs:
-            try:
-                self._commit(rep, proposal.block, proposal.state)
-            except StorageError as exc:  # e.g. the disk is full: retried on the next wake
-                self.metrics["task-errors"] += 1
-                self.log.error("could not store block on %s: %s", rep.local_id, exc)
-                self.later(TICK_MS, lambda: self._wake(rep))
-                return
-        if rep.mempool.candidates(rep.state):
-            self._wake(rep)
-
     # --- wire handlers -----------------------------------------------------------------
 
-    def _reject(self, what: str, reason: str) -> None:
+    def reject(self, what: str, reason: str) -> None:
         self.metrics[f"rejected-{what}"] += 1
         self.log.warning("rejected %s: %s", what, reason)
 
@@ -621,11 +634,11 @@ class Node:
         try:
             tx = decode_message(Kind.TX, data)
         except EncodingError as exc:
-            self._reject("tx", f"undecodable: {exc}")
+            self.reject("tx", f"undecodable: {exc}")
             return
         verdict = admit_tx(rep.state, tx)
         if verdict.admission is Admission.REJECT:
-            self._reject("tx", f"{tx.sender}#{tx.seq}: {verdict.reason}")
+            self.reject("tx", f"{tx.sender}#{tx.seq}: {verdict.reason}")
             return
         if verdict.admission is Admission.IGNORE:
             self.metrics["ignored-tx"] += 1
@@ -633,23 +646,34 @@ class Node:
         # A FUTURE transaction (a sequence gap) waits in the mempool for its predecessors;
         # the producer takes each sender's transactions only in sequence.
         if not rep.mempool.add(tx):
-            self._reject("tx", "mempool full")
+            self.reject("tx", "mempool full")
             return
-        self._wake(rep)
+        self.engine.wake(rep)
 
     def _on_block_message(self, key: str, data: bytes) -> None:
         rep = self._chain_of(key)
-        if rep is None or self.is_validator(rep) or not rep.perceiving:
+        if rep is None or not (rep.perceiving or self.is_validator(rep)):
             return
         try:
             cblock = decode_message(Kind.BLOCK, data)
         except EncodingError as exc:
-            self._reject("block", f"undecodable: {exc}")
+            self.reject("block", f"undecodable: {exc}")
             return
         if cblock.block.height > rep.state.height + 1:
             self.sync(rep)
             return
         self.on_block(rep, cblock, fresh=True)
+
+    def _on_consensus_message(self, key: str, data: bytes) -> None:
+        rep = self._chain_of(key)
+        if rep is None:
+            return
+        try:
+            message = decode_message(Kind.CONSENSUS, data)
+        except EncodingError as exc:
+            self.reject("consensus", f"undecodable: {exc}")
+            return
+        self.engine.on_message(rep, message)
 
     # --- peers and invitations ---------------------------------------------------------
 
@@ -689,7 +713,7 @@ class Node:
         try:
             invite = parse_invite(data, self.name)
         except (ChainError, InvalidSignature) as exc:
-            self._reject("invite", str(exc))
+            self.reject("invite", str(exc))
             return
         trusted, first = trusts(invite.org, self.trusted_orgs, self.store)
         if first:
@@ -697,7 +721,7 @@ class Node:
                 "trusting organisation %s (%s…) on first use", invite.org.name, invite.org.key[:16]
             )
         if not trusted:
-            self._reject("invite", f"organisation {invite.org.name} is not trusted")
+            self.reject("invite", f"organisation {invite.org.name} is not trusted")
             return
         if invite.chain_id in self.replicas:
             self.sync(self.replicas[invite.chain_id])
@@ -724,7 +748,7 @@ class Node:
             try:
                 card = parse_card(data)
             except (ChainError, InvalidSignature) as exc:
-                self._reject("peer-card", str(exc))
+                self.reject("peer-card", str(exc))
                 continue
             if card.name == name:
                 found[card.key] = card

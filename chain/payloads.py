@@ -16,6 +16,8 @@ refers to) are in ``chain.rules``. Amounts are integers in thousandths (``*_mill
     agree     robot         basis: the height of the last change the robot has seen
     done      robot         task (a leaf), robot (= sender)
     note      any member    data: any JSON (kept, not interpreted)
+    validators organisation validators: [member names], the set from two blocks on
+    evidence  any member    votes: [vote, vote], one validator's two votes for one slot
 """
 
 from __future__ import annotations
@@ -26,10 +28,11 @@ from chain.crypto import is_public_key
 from chain.encoding import MAX_INT, JsonValue, encode
 from chain.exceptions import EncodingError, InvalidTransaction
 from chain.model import KIND_ROBOT, TaskNode, is_id, is_name
+from chain.votes import Evidence
 
-ORG_KINDS = frozenset({"share", "region", "role", "task"})
+ORG_KINDS = frozenset({"share", "region", "role", "task", "validators"})
 ROBOT_KINDS = frozenset({"bid", "withdraw", "declare", "agree", "done"})
-ANY_KINDS = frozenset({"note", "propose"})
+ANY_KINDS = frozenset({"note", "propose", "evidence"})
 STRATEGY_KINDS = {
     "market": frozenset({"bid", "withdraw"}),
     "propose": frozenset({"declare", "propose"}),
@@ -40,6 +43,7 @@ TASK_TYPES = ("AT", "DS", "CN", "CM")
 MAX_TASK_NODES = 2000
 MAX_TASK_DEPTH = 16
 MAX_NOTE_BYTES = 16_384
+MAX_VALIDATORS = 100
 
 _FIELDS: dict[str, set[str]] = {
     "share": {"members"},
@@ -53,6 +57,8 @@ _FIELDS: dict[str, set[str]] = {
     "agree": {"basis"},
     "done": {"task", "robot"},
     "note": {"data"},
+    "validators": {"validators"},
+    "evidence": {"votes"},
 }
 
 
@@ -158,6 +164,23 @@ def _note(p: dict[str, Any]) -> None:
         raise InvalidTransaction(f"note data of {size} bytes exceeds {MAX_NOTE_BYTES}")
 
 
+def _validators(p: dict[str, Any]) -> None:
+    names = p["validators"]
+    if not isinstance(names, list) or not names or not all(is_name(n) for n in names):
+        raise InvalidTransaction("validators must be a non-empty list of member names")
+    if len(set(names)) != len(names):
+        raise InvalidTransaction("validators lists a name twice")
+    if len(names) > MAX_VALIDATORS:
+        raise InvalidTransaction(f"at most {MAX_VALIDATORS} validators")
+
+
+def _evidence(p: dict[str, Any]) -> None:
+    try:
+        Evidence.from_json(p["votes"])
+    except EncodingError as exc:
+        raise InvalidTransaction(f"evidence: {exc}") from exc
+
+
 _CHECKS = {
     "share": _share,
     "region": _region,
@@ -170,6 +193,8 @@ _CHECKS = {
     "agree": _agree,
     "done": _task_robot,
     "note": _note,
+    "validators": _validators,
+    "evidence": _evidence,
 }
 
 

@@ -1,20 +1,24 @@
 """One chain as one daemon holds it: the committed state and what is on its way.
 
 ``state`` is the ledger state after the head block; ``hashes`` the block hashes by height
-(to spot a second certified block at a height: a safety violation); ``head_commit`` the
-certificate this daemon holds for its head (the next block carries one as its
-``last_commit``). ``outbox`` holds this daemon's own transactions until a block includes
-them (resent meanwhile); ``mempool`` holds everyone's, on validators.
+and ``signers`` the validators that signed each (to check a second certified block at a
+height: a safety violation). ``outbox`` holds this daemon's own transactions until a block
+includes them (resent meanwhile); ``mempool`` holds everyone's, on validators, and
+``machine`` is the consensus machine of the next height there (``chain.engine``).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from chain.mempool import Mempool
-from chain.model import ChainState, Commit, Tx
+from chain.model import ChainState, Tx
 from chain.sync import Done
+from chain.votes import Message
+
+if TYPE_CHECKING:
+    from chain.consensus import Height
 
 
 @dataclass
@@ -22,7 +26,6 @@ class Replica:
     local_id: str
     state: ChainState
     hashes: list[str]
-    head_commit: Commit
     perceiving: bool = True
     private: bool = False
     source: str | None = None
@@ -32,7 +35,11 @@ class Replica:
     syncing: bool = False
     sync_adopted: int = 0
     sync_waiters: list[Done] = field(default_factory=list)
-    producing: bool = False
+    signers: list[tuple[str, ...]] = field(default_factory=list)
+    machine: Height | None = None
+    future: dict[int, list[Message]] = field(default_factory=dict)
+    announced: dict[int, int] = field(default_factory=dict)
+    waking: bool = False
 
     @property
     def chain_id(self) -> str:

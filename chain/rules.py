@@ -4,10 +4,14 @@ One function per rule. ``apply_tx`` and ``apply_block`` either apply whole or ra
 leave the state as it was (they work on a draft copy). The clock is an argument
 (``timestamp_ms``), keys are arguments (``Signer``); nothing here does IO.
 
-Consensus is proof of authority: the genesis names the validators, a block is final when
-signed by a quorum of them (``quorum``), and the proposer at a height is
-``validators[(height + round) % n]``. With the default single validator (the creator) the
-quorum is one signature. Auction deadlines are heights, never wall-clock times.
+Consensus is proof of authority with finality (``chain.consensus``): the genesis names the
+validators, a block is final when a quorum of them precommitted it (its commit
+certificate, ``validate_commit``), and the proposer of a height and round is
+``chain.validators.get_proposer``. Each block carries its parent's certificate
+(``last_commit``, hashed into the header as ``parent_commit``), so the chain itself proves
+every block but the head final. With the default single validator (the creator) the
+quorum is one signature. A ``validators`` transaction changes the set two heights on.
+Auction deadlines are heights, never wall-clock times.
 
 Allocation bookkeeping kept here because it is part of the replicated state:
 ``last_change`` is the height of the last block that changed the mission, membership or
@@ -22,7 +26,7 @@ from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import Any
 
-from chain.crypto import Signer, verify
+from chain.crypto import Signer, is_public_key, verify
 from chain.encoding import TAG_VOTE, encode, hash_value, merkle_root, sign_input
 from chain.exceptions import EncodingError, InvalidBlock, InvalidSignature, InvalidTransaction
 from chain.model import (
@@ -54,25 +58,16 @@ from chain.payloads import (
     validate_payload_shape,
 )
 from chain.structure import evaluate_proposal, get_units
+from chain.validators import compute_validators_hash, get_proposer, quorum
+from chain.votes import Evidence, check_evidence
+from chain.wire import MAX_BLOCK_BYTES
 
 MAX_TXS_PER_BLOCK = 1000
-MAX_BLOCK_BYTES = 8 * 1024 * 1024  # what every peer accepts on the wire
-BLOCK_TX_BYTES = MAX_BLOCK_BYTES - 64 * 1024  # room left for the header and the certificate
+BLOCK_TX_BYTES = MAX_BLOCK_BYTES - 256 * 1024  # room for the header and two certificates
 MAX_SEQ_AHEAD = 64
 
 
-def quorum(n: int) -> int:
-    """Votes needed among ``n`` validators: floor((n + f) / 2) + 1 with f = floor((n-1)/3)."""
-    f = (n - 1) // 3
-    return (n + f) // 2 + 1
-
-
-def get_proposer(validators: tuple[str, ...], height: int, round_: int) -> str:
-    return validators[(height + round_) % len(validators)]
-
-
-def compute_validators_hash(state_members: Mapping[str, Member], validators: Iterable[str]) -> str:
-    return hash_value([[v, state_members[v].key] for v in sorted(validators)])
+VALIDATOR_CHANGE_DELAY = 2  # a set named in block h signs from block h + 2 on
 
 
 def get_winner(bids: Mapping[str, int]) -> tuple[str, int] | None:
@@ -87,14 +82,45 @@ def get_winner(bids: Mapping[str, int]) -> tuple[str, int] | None:
 
 
 def make_genesis(
-    signer: Signer, name: str, *, created_ms: int, nonce: str, strategy: str = "propose"
+    signer: Signer,
+    name: str,
+    *,
+    created_ms: int,
+    nonce: str,
+    strategy: str = "propose",
+    validators: tuple[str, ...] | None = None,
+    members: tuple[Member, ...] = (),
 ) -> CommittedBlock:
-    """The height-0 block of a new chain whose creator (an organisation) is its validator."""
+    """The height-0 block of a new chain, signed by its creator (an organisation).
+
+    ``validators`` defaults to the creator; robots among them must be in ``members``
+    (named with their keys, since they are members from the first block on)."""
     if strategy not in STRATEGIES:
         raise InvalidTransaction(f"strategy must be one of {list(STRATEGIES)}")
     creator = Member(signer.name, signer.public_key, KIND_ORGANISATION)
-    genesis = Genesis(name, creator, (signer.name,), created_ms, nonce, strategy)
-    return _seal(signer, Block(compute_genesis_header(genesis), (), genesis))
+    genesis = Genesis(
+        name, creator, validators or (signer.name,), created_ms, nonce, strategy, members
+    )
+    validate_genesis_info(genesis)
+    return seal(signer, Block(compute_genesis_header(genesis), (), genesis))
+
+
+def validate_genesis_info(genesis: Genesis) -> None:
+    """The genesis names an organisation as creator, robots with well-formed keys as
+    members, and validators among them."""
+    if genesis.creator.kind != KIND_ORGANISATION:
+        raise InvalidTransaction("the creator of a chain is an organisation")
+    names = [genesis.creator.name, *(m.name for m in genesis.members)]
+    if len(set(names)) != len(names):
+        raise InvalidTransaction("a genesis names a member twice")
+    for m in genesis.members:
+        if m.kind != KIND_ROBOT or not is_public_key(m.key):
+            raise InvalidTransaction(f"genesis member {m.name} must be a robot with a key")
+    if len(set(genesis.validators)) != len(genesis.validators):
+        raise InvalidTransaction("a genesis names a validator twice")
+    unknown = [v for v in genesis.validators if v not in names]
+    if unknown:
+        raise InvalidTransaction(f"validator {unknown[0]} is not a member of the chain")
 
 
 def compute_genesis_header(genesis: Genesis) -> BlockHeader:
@@ -108,11 +134,14 @@ def compute_genesis_header(genesis: Genesis) -> BlockHeader:
         parent=ZERO_HASH,
         timestamp_ms=genesis.created_ms,
         proposer=genesis.creator.name,
-        validators_hash=compute_validators_hash(state.members, genesis.validators),
+        validators_hash=compute_validators_hash(state.members, (genesis.creator.name,)),
         tx_root=hash_value(genesis.to_json()),
         state_root=state.state_root,
         parent_commit=ZERO_HASH,
     )
+
+
+_NO_COMMIT = Commit(0, 0, ZERO_HASH, {})
 
 
 def _empty_state(genesis: Genesis) -> ChainState:
@@ -123,27 +152,33 @@ def _empty_state(genesis: Genesis) -> ChainState:
         height=0,
         head_hash=ZERO_HASH,
         head_timestamp_ms=genesis.created_ms,
-        head_commit=ZERO_HASH,
-        members={creator.name: creator},
+        head_commit=_NO_COMMIT,
+        members={creator.name: creator, **{m.name: m for m in genesis.members}},
         seqs={},
+        validators=genesis.validators,
+        last_validators=(creator.name,),  # the creator alone signs the genesis block
     )
 
 
 def validate_genesis(cblock: CommittedBlock, chain_id: str) -> None:
     block = cblock.block
     genesis = block.genesis
-    if genesis is None or block.height != 0 or block.txs:
+    if genesis is None or block.height != 0 or block.txs or block.last_commit is not None:
         raise InvalidBlock("a genesis block has height 0, a genesis and no transactions")
     if genesis.chain_id != chain_id:
         raise InvalidBlock("genesis does not match the chain id")
-    if genesis.validators != (genesis.creator.name,):
-        raise InvalidBlock("only single-validator chains (the creator) are supported")
-    if genesis.creator.kind != KIND_ORGANISATION:
-        raise InvalidBlock("the creator of a chain is an organisation")
+    try:
+        validate_genesis_info(genesis)
+    except InvalidTransaction as exc:
+        raise InvalidBlock(str(exc)) from exc
     if block.header != compute_genesis_header(genesis):
         raise InvalidBlock("genesis header does not match its genesis")
-    members = _empty_state(genesis).members
-    validate_commit(members, genesis.validators, chain_id, block, cblock.commit)
+    state = _empty_state(genesis)
+    validate_commit(
+        state.members, state.last_validators, chain_id, 0, block.block_hash, cblock.commit
+    )
+    if cblock.commit.round != 0:
+        raise InvalidBlock("a genesis block is signed in round 0")
 
 
 def genesis_state(cblock: CommittedBlock) -> ChainState:
@@ -152,7 +187,7 @@ def genesis_state(cblock: CommittedBlock) -> ChainState:
         raise InvalidBlock("not a genesis block")
     validate_genesis(cblock, cblock.block.genesis.chain_id)
     state = _empty_state(cblock.block.genesis)
-    return replace(state, head_hash=cblock.block.block_hash, head_commit=cblock.commit.commit_hash)
+    return replace(state, head_hash=cblock.block.block_hash, head_commit=cblock.commit)
 
 
 # --- transactions ----------------------------------------------------------------------
@@ -222,6 +257,8 @@ class _Draft:
     problem_height: int = 0
     agreed: set[str] = field(default_factory=set)
     tx_count: int = 0
+    pending_validators: tuple[int, tuple[str, ...]] | None = None
+    evidence: set[tuple[str, int, int, str]] = field(default_factory=set)
 
     @classmethod
     def of(cls, s: ChainState, height: int) -> _Draft:
@@ -243,6 +280,8 @@ class _Draft:
             s.problem_height,
             set(s.agreed),
             s.tx_count,
+            s.pending_validators,
+            set(s.evidence),
         )
 
     def node_ids(self) -> set[str]:
@@ -259,9 +298,23 @@ class _Draft:
         if problem:
             self.problem_height = self.height
 
-    def freeze(self, head_hash: str, timestamp_ms: int, head_commit: str) -> ChainState:
+    def freeze(
+        self, head_hash: str, timestamp_ms: int, head_commit: Commit, *, block: bool
+    ) -> ChainState:
+        """The state after the draft: after a block at ``self.height`` when ``block`` (the
+        validator set moves on), else a projection that keeps the head."""
+        validators, last = self.base.validators, self.base.last_validators
+        pending = self.pending_validators
+        if block:
+            last = validators
+            if pending is not None and pending[0] == self.height + 1:
+                validators, pending = pending[1], None
         return replace(
             self.base,
+            validators=validators,
+            last_validators=last,
+            pending_validators=pending,
+            evidence=frozenset(self.evidence),
             height=self.height,
             head_hash=head_hash,
             head_timestamp_ms=timestamp_ms,
@@ -290,7 +343,7 @@ def apply_tx(state: ChainState, tx: Tx, height: int) -> ChainState:
     The signature is not checked here (``admit_tx`` and ``apply_block`` do it)."""
     draft = _Draft.of(state, height)
     _apply_tx(draft, tx)
-    return draft.freeze(state.head_hash, state.head_timestamp_ms, state.head_commit)
+    return draft.freeze(state.head_hash, state.head_timestamp_ms, state.head_commit, block=False)
 
 
 def _apply_tx(d: _Draft, tx: Tx) -> None:
@@ -456,6 +509,34 @@ def _apply_note(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     return None
 
 
+def _apply_validators(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    """The set that signs from ``VALIDATOR_CHANGE_DELAY`` heights on (a later change
+    before then replaces it)."""
+    names = tuple(p["validators"])
+    unknown = [n for n in names if n not in d.members]
+    if unknown:
+        raise InvalidTransaction(f"validator {unknown[0]} is not a member of the chain")
+    d.pending_validators = (d.height + VALIDATOR_CHANGE_DELAY, names)
+
+
+def _apply_evidence(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    """Two conflicting votes signed by one validator, recorded once."""
+    evidence = Evidence.from_json(p["votes"])
+    member = d.members.get(evidence.validator)
+    if member is None:
+        raise InvalidTransaction(f"evidence against {evidence.validator}, not a member")
+    if evidence.first.height > d.height:
+        raise InvalidTransaction("evidence from a height not reached yet")
+    try:
+        check_evidence(evidence, d.base.chain_id, member.key)
+    except (EncodingError, InvalidSignature) as exc:
+        raise InvalidTransaction(f"evidence: {exc}") from exc
+    key = (evidence.validator, *evidence.first.slot)
+    if key in d.evidence:
+        raise InvalidTransaction("this equivocation is already recorded")
+    d.evidence.add(key)
+
+
 _APPLY = {
     "share": _apply_share,
     "region": _apply_region,
@@ -468,6 +549,8 @@ _APPLY = {
     "agree": _apply_agree,
     "done": _apply_done,
     "note": _apply_note,
+    "validators": _apply_validators,
+    "evidence": _apply_evidence,
 }
 
 
@@ -478,32 +561,43 @@ def compute_tx_root(txs: Iterable[Tx]) -> str:
     return merkle_root([tx.tx_id for tx in txs])
 
 
-def _seal(signer: Signer, block: Block) -> CommittedBlock:
+def seal(signer: Signer, block: Block, round_: int | None = None) -> CommittedBlock:
+    """``block`` with a certificate of one precommit, by ``signer`` (enough when it is
+    the only validator: the genesis, single-validator chains, the in-memory log)."""
     h = block.header
-    vote = sign_input(TAG_VOTE, vote_body(h.chain_id, h.height, h.round, block.block_hash))
+    r = h.round if round_ is None else round_
+    vote = sign_input(TAG_VOTE, vote_body(h.chain_id, h.height, r, block.block_hash))
     return CommittedBlock(
-        block, Commit(h.height, h.round, block.block_hash, {signer.name: signer.sign(vote)})
+        block, Commit(h.height, r, block.block_hash, {signer.name: signer.sign(vote)})
     )
 
 
 @dataclass(frozen=True, slots=True)
-class Proposal:
-    block: CommittedBlock
+class Assembled:
+    """A block ready to be proposed, the state after it, and what was left out."""
+
+    block: Block
     state: ChainState
     rejected: tuple[tuple[Tx, str], ...]
 
 
-def build_block(
-    state: ChainState, candidates: Iterable[Tx], signer: Signer, *, timestamp_ms: int
-) -> Proposal:
-    """Order valid candidates into the next block, signed by ``signer`` (the proposer).
+def assemble_block(
+    state: ChainState,
+    candidates: Iterable[Tx],
+    proposer: str,
+    *,
+    timestamp_ms: int,
+    round_: int = 0,
+) -> Assembled:
+    """Order valid candidates into the next block, as ``proposer`` in ``round_``.
 
     Candidates are applied in order; one that fails is left out and reported; the block
     stops short of ``MAX_TXS_PER_BLOCK`` transactions and ``BLOCK_TX_BYTES`` bytes (the rest
-    waits for the next). The block timestamp is at least the parent's plus one."""
+    waits for the next). The block carries the head's certificate as its ``last_commit``
+    and a timestamp at least the parent's plus one."""
     height = state.height + 1
-    if get_proposer(state.validators, height, 0) != signer.name:
-        raise InvalidBlock(f"{signer.name} is not the proposer at height {height}")
+    if get_proposer(state.validators, height, round_) != proposer:
+        raise InvalidBlock(f"{proposer} is not the proposer at height {height}, round {round_}")
     draft = _Draft.of(state, height)
     included: list[Tx] = []
     rejected: list[tuple[Tx, str]] = []
@@ -522,37 +616,63 @@ def build_block(
         included.append(tx)
         size += tx_bytes
     ts = max(timestamp_ms, state.head_timestamp_ms + 1)
-    after = draft.freeze(ZERO_HASH, ts, ZERO_HASH)
+    after = draft.freeze(ZERO_HASH, ts, state.head_commit, block=True)
     header = BlockHeader(
         version=PROTOCOL_VERSION,
         chain_id=state.chain_id,
         height=height,
-        round=0,
+        round=round_,
         parent=state.head_hash,
         timestamp_ms=ts,
-        proposer=signer.name,
+        proposer=proposer,
         validators_hash=compute_validators_hash(state.members, state.validators),
         tx_root=compute_tx_root(included),
         state_root=after.state_root,
-        parent_commit=state.head_commit,
+        parent_commit=state.head_commit.commit_hash,
     )
-    sealed = _seal(signer, Block(header, tuple(included)))
-    final = replace(after, head_hash=sealed.block.block_hash, head_commit=sealed.commit.commit_hash)
-    return Proposal(sealed, final, tuple(rejected))
+    block = Block(header, tuple(included), last_commit=state.head_commit)
+    return Assembled(block, replace(after, head_hash=block.block_hash), tuple(rejected))
+
+
+@dataclass(frozen=True, slots=True)
+class Proposal:
+    block: CommittedBlock
+    state: ChainState
+    rejected: tuple[tuple[Tx, str], ...]
+
+
+def build_block(
+    state: ChainState, candidates: Iterable[Tx], signer: Signer, *, timestamp_ms: int
+) -> Proposal:
+    """A next block sealed by ``signer`` alone: for chains where it is the only validator
+    (the in-memory log, tests). Chains with several validators decide by consensus."""
+    made = assemble_block(state, candidates, signer.name, timestamp_ms=timestamp_ms)
+    sealed = seal(signer, made.block)
+    return Proposal(sealed, with_commit(made.state, sealed.commit), made.rejected)
+
+
+def with_commit(state: ChainState, commit: Commit) -> ChainState:
+    """``state`` as a peer holds it once it has ``commit`` for its head."""
+    return replace(state, head_commit=commit)
 
 
 def validate_commit(
     members: Mapping[str, Member],
     validators: tuple[str, ...],
     chain_id: str,
-    block: Block,
+    height: int,
+    block_hash: str,
     commit: Commit,
+    *,
+    min_round: int = 0,
 ) -> None:
-    h = block.header
-    if (commit.height, commit.round, commit.block_hash) != (h.height, h.round, block.block_hash):
+    """``commit`` certifies the block ``block_hash`` at ``height``: precommits of a quorum
+    of ``validators`` for it, in the round it was proposed (``min_round``) or later."""
+    if (commit.height, commit.block_hash) != (height, block_hash):
         raise InvalidBlock("commit certificate is for another block")
-    vote = sign_input(TAG_VOTE, vote_body(chain_id, h.height, h.round, block.block_hash))
-    good = 0
+    if not min_round <= commit.round <= 2**53:
+        raise InvalidBlock("commit round comes before the block's")
+    vote = sign_input(TAG_VOTE, vote_body(chain_id, height, commit.round, block_hash))
     for name, signature in commit.signatures.items():
         if name not in validators:
             raise InvalidBlock(f"{name} is not a validator")
@@ -560,27 +680,34 @@ def validate_commit(
             verify(members[name].key, signature, vote)
         except InvalidSignature as exc:
             raise InvalidBlock(f"bad vote signature from {name}") from exc
-        good += 1
-    if good < quorum(len(validators)):
-        raise InvalidBlock(f"{good} votes, quorum is {quorum(len(validators))}")
+    needed = quorum(len(validators))
+    if len(commit.signatures) < needed:
+        raise InvalidBlock(f"{len(commit.signatures)} votes, quorum is {needed}")
 
 
-def apply_block(state: ChainState, cblock: CommittedBlock) -> ChainState:
-    """Verify a committed block on top of ``state`` and return the state after it.
+def validate_block(state: ChainState, block: Block) -> ChainState:
+    """Everything about a proposed block but its own certificate: header, parent
+    certificate, transactions, state root. Returns the state after it (holding the
+    parent's certificate until the block's own is known: ``with_commit``).
 
-    Raises ``InvalidBlock`` (and changes nothing) when any header field, transaction,
-    signature or the state root is wrong."""
-    block, h = cblock.block, cblock.block.header
+    Raises ``InvalidBlock`` and changes nothing when any of it is wrong."""
+    h = block.header
     if block.genesis is not None:
         raise InvalidBlock("a genesis block can only start a chain")
     if h.version != PROTOCOL_VERSION or h.chain_id != state.chain_id:
         raise InvalidBlock("wrong version or chain id")
     if h.height != state.height + 1:
         raise InvalidBlock(f"height {h.height} does not follow {state.height}")
-    # Authenticate first: an unsigned block is not worth examining further.
-    validate_commit(state.members, state.validators, state.chain_id, block, cblock.commit)
-    if h.parent != state.head_hash or h.parent_commit != state.head_commit:
-        raise InvalidBlock("parent hash or parent commit does not match the head")
+    if h.parent != state.head_hash:
+        raise InvalidBlock("parent hash does not match the head")
+    last = block.last_commit
+    if last is None or last.block_hash != state.head_hash or last.height != state.height:
+        raise InvalidBlock("the block does not carry its parent's certificate")
+    if h.parent_commit != last.commit_hash:
+        raise InvalidBlock("parent commit does not match the certificate the block carries")
+    validate_commit(
+        state.members, state.last_validators, state.chain_id, state.height, state.head_hash, last
+    )
     if h.timestamp_ms <= state.head_timestamp_ms:
         raise InvalidBlock("timestamp not after the parent's")
     if h.proposer != get_proposer(state.validators, h.height, h.round):
@@ -601,7 +728,32 @@ def apply_block(state: ChainState, cblock: CommittedBlock) -> ChainState:
             _apply_tx(draft, tx)
         except (InvalidSignature, InvalidTransaction) as exc:
             raise InvalidBlock(f"transaction {tx.tx_id[:12]}: {exc}") from exc
-    after = draft.freeze(block.block_hash, h.timestamp_ms, cblock.commit.commit_hash)
+    after = draft.freeze(block.block_hash, h.timestamp_ms, state.head_commit, block=True)
     if after.state_root != h.state_root:
         raise InvalidBlock("state root mismatch: this peer derives a different state")
     return after
+
+
+def apply_block(state: ChainState, cblock: CommittedBlock) -> ChainState:
+    """Verify a committed block on top of ``state`` and return the state after it.
+
+    Raises ``InvalidBlock`` (and changes nothing) when any header field, transaction,
+    signature, certificate or the state root is wrong."""
+    block, h = cblock.block, cblock.block.header
+    if block.genesis is not None:
+        raise InvalidBlock("a genesis block can only start a chain")
+    if h.version != PROTOCOL_VERSION or h.chain_id != state.chain_id:
+        raise InvalidBlock("wrong version or chain id")
+    if h.height != state.height + 1:
+        raise InvalidBlock(f"height {h.height} does not follow {state.height}")
+    # Authenticate first: an unsigned block is not worth examining further.
+    validate_commit(
+        state.members,
+        state.validators,
+        state.chain_id,
+        h.height,
+        block.block_hash,
+        cblock.commit,
+        min_round=h.round,
+    )
+    return with_commit(validate_block(state, block), cblock.commit)

@@ -27,6 +27,7 @@ from typing import Any
 from chain.encoding import decode
 from chain.exceptions import EncodingError
 from chain.model import CommittedBlock, Tx
+from chain.votes import decode_consensus
 
 PREFIX = "flotilla/v1"
 MAX_TX_BYTES = 256 * 1024
@@ -92,6 +93,7 @@ class Kind(Enum):
 
     TX = "tx"
     BLOCK = "block"
+    CONSENSUS = "consensus"
     CARD = "card"
     INVITE = "invite"
     STATUS = "status"
@@ -100,6 +102,7 @@ class Kind(Enum):
 LIMITS = {
     Kind.TX: MAX_TX_BYTES,
     Kind.BLOCK: MAX_BLOCK_BYTES,
+    Kind.CONSENSUS: MAX_CONSENSUS_BYTES,
     Kind.CARD: MAX_SMALL_BYTES,
     Kind.INVITE: MAX_BLOCK_BYTES,  # it carries the chain's genesis block
     Kind.STATUS: MAX_SMALL_BYTES,
@@ -120,6 +123,7 @@ def _signed(field: str) -> Callable[[Any], dict[str, Any]]:
 _PARSERS: dict[Kind, Callable[[Any], Any]] = {
     Kind.TX: Tx.from_json,
     Kind.BLOCK: CommittedBlock.from_json,
+    Kind.CONSENSUS: decode_consensus,
     Kind.CARD: _signed("card"),
     Kind.INVITE: _signed("invite"),
     Kind.STATUS: _signed("status"),

@@ -114,7 +114,13 @@ class Strict(BaseModel):
 
 class CreateChain(Strict):
     name: str = Field(examples=["bcTaskAlloc1"])
-    validators: list[str] | None = None
+    validators: list[str] | None = Field(
+        default=None,
+        max_length=100,
+        description="member names that order and certify blocks (default: the creator); "
+        "robots named here become members at once",
+        examples=[["org", "UAV1", "UAV2"]],
+    )
     strategy: Literal["propose", "market"] = Field(
         default="propose",
         description="propose: robots declare utilities, verified proposals, best wins "
@@ -178,6 +184,10 @@ def chain_detail(node: Node, rep: Replica) -> dict[str, Any]:
             "strategy": s.strategy,
             "members": [m.to_json() for m in sorted(s.members.values(), key=lambda m: m.name)],
             "validators": list(s.validators),
+            "pending_validators": None
+            if s.pending_validators is None
+            else {"height": s.pending_validators[0], "validators": list(s.pending_validators[1])},
+            "consensus": node.consensus(rep),
             "state_root": s.state_root,
             "timestamp_ms": s.head_timestamp_ms,
             "transactions": s.tx_count,
@@ -255,7 +265,9 @@ def controller_router() -> APIRouter:
 
     @r.post("/chains", status_code=201, dependencies=Auth, summary="createBlockchain")
     async def create(body: CreateChain, node: NodeDep) -> dict[str, Any]:
-        return chain_detail(node, node.create_chain(body.name, body.validators, body.strategy))
+        robots = [await resolve_member(node, v) for v in body.validators or [] if v != node.name]
+        rep = node.create_chain(body.name, body.validators, body.strategy, robots)
+        return chain_detail(node, rep)
 
     @r.get("/chains", summary="List joined and invited chains")
     async def list_chains(node: NodeDep) -> list[dict[str, Any]]:

@@ -258,11 +258,17 @@ async def test_reads_of_missing_blocks_and_transactions_are_404(org: httpx.Async
 async def test_create_chain_validation(org: httpx.AsyncClient) -> None:
     bad_name = await org.post("/chains", json={"name": "has space"}, headers=AUTH)
     assert bad_name.status_code == 422
-    multi = await org.post(
+    unreachable = await org.post(
         "/chains", json={"name": "c", "validators": ["org", "UAV1"]}, headers=AUTH
     )
-    assert multi.status_code == 422
-    assert "multi-validator" in multi.json()["detail"]
+    assert unreachable.status_code == 404
+    assert "robot UAV1 is not reachable" in unreachable.json()["detail"]
+    bad = await org.post(
+        "/chains", json={"name": "c", "validators": ["org", "no way"]}, headers=AUTH
+    )
+    assert bad.status_code == 422
+    assert "'no way' is not a valid name" in bad.json()["detail"]
+    assert (await org.get("/chains")).json() == []  # nothing was created
     ok = await org.post("/chains", json={"name": "c", "validators": ["org"]}, headers=AUTH)
     assert ok.status_code == 201
     assert ok.json()["validators"] == ["org"]

@@ -41,16 +41,27 @@ GOLDEN_TX_SIG = (
 )
 GOLDEN_USV1_KEY = "c083e9e607fafb46b3d3ad66730ad02ac06230089f0d2106d8efc16e0a4666d7"
 # The genesis carries the allocation strategy (since issue 3): one vector per strategy.
+# Protocol version 2 (issue 7): the genesis names its first members, the state root covers
+# the validator set, blocks carry their parent's certificate.
 GOLDEN_GENESIS = {
     "market": (
-        "bcTaskAlloc1-7b55d659602d4088f1ecf718",
-        "c7a2e50f387c1afd4c24e47473d315eee0fa59f73d713662d3ec429740574907",
+        "bcTaskAlloc1-2c767f0f1bb93beff34fddea",
+        "cb3280823c393d30f4f30cc15bd035ac77b90aba82107ead088d6acaa84efb6c",
     ),
     "propose": (
-        "bcTaskAlloc1-ec4571153f6f4f170f32bf45",
-        "73bcad3b5ce54534713a7b2c4c9acb927e54c712c6f525f7272640c810b6d6bc",
+        "bcTaskAlloc1-15ad679e6d78ca7072d70a7c",
+        "163bbfdb38083aa45cffe700687eedf63b200356a9160475b80c825f4c2350cc",
     ),
 }
+# Votes: a prevote and a precommit have the same body under different tags; nil is null.
+GOLDEN_PREVOTE_INPUT = (
+    b'flotilla/v1/prevote\x00{"block":"' + b"ab" * 32 + b'","chain":"bcTaskAlloc1-'
+    b'000000000000000000000000","height":1,"round":0}'
+)
+GOLDEN_NIL_PRECOMMIT_INPUT = (
+    b'flotilla/v1/vote\x00{"block":null,"chain":"bcTaskAlloc1-000000000000000000000000",'
+    b'"height":1,"round":0}'
+)
 
 
 def test_golden_value_bytes_and_hash() -> None:
@@ -72,6 +83,23 @@ def test_golden_genesis(strategy: str) -> None:
     genesis = Scenario.new(strategy=strategy).genesis
     assert genesis.block.genesis is not None
     assert (genesis.block.genesis.chain_id, genesis.block.block_hash) == GOLDEN_GENESIS[strategy]
+
+
+def test_golden_vote_sign_inputs_verify_under_the_raw_library() -> None:
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+
+    from chain.votes import PRECOMMIT, PREVOTE, sign_vote
+    from tests.scenario import ORG
+
+    prevote = sign_vote(ORG, PREVOTE, CHAIN, 1, 0, "ab" * 32)
+    nil = sign_vote(ORG, PRECOMMIT, CHAIN, 1, 0, None)
+    assert prevote.sign_input() == GOLDEN_PREVOTE_INPUT
+    assert nil.sign_input() == GOLDEN_NIL_PRECOMMIT_INPUT
+    key = Ed25519PublicKey.from_public_bytes(bytes.fromhex(ORG.public_key))
+    key.verify(bytes.fromhex(prevote.signature), GOLDEN_PREVOTE_INPUT)  # raises if wrong
+    key.verify(bytes.fromhex(nil.signature), GOLDEN_NIL_PRECOMMIT_INPUT)
+    with pytest.raises(InvalidSignature):  # a prevote's signature is no precommit's
+        verify(ORG.public_key, prevote.signature, GOLDEN_PREVOTE_INPUT.replace(b"prevote", b"vote"))
 
 
 def test_golden_merkle_roots() -> None:

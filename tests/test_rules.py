@@ -18,10 +18,11 @@ from chain.rules import (
     build_block,
     genesis_state,
     make_genesis,
-    quorum,
+    seal,
     sign_tx,
 )
 from chain.terms import parse_term
+from chain.validators import quorum
 from tests.scenario import ORG, UAV1, UAV2, USV1, Scenario, actor, case_study
 
 BID_T1 = {"kind": "bid", "task": "t1", "value_milli": 5000, "robot": "USV1"}
@@ -148,11 +149,9 @@ def _next_block(sc: Scenario) -> CommittedBlock:
     return build_block(sc.state, txs, ORG, timestamp_ms=sc.clock + 10).block
 
 
-def _resign(block: Block) -> CommittedBlock:
+def _resign(block: Block, round_: int | None = None) -> CommittedBlock:
     """A block altered by a validator who re-signs it (so only the content rules can catch it)."""
-    from chain.rules import _seal
-
-    return _seal(ORG, block)
+    return seal(ORG, block, round_)
 
 
 MUTATIONS = [
@@ -165,6 +164,9 @@ MUTATIONS = [
     ("forged vote", lambda b: replace(b, commit=replace(b.commit, signatures={"org": "11" * 64}))),
     ("foreign voter", lambda b: replace(b, commit=replace(b.commit, signatures={"UAV1": "11" * 64}))),
     ("proposer", lambda b: _resign(replace(b.block, header=replace(b.block.header, proposer="UAV1")))),
+    ("no parent certificate", lambda b: _resign(replace(b.block, last_commit=None))),
+    ("parent certificate unsigned", lambda b: _resign(replace(b.block, last_commit=replace(b.block.last_commit, signatures={})))),
+    ("commit before the block's round", lambda b: _resign(replace(b.block, header=replace(b.block.header, round=1)), 0)),
 ]  # fmt: skip
 
 
@@ -191,7 +193,7 @@ def test_a_transaction_tampered_inside_a_signed_block_is_caught() -> None:
     txs = (tampered_tx, *block.block.txs[1:])
     header = replace(block.block.header, tx_root=compute_tx_root(txs))
     with pytest.raises(InvalidBlock, match="signature"):
-        apply_block(sc.state, _resign(Block(header, txs)))
+        apply_block(sc.state, _resign(replace(block.block, header=header, txs=txs)))
 
 
 @settings(max_examples=25, deadline=None)
@@ -273,3 +275,70 @@ def test_blocks_stay_under_the_size_every_peer_accepts() -> None:
     rest = txs[len(first.block.block.txs) :]
     second = build_block(state, rest, ORG, timestamp_ms=sc.clock + 20)
     assert len(second.block.block.txs) == len(rest)
+
+
+def _sealed_by(signers: list, block: Block) -> CommittedBlock:
+    from chain.model import Commit
+    from chain.votes import PRECOMMIT, sign_vote
+
+    h = block.header
+    votes = [
+        sign_vote(s, PRECOMMIT, h.chain_id, h.height, h.round, block.block_hash) for s in signers
+    ]
+    return CommittedBlock(
+        block,
+        Commit(h.height, h.round, block.block_hash, {v.validator: v.signature for v in votes}),
+    )
+
+
+def test_a_new_validator_set_signs_from_two_blocks_on() -> None:
+    from chain.rules import assemble_block
+
+    sc = case_study()
+    everyone = ["org", "USV1", "UAV1", "UAV2"]
+    sc.commit([sc.tx(ORG, {"kind": "validators", "validators": everyone})])
+    h = sc.state.height
+    assert sc.state.validators == ("org",)
+    assert sc.state.pending_validators == (h + 2, tuple(everyone))
+    sc.commit([sc.tx(ORG, {"kind": "note", "data": 1})])  # h + 1: still the old set
+    assert sc.state.validators == tuple(everyone) and sc.state.pending_validators is None
+    assert sc.state.last_validators == ("org",)
+    made = assemble_block(
+        sc.state, [sc.tx(ORG, {"kind": "note", "data": 2})], "UAV1", timestamp_ms=sc.clock + 10
+    )  # h + 2: proposer (h + 2 + 0) % 4 of the new set
+    assert made.block.header.proposer == everyone[(h + 2) % 4]
+    with pytest.raises(InvalidBlock, match="quorum is 3"):
+        apply_block(sc.state, _sealed_by([ORG], made.block))
+    with pytest.raises(InvalidBlock, match="not a validator"):
+        apply_block(sc.state, _sealed_by([ORG, UAV1, actor("mallory")], made.block))
+    after = apply_block(sc.state, _sealed_by([ORG, UAV1, UAV2], made.block))
+    assert after.height == h + 2 and after.last_validators == tuple(everyone)
+
+
+@pytest.mark.parametrize(
+    ("names", "reason"),
+    [(["org", "ghost"], "ghost is not a member"), ([], "non-empty"), (["org", "org"], "twice")],
+)
+def test_a_validator_change_names_members_once(names: list, reason: str) -> None:
+    sc = case_study()
+    tx = sc.tx(ORG, {"kind": "validators", "validators": names})
+    with pytest.raises(InvalidTransaction, match=reason):
+        apply_tx(sc.state, tx, sc.state.height + 1)
+    robot_tx = sign_tx(USV1, sc.state.chain_id, 1, {"kind": "validators", "validators": ["USV1"]})
+    with pytest.raises(InvalidTransaction, match="only the organisation"):
+        apply_tx(sc.state, robot_tx, sc.state.height + 1)
+
+
+def test_a_genesis_with_robot_validators_makes_them_members() -> None:
+    from chain.model import Member
+
+    robots = tuple(Member(s.name, s.public_key, "robot") for s in (USV1, UAV1))
+    genesis = make_genesis(
+        ORG, "c", created_ms=5, nonce="ab", validators=("org", "USV1", "UAV1"), members=robots
+    )
+    state = genesis_state(genesis)
+    assert state.validators == ("org", "USV1", "UAV1")
+    assert set(state.members) == {"org", "USV1", "UAV1"}
+    assert state.last_validators == ("org",)  # the creator alone signs the genesis
+    with pytest.raises(InvalidTransaction, match="UAV2 is not a member"):
+        make_genesis(ORG, "c", created_ms=5, nonce="ab", validators=("org", "UAV2"), members=robots)

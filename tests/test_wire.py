@@ -15,6 +15,7 @@ import zenoh
 from chain.encoding import encode
 from chain.model import Block, Commit, CommittedBlock, Tx
 from chain.rules import sign_tx
+from chain.votes import PRECOMMIT, PREVOTE, sign_vote
 from chain.zenoh_transport import make_config
 from flotilla.cluster import Cluster, eventually, json_of
 from flotilla.demo import run_case_study
@@ -56,7 +57,14 @@ def test_bad_messages_are_rejected_counted_and_harmless(flooding: Cluster, attac
     )
     tx_key = f"flotilla/v1/chain/{chain_id}/tx"
     block_key = f"flotilla/v1/chain/{chain_id}/block"
+    consensus_key = f"flotilla/v1/chain/{chain_id}/consensus"
     mallory = actor("mallory")
+    height = len(blocks)  # the validator's machine works on this height
+    forged_vote = replace(
+        sign_vote(mallory, PREVOTE, chain_id, height, 0, None), validator="org"
+    )  # mallory's signature under the validator's name
+    stranger_vote = sign_vote(mallory, PREVOTE, chain_id, height, 0, None)
+    stale_forged = replace(sign_vote(mallory, PRECOMMIT, chain_id, 1, 0, None), validator="org")
     forged = sign_tx(
         mallory,
         chain_id,
@@ -74,7 +82,7 @@ def test_bad_messages_are_rejected_counted_and_harmless(flooding: Cluster, attac
     )
     # A well-formed next block, with the validator's old signature pasted on.
     fake_next = CommittedBlock(
-        Block(header, ()),
+        Block(header, (), last_commit=last.commit),
         Commit(header.height, 0, header.block_hash, dict(last.commit.signatures)),
     ).to_json()
     attacks = [
@@ -87,6 +95,10 @@ def test_bad_messages_are_rejected_counted_and_harmless(flooding: Cluster, attac
         (block_key, b"not a block"),
         (block_key, encode(fake_next)),  # a block the validator never signed
         ("flotilla/v1/invite/USV1", b"{}"),
+        (consensus_key, b"\x00garbage"),
+        (consensus_key, encode(forged_vote.to_json())),
+        (consensus_key, encode(stranger_vote.to_json())),
+        (consensus_key, encode(stale_forged.to_json())),  # would make org re-announce block 1
     ]
     for key, data in attacks:
         attacker.put(key, data)
@@ -96,6 +108,7 @@ def test_bad_messages_are_rejected_counted_and_harmless(flooding: Cluster, attac
         return (
             org.get("rejected-tx", 0) >= 5
             and org.get("ignored-tx", 0) >= 1
+            and org.get("rejected-consensus", 0) >= 4
             and usv1.get("rejected-block", 0) >= 2
             and usv1.get("rejected-invite", 0) >= 1
         )
@@ -103,7 +116,14 @@ def test_bad_messages_are_rejected_counted_and_harmless(flooding: Cluster, attac
     eventually(all_counted, timeout=TIMEOUT, what="every bad message to be counted")
     assert heads(flooding, chain_id) == before  # nothing entered any chain
     org_log, usv1_log = flooding.daemons["org"].logs(), flooding.daemons["USV1"].logs()
-    for reason in ("exceeds", "not in canonical form", "signature", "mallory is not a member"):
+    for reason in (
+        "exceeds",
+        "not in canonical form",
+        "signature",
+        "mallory is not a member",
+        "message in our name, not ours",
+        "vote from mallory, not a validator",
+    ):
         assert reason in org_log, reason
     assert "bad vote signature from org" in usv1_log
     for daemon in flooding.daemons.values():

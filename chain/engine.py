@@ -1,0 +1,280 @@
+"""The consensus engine of one daemon: it runs the pure machine of every chain it
+validates, feeding it events and carrying out its effects.
+
+For each chain where this daemon is a validator of the next height, ``Replica.machine``
+is a ``chain.consensus.Height``. The engine feeds it:
+- ``TxsAvailable`` when the mempool has something for the next block (a few milliseconds
+  after the first transaction, so a burst shares one block);
+- ``Received`` for every proposal and vote of the current height that arrives on
+  ``flotilla/v1/chain/<id>/consensus``; messages for later heights wait (bounded) while
+  the daemon catches up, and a message for a height already decided is answered by
+  announcing that block again, so a validator that missed the decision learns it;
+- ``TimeoutFired`` when a timer it asked for rings, ``Tick`` every second (re-send).
+
+It carries out the effects in order, after writing every ``Persist`` of the batch to the
+vote log in one transaction: if the disk refuses, the machine keeps its previous state
+and nothing is sent (the event is as good as lost; a timeout or a re-sent message brings
+it back). ``BuildBlock`` is answered from the mempool (``chain.rules.assemble_block``);
+``Decide`` hands the block to the node, which stores and announces it and starts the next
+height.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+from chain.consensus import (
+    BlockBuilt,
+    Broadcast,
+    BuildBlock,
+    Decide,
+    Effect,
+    Event,
+    Height,
+    Misbehaviour,
+    Persist,
+    Received,
+    Rejected,
+    ScheduleTimeout,
+    Step,
+    Tick,
+    TimeoutFired,
+    Timeouts,
+    TxsAvailable,
+    new_height,
+    resume,
+)
+from chain.consensus import step as consensus_step
+from chain.crypto import Signer
+from chain.encoding import encode
+from chain.exceptions import InvalidSignature, StorageError
+from chain.model import ChainState
+from chain.rules import assemble_block
+from chain.transport import Transport
+from chain.votes import Evidence, Message, Proposal, verify_proposal, verify_vote
+from chain.wal import VoteLog
+from chain.wire import key_chain
+
+if TYPE_CHECKING:
+    from chain.node import Node
+    from chain.replica import Replica
+
+BATCH_WINDOW_MS = 5
+MAX_FUTURE_HEIGHTS = 10
+MAX_FUTURE_MESSAGES = 1000
+REANNOUNCE_EVERY_MS = 1000
+
+
+class Engine:
+    def __init__(self, node: Node, timeouts: Timeouts | None = None) -> None:
+        self.node = node
+        self.signer: Signer = node.signer
+        self.transport: Transport = node.transport
+        self.timeouts = timeouts or Timeouts()
+        self.on_evidence: list[Callable[[Replica, Evidence], None]] = []
+
+    # --- heights -------------------------------------------------------------------
+
+    def start_height(self, rep: Replica) -> None:
+        """After the head moved (or the chain was loaded): the machine of the next height,
+        if this daemon validates it."""
+        rep.machine = None
+        state = rep.state
+        if rep.private or self.signer.name not in state.validators:
+            rep.future.clear()
+            return
+        height = state.height + 1
+        log = VoteLog(self.node.store, rep.local_id)
+        signer: Signer | None = self.signer
+        try:
+            records = log.load(height)
+        except StorageError as exc:
+            self.node.log.error("%s: not signing at height %d: %s", rep.local_id, height, exc)
+            signer, records = None, []
+        machine = new_height(state, signer, self.timeouts, records)
+        rep.machine = machine
+        if records:
+            self.node.log.info(
+                "%s: resuming height %d, round %d, from the vote log",
+                rep.local_id,
+                height,
+                machine.round,
+            )
+            after, effects = resume(machine, self.node.clock.now_ms())
+            for event in self._carry_out(rep, after, effects):
+                self.feed(rep, event)
+        for h in [h for h in rep.future if h < height]:
+            del rep.future[h]
+        for message in rep.future.pop(height, []):
+            if rep.machine is None or rep.machine.height != height:
+                break
+            self.feed(rep, Received(message, self.node.clock.now_ms()))
+        if rep.machine is not None and rep.mempool.candidates(state):
+            self.wake(rep)
+
+    def wake(self, rep: Replica) -> None:
+        """The mempool has something: start the height soon (once per burst)."""
+        machine = rep.machine
+        if machine is None or machine.step != Step.WAITING or rep.waking:
+            return
+        rep.waking = True
+
+        def go() -> None:
+            rep.waking = False
+            if rep.machine is not None and rep.mempool.candidates(rep.state):
+                self.feed(rep, TxsAvailable(self.node.clock.now_ms()))
+
+        self.node.later(BATCH_WINDOW_MS, go)
+
+    def tick(self, rep: Replica) -> None:
+        machine = rep.machine
+        if machine is not None and machine.step not in (Step.WAITING, Step.DECIDED):
+            self.feed(rep, Tick(self.node.clock.now_ms()))
+
+    # --- messages ------------------------------------------------------------------
+
+    def on_message(self, rep: Replica, message: Message) -> None:
+        signer = message.proposer if isinstance(message, Proposal) else message.validator
+        if message.chain_id != rep.chain_id:
+            return
+        if signer == self.signer.name:
+            # Our own, back from the network (the machine has it already), or a forgery.
+            if not _signed_by(message, (signer,), rep.state):
+                self.node.reject("consensus", f"{rep.local_id}: message in our name, not ours")
+            return
+        height = rep.state.height + 1
+        if message.height == height:
+            if rep.machine is not None:  # the machine checks it like any other
+                self.feed(rep, Received(message, self.node.clock.now_ms()))
+            return
+        # Another height: worth anything only when a validator signed it.
+        if message.height < height:
+            signers = rep.signers[message.height] if message.height < len(rep.signers) else ()
+        else:
+            pending = rep.state.pending_validators
+            signers = rep.state.validators + (pending[1] if pending else ())
+        if not _signed_by(message, signers, rep.state):
+            self.node.reject("consensus", f"{rep.local_id}: message from {signer} not signed")
+            return
+        if message.height < height:
+            self._reannounce(rep, message.height)
+        else:
+            self._hold(rep, message)
+            self.node.sync(rep)
+
+    def _hold(self, rep: Replica, message: Message) -> None:
+        if message.height > rep.state.height + MAX_FUTURE_HEIGHTS:
+            self.node.metrics["ignored-consensus"] += 1
+            return
+        if sum(len(v) for v in rep.future.values()) >= MAX_FUTURE_MESSAGES:
+            self.node.metrics["ignored-consensus"] += 1
+            return
+        rep.future.setdefault(message.height, []).append(message)
+
+    def _reannounce(self, rep: Replica, height: int) -> None:
+        """A validator is still at a height we decided: tell it how it ended."""
+        if height < rep.state.height - MAX_FUTURE_HEIGHTS:
+            return  # far behind: it catches up by itself
+        now = self.node.clock.now_ms()
+        if now - rep.announced.get(height, -REANNOUNCE_EVERY_MS) < REANNOUNCE_EVERY_MS:
+            return
+        rows = self.node.store.blocks(rep.local_id, height, 1)
+        if rows:
+            rep.announced[height] = now
+            self.transport.publish(key_chain(rep.chain_id, "block"), rows[0])
+        for old in [h for h in rep.announced if h < rep.state.height - MAX_FUTURE_HEIGHTS]:
+            del rep.announced[old]
+
+    # --- the machine's events and effects -------------------------------------------
+
+    def feed(self, rep: Replica, event: Event) -> None:
+        queue = [event]
+        while queue and rep.machine is not None:
+            after, effects = consensus_step(rep.machine, queue.pop(0))
+            queue.extend(self._carry_out(rep, after, effects))
+
+    def _carry_out(self, rep: Replica, after: Height, effects: list[Effect]) -> list[Event]:
+        """Persist, adopt the machine's new state, then execute its effects in order; the
+        events they give back (a built block) are fed next."""
+        persists = [e.record for e in effects if isinstance(e, Persist)]
+        try:
+            VoteLog(self.node.store, rep.local_id).append(after.height, persists)
+        except StorageError as exc:
+            self.node.metrics["task-errors"] += 1
+            self.node.log.error("vote log of %s refused a write: %s", rep.local_id, exc)
+            return []  # nothing signed leaves unless it is on disk
+        rep.machine = after
+        follow: list[Event] = []
+        for effect in effects:
+            if rep.machine is not after:
+                break  # decided: the rest belongs to a finished height
+            event = self._execute(rep, effect)
+            if event is not None:
+                follow.append(event)
+        return follow
+
+    def _execute(self, rep: Replica, effect: Effect) -> Event | None:
+        node = self.node
+        if isinstance(effect, Broadcast):
+            data = encode(effect.message.to_json())
+            self.transport.publish(key_chain(rep.chain_id, "consensus"), data)
+        elif isinstance(effect, ScheduleTimeout):
+            timeout = TimeoutFired(effect.step, effect.height, effect.round, 0)
+
+            def ring(t: TimeoutFired = timeout) -> None:
+                if rep.machine is not None and rep.machine.height == t.height:
+                    self.feed(rep, TimeoutFired(t.step, t.height, t.round, node.clock.now_ms()))
+
+            node.later(effect.delay_ms, ring)
+        elif isinstance(effect, BuildBlock):
+            return self._build(rep, effect)
+        elif isinstance(effect, Decide):
+            node.decided(rep, effect.block, effect.state)
+        elif isinstance(effect, Misbehaviour):
+            node.metrics["equivocations"] += 1
+            node.log.warning(
+                "%s: %s signed two votes for round %d at height %d",
+                rep.local_id,
+                effect.evidence.validator,
+                effect.evidence.first.round,
+                effect.evidence.first.height,
+            )
+            for listener in list(self.on_evidence):
+                listener(rep, effect.evidence)
+        elif isinstance(effect, Rejected):
+            node.reject("consensus", f"{rep.local_id}: {effect.reason}")
+        return None
+
+    def _build(self, rep: Replica, effect: BuildBlock) -> Event | None:
+        state: ChainState = rep.state
+        if state.height + 1 != effect.height:
+            return None
+        made = assemble_block(
+            state,
+            rep.mempool.candidates(state),
+            self.signer.name,
+            timestamp_ms=self.node.clock.now_ms(),
+            round_=effect.round,
+        )
+        for tx, reason in made.rejected:
+            # The sender drops its later transactions too and re-signs from this sequence
+            # number on, so those still waiting here are obsolete.
+            rep.mempool.drop_from(tx.sender, tx.seq)
+            self.node.reject("tx", f"{tx.sender}#{tx.seq} left out of block: {reason}")
+        return BlockBuilt(effect.round, made.block, self.node.clock.now_ms())
+
+
+def _signed_by(message: Message, names: tuple[str, ...], state: ChainState) -> bool:
+    signer = message.proposer if isinstance(message, Proposal) else message.validator
+    member = state.members.get(signer)
+    if signer not in names or member is None:
+        return False
+    try:
+        if isinstance(message, Proposal):
+            verify_proposal(message, member.key)
+        else:
+            verify_vote(message, member.key)
+    except InvalidSignature:
+        return False
+    return True

@@ -1,0 +1,321 @@
+"""The consensus machine, pure: several validators in one test, messages handed over by
+hand (so a test decides what is lost, late or reordered), timeouts fired on purpose."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field, replace
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from chain.consensus import (
+    BlockBuilt,
+    Broadcast,
+    BuildBlock,
+    Decide,
+    Effect,
+    Height,
+    Misbehaviour,
+    Persist,
+    Received,
+    Record,
+    Rejected,
+    ScheduleTimeout,
+    Step,
+    TimeoutFired,
+    TxsAvailable,
+    may_prevote,
+    new_height,
+    resume,
+    step,
+)
+from chain.memory import actor
+from chain.model import ChainState, Member
+from chain.rules import apply_block, apply_tx, assemble_block, genesis_state, make_genesis, sign_tx
+from chain.votes import PREVOTE, Message, Proposal, Vote, check_evidence, sign_vote
+
+NAMES = ("org", "USV1", "UAV1", "UAV2")
+SIGNERS = {n: actor(n) for n in NAMES}
+NOW = 10_000
+
+
+def chain_of(validators: tuple[str, ...]) -> ChainState:
+    robots = tuple(Member(n, SIGNERS[n].public_key, "robot") for n in validators if n != "org")
+    genesis = make_genesis(
+        SIGNERS["org"], "c", created_ms=1_000, nonce="00", validators=validators, members=robots
+    )
+    return genesis_state(genesis)
+
+
+def note(state: ChainState, text: str = "hello") -> list:
+    return [sign_tx(SIGNERS["org"], state.chain_id, 1, {"kind": "note", "data": text})]
+
+
+@dataclass
+class Net:
+    """Validators of one height; ``broadcasts`` wait in ``inbox`` until delivered."""
+
+    chain: ChainState
+    names: tuple[str, ...]
+    machines: dict[str, Height] = field(default_factory=dict)
+    inbox: list[tuple[str, Message]] = field(default_factory=list)  # (to, message)
+    decided: dict[str, Decide] = field(default_factory=dict)
+    timers: list[tuple[str, ScheduleTimeout]] = field(default_factory=list)
+    persisted: dict[str, list[Record]] = field(default_factory=dict)
+    effects: dict[str, list[Effect]] = field(default_factory=dict)
+    txs: list = field(default_factory=list)
+
+    @classmethod
+    def of(cls, names: tuple[str, ...], validators: tuple[str, ...] | None = None) -> Net:
+        chain = chain_of(validators or names)
+        net = cls(chain, names)
+        net.txs = note(chain)
+        for n in names:
+            net.machines[n] = new_height(chain, SIGNERS[n])
+        return net
+
+    def feed(self, name: str, event: object) -> None:
+        out, effects = step(self.machines[name], event)  # type: ignore[arg-type]
+        self.machines[name] = out
+        self.run(name, effects)
+
+    def run(self, name: str, effects: Iterable[Effect]) -> None:
+        for effect in effects:
+            self.effects.setdefault(name, []).append(effect)
+            if isinstance(effect, Persist):
+                self.persisted.setdefault(name, []).append(effect.record)
+            elif isinstance(effect, Broadcast):
+                signed = effect.message
+                assert any(r.message == signed for r in self.persisted.get(name, [])), (
+                    "a message left before it was persisted"
+                )
+                self.inbox.extend((to, signed) for to in self.names if to != name)
+            elif isinstance(effect, BuildBlock):
+                made = assemble_block(
+                    self.chain, self.txs, name, timestamp_ms=NOW, round_=effect.round
+                )
+                self.feed(name, BlockBuilt(effect.round, made.block, NOW))
+            elif isinstance(effect, Decide):
+                self.decided[name] = effect
+            elif isinstance(effect, ScheduleTimeout):
+                self.timers.append((name, effect))
+
+    def deliver(self, keep: object = None) -> int:
+        """Deliver everything waiting (and what it causes) unless ``keep(to, msg)`` holds
+        it back (dropped)."""
+        count = 0
+        while self.inbox:
+            to, msg = self.inbox.pop(0)
+            if keep is not None and not keep(to, msg):  # type: ignore[operator]
+                continue
+            if to in self.machines:
+                self.feed(to, Received(msg, NOW))
+                count += 1
+        return count
+
+    def fire(self, kind: Step, round_: int, names: Iterable[str] | None = None) -> None:
+        for n in names or self.names:
+            self.feed(n, TimeoutFired(kind, self.chain.height + 1, round_, NOW))
+
+    def start(self, names: Iterable[str] | None = None) -> None:
+        for n in names or self.names:
+            self.feed(n, TxsAvailable(NOW))
+
+
+def test_one_validator_decides_in_one_cascade_with_every_vote_persisted_first() -> None:
+    net = Net.of(("org",))
+    net.start()
+    decision = net.decided["org"]
+    assert decision.block.block.txs == tuple(net.txs)
+    assert set(decision.block.commit.signatures) == {"org"}
+    kinds = [type(e).__name__ for e in net.effects["org"]]
+    # proposal, prevote, precommit: each written to the log before it is sent
+    for i, e in enumerate(net.effects["org"]):
+        if isinstance(e, Broadcast):
+            assert isinstance(net.effects["org"][i - 1], Persist)
+    assert kinds.count("Persist") == 3 and kinds.count("Decide") == 1
+    after = apply_block(net.chain, decision.block)
+    assert after.state_root == decision.state.state_root
+    assert after.head_commit == decision.block.commit
+
+
+def test_four_validators_decide_one_block_in_round_zero() -> None:
+    net = Net.of(NAMES)
+    net.start()
+    net.deliver()
+    assert set(net.decided) == set(NAMES)
+    hashes = {d.block.block.block_hash for d in net.decided.values()}
+    assert len(hashes) == 1
+    for d in net.decided.values():
+        assert len(d.block.commit.signatures) >= 3 and d.block.commit.round == 0
+        apply_block(net.chain, d.block)  # every certificate verifies
+
+
+def test_a_silent_proposer_costs_one_round() -> None:
+    net = Net.of(NAMES)
+    proposer = net.machines["org"].vset.proposer(1, 0)
+    others = tuple(n for n in NAMES if n != proposer)
+    del net.machines[proposer]  # crashed
+    net.start(others)
+    net.fire(Step.PROPOSE, 0, others)  # nobody proposed: prevote nil
+    net.deliver()
+    assert all(net.machines[n].step == Step.PRECOMMIT for n in others)
+    net.fire(Step.PRECOMMIT, 0, others)  # nil precommits: next round
+    net.deliver()
+    assert set(net.decided) == set(others)
+    (d,) = {d.block.block.block_hash: d for d in net.decided.values()}.values()
+    assert d.block.commit.round == 1 and d.block.block.header.round == 1
+    assert d.block.block.header.proposer == net.machines[others[0]].vset.proposer(1, 1)
+
+
+def test_the_lock_rule() -> None:
+    assert may_prevote(None, "A", -1)
+    assert may_prevote((0, "A"), "A", -1)
+    assert not may_prevote((0, "A"), "B", -1)  # locked on A: nothing else without a polka
+    assert not may_prevote((2, "A"), "B", 1)  # a polka older than the lock does not free it
+    assert may_prevote((0, "A"), "B", 1)  # a later polka for B frees it
+
+
+def test_a_locked_validator_refuses_another_block_in_a_later_round() -> None:
+    net = Net.of(NAMES)
+    proposer0 = net.machines["org"].vset.proposer(1, 0)
+    lucky = next(n for n in NAMES if n != proposer0)
+    net.start()
+    # Round 0: every prevote reaches `lucky` only; it sees the polka, locks and precommits.
+    net.deliver(keep=lambda to, m: isinstance(m, Proposal) or to == lucky)
+    assert net.machines[lucky].locked is not None
+    locked_block = net.machines[lucky].locked[1]  # type: ignore[index]
+    assert not net.decided
+    # Everyone times out to round 1, where a different block is proposed afresh.
+    net.inbox.clear()
+    for n in NAMES:
+        if net.machines[n].step == Step.PREVOTE:
+            net.fire(Step.PREVOTE, 0, [n])
+    net.inbox.clear()
+    net.txs = note(net.chain, "something else")
+    net.fire(Step.PRECOMMIT, 0)
+    proposal1 = next(m for _, m in net.inbox if isinstance(m, Proposal) and m.round == 1)
+    if proposal1.block.block_hash == locked_block:
+        pytest.skip("round 1's proposer re-proposed the locked block (it saw the polka)")
+    net.deliver(keep=lambda to, m: isinstance(m, Proposal))
+    prevote = net.machines[lucky].signed[(1, PREVOTE)]
+    assert isinstance(prevote, Vote) and prevote.block is None  # locked: nil, not the new block
+
+
+def test_a_restarted_validator_resumes_its_round_and_never_signs_twice() -> None:
+    net = Net.of(NAMES)
+    net.start()
+    net.deliver(keep=lambda to, m: isinstance(m, Proposal))  # prevotes get lost
+    name = next(n for n in NAMES if (0, PREVOTE) in net.machines[n].signed)
+    before = net.machines[name].signed[(0, PREVOTE)]
+    log = net.persisted[name]
+    again = new_height(net.chain, SIGNERS[name], records=log)  # after a crash
+    assert again.round == 0 and again.step == Step.PREVOTE
+    resumed, effects = resume(again, NOW)
+    assert Broadcast(before) in effects  # the same vote, sent again
+    assert any(isinstance(e, ScheduleTimeout) and e.step == Step.PREVOTE for e in effects)
+    # a nil prevote is what a fresh machine would sign on a timeout; the log forbids it
+    after, effects = step(resumed, TimeoutFired(Step.PROPOSE, 1, 0, NOW))
+    assert after.signed[(0, PREVOTE)] == before
+    assert not any(isinstance(e, Persist) for e in effects)
+
+
+def test_a_double_vote_is_reported_as_evidence_the_chain_records() -> None:
+    net = Net.of(NAMES)
+    bad = SIGNERS["UAV2"]
+    h = net.machines["org"]
+    a = sign_vote(bad, PREVOTE, net.chain.chain_id, 1, 0, None)
+    b = sign_vote(bad, PREVOTE, net.chain.chain_id, 1, 0, "ab" * 32)
+    h, _ = step(h, Received(a, NOW))
+    h, effects = step(h, Received(b, NOW))
+    (report,) = [e for e in effects if isinstance(e, Misbehaviour)]
+    assert h.votes[(0, PREVOTE)]["UAV2"] == a  # the first one counts
+    check_evidence(report.evidence, net.chain.chain_id, bad.public_key)
+    tx = sign_tx(
+        SIGNERS["USV1"],
+        net.chain.chain_id,
+        1,
+        {"kind": "evidence", "votes": report.evidence.to_json()},
+    )
+    recorded = apply_tx(net.chain, tx, 1)
+    assert ("UAV2", 1, 0, PREVOTE) in recorded.evidence
+    with pytest.raises(Exception, match="already recorded"):
+        apply_tx(recorded, replace(tx, seq=2), 1)
+
+
+MALLORY = actor("mallory")
+BAD_VOTES = {
+    "not a validator": lambda c: sign_vote(MALLORY, PREVOTE, c, 1, 0, None),
+    "not signed by UAV1": lambda c: replace(
+        sign_vote(MALLORY, PREVOTE, c, 1, 0, None), validator="UAV1"
+    ),
+    "not this height": lambda c: sign_vote(SIGNERS["UAV1"], PREVOTE, c, 7, 0, None),
+    "too far ahead": lambda c: sign_vote(SIGNERS["UAV1"], PREVOTE, c, 1, 10_000, None),
+    "not this height ": lambda c: sign_vote(SIGNERS["UAV1"], PREVOTE, "other-chain", 1, 0, None),
+}
+
+
+@pytest.mark.parametrize("reason", sorted(BAD_VOTES))
+def test_bad_votes_are_rejected_and_change_nothing(reason: str) -> None:
+    h = new_height(chain_of(NAMES), SIGNERS["org"])
+    after, effects = step(h, Received(BAD_VOTES[reason](h.chain.chain_id), NOW))
+    assert any(isinstance(e, Rejected) and reason.strip() in e.reason for e in effects), effects
+    assert after.votes == h.votes and after.step == Step.WAITING
+
+
+def test_a_proposal_from_whoever_is_not_the_proposer_is_rejected() -> None:
+    net = Net.of(NAMES)
+    h = net.machines["org"]
+    impostor = next(n for n in NAMES if n != h.vset.proposer(1, 0))
+    block = assemble_block(net.chain, net.txs, h.vset.proposer(1, 0), timestamp_ms=NOW).block
+    from chain.votes import sign_proposal
+
+    p = sign_proposal(SIGNERS[impostor], net.chain.chain_id, 1, 0, -1, block)
+    after, effects = step(h, Received(p, NOW))
+    assert any(isinstance(e, Rejected) and "not the proposer" in e.reason for e in effects)
+    assert after.proposals == {}
+
+
+def test_f_plus_one_validators_in_a_later_round_pull_a_validator_there() -> None:
+    net = Net.of(NAMES)
+    h = net.machines["org"]
+    chain_id = net.chain.chain_id
+    for name in ("USV1", "UAV1"):  # f + 1 = 2 of 4
+        h, _ = step(h, Received(sign_vote(SIGNERS[name], PREVOTE, chain_id, 1, 3, None), NOW))
+    assert h.round == 3 and h.step == Step.PROPOSE
+
+
+def test_timeouts_grow_linearly_with_the_round() -> None:
+    from chain.consensus import Timeouts
+
+    t = Timeouts()
+    assert [t.of(Step.PROPOSE, r) for r in range(3)] == [1000, 1500, 2000]
+    assert t.of(Step.PRECOMMIT, 4) - t.of(Step.PRECOMMIT, 3) == 500
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.data())
+def test_agreement_whatever_is_lost_or_reordered(data: st.DataObject) -> None:
+    """However the network loses, delays and reorders messages, and whichever timeouts
+    fire, no two validators decide different blocks."""
+    net = Net.of(NAMES)
+    txs_a, txs_b = note(net.chain, "A"), note(net.chain, "B")
+    net.start()
+    for _ in range(data.draw(st.integers(5, 40))):
+        action = data.draw(st.sampled_from(["deliver", "drop", "swap", "timeout", "other"]))
+        if action == "deliver" and net.inbox:
+            to, msg = net.inbox.pop(data.draw(st.integers(0, len(net.inbox) - 1)))
+            net.feed(to, Received(msg, NOW))
+        elif action == "drop" and net.inbox:
+            net.inbox.pop(data.draw(st.integers(0, len(net.inbox) - 1)))
+        elif action == "swap":
+            net.txs = data.draw(st.sampled_from([txs_a, txs_b]))
+        elif action == "timeout" and net.timers:
+            name, t = net.timers.pop(data.draw(st.integers(0, len(net.timers) - 1)))
+            if name not in net.decided:
+                net.feed(name, TimeoutFired(t.step, t.height, t.round, NOW))
+    net.deliver()
+    hashes = {d.block.block.block_hash for d in net.decided.values()}
+    assert len(hashes) <= 1, "two blocks decided at one height"
