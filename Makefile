@@ -4,7 +4,9 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 
-.PHONY: demo test check lint format bench bench-quality clean
+SEEDS   ?= 1000
+
+.PHONY: demo test check lint format bench bench-quality chaos clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PY) >/dev/null 2>&1 || { echo "need $(PY)"; exit 1; }
@@ -33,6 +35,9 @@ format: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m bench.run
+
+chaos: $(STAMP)
+	$(BIN)/python -m flotilla.chaos --seeds $(SEEDS) --processes 2
 
 bench-quality: $(STAMP)
 	$(BIN)/python -m bench.quality --scale

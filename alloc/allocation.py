@@ -8,8 +8,8 @@ every peer reports the same assignments at the same height.
   the CN rule holds (``chain.structure.complete_roots``).
 - ``propose`` chains: the best valid proposal on the chain (verified by every peer when
   its transaction was applied).
-- ``idle``: no tasks yet. ``final``: every robot member has agreed on the latest change
-  (``ChainState.agreed`` holds them all). Otherwise ``bidding``.
+- ``idle``: no tasks yet. ``final``: every robot member not lost has agreed on the latest
+  change (``ChainState.agreed`` holds them all). Otherwise ``bidding``.
 - Task status: while bidding, a task is ``allocated`` once done and ``bidding`` otherwise;
   once final a task is ``allocated`` when all its leaves are, else ``unallocated``.
 """
@@ -44,8 +44,9 @@ class Allocation:
 
 
 def is_final(state: ChainState) -> bool:
-    robots = state.robots()
-    return bool(state.tasks) and bool(robots) and set(robots) <= state.agreed
+    """Every robot member not lost has agreed on the latest change (a chain whose robots
+    are all lost is final too: nobody is left to change it)."""
+    return bool(state.tasks) and bool(state.robots()) and set(state.active_robots()) <= state.agreed
 
 
 def get_unit_holders(state: ChainState) -> dict[str, tuple[str, int]]:

@@ -4,8 +4,8 @@ Repeatedly: for every root task not yet allocated, complete it greedily (its uni
 largest down, each to the robot that values it most and still has room, never one robot
 under two children of a CN task); take the root whose completion is worth most; fix it and
 lower the robots' remaining capacities. Stop when no root can be completed at a value
-above zero. Roots with work already done come first and stay with those who did it.
-Deterministic: ties break by robot name, then task id.
+above zero. Roots with assigned work come first and keep it; done work stays with whoever
+did it (its root completed or not). Deterministic: ties break by robot name, then task id.
 """
 
 from __future__ import annotations
@@ -23,10 +23,9 @@ def _complete(
     total = 0
     for unit in sorted(units, key=lambda u: (-len(u.leaves), u.id)):
         best: tuple[int, str] | None = None
-        owners = {problem.done[leaf] for leaf in unit.leaves if leaf in problem.done}
         for robot in sorted(problem.declarations):
-            if owners and robot not in owners:
-                continue  # done work stays with the robot that did it
+            if not problem.may_take(robot, unit):
+                continue  # done or assigned work stays; lost and banned robots take none
             v = problem.unit_value(robot, unit)
             if v is None or used[robot] < problem.open_size(unit):
                 continue
@@ -51,9 +50,10 @@ def solve_greedy(problem: Problem) -> dict[str, str]:
     by_root: dict[str, list[Unit]] = {}
     for unit in problem.units:
         by_root.setdefault(unit.root, []).append(unit)
-    assignments: dict[str, str] = {}
+    assignments: dict[str, str] = dict(problem.done)
     open_roots = set(by_root)
-    forced = {u.root for u in problem.units if any(leaf in problem.done for leaf in u.leaves)}
+    pinned = problem.fixed.pinned
+    forced = {u.root for u in problem.units if any(leaf in pinned for leaf in u.leaves)}
     while open_roots:
         best: tuple[int, str, dict[str, str]] | None = None
         pool = sorted(open_roots & forced) or sorted(open_roots)
@@ -61,6 +61,9 @@ def solve_greedy(problem: Problem) -> dict[str, str]:
             done = _complete(problem, root, by_root[root], room)
             if done is not None and (best is None or done[0] > best[0]):
                 best = (done[0], root, done[1])
+        if best is None and open_roots & forced:
+            open_roots -= forced  # assigned work that can no longer be completed
+            continue
         if best is None or (best[0] <= 0 and best[1] not in forced):
             break
         _value, root, plan = best

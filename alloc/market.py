@@ -12,6 +12,8 @@ change, and a root task counts only when all its units are held (all or nothing)
 
 A robot holding units of a root that stays incomplete once every other robot has agreed
 gives them up (``abandoned``), so that its capacity can serve tasks that can be finished.
+Once final, work stays: a robot bids for no unit assigned to another (``chain.rules``
+refuses it), nor for a leaf it reported failed.
 
 Why it ends: a robot bids for a unit only when its bid beats the current holder's, and a
 holder withdraws only when its capacity shrinks or it abandons a root (once per root), so
@@ -137,6 +139,10 @@ def plan_moves(
             continue
         if any(leaf in state.done for leaf in unit.leaves):
             continue
+        if any(state.assigned.get(leaf, me) != me for leaf in unit.leaves):
+            continue  # another robot's assigned work: not for the taking
+        if any(me in state.failed.get(leaf, frozenset()) for leaf in unit.leaves):
+            continue
         others = {r: b for r, b in state.bids.get(unit_id, {}).items() if r != me}
         if _beats(v, me, get_winner(others)):
             candidates.append((-v, unit_id))
@@ -158,7 +164,7 @@ def wants_to_agree(state: ChainState, profile: RobotProfile) -> bool:
 def stalled_roots(state: ChainState, me: str) -> set[str]:
     """Roots where the robot holds a unit but which stay incomplete though every other
     robot has agreed on the current state (nobody else will move)."""
-    others = [r for r in state.robots() if r != me]
+    others = [r for r in state.active_robots() if r != me]
     if not set(others) <= state.agreed:
         return set()
     mine = {

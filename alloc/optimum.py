@@ -8,11 +8,13 @@ Constraints
     Σ_r w[r, u] = y[root(u)]                       every unit of an allocated root, once
     Σ_u open(u) · w[r, u] ≤ max_tasks(r)           capacity in leaves not yet done
     w[r, u] ≤ g[r, c, k]  for (c, k) ∈ groups(u)   and  Σ_k g[r, c, k] ≤ 1   (CN)
-    w[r, u] = 1 where r has done a leaf of u       done work stays
+    w[r, u] = 1 where u is assigned to r            assigned work stays
 Objective: maximise Σ value(r, u) · w[r, u], value the sum of r's declared utilities.
-Only robots that declared a utility for every leaf of a unit get a variable for it, so
-roles and capabilities are respected by construction. The answer is checked with the
-chain's own rules before it is returned.
+Only robots that declared a utility for every leaf of a unit, and may take it (not lost,
+not banned from it, no other robot's done or assigned work in it), get a variable for it,
+so roles and capabilities are respected by construction. Units done entirely are not
+variables: they stay with who did them, whether or not their root is completed. The
+answer is checked with the chain's own rules before it is returned.
 
 HiGHS runs single-threaded with a time limit; if it stops early its best incumbent is
 used, and if it has none the sequential greedy answer is.
@@ -64,13 +66,15 @@ class _Rows:
 
 def solve_optimum(problem: Problem, *, time_limit: float = 30.0) -> Solution:
     robots = sorted(problem.declarations)
-    units = problem.units
+    done = problem.done
+    units = [u for u in problem.units if not all(leaf in done for leaf in u.leaves)]
+    finished = {leaf: robot for leaf, robot in done.items()}  # part of every answer
     columns: list[tuple[str, int]] = []  # (robot, unit index) for each w
     values: list[int] = []
     for ui, unit in enumerate(units):
         for robot in robots:
             v = problem.unit_value(robot, unit)
-            if v is not None:
+            if v is not None and problem.may_take(robot, unit):
                 columns.append((robot, ui))
                 values.append(v)
     roots = list(problem.tasks)
@@ -84,7 +88,7 @@ def solve_optimum(problem: Problem, *, time_limit: float = 30.0) -> Solution:
                 group_col[key] = n + len(group_col)
     n_total = n + len(group_col)
     if not columns:
-        return Solution({}, 0, True)
+        return _checked(problem, dict(finished), True)
 
     rows = _Rows()
     by_unit: dict[int, list[int]] = {}
@@ -109,14 +113,10 @@ def solve_optimum(problem: Problem, *, time_limit: float = 30.0) -> Solution:
 
     lower = np.zeros(n_total)
     upper = np.ones(n_total)
-    done_robot = dict(problem.done)
+    pinned = problem.fixed.pinned
     for col, (robot, ui) in enumerate(columns):
-        owners = {done_robot[leaf] for leaf in units[ui].leaves if leaf in done_robot}
-        if owners:
-            if owners == {robot}:
-                lower[col] = 1.0
-            else:
-                upper[col] = 0.0
+        if any(pinned.get(leaf) == robot for leaf in units[ui].leaves):
+            lower[col] = 1.0  # assigned work stays
     cost = np.zeros(n_total)
     cost[: len(columns)] = -np.array(values, dtype=float)
     integrality = np.zeros(n_total)
@@ -129,16 +129,20 @@ def solve_optimum(problem: Problem, *, time_limit: float = 30.0) -> Solution:
         options={"time_limit": time_limit, "mip_rel_gap": 0.0, "disp": False},
     )
     if result.x is None:
-        greedy = solve_greedy(problem)
-        return Solution(greedy, problem.value(greedy), False)
-    assignments: dict[str, str] = {}
+        return _checked(problem, solve_greedy(problem), False)
+    assignments = dict(finished)
     for col, (robot, ui) in enumerate(columns):
         if result.x[col] > 0.5:
             for leaf in units[ui].leaves:
                 assignments[leaf] = robot
+    return _checked(problem, assignments, bool(result.status == 0))
+
+
+def _checked(problem: Problem, assignments: dict[str, str], optimal: bool) -> Solution:
+    """The answer if the chain's rules accept it, else the greedy one (numerical trouble
+    must never yield an invalid allocation)."""
     try:
-        value = problem.value(assignments)
-    except InvalidTransaction:  # numerical trouble: never return an invalid allocation
+        return Solution(dict(sorted(assignments.items())), problem.value(assignments), optimal)
+    except InvalidTransaction:
         greedy = solve_greedy(problem)
         return Solution(greedy, problem.value(greedy), False)
-    return Solution(dict(sorted(assignments.items())), value, bool(result.status == 0))

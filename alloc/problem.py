@@ -1,5 +1,6 @@
 """An allocation problem as every solver sees it: task trees, robots' capacities and
-utilities (in thousandths), and leaves already done.
+utilities (in thousandths), and what may not change (``chain.structure.Fixed``): leaves
+done, leaves assigned by a final allocation, robots lost, leaves a robot failed.
 
 ``Problem.from_state`` reads it off a ``propose`` chain (the robots' declarations);
 ``Problem.from_profiles`` builds it from robot profiles, as the simulator, ``flotilla
@@ -17,29 +18,56 @@ from functools import cached_property
 from alloc.utility import RobotProfile, compute_utility
 from chain.encoding import hash_value
 from chain.model import ChainState, Declaration, TaskNode, Unit
-from chain.structure import evaluate_proposal, get_units
+from chain.structure import Fixed, evaluate_proposal, get_units
 
 
 @dataclass(frozen=True)
 class Problem:
     tasks: Mapping[str, TaskNode]
     declarations: Mapping[str, Declaration]
-    done: Mapping[str, str] = field(default_factory=dict)
+    fixed: Fixed = field(default_factory=Fixed)
     label: str | None = None
 
     @classmethod
     def from_state(cls, state: ChainState) -> Problem:
         # The chain records the height at which the problem last changed: a cheap key.
         label = f"{state.chain_id}@{state.problem_height}"
-        return cls(dict(state.tasks), dict(state.declarations), dict(state.done), label)
+        return cls(dict(state.tasks), dict(state.declarations), fixed_of(state), label)
 
     @classmethod
     def from_profiles(cls, state: ChainState, profiles: Mapping[str, RobotProfile]) -> Problem:
         return cls(
             dict(state.tasks),
             {name: declaration_of(p, state) for name, p in profiles.items()},
-            dict(state.done),
+            fixed_of(state),
         )
+
+    @property
+    def done(self) -> Mapping[str, str]:
+        return self.fixed.done
+
+    def may_take(self, robot: str, unit: Unit) -> bool:
+        """Whether ``robot`` may be given ``unit``: not lost (unless all of it is done), not
+        banned from a leaf of it, and none of it done by or assigned to another robot."""
+        f = self.fixed
+        open_leaves = [leaf for leaf in unit.leaves if leaf not in f.done]
+        if open_leaves and robot in f.lost:
+            return False
+        for leaf in unit.leaves:
+            owner = f.done.get(leaf) or f.pinned.get(leaf)
+            if owner is not None and owner != robot:
+                return False
+            if leaf in open_leaves and robot in f.banned.get(leaf, frozenset()):
+                return False
+        return True
+
+    def owner(self, unit: Unit) -> str | None:
+        """The robot a unit must stay with (done or assigned work in it), if any."""
+        for leaf in unit.leaves:
+            owner = self.fixed.done.get(leaf) or self.fixed.pinned.get(leaf)
+            if owner is not None:
+                return owner
+        return None
 
     @cached_property
     def key(self) -> str:
@@ -53,7 +81,10 @@ class Problem:
                     r: [d.max_tasks, dict(sorted(d.utilities.items()))]
                     for r, d in sorted(self.declarations.items())
                 },
-                "done": dict(sorted(self.done.items())),
+                "done": dict(sorted(self.fixed.done.items())),
+                "pinned": dict(sorted(self.fixed.pinned.items())),
+                "lost": sorted(self.fixed.lost),
+                "banned": {k: sorted(v) for k, v in sorted(self.fixed.banned.items())},
             }
         )
 
@@ -73,7 +104,16 @@ class Problem:
 
     def value(self, assignments: Mapping[str, str]) -> int:
         """The value of a valid allocation; raises InvalidTransaction when it is not valid."""
-        return evaluate_proposal(self.tasks, self.declarations, self.done, assignments)
+        return evaluate_proposal(self.tasks, self.declarations, self.fixed, assignments)
+
+
+def fixed_of(state: ChainState) -> Fixed:
+    pinned = {
+        leaf: robot
+        for leaf, robot in state.assigned.items()
+        if leaf not in state.done and robot not in state.lost
+    }
+    return Fixed(dict(state.done), pinned, state.lost, dict(state.failed))
 
 
 def declaration_of(profile: RobotProfile, state: ChainState) -> Declaration:

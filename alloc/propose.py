@@ -52,7 +52,7 @@ def get_rank(state: ChainState) -> list[str]:
     def priority(name: str) -> str:
         return hashlib.sha256(f"{name}|{state.last_change}".encode()).hexdigest()
 
-    return sorted((r for r in state.robots() if r in state.declarations), key=priority)
+    return sorted((r for r in state.active_robots() if r in state.declarations), key=priority)
 
 
 def may_propose(state: ChainState, me: str) -> bool:

@@ -222,6 +222,9 @@ class Height:
     blocks: dict[str, Block] = field(default_factory=dict)
     checked: dict[str, ChainState | None] = field(default_factory=dict)
     votes: dict[tuple[int, str], dict[str, Vote]] = field(default_factory=dict)
+    # Prevotes learned from a proof of lock that conflict with a vote already counted (an
+    # equivocator's): they still count for the polka of their block.
+    extra: dict[tuple[int, str], frozenset[str]] = field(default_factory=dict)
     fired: frozenset[tuple[str, int]] = frozenset()
     signed: dict[tuple[int, str], Message] = field(default_factory=dict)
     evidence: frozenset[tuple[str, int, str]] = frozenset()
@@ -250,6 +253,7 @@ class Height:
             dict(self.blocks),
             dict(self.checked),
             dict(self.votes),  # the inner maps are copied when written (_add_vote)
+            dict(self.extra),
             self.fired,
             dict(self.signed),
             self.evidence,
@@ -372,8 +376,28 @@ def _admit_proposal(w: Height, p: Proposal, effects: list[Effect]) -> bool:
         if known.block.block_hash != p.block.block_hash:
             effects.append(Rejected(f"second proposal from {p.proposer} for round {p.round}"))
         return False
+    for v in p.pol:
+        key = w.vset.keys.get(v.validator)
+        try:
+            if key is None:
+                raise InvalidSignature(f"{v.validator} is not a validator")
+            verify_vote(v, key)
+        except InvalidSignature:
+            effects.append(Rejected(f"proposal of round {p.round} with a forged proof of lock"))
+            return False
     w.proposals[p.round] = p
     w.blocks[p.block.block_hash] = p.block
+    for v in p.pol:
+        known_vote = w.votes.get((v.round, PREVOTE), {}).get(v.validator)
+        if known_vote is None:
+            _add_vote(w, v)
+        elif known_vote.block != v.block:
+            slot = (v.validator, v.round, PREVOTE)
+            if slot not in w.evidence:
+                w.evidence = w.evidence | {slot}
+                effects.append(Misbehaviour(Evidence.of(known_vote, v)))
+            polka = (v.round, p.block.block_hash)
+            w.extra[polka] = w.extra.get(polka, frozenset()) | {v.validator}
     return True
 
 
@@ -435,7 +459,11 @@ def _on_block_built(w: Height, event: BlockBuilt, effects: list[Effect]) -> None
 def _propose(w: Height, block: Block, valid_round: int, effects: list[Effect]) -> None:
     if w.signer is None:
         return
-    p = sign_proposal(w.signer, w.chain.chain_id, w.height, w.round, valid_round, block)
+    pol: tuple[Vote, ...] = ()
+    if valid_round >= 0:
+        prevotes = w.votes.get((valid_round, PREVOTE), {})
+        pol = tuple(v for _, v in sorted(prevotes.items()) if v.block == block.block_hash)
+    p = sign_proposal(w.signer, w.chain.chain_id, w.height, w.round, valid_round, block, pol)
     w.signed[(w.round, "proposal")] = p
     effects.append(Persist(Record(p)))
     effects.append(Broadcast(p))
@@ -476,7 +504,10 @@ def _count_all(w: Height, round_: int, type_: str) -> int:
 
 
 def _count_for(w: Height, round_: int, type_: str, block: str | None) -> int:
-    return sum(1 for v in w.votes.get((round_, type_), {}).values() if v.block == block)
+    counted = sum(1 for v in w.votes.get((round_, type_), {}).values() if v.block == block)
+    if type_ == PREVOTE and block is not None:
+        counted += len(w.extra.get((round_, block), frozenset()))
+    return counted
 
 
 def _valid(w: Height, block: Block) -> ChainState | None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from functools import lru_cache
 
 from cryptography.exceptions import InvalidSignature as _CryptoInvalidSignature
 from cryptography.hazmat.primitives.asymmetric.ed25519 import (
@@ -51,9 +52,18 @@ def verify(public_key: str, signature: object, message: bytes) -> None:
         raise InvalidSignature("public key is not 64 hex digits")
     if not isinstance(signature, str) or not _HEX128.match(signature):
         raise InvalidSignature("signature is not 128 hex digits")
+    if not _verifies(public_key, signature, message):
+        raise InvalidSignature("signature does not verify")
+
+
+@lru_cache(maxsize=65_536)
+def _verifies(public_key: str, signature: str, message: bytes) -> bool:
+    # A pure function of its arguments, so its answers can be kept: a vote or a
+    # transaction arrives several times (resent, in a proposal, in a block).
     try:
         Ed25519PublicKey.from_public_bytes(bytes.fromhex(public_key)).verify(
             bytes.fromhex(signature), message
         )
-    except (_CryptoInvalidSignature, ValueError) as exc:
-        raise InvalidSignature("signature does not verify") from exc
+    except (_CryptoInvalidSignature, ValueError):
+        return False
+    return True

@@ -64,10 +64,23 @@ def _check(value: JsonValue, depth: int = 0) -> None:
 def encode(value: JsonValue) -> bytes:
     """Canonical bytes of a JSON value (RFC 8785); floats and big integers are refused."""
     _check(value)
+    fast = _ascii_form(value)
+    if fast is not None:
+        return fast
     try:
         return bytes(rfc8785.dumps(value))
     except Exception as exc:  # rfc8785 raises its own error types
         raise EncodingError(str(exc)) from exc
+
+
+def _ascii_form(value: JsonValue) -> bytes | None:
+    """RFC 8785 of an already checked value when it is all ASCII, else None.
+
+    For ASCII text of integers, strings, booleans and null, RFC 8785 is what the standard
+    library writes with sorted keys and no spaces: keys sort the same by code point as by
+    UTF-16 unit, and the escapes are the same. Anything else goes through ``rfc8785``."""
+    text = json.dumps(value, ensure_ascii=False, sort_keys=True, separators=(",", ":"))
+    return text.encode() if text.isascii() else None
 
 
 def decode(data: bytes, *, max_size: int) -> JsonValue:
@@ -80,9 +93,16 @@ def decode(data: bytes, *, max_size: int) -> JsonValue:
         raise
     except (UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise EncodingError(f"not JSON: {exc}") from exc
-    if encode(value) != data:
+    if not _is_canonical(value, data):
         raise EncodingError("not in canonical form (RFC 8785)")
     return value
+
+
+def _is_canonical(value: JsonValue, data: bytes) -> bool:
+    try:
+        return encode(value) == data
+    except EncodingError:
+        return False
 
 
 def _refuse_float(text: str) -> float:

@@ -12,16 +12,16 @@ is a ``chain.consensus.Height``. The engine feeds it:
 - ``TimeoutFired`` when a timer it asked for rings, ``Tick`` every second (re-send).
 
 It carries out the effects in order, after writing every ``Persist`` of the batch to the
-vote log in one transaction: if the disk refuses, the machine keeps its previous state
-and nothing is sent (the event is as good as lost; a timeout or a re-sent message brings
-it back). ``BuildBlock`` is answered from the mempool (``chain.rules.assemble_block``);
-``Decide`` hands the block to the node, which stores and announces it and starts the next
-height.
+vote log in one transaction: if the disk refuses, the machine keeps its previous state,
+nothing is sent, and the same event is fed again a second later. ``BuildBlock`` is
+answered from the mempool (``chain.rules.assemble_block``); ``Decide`` hands the block to
+the node, which stores and announces it and starts the next height.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
 from typing import TYPE_CHECKING
 
 from chain.consensus import (
@@ -64,6 +64,7 @@ BATCH_WINDOW_MS = 5
 MAX_FUTURE_HEIGHTS = 10
 MAX_FUTURE_MESSAGES = 1000
 REANNOUNCE_EVERY_MS = 1000
+RETRY_MS = 1000
 
 
 class Engine:
@@ -101,9 +102,7 @@ class Engine:
                 height,
                 machine.round,
             )
-            after, effects = resume(machine, self.node.clock.now_ms())
-            for event in self._carry_out(rep, after, effects):
-                self.feed(rep, event)
+            self._resume(rep)
         for h in [h for h in rep.future if h < height]:
             del rep.future[h]
         for message in rep.future.pop(height, []):
@@ -191,19 +190,45 @@ class Engine:
     def feed(self, rep: Replica, event: Event) -> None:
         queue = [event]
         while queue and rep.machine is not None:
-            after, effects = consensus_step(rep.machine, queue.pop(0))
-            queue.extend(self._carry_out(rep, after, effects))
+            current, before = queue.pop(0), rep.machine
+            follow = self._carry_out(rep, *consensus_step(before, current))
+            if follow is None:  # the disk refused: the same again in a while
+                self.node.later(RETRY_MS, partial(self._retry, rep, before, current))
+                return
+            queue.extend(follow)
 
-    def _carry_out(self, rep: Replica, after: Height, effects: list[Effect]) -> list[Event]:
+    def _retry(self, rep: Replica, before: Height, event: Event) -> None:
+        # The machine ignores an event that no longer applies (another round, a step
+        # already taken), so feeding it again is safe whatever happened meanwhile.
+        if rep.machine is not None and rep.machine.height == before.height:
+            self.feed(rep, event)
+
+    def _resume(self, rep: Replica) -> None:
+        machine = rep.machine
+        if machine is None:
+            return
+        follow = self._carry_out(rep, *resume(machine, self.node.clock.now_ms()))
+        if follow is None:
+            self.node.later(RETRY_MS, lambda: self._retry_resume(rep, machine))
+            return
+        for event in follow:
+            self.feed(rep, event)
+
+    def _retry_resume(self, rep: Replica, machine: Height) -> None:
+        if rep.machine is not None and rep.machine.height == machine.height:
+            self._resume(rep)
+
+    def _carry_out(self, rep: Replica, after: Height, effects: list[Effect]) -> list[Event] | None:
         """Persist, adopt the machine's new state, then execute its effects in order; the
-        events they give back (a built block) are fed next."""
+        events they give back (a built block) are fed next. None when the vote log refused
+        the write: then the machine keeps its old state and nothing is sent."""
         persists = [e.record for e in effects if isinstance(e, Persist)]
         try:
             VoteLog(self.node.store, rep.local_id).append(after.height, persists)
         except StorageError as exc:
             self.node.metrics["task-errors"] += 1
             self.node.log.error("vote log of %s refused a write: %s", rep.local_id, exc)
-            return []  # nothing signed leaves unless it is on disk
+            return None  # nothing signed leaves unless it is on disk
         rep.machine = after
         follow: list[Event] = []
         for effect in effects:

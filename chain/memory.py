@@ -42,6 +42,7 @@ class MemoryStore:
     meta: dict[str, dict[str, Any]] = field(default_factory=dict)
     rows: dict[str, dict[int, tuple[str, bytes]]] = field(default_factory=dict)
     log: dict[tuple[str, int], list[bytes]] = field(default_factory=dict)
+    outbox: dict[str, dict[int, bytes]] = field(default_factory=dict)
     kv: dict[str, str] = field(default_factory=dict)
     fail_writes: bool = False
     closed: bool = False
@@ -63,6 +64,7 @@ class MemoryStore:
         self._write()
         self.meta.pop(local_id, None)
         self.rows.pop(local_id, None)
+        self.outbox.pop(local_id, None)
         for key in [k for k in self.log if k[0] == local_id]:
             del self.log[key]
 
@@ -97,6 +99,24 @@ class MemoryStore:
         self._write()
         for key in [k for k in self.log if k[0] == local_id and k[1] < below]:
             del self.log[key]
+
+    def put_pending(self, local_id: str, txs: list[tuple[int, bytes]]) -> None:
+        self._write()
+        held = self.outbox.setdefault(local_id, {})
+        clash = [seq for seq, _ in txs if seq in held]
+        if clash:
+            raise StorageError(f"UNIQUE constraint failed: pending {clash[0]} of {local_id}")
+        held.update((seq, bytes(data)) for seq, data in txs)
+
+    def pending(self, local_id: str) -> list[bytes]:
+        held = self.outbox.get(local_id, {})
+        return [held[seq] for seq in sorted(held)]
+
+    def drop_pending(self, local_id: str, seqs: list[int]) -> None:
+        self._write()
+        held = self.outbox.get(local_id, {})
+        for seq in seqs:
+            held.pop(seq, None)
 
     def get(self, key: str) -> str | None:
         return self.kv.get(key)
@@ -152,6 +172,7 @@ class MemoryNetwork:
         self.scheduler = scheduler
         self.links: Links = links or PerfectLinks()
         self.transports: dict[str, MemoryTransport] = {}
+        self.taps: list[Callable[[str, str, bytes], None]] = []  # (sender, key, data)
         self.sent = 0
 
     def attach(self, name: str) -> MemoryTransport:
@@ -171,8 +192,20 @@ class MemoryNetwork:
     def _later(self, delay: int, fn: Callable[[], None], owner: str) -> None:
         self.scheduler.call_later(delay, fn, owner=owner)
 
-    def publish(self, src: MemoryTransport, key: str, data: bytes) -> None:
+    def publish(
+        self,
+        src: MemoryTransport,
+        key: str,
+        data: bytes,
+        only: Callable[[str], bool] | None = None,
+    ) -> None:
+        """Deliver to every subscriber (``only`` those it names: a simulated liar's way of
+        telling peers different things)."""
+        for tap in self.taps:
+            tap(src.name, key, data)
         for dst in self._peers():
+            if only is not None and not only(dst.name):
+                continue
             handlers = [h for expr, h in dst.subscriptions if key_intersects(expr, key)]
             if not handlers:
                 continue
@@ -295,6 +328,10 @@ class MemoryTransport:
     def publish(self, key: str, data: bytes) -> None:
         if not self.closed:
             self.network.publish(self, key, data)
+
+    def publish_to(self, key: str, data: bytes, only: Callable[[str], bool]) -> None:
+        if not self.closed:
+            self.network.publish(self, key, data, only)
 
     def subscribe(self, key_expr: str, handler: SampleHandler) -> None:
         self.subscriptions.append((key_expr, handler))

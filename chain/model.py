@@ -12,6 +12,7 @@ from __future__ import annotations
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any, NewType
 
 from chain.encoding import TAG_TX, JsonValue, hash_value, sign_input
@@ -222,7 +223,7 @@ class BlockHeader:
 
     @property
     def block_hash(self) -> str:
-        return hash_value(self.to_json())
+        return _header_hash(self)
 
     @classmethod
     def from_json(cls, obj: object) -> BlockHeader:
@@ -248,6 +249,12 @@ class BlockHeader:
             h["state_root"],
             h["parent_commit"],
         )
+
+
+@lru_cache(maxsize=4096)
+def _header_hash(header: BlockHeader) -> str:
+    # Headers are frozen values of strings and integers: the hash of one never changes.
+    return hash_value(header.to_json())
 
 
 @dataclass(frozen=True, slots=True)
@@ -430,6 +437,12 @@ class TaskNode:
 class ChainState:
     """The ledger state after a block: what every honest peer derives from the same chain.
 
+    Robots come and go: ``suspicions`` names, for each robot, the validators that lost
+    sight of it since its last transaction; a quorum of them makes it ``lost`` (its work
+    goes back to the others) until it sends a transaction again. ``assigned`` is the work a
+    final allocation gave each robot, which later re-planning keeps with it; ``failed``
+    names, per leaf, the robots that reported they could not do it.
+
     ``validators`` sign the next block, ``last_validators`` signed the head;
     ``pending_validators`` is a change of the set and the height it takes effect at.
     ``head_commit`` is the certificate this peer holds for the head: any quorum of
@@ -461,6 +474,10 @@ class ChainState:
     problem_height: int = 0
     agreed: frozenset[str] = frozenset()
     tx_count: int = 0
+    lost: frozenset[str] = frozenset()
+    suspicions: Mapping[str, frozenset[str]] = field(default_factory=dict)
+    assigned: Mapping[str, str] = field(default_factory=dict)
+    failed: Mapping[str, frozenset[str]] = field(default_factory=dict)
 
     @property
     def creator(self) -> str:
@@ -472,6 +489,10 @@ class ChainState:
 
     def robots(self) -> list[str]:
         return sorted(n for n, m in self.members.items() if m.kind == KIND_ROBOT)
+
+    def active_robots(self) -> list[str]:
+        """The robots the allocation waits for: members not lost."""
+        return [r for r in self.robots() if r not in self.lost]
 
     def to_json(self) -> dict[str, JsonValue]:
         """Everything the state root commits to (the head hash excepted: it names the block
@@ -507,6 +528,10 @@ class ChainState:
             "last_change": self.last_change,
             "problem_height": self.problem_height,
             "agreed": sorted(self.agreed),
+            "lost": sorted(self.lost),
+            "suspicions": {r: sorted(v) for r, v in sorted(self.suspicions.items()) if v},
+            "assigned": dict(sorted(self.assigned.items())),
+            "failed": {leaf: sorted(v) for leaf, v in sorted(self.failed.items())},
         }
 
     @property

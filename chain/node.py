@@ -46,6 +46,7 @@ from chain.exceptions import (
     UnknownChain,
 )
 from chain.invites import Invite, card_bytes, invite_bytes, parse_card, parse_invite, trusts
+from chain.liveness import LOST_AFTER_MS, Watch
 from chain.model import KIND_ORGANISATION, KIND_ROBOT, ChainState, CommittedBlock, Member, Tx
 from chain.model import is_name as is_valid_name
 from chain.payloads import validate_payload_shape
@@ -63,6 +64,7 @@ from chain.rules import (
 from chain.store import BlockStore
 from chain.sync import Done, Syncer
 from chain.transport import Transport
+from chain.votes import Evidence
 from chain.wal import VoteLog
 from chain.wire import (
     MAX_TX_BYTES,
@@ -111,6 +113,7 @@ class Node:
         auto_join: bool = True,
         strict: bool = False,
         timeouts: Timeouts | None = None,
+        lost_after_ms: int = LOST_AFTER_MS,
     ) -> None:
         self.signer = signer
         self.name = signer.name
@@ -140,6 +143,8 @@ class Node:
             on_round=self._synced,
         )
         self.engine = Engine(self, timeouts)
+        self.engine.on_evidence.append(self._report_evidence)
+        self.watch = Watch(self, lost_after_ms)
         self._timers: set[Timer] = set()
         self._running = False
         self._last_catch_up = 0
@@ -168,8 +173,25 @@ class Node:
             rep.perceiving = bool(meta.get("perceiving", True))
             rep.private = bool(meta.get("private", False))
             rep.source = meta.get("source")
+            self._load_outbox(rep)
             self.replicas[local_id] = rep
             self.log.info("loaded %s at height %d", local_id, rep.state.height)
+
+    def _load_outbox(self, rep: Replica) -> None:
+        """Own transactions signed before a restart and not yet committed: send them again."""
+        for data in self.store.pending(rep.local_id):
+            try:
+                tx = decode_message(Kind.TX, data)
+            except EncodingError as exc:
+                self.log.error("%s: unreadable pending transaction: %s", rep.local_id, exc)
+                continue
+            if tx.sender == self.name and tx.chain_id == rep.chain_id:
+                rep.outbox[tx.seq] = (tx, 0)
+        self._settle_outbox(rep)
+        if rep.outbox:
+            self.log.info(
+                "%s: %d transaction(s) pending from before", rep.local_id, len(rep.outbox)
+            )
 
     def _load_invite(self, chain_id: str, meta: dict[str, Any]) -> None:
         try:
@@ -193,9 +215,10 @@ class Node:
             t.serve(key_invites("*", self.name), self._guard(self._serve_invites))
         else:
             t.subscribe(key_invite(self.name), self._guard(self._on_invite_message))
+        self._running = True
+        self.watch.start()
         t.watch_liveliness(key_alive("*"), self._guard(self._on_liveliness))
         t.declare_token(key_alive(self.name))
-        self._running = True
         self._last_catch_up = self.clock.now_ms()
         self.later(TICK_MS, self._tick)
         for rep in list(self.replicas.values()):
@@ -230,6 +253,10 @@ class Node:
         def run(*args: Any) -> Any:
             try:
                 return fn(*args)
+            except StorageError as exc:  # the disk, not a bug: logged, retried later
+                self.metrics["task-errors"] += 1
+                self.log.error("handler %s: %s", getattr(fn, "__name__", fn), exc)
+                return []
             except Exception:
                 if self.strict:
                     raise
@@ -249,6 +276,7 @@ class Node:
                     rep.outbox[seq] = (tx, now)
                     self._send_tx(rep, tx)
             self.engine.tick(rep)
+        self.watch.check()
         if now - self._last_catch_up >= CATCH_UP_EVERY_MS:
             self._last_catch_up = now
             for rep in list(self.replicas.values()):
@@ -464,6 +492,9 @@ class Node:
                 where = f" (item {i})" if len(payloads) > 1 else ""
                 raise InvalidTransaction(f"{exc}{where}") from exc
             txs.append(tx)
+        # Kept on disk before anything is acknowledged or sent: a restarted daemon resends
+        # them, and never signs another transaction with one of these sequence numbers.
+        self.store.put_pending(rep.local_id, [(tx.seq, encode(tx.to_json())) for tx in txs])
         now = self.clock.now_ms()
         for tx in txs:
             rep.outbox[tx.seq] = (tx, now)
@@ -476,6 +507,18 @@ class Node:
             self.engine.wake(rep)
         if len(rep.state.validators) > 1 or not self.is_validator(rep):
             self.transport.publish(key_chain(rep.chain_id, "tx"), encode(tx.to_json()))
+
+    def _report_evidence(self, rep: Replica, evidence: Evidence) -> None:
+        """Record a double vote on the chain (once per validator and height from here)."""
+        key = (evidence.validator, evidence.first.height)
+        recorded = (evidence.validator, *evidence.first.slot) in rep.state.evidence
+        if recorded or key in rep.reported or self.name not in rep.state.members:
+            return
+        rep.reported.add(key)
+        try:
+            self.submit(rep.local_id, [{"kind": "evidence", "votes": evidence.to_json()}])
+        except ChainError as exc:
+            self.log.warning("could not report equivocation on %s: %s", rep.local_id, exc)
 
     def sync(self, rep: Replica, done: Done | None = None) -> None:
         """Catch up ``rep`` from the peers."""
@@ -542,22 +585,34 @@ class Node:
         """Drop own transactions that are committed; drop the rest if the first can no
         longer be committed (its sequence number would block every later one)."""
         committed = rep.state.seqs.get(self.name, 0)
-        for seq in [s for s in rep.outbox if s <= committed]:
-            del rep.outbox[seq]
-        if not rep.outbox:
-            return
-        first = min(rep.outbox)
-        tx, _ = rep.outbox[first]
-        try:
-            if first != committed + 1:
-                raise InvalidTransaction(f"seq {first} after committed {committed}")
-            apply_tx(rep.state, tx, rep.state.height + 1)
-        except InvalidTransaction as exc:
-            self.log.warning(
-                "dropping %d pending transaction(s) on %s: %s", len(rep.outbox), rep.local_id, exc
-            )
-            self.metrics["tx-dropped"] += len(rep.outbox)
-            rep.outbox.clear()
+        done = sorted(s for s in rep.outbox if s <= committed)
+        for seq in done:
+            tx, _ = rep.outbox.pop(seq)
+            if tx.tx_id not in rep.txs:  # only if the store lost it: then say so
+                self.metrics["tx-superseded"] += 1
+                self.log.error("%s: another transaction of ours took seq %d", rep.local_id, seq)
+        if rep.outbox:
+            first = min(rep.outbox)
+            tx, _ = rep.outbox[first]
+            try:
+                if first != committed + 1:
+                    raise InvalidTransaction(f"seq {first} after committed {committed}")
+                apply_tx(rep.state, tx, rep.state.height + 1)
+            except InvalidTransaction as exc:
+                self.log.warning(
+                    "dropping %d pending transaction(s) on %s: %s",
+                    len(rep.outbox),
+                    rep.local_id,
+                    exc,
+                )
+                self.metrics["tx-dropped"] += len(rep.outbox)
+                done.extend(rep.outbox)
+                rep.outbox.clear()
+        if done:
+            try:
+                self.store.drop_pending(rep.local_id, done)
+            except StorageError as exc:  # they stay on disk and are sent again: harmless
+                self.log.warning("could not forget settled transactions: %s", exc)
 
     def on_block(self, rep: Replica, cblock: CommittedBlock, *, fresh: bool) -> bool:
         """Verify and adopt a block that extends the head; True when adopted. A ``fresh``

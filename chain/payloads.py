@@ -18,6 +18,8 @@ refers to) are in ``chain.rules``. Amounts are integers in thousandths (``*_mill
     note      any member    data: any JSON (kept, not interpreted)
     validators organisation validators: [member names], the set from two blocks on
     evidence  any member    votes: [vote, vote], one validator's two votes for one slot
+    liveness  validator     robot, alive: lost sight of a robot (false) or seen it again
+    failed    robot         task (a leaf it holds), robot (= sender): it cannot do it
 """
 
 from __future__ import annotations
@@ -31,14 +33,15 @@ from chain.model import KIND_ROBOT, TaskNode, is_id, is_name
 from chain.votes import Evidence
 
 ORG_KINDS = frozenset({"share", "region", "role", "task", "validators"})
-ROBOT_KINDS = frozenset({"bid", "withdraw", "declare", "agree", "done"})
+ROBOT_KINDS = frozenset({"bid", "withdraw", "declare", "agree", "done", "failed"})
+VALIDATOR_KINDS = frozenset({"liveness"})
 ANY_KINDS = frozenset({"note", "propose", "evidence"})
 STRATEGY_KINDS = {
     "market": frozenset({"bid", "withdraw"}),
     "propose": frozenset({"declare", "propose"}),
 }
 MAX_LEAVES_PER_MESSAGE = 20_000
-KINDS = ORG_KINDS | ROBOT_KINDS | ANY_KINDS
+KINDS = ORG_KINDS | ROBOT_KINDS | ANY_KINDS | VALIDATOR_KINDS
 TASK_TYPES = ("AT", "DS", "CN", "CM")
 MAX_TASK_NODES = 2000
 MAX_TASK_DEPTH = 16
@@ -59,6 +62,8 @@ _FIELDS: dict[str, set[str]] = {
     "note": {"data"},
     "validators": {"validators"},
     "evidence": {"votes"},
+    "liveness": {"robot", "alive"},
+    "failed": {"task", "robot"},
 }
 
 
@@ -174,6 +179,11 @@ def _validators(p: dict[str, Any]) -> None:
         raise InvalidTransaction(f"at most {MAX_VALIDATORS} validators")
 
 
+def _liveness(p: dict[str, Any]) -> None:
+    if not is_name(p["robot"]) or not isinstance(p["alive"], bool):
+        raise InvalidTransaction("liveness is {robot: name, alive: true|false}")
+
+
 def _evidence(p: dict[str, Any]) -> None:
     try:
         Evidence.from_json(p["votes"])
@@ -195,6 +205,8 @@ _CHECKS = {
     "note": _note,
     "validators": _validators,
     "evidence": _evidence,
+    "liveness": _liveness,
+    "failed": _task_robot,
 }
 
 

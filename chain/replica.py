@@ -40,6 +40,7 @@ class Replica:
     future: dict[int, list[Message]] = field(default_factory=dict)
     announced: dict[int, int] = field(default_factory=dict)
     waking: bool = False
+    reported: set[tuple[str, int]] = field(default_factory=set)  # equivocations reported
 
     @property
     def chain_id(self) -> str:

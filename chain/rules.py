@@ -17,6 +17,17 @@ Allocation bookkeeping kept here because it is part of the replicated state:
 ``last_change`` is the height of the last block that changed the mission, membership or
 bid book; a robot's ``agree`` counts only when its ``basis`` equals it; any change clears
 the agreements. Winner of a leaf: the highest bid, ties to the smaller robot name.
+
+Robots lost and regained, decided by the chain alone: a validator that loses sight of a
+robot (liveliness, in the daemon) posts ``liveness(robot, alive=false)``; once a quorum
+of the validators has, with no transaction from the robot in between, the robot is
+``lost``: its bids, its place in the standing allocation and the work assigned to it are
+released, and the allocation no longer waits for it. Any transaction the robot sends
+brings it back. When every robot not lost has agreed, the allocation is final and its
+whole roots become ``assigned``: later re-planning (new tasks, new robots, a better
+proposal) keeps them with their robots, unless the robot is lost, reports the task
+``failed``, withdraws, or can no longer hold it (its capacity or utilities changed); then
+the whole root is released and planned again.
 """
 
 from __future__ import annotations
@@ -54,10 +65,11 @@ from chain.payloads import (
     ORG_KINDS,
     ROBOT_KINDS,
     STRATEGY_KINDS,
+    VALIDATOR_KINDS,
     parse_task,
     validate_payload_shape,
 )
-from chain.structure import evaluate_proposal, get_units
+from chain.structure import Fixed, complete_roots, evaluate_proposal, get_units
 from chain.validators import compute_validators_hash, get_proposer, quorum
 from chain.votes import Evidence, check_evidence
 from chain.wire import MAX_BLOCK_BYTES
@@ -259,6 +271,10 @@ class _Draft:
     tx_count: int = 0
     pending_validators: tuple[int, tuple[str, ...]] | None = None
     evidence: set[tuple[str, int, int, str]] = field(default_factory=set)
+    lost: set[str] = field(default_factory=set)
+    suspicions: dict[str, frozenset[str]] = field(default_factory=dict)
+    assigned: dict[str, str] = field(default_factory=dict)
+    failed: dict[str, frozenset[str]] = field(default_factory=dict)
 
     @classmethod
     def of(cls, s: ChainState, height: int) -> _Draft:
@@ -282,6 +298,10 @@ class _Draft:
             s.tx_count,
             s.pending_validators,
             set(s.evidence),
+            set(s.lost),
+            dict(s.suspicions),
+            dict(s.assigned),
+            dict(s.failed),
         )
 
     def node_ids(self) -> set[str]:
@@ -334,7 +354,15 @@ class _Draft:
             problem_height=self.problem_height,
             agreed=frozenset(self.agreed),
             tx_count=self.tx_count,
+            lost=frozenset(self.lost),
+            suspicions={r: v for r, v in self.suspicions.items() if v},
+            assigned=self.assigned,
+            failed=self.failed,
         )
+
+    def fixed(self) -> Fixed:
+        pinned = {leaf: r for leaf, r in self.assigned.items() if leaf not in self.done}
+        return Fixed(self.done, pinned, frozenset(self.lost), self.failed)
 
 
 def apply_tx(state: ChainState, tx: Tx, height: int) -> ChainState:
@@ -371,9 +399,16 @@ def _apply_tx(d: _Draft, tx: Tx) -> None:
             raise InvalidTransaction(f"only robots may post {kind}")
         if "robot" in payload and payload["robot"] != tx.sender:
             raise InvalidTransaction(f"{tx.sender} may {kind} only as itself")
+    if kind in VALIDATOR_KINDS and tx.sender not in d.base.validators:
+        raise InvalidTransaction(f"only validators may post {kind}")
     _APPLY[kind](d, tx.sender, payload)
     d.seqs[tx.sender] = tx.seq
     d.tx_count += 1
+    # A transaction is a sign of life: suspicions lapse, a lost robot is back.
+    d.suspicions.pop(tx.sender, None)
+    if tx.sender in d.lost:
+        d.lost.discard(tx.sender)
+        d.changed(problem=True)
 
 
 def _apply_share(d: _Draft, sender: str, p: dict[str, Any]) -> None:
@@ -444,6 +479,11 @@ def _apply_bid(d: _Draft, sender: str, p: dict[str, Any]) -> None:
         raise InvalidTransaction(f"{p['task']} is not a task one robot can bid for{hint}")
     for leaf in unit.leaves:
         _leaf_open(d, leaf)
+        holder = d.assigned.get(leaf)
+        if holder is not None and holder != sender:
+            raise InvalidTransaction(f"{leaf} is assigned to {holder}")
+        if sender in d.failed.get(leaf, frozenset()):
+            raise InvalidTransaction(f"{sender} failed {leaf}: it is not given it again")
     d.bids.setdefault(p["task"], {})[sender] = p["value_milli"]
     d.changed()
 
@@ -453,6 +493,9 @@ def _apply_withdraw(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     if sender not in book:
         raise InvalidTransaction(f"{sender} has no bid on {p['task']} to withdraw")
     del book[sender]
+    unit = d.units.get(p["task"])
+    if unit is not None and any(d.assigned.get(leaf) == sender for leaf in unit.leaves):
+        _release(d, unit.leaves)  # it gives up work assigned to it
     d.changed()
 
 
@@ -461,41 +504,163 @@ def _apply_agree(d: _Draft, sender: str, p: dict[str, Any]) -> None:
         raise InvalidTransaction(f"agree basis {p['basis']} is in the future")
     if p["basis"] == d.last_change:
         d.agreed.add(sender)
+        if d.tasks and set(_active_robots(d)) <= d.agreed:
+            _settle(d)
     # An older basis is stale, not wrong: the robot had not yet seen the latest change.
+
+
+def _holder(d: _Draft, leaf: str) -> str | None:
+    """Who holds ``leaf`` now: in the standing proposal, or as its unit's winning bidder."""
+    if d.base.strategy == "propose":
+        return d.best.assignments.get(leaf) if d.best is not None else None
+    unit = _unit_of(d, leaf)
+    winner = get_winner(d.bids.get(unit.id, {})) if unit is not None else None
+    return winner[0] if winner is not None else None
+
+
+def _unit_of(d: _Draft, leaf: str) -> Unit | None:
+    return next((u for u in d.units.values() if leaf in u.leaves), None)
 
 
 def _apply_done(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     leaf = p["task"]
     _leaf_open(d, leaf)
-    if d.base.strategy == "propose":
-        holder = d.best.assignments.get(leaf) if d.best is not None else None
-    else:
-        unit = next((u for u in d.units.values() if leaf in u.leaves), None)
-        winner = get_winner(d.bids.get(unit.id, {})) if unit is not None else None
-        holder = winner[0] if winner is not None else None
-    if holder != sender:
+    if _holder(d, leaf) != sender:
         raise InvalidTransaction(f"{sender} does not hold {leaf}")
     d.done[leaf] = sender
     d.changed(problem=True)
+
+
+def _apply_failed(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    """The holder cannot do the leaf: the whole root is planned again, without it."""
+    leaf = p["task"]
+    _leaf_open(d, leaf)
+    if _holder(d, leaf) != sender:
+        raise InvalidTransaction(f"{sender} does not hold {leaf}")
+    d.failed[leaf] = d.failed.get(leaf, frozenset()) | {sender}
+    unit = _unit_of(d, leaf)
+    if unit is not None:
+        d.bids.get(unit.id, {}).pop(sender, None)
+    _release(d, [leaf])
+    _reduce_best(d, {leaf})
+    d.changed(problem=True)
+
+
+def _apply_liveness(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    """A validator lost sight of a robot (or sees it again); a quorum of the validators
+    makes it lost. A report that is out of date by the time it is ordered (the robot came
+    back, or is lost already) changes nothing: reports are sent without waiting for one
+    another, so a stale one is no fault of the sender's."""
+    robot = p["robot"]
+    member = d.members.get(robot)
+    if member is None or member.kind != KIND_ROBOT:
+        raise InvalidTransaction(f"{robot} is not a robot of this chain")
+    if robot == sender:
+        raise InvalidTransaction("a validator does not report on itself")
+    seen = d.suspicions.get(robot, frozenset())
+    if p["alive"]:
+        d.suspicions[robot] = seen - {sender}
+        return
+    if robot in d.lost or sender in seen:
+        return
+    seen = seen | {sender}
+    validators = d.base.validators
+    if len(seen & set(validators)) >= quorum(len(validators)):
+        _lose(d, robot)
+    else:
+        d.suspicions[robot] = seen
+
+
+def _lose(d: _Draft, robot: str) -> None:
+    """``robot`` is gone: its bids, its open place in the allocation and its assigned work
+    go back to the others (done work stays its own)."""
+    d.lost.add(robot)
+    d.suspicions.pop(robot, None)
+    for book in d.bids.values():
+        book.pop(robot, None)
+    _release(d, [leaf for leaf, r in d.assigned.items() if r == robot and leaf not in d.done])
+    if d.best is not None:
+        held = {leaf for leaf, r in d.best.assignments.items() if r == robot}
+        _reduce_best(d, held - set(d.done))
+    d.changed(problem=True)
+
+
+def _release(d: _Draft, leaves: Iterable[str]) -> None:
+    """The roots of ``leaves`` are no longer assigned: they may be planned again whole."""
+    roots = {d.leaves[leaf].root for leaf in leaves if leaf in d.leaves}
+    for leaf in [x for x in d.assigned if d.leaves[x].root in roots]:
+        del d.assigned[leaf]
+
+
+def _reduce_best(d: _Draft, leaves: set[str]) -> None:
+    """The standing proposal without the roots of ``leaves`` (re-valued), or none."""
+    if d.best is None or not leaves:
+        return
+    roots = {d.leaves[leaf].root for leaf in leaves if leaf in d.leaves}
+    kept = {
+        leaf: r
+        for leaf, r in d.best.assignments.items()
+        if d.leaves[leaf].root not in roots or leaf in d.done
+    }
+    try:
+        value = evaluate_proposal(d.tasks, d.declarations, d.fixed(), kept)
+        d.best = replace(d.best, assignments=kept, value_milli=value)
+    except InvalidTransaction:
+        d.best = None
+
+
+def _active_robots(d: _Draft) -> list[str]:
+    return sorted(n for n, m in d.members.items() if m.kind == KIND_ROBOT and n not in d.lost)
+
+
+def _settle(d: _Draft) -> None:
+    """Every robot not lost agreed: the allocation is final, its whole roots assigned."""
+    if d.base.strategy == "propose":
+        holders = dict(d.best.assignments) if d.best is not None else {}
+    else:
+        holders = {}
+        for unit_id, book in d.bids.items():
+            winner = get_winner(book)
+            if winner is not None and unit_id in d.units:
+                holders.update(dict.fromkeys(d.units[unit_id].leaves, winner[0]))
+    d.assigned = complete_roots(d.tasks, holders)
 
 
 def _apply_declare(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     unknown = sorted(set(p["utilities"]) - set(d.leaves))
     if unknown:
         raise InvalidTransaction(f"declared utility for unknown task {unknown[0]}")
-    d.declarations[sender] = Declaration(p["max_tasks"], dict(p["utilities"]))
+    declaration = Declaration(p["max_tasks"], dict(p["utilities"]))
+    d.declarations[sender] = declaration
+    # Assigned work it can no longer do, is worth nothing to it now, or it has no room for
+    # is released (the roots worth least to it first): the robot gives it up.
+    mine = [leaf for leaf, r in d.assigned.items() if r == sender and leaf not in d.done]
+    release = [leaf for leaf in mine if declaration.utilities.get(leaf, 0) <= 0]
+    roots: dict[str, list[str]] = {}
+    for leaf in mine:
+        if leaf not in release:
+            roots.setdefault(d.leaves[leaf].root, []).append(leaf)
+    load = sum(len(v) for v in roots.values())
+    for _root, leaves in sorted(
+        roots.items(), key=lambda kv: (sum(declaration.utilities[x] for x in kv[1]), kv[0])
+    ):
+        if load <= declaration.max_tasks:
+            break
+        release.extend(leaves)
+        load -= len(leaves)
+    _release(d, release)
     if d.best is not None:
-        # The standing allocation is re-valued under the new declaration, or falls.
+        # The standing allocation is re-valued under the new declaration, or shrinks.
         try:
-            value = evaluate_proposal(d.tasks, d.declarations, d.done, d.best.assignments)
+            value = evaluate_proposal(d.tasks, d.declarations, d.fixed(), d.best.assignments)
             d.best = replace(d.best, value_milli=value)
         except InvalidTransaction:
-            d.best = None
+            _reduce_best(d, {leaf for leaf, r in d.best.assignments.items() if r == sender})
     d.changed(problem=True)
 
 
 def _apply_propose(d: _Draft, sender: str, p: dict[str, Any]) -> None:
-    value = evaluate_proposal(d.tasks, d.declarations, d.done, p["assignments"])
+    value = evaluate_proposal(d.tasks, d.declarations, d.fixed(), p["assignments"])
     standing = d.best.value_milli if d.best is not None else 0
     if value <= standing:
         raise InvalidTransaction(
@@ -520,7 +685,8 @@ def _apply_validators(d: _Draft, sender: str, p: dict[str, Any]) -> None:
 
 
 def _apply_evidence(d: _Draft, sender: str, p: dict[str, Any]) -> None:
-    """Two conflicting votes signed by one validator, recorded once."""
+    """Two conflicting votes signed by one validator, recorded once (several validators
+    may report the same: the later reports are accepted and change nothing)."""
     evidence = Evidence.from_json(p["votes"])
     member = d.members.get(evidence.validator)
     if member is None:
@@ -531,10 +697,7 @@ def _apply_evidence(d: _Draft, sender: str, p: dict[str, Any]) -> None:
         check_evidence(evidence, d.base.chain_id, member.key)
     except (EncodingError, InvalidSignature) as exc:
         raise InvalidTransaction(f"evidence: {exc}") from exc
-    key = (evidence.validator, *evidence.first.slot)
-    if key in d.evidence:
-        raise InvalidTransaction("this equivocation is already recorded")
-    d.evidence.add(key)
+    d.evidence.add((evidence.validator, *evidence.first.slot))
 
 
 _APPLY = {
@@ -551,6 +714,8 @@ _APPLY = {
     "note": _apply_note,
     "validators": _apply_validators,
     "evidence": _apply_evidence,
+    "liveness": _apply_liveness,
+    "failed": _apply_failed,
 }
 
 

@@ -10,6 +10,9 @@ What the node relies on:
   daemon never loses what it committed (a second write of a height is a ``StorageError``);
 - the vote log (``append_wal``) is durable before the votes it holds are sent, so a
   restarted validator never signs two different things at one height and round;
+- the daemon's own transactions are kept (``put_pending``) before the API acknowledges
+  them, until a block includes them: a restarted daemon resends them, and never signs a
+  second transaction with a sequence number it already used;
 - every failure of the medium is a ``StorageError`` (sqlite3 errors are translated here).
 """
 
@@ -45,6 +48,12 @@ CREATE TABLE IF NOT EXISTS wal (
     data     BLOB NOT NULL,
     PRIMARY KEY (local_id, height, n)
 );
+CREATE TABLE IF NOT EXISTS pending (
+    local_id TEXT NOT NULL,
+    seq      INTEGER NOT NULL,
+    data     BLOB NOT NULL,
+    PRIMARY KEY (local_id, seq)
+);
 CREATE TABLE IF NOT EXISTS kv (
     key   TEXT PRIMARY KEY,
     value TEXT NOT NULL
@@ -72,6 +81,12 @@ class BlockStore(Protocol):
     def wal(self, local_id: str, height: int) -> list[bytes]: ...
 
     def prune_wal(self, local_id: str, below: int) -> None: ...
+
+    def put_pending(self, local_id: str, txs: list[tuple[int, bytes]]) -> None: ...
+
+    def pending(self, local_id: str) -> list[bytes]: ...
+
+    def drop_pending(self, local_id: str, seqs: list[int]) -> None: ...
 
     def get(self, key: str) -> str | None: ...
 
@@ -129,6 +144,7 @@ class SqliteStore:
         with self._tx() as db:
             db.execute("DELETE FROM blocks WHERE local_id = ?", (local_id,))
             db.execute("DELETE FROM wal WHERE local_id = ?", (local_id,))
+            db.execute("DELETE FROM pending WHERE local_id = ?", (local_id,))
             db.execute("DELETE FROM chains WHERE local_id = ?", (local_id,))
 
     def put_block(self, local_id: str, height: int, block_hash: str, data: bytes) -> None:
@@ -175,6 +191,24 @@ class SqliteStore:
     def prune_wal(self, local_id: str, below: int) -> None:
         with self._tx() as db:
             db.execute("DELETE FROM wal WHERE local_id = ? AND height < ?", (local_id, below))
+
+    def put_pending(self, local_id: str, txs: list[tuple[int, bytes]]) -> None:
+        with self._tx() as db:
+            db.executemany(
+                "INSERT INTO pending(local_id, seq, data) VALUES(?, ?, ?)",
+                [(local_id, seq, data) for seq, data in txs],
+            )
+
+    def pending(self, local_id: str) -> list[bytes]:
+        rows = self._read("SELECT data FROM pending WHERE local_id = ? ORDER BY seq", (local_id,))
+        return [bytes(row[0]) for row in rows]
+
+    def drop_pending(self, local_id: str, seqs: list[int]) -> None:
+        with self._tx() as db:
+            db.executemany(
+                "DELETE FROM pending WHERE local_id = ? AND seq = ?",
+                [(local_id, seq) for seq in seqs],
+            )
 
     def get(self, key: str) -> str | None:
         rows = self._read("SELECT value FROM kv WHERE key = ?", (key,))

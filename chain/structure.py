@@ -5,7 +5,10 @@
     CN  each direct child by different robots (the children's robot sets are disjoint)
     CM  children to one up to M robots, no constraint
 A root task counts only when every leaf in it is allocated (all or nothing), and a robot
-holds at most ``max_tasks`` leaves at once (leaves it has done no longer count).
+holds at most ``max_tasks`` leaves at once (leaves it has done no longer count). Work is
+never torn up: done leaves and leaves a final allocation assigned stay with their robots
+(``Fixed``), unless the robot is lost, fails the leaf or gives it up (``chain.rules``
+releases the whole root then, so it can be planned again as a whole).
 
 ``get_units`` cuts a root into the pieces one robot takes whole; ``validate_assignment``
 checks the structure of a whole allocation; ``evaluate_proposal`` adds capacity and the
@@ -16,6 +19,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 
 from chain.exceptions import InvalidTransaction
 from chain.model import Declaration, TaskNode, Unit
@@ -37,9 +41,26 @@ def get_units(root: TaskNode) -> list[Unit]:
     return units
 
 
-def validate_assignment(tasks: Mapping[str, TaskNode], assignments: Mapping[str, str]) -> None:
+@dataclass(frozen=True, slots=True)
+class Fixed:
+    """What a proposal may not change: leaves done (with whoever did them), leaves a final
+    allocation assigned (``pinned``, with their robot), robots ``lost`` (they take no open
+    leaf) and, per leaf, the robots that failed it (``banned`` from it)."""
+
+    done: Mapping[str, str] = field(default_factory=dict)
+    pinned: Mapping[str, str] = field(default_factory=dict)
+    lost: frozenset[str] = frozenset()
+    banned: Mapping[str, frozenset[str]] = field(default_factory=dict)
+
+
+def validate_assignment(
+    tasks: Mapping[str, TaskNode],
+    assignments: Mapping[str, str],
+    done: Mapping[str, str] | None = None,
+) -> None:
     """Raise ``InvalidTransaction`` unless ``assignments`` (leaf -> robot) respects every
-    root's structure: all or nothing, DS one robot, CN disjoint children."""
+    root's structure: all or nothing, DS one robot, CN disjoint children. A root of which
+    only done leaves are given is work left unfinished, not an allocation: it passes."""
     leaf_root: dict[str, TaskNode] = {}
     for task in tasks.values():
         for leaf in task.leaves():
@@ -50,6 +71,9 @@ def validate_assignment(tasks: Mapping[str, TaskNode], assignments: Mapping[str,
     touched = {leaf_root[leaf].id: leaf_root[leaf] for leaf in assignments}
     for root in touched.values():
         missing = [leaf.id for leaf in root.leaves() if leaf.id not in assignments]
+        given = [leaf.id for leaf in root.leaves() if leaf.id in assignments]
+        if missing and done is not None and all(leaf in done for leaf in given):
+            continue
         if missing:
             raise InvalidTransaction(
                 f"task {root.id} is allocated in part (all or nothing): {missing[0]} has no robot"
@@ -81,18 +105,22 @@ def _check_node(node: TaskNode, assignments: Mapping[str, str]) -> None:
 def evaluate_proposal(
     tasks: Mapping[str, TaskNode],
     declarations: Mapping[str, Declaration],
-    done: Mapping[str, str],
+    fixed: Fixed,
     assignments: Mapping[str, str],
 ) -> int:
     """The value (thousandths) of a proposed allocation, or ``InvalidTransaction``.
 
     Valid when the structure holds, every robot declared a utility for each leaf it gets
-    (so it can play it), no robot exceeds its declared capacity, and done leaves stay with
-    the robot that did them."""
-    validate_assignment(tasks, assignments)
+    (so it can play it), no robot exceeds its declared capacity, done and pinned leaves
+    stay with their robots, no lost robot gets an open leaf and no robot a leaf it failed."""
+    done = fixed.done
+    validate_assignment(tasks, assignments, done)
     for leaf, robot in done.items():
         if assignments.get(leaf) != robot:
             raise InvalidTransaction(f"task {leaf} was done by {robot} and stays with it")
+    for leaf, robot in fixed.pinned.items():
+        if leaf not in done and assignments.get(leaf) != robot:
+            raise InvalidTransaction(f"task {leaf} is assigned to {robot} and stays with it")
     load: dict[str, int] = defaultdict(int)
     value = 0
     for leaf, robot in assignments.items():
@@ -100,8 +128,13 @@ def evaluate_proposal(
         if declaration is None or leaf not in declaration.utilities:
             raise InvalidTransaction(f"{robot} has not declared a utility for {leaf}")
         value += declaration.utilities[leaf]
-        if leaf not in done:
-            load[robot] += 1
+        if leaf in done:
+            continue
+        if robot in fixed.lost:
+            raise InvalidTransaction(f"{robot} is lost: it takes no task")
+        if robot in fixed.banned.get(leaf, frozenset()):
+            raise InvalidTransaction(f"{robot} failed {leaf}: it is not given it again")
+        load[robot] += 1
     for robot, held in sorted(load.items()):
         if held > declarations[robot].max_tasks:
             raise InvalidTransaction(

@@ -1,9 +1,12 @@
 """Consensus messages: proposals and votes, signed; and the evidence of a double vote.
 
 A ``Proposal`` is the round's proposer offering a block for (height, round); it carries
-the block and, when the block was first proposed in an earlier round, that round
-(``valid_round``, else -1). A ``Vote`` is a validator's prevote or precommit for a block
-hash, or for nothing (``block`` None: nil). A precommit's sign input is the one a commit
+the block and, when the block won a polka in an earlier round, that round
+(``valid_round``, else -1) with the prevotes of the polka (``pol``: its proof of lock,
+outside the signed body since each vote is signed). A validator that counted an
+equivocator's other vote can then still see the polka, and give up a stale lock. A
+``Vote`` is a validator's prevote or precommit for a block hash, or for nothing (``block``
+None: nil). A precommit's sign input is the one a commit
 certificate holds (``flotilla/v1/vote`` over chain, height, round, block), so a quorum of
 precommits *is* a certificate; a prevote signs the same body under its own tag, so one can
 never pass for the other.
@@ -139,6 +142,7 @@ class Proposal:
     block: Block
     proposer: str
     signature: str
+    pol: tuple[Vote, ...] = ()
 
     def body(self) -> dict[str, JsonValue]:
         return {
@@ -154,12 +158,17 @@ class Proposal:
         return sign_input(TAG_PROPOSAL, self.body())
 
     def to_json(self) -> dict[str, JsonValue]:
-        return {"proposal": self.body(), "block": self.block.to_json(), "signature": self.signature}
+        return {
+            "proposal": self.body(),
+            "block": self.block.to_json(),
+            "pol": [v.to_json() for v in self.pol],
+            "signature": self.signature,
+        }
 
     @classmethod
     def from_json(cls, obj: object) -> Proposal:
-        if not isinstance(obj, dict) or set(obj) != {"proposal", "block", "signature"}:
-            raise EncodingError("a proposal is {proposal, block, signature}")
+        if not isinstance(obj, dict) or set(obj) != {"proposal", "block", "pol", "signature"}:
+            raise EncodingError("a proposal is {proposal, block, pol, signature}")
         p = obj["proposal"]
         if not isinstance(p, dict) or set(p) != {
             "chain",
@@ -181,30 +190,32 @@ class Proposal:
         valid_round = _int(p["valid_round"], "proposal valid_round", -1)
         if valid_round >= round_:
             raise EncodingError("a proposal's valid_round comes before its round")
+        height = _int(p["height"], "proposal height", 1)
+        if not isinstance(obj["pol"], list) or len(obj["pol"]) > 1000:
+            raise EncodingError("a proposal's pol is a list of prevotes")
+        pol = tuple(Vote.from_json(v) for v in obj["pol"])
+        want = (PREVOTE, p["chain"], height, valid_round, block.block_hash)
+        if any((v.type, v.chain_id, v.height, v.round, v.block) != want for v in pol):
+            raise EncodingError("a proposal's pol holds prevotes for its block at its valid_round")
+        if len({v.validator for v in pol}) != len(pol):
+            raise EncodingError("a proposal's pol names a validator twice")
         return cls(
-            p["chain"],
-            _int(p["height"], "proposal height", 1),
-            round_,
-            valid_round,
-            block,
-            p["proposer"],
-            obj["signature"],
+            p["chain"], height, round_, valid_round, block, p["proposer"], obj["signature"], pol
         )
 
 
 def sign_proposal(
-    signer: Signer, chain_id: str, height: int, round_: int, valid_round: int, block: Block
+    signer: Signer,
+    chain_id: str,
+    height: int,
+    round_: int,
+    valid_round: int,
+    block: Block,
+    pol: tuple[Vote, ...] = (),
 ) -> Proposal:
     unsigned = Proposal(chain_id, height, round_, valid_round, block, signer.name, "")
-    return Proposal(
-        chain_id,
-        height,
-        round_,
-        valid_round,
-        block,
-        signer.name,
-        signer.sign(unsigned.sign_input()),
-    )
+    signature = signer.sign(unsigned.sign_input())
+    return Proposal(chain_id, height, round_, valid_round, block, signer.name, signature, pol)
 
 
 def verify_proposal(proposal: Proposal, key: str) -> None:

@@ -1,18 +1,11 @@
-"""The robot's embedded allocator, wired to its node.
+"""The robot's daemon side of its allocator: its control software hears of its tasks.
 
-After every committed block on a chain the robot is a member of, the chain's allocator
-(``market.Allocator`` or ``propose.Proposer``, as the chain's genesis says) gets
-``Committed(state, in_flight)`` and answers with effects: transactions to submit, or a
-problem to solve. Solving runs in a worker thread (HiGHS releases the event loop) and its
-answer comes back as ``Solved``.
-
-Whenever the robot's own tasks (or the allocation's status) change, the robot's control
-software is told without polling: an event on ``GET /robot/events`` (SSE) and, if
-configured, the ``[hook]`` command (the event as JSON on stdin) or webhook (POSTed).
-
-``PATCH /robot`` feeds ``ProfileChanged`` to every allocator, which re-plans: a market
-robot whose capacity shrank withdraws its worst tasks, a proposing robot publishes its
-new capacity and the allocation is re-solved.
+``RobotAgent`` is the ``robotd.bidder.Bidder`` (the embedded allocator driven by the
+chain) with the solver in a worker thread (HiGHS releases the event loop), and the
+robot's integration: whenever its own tasks (or the allocation's status) change, the
+robot's control software is told without polling: an event on ``GET /robot/events`` (SSE)
+and, if configured, the ``[hook]`` command (the event as JSON on stdin) or webhook
+(POSTed). Its status (capabilities, capacity, position) goes to the fleet page.
 """
 
 from __future__ import annotations
@@ -21,31 +14,28 @@ import asyncio
 import json
 import logging
 import shlex
-from dataclasses import replace
+from collections.abc import Callable
 from typing import Any
 
 import httpx
 
 from alloc.allocation import compute_allocation, get_provisional
 from alloc.greedy import solve_greedy
-from alloc.market import Allocator, Committed, ProfileChanged, SubmitTxs
 from alloc.optimum import solve_optimum
 from alloc.problem import Problem
-from alloc.propose import Proposer, Solve, Solved
-from alloc.utility import RobotProfile, get_playable_roles
+from alloc.utility import RobotProfile
 from chain.encoding import to_milli
-from chain.exceptions import ChainError
-from chain.model import CommittedBlock
-from chain.node import Node, PeerLog
+from chain.node import Node
 from chain.replica import Replica
 from flotilla.aio import TaskSet
 from flotilla.config import HookConfig
 from flotilla.fleet import Fleet
+from robotd.bidder import Bidder
 
 _log = logging.getLogger("flotilla.robot")
 
 
-class RobotAgent:
+class RobotAgent(Bidder):
     def __init__(
         self,
         node: Node,
@@ -56,37 +46,15 @@ class RobotAgent:
         hook: HookConfig | None = None,
         publish_status: bool = True,
     ) -> None:
-        self.node = node
+        super().__init__(node, profile, self._solve_in_thread)
         self.tasks = tasks
         self.fleet = fleet
-        self.profile = profile
-        self.allocators: dict[str, Allocator | Proposer] = {}
-        self.log = PeerLog(_log, {"peer": node.name})
         self.hook = hook or HookConfig()
         self.listeners: set[asyncio.Queue[dict[str, Any]]] = set()
         self.desires: dict[str, tuple[str, tuple[str, ...]]] = {}  # chain -> (status, tasks)
         self._hook_queue: asyncio.Queue[dict[str, Any]] | None = None
-        node.observers.append(self.on_block)
         if publish_status:
             fleet.provider = self.status
-
-    def _allocator(self, rep: Replica) -> Allocator | Proposer:
-        alloc = self.allocators.get(rep.local_id)
-        if alloc is None:
-            kind = Proposer if rep.state.strategy == "propose" else Allocator
-            alloc = self.allocators[rep.local_id] = kind(self.profile)
-        return alloc
-
-    def on_block(self, rep: Replica, cblock: CommittedBlock, live: bool) -> None:
-        if live:
-            self.on_commit(rep)
-
-    def on_commit(self, rep: Replica) -> None:
-        if rep.private or self.node.name not in rep.state.members:
-            return
-        event = Committed(rep.state, in_flight=self.node.has_outbox(rep.local_id))
-        self._execute(rep, self._allocator(rep).on_event(event))
-        self._check_desires(rep)
 
     # --- the robot's tasks, for its control software ----------------------------------
 
@@ -100,6 +68,9 @@ class RobotAgent:
             "position_milli": [to_milli(c) for c in p.position],
             "cost_per_unit_milli": to_milli(p.cost_per_unit),
         }
+
+    def after_commit(self, rep: Replica) -> None:
+        self._check_desires(rep)
 
     def _check_desires(self, rep: Replica) -> None:
         """Tell the robot's control software when its allocated tasks change."""
@@ -205,78 +176,23 @@ class RobotAgent:
             for chain, (status, tasks) in sorted(self.desires.items())
         ]
 
-    def kick(self) -> None:
-        """Plan on every chain as it is now (at start-up, after a reload)."""
-        for rep in list(self.node.replicas.values()):
-            self.on_commit(rep)
-
     def update(self, **changes: Any) -> RobotProfile:
-        self.profile = replace(self.profile, **changes)
+        profile = super().update(**changes)
         self.fleet.publish()
-        for local_id, alloc in list(self.allocators.items()):
-            rep = self.node.replicas.get(local_id)
-            if rep is None:
-                del self.allocators[local_id]
-                continue
-            event = Committed(rep.state, in_flight=self.node.has_outbox(local_id))
-            self._execute(rep, alloc.on_event(event))
-            self._execute(rep, alloc.on_event(ProfileChanged(self.profile)))
-        return self.profile
+        return profile
 
-    def _execute(self, rep: Replica, effects: list[Any]) -> None:
-        for effect in effects:
-            if isinstance(effect, SubmitTxs):
-                try:
-                    self.node.submit(rep.local_id, list(effect.payloads))
-                except ChainError as exc:
-                    # The state moved under the plan; the next commit re-plans.
-                    self.log.warning("allocator move refused on %s: %s", rep.local_id, exc)
-                    self._allocator(rep).in_flight = False
-            elif isinstance(effect, Solve):
-                self.tasks.spawn(self._solve(rep.local_id, effect.problem))
+    def _solve_in_thread(self, problem: Problem, done: Callable[[dict[str, str]], None]) -> None:
+        self.tasks.spawn(self._solve(problem, done))
 
-    async def _solve(self, local_id: str, problem: Problem) -> None:
+    async def _solve(self, problem: Problem, done: Callable[[dict[str, str]], None]) -> None:
         try:
             solution = await asyncio.to_thread(solve_optimum, problem)
             assignments = solution.assignments
             self.log.info(
-                "solved %s: value %d (%s)", local_id, solution.value_milli,
+                "solved %s: value %d (%s)", problem.key, solution.value_milli,
                 "optimal" if solution.optimal else "best found",
             )  # fmt: skip
         except Exception:  # the solver failed: fall back, never leave the allocator waiting
-            self.log.exception("solver failed on %s; using the greedy allocation", local_id)
+            self.log.exception("solver failed on %s; using the greedy allocation", problem.key)
             assignments = solve_greedy(problem)
-        rep = self.node.replicas.get(local_id)
-        alloc = self.allocators.get(local_id)
-        if rep is None or alloc is None:
-            return
-        self._execute(rep, alloc.on_event(Solved(problem.key, assignments)))
-
-    def held(self) -> dict[str, list[str]]:
-        out: dict[str, list[str]] = {}
-        for local_id, rep in self.node.replicas.items():
-            holders = get_provisional(rep.state)
-            mine = [leaf for leaf, robot in holders.items() if robot == self.node.name]
-            if mine:
-                out[local_id] = sorted(mine)
-        return out
-
-    def describe(self) -> dict[str, Any]:
-        p = self.profile
-        return {
-            "name": p.name,
-            "capabilities": sorted(p.capabilities),
-            "max_tasks": p.max_tasks,
-            "position": list(p.position),
-            "cost_per_unit": p.cost_per_unit,
-            "roles": {
-                local_id: get_playable_roles(p, rep.state.roles)
-                for local_id, rep in self.node.replicas.items()
-            },
-            "tasks": self.held(),
-            "done": {
-                local_id: sorted(leaf for leaf, r in rep.state.done.items() if r == p.name)
-                for local_id, rep in self.node.replicas.items()
-                if any(r == p.name for r in rep.state.done.values())
-            },
-        }
+        done(assignments)

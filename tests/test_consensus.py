@@ -31,10 +31,11 @@ from chain.consensus import (
     resume,
     step,
 )
+from chain.exceptions import InvalidTransaction
 from chain.memory import actor
 from chain.model import ChainState, Member
 from chain.rules import apply_block, apply_tx, assemble_block, genesis_state, make_genesis, sign_tx
-from chain.votes import PREVOTE, Message, Proposal, Vote, check_evidence, sign_vote
+from chain.votes import PREVOTE, Evidence, Message, Proposal, Vote, check_evidence, sign_vote
 
 NAMES = ("org", "USV1", "UAV1", "UAV2")
 SIGNERS = {n: actor(n) for n in NAMES}
@@ -241,8 +242,20 @@ def test_a_double_vote_is_reported_as_evidence_the_chain_records() -> None:
     )
     recorded = apply_tx(net.chain, tx, 1)
     assert ("UAV2", 1, 0, PREVOTE) in recorded.evidence
-    with pytest.raises(Exception, match="already recorded"):
-        apply_tx(recorded, replace(tx, seq=2), 1)
+    again = apply_tx(recorded, replace(tx, seq=2), 1)  # a second report changes nothing
+    assert again.evidence == recorded.evidence
+    forged = Evidence.of(a, replace(b, signature=a.signature))
+    bad_tx = sign_tx(
+        SIGNERS["USV1"], net.chain.chain_id, 1, {"kind": "evidence", "votes": forged.to_json()}
+    )
+    with pytest.raises(InvalidTransaction, match="evidence vote not signed"):
+        apply_tx(net.chain, bad_tx, 1)
+    same = Evidence.of(a, a)
+    bad_tx = sign_tx(
+        SIGNERS["USV1"], net.chain.chain_id, 1, {"kind": "evidence", "votes": same.to_json()}
+    )
+    with pytest.raises(InvalidTransaction, match="do not conflict"):
+        apply_tx(net.chain, bad_tx, 1)
 
 
 MALLORY = actor("mallory")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from chain.crypto import verify
@@ -42,15 +42,16 @@ GOLDEN_TX_SIG = (
 GOLDEN_USV1_KEY = "c083e9e607fafb46b3d3ad66730ad02ac06230089f0d2106d8efc16e0a4666d7"
 # The genesis carries the allocation strategy (since issue 3): one vector per strategy.
 # Protocol version 2 (issue 7): the genesis names its first members, the state root covers
-# the validator set, blocks carry their parent's certificate.
+# the validator set and robots lost, assigned work and failures; blocks carry their
+# parent's certificate.
 GOLDEN_GENESIS = {
     "market": (
         "bcTaskAlloc1-2c767f0f1bb93beff34fddea",
-        "cb3280823c393d30f4f30cc15bd035ac77b90aba82107ead088d6acaa84efb6c",
+        "676e0b6a716ad8a405ad390150f43ffc37204ee60eada19a2b09d9a4d7a19507",
     ),
     "propose": (
         "bcTaskAlloc1-15ad679e6d78ca7072d70a7c",
-        "163bbfdb38083aa45cffe700687eedf63b200356a9160475b80c825f4c2350cc",
+        "ed74cc50fe21e1586b754f7fb216c9ceac5c5841100ff8f2fc171974de9234c7",
     ),
 }
 # Votes: a prevote and a precommit have the same body under different tags; nil is null.
@@ -188,3 +189,29 @@ def test_milli_refuses_non_numbers() -> None:
     for bad in (float("nan"), float("inf"), "abc", True):
         with pytest.raises(EncodingError):
             to_milli(bad)  # type: ignore[arg-type]
+
+
+ascii_values = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.integers(min_value=-MAX_INT, max_value=MAX_INT)
+    | st.text(alphabet=st.characters(max_codepoint=127), max_size=20),
+    lambda children: (
+        st.lists(children, max_size=5)
+        | st.dictionaries(
+            st.text(alphabet=st.characters(max_codepoint=127), max_size=10), children, max_size=5
+        )
+    ),
+    max_leaves=30,
+)
+
+
+@settings(max_examples=500)
+@given(ascii_values)
+def test_the_fast_canonical_check_agrees_with_rfc8785(value: object) -> None:
+    canonical = encode(value)
+    assert decode(canonical, max_size=1 << 20) == value
+    for other in (json.dumps(value).encode(), json.dumps(value, indent=1).encode()):
+        if other != canonical:
+            with pytest.raises(EncodingError):
+                decode(other, max_size=1 << 20)

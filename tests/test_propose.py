@@ -84,7 +84,7 @@ def test_market_moves_are_refused_on_a_propose_chain() -> None:
         apply_tx(sc.state, tx, sc.state.height + 1)
 
 
-def test_a_new_declaration_revalues_or_drops_the_standing_allocation() -> None:
+def test_a_new_declaration_revalues_or_shrinks_the_standing_allocation() -> None:
     sc = declared_case_study()
     sc.commit(
         [
@@ -101,7 +101,10 @@ def test_a_new_declaration_revalues_or_drops_the_standing_allocation() -> None:
     sc.commit(
         [sc.tx(UAV2, {"kind": "declare", "max_tasks": 0, "utilities": {"t2": 4000, "t3": 1000}})]
     )
-    assert sc.state.best is None  # UAV2 can no longer hold t3
+    # UAV2 can no longer hold t3: the standing allocation keeps the rest, without it
+    assert sc.state.best is not None
+    assert dict(sc.state.best.assignments) == {"t1": "USV1", "t2": "UAV1"}
+    assert sc.state.best.value_milli == 10000
 
 
 def test_proposer_declares_solves_proposes_in_turn_then_agrees() -> None:

@@ -97,3 +97,17 @@ def test_memory_store_outlives_its_node_and_can_fail_like_a_full_disk() -> None:
 def test_an_unopenable_store_is_a_storage_error(tmp_path: Path) -> None:
     with pytest.raises(StorageError):
         SqliteStore(tmp_path / "missing-dir" / "x.sqlite3")
+
+
+def test_pending_transactions_are_kept_by_sequence_until_dropped(store: BlockStore) -> None:
+    store.put_pending("c1", [(3, b"tx3"), (4, b"tx4")])
+    store.put_pending("c1", [(5, b"tx5")])
+    store.put_pending("c2", [(1, b"other")])
+    assert store.pending("c1") == [b"tx3", b"tx4", b"tx5"]
+    with pytest.raises(StorageError):
+        store.put_pending("c1", [(4, b"a second tx4")])  # a sequence number is used once
+    assert store.pending("c1") == [b"tx3", b"tx4", b"tx5"]
+    store.drop_pending("c1", [3, 5, 9])
+    assert store.pending("c1") == [b"tx4"]
+    store.delete_chain("c1")
+    assert store.pending("c1") == [] and store.pending("c2") == [b"other"]

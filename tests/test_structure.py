@@ -7,7 +7,13 @@ import pytest
 from chain.exceptions import InvalidTransaction
 from chain.model import Declaration
 from chain.payloads import parse_task
-from chain.structure import complete_roots, evaluate_proposal, get_units, validate_assignment
+from chain.structure import (
+    Fixed,
+    complete_roots,
+    evaluate_proposal,
+    get_units,
+    validate_assignment,
+)
 
 
 def at(tid: str, role: str = "mapper") -> dict:
@@ -63,15 +69,39 @@ def test_all_or_nothing() -> None:
 def test_proposals_need_declarations_capacity_and_keep_done_work() -> None:
     full = {leaf: 1000 for leaf in ALL}
     declarations = {r: Declaration(2, full) for r in "ABCD"}
-    assert evaluate_proposal(TASKS, declarations, {}, ALL) == 5000
+    none = Fixed()
+    assert evaluate_proposal(TASKS, declarations, none, ALL) == 5000
     with pytest.raises(InvalidTransaction, match="has not declared"):
-        evaluate_proposal(TASKS, {**declarations, "D": Declaration(2, {})}, {}, ALL)
+        evaluate_proposal(TASKS, {**declarations, "D": Declaration(2, {})}, none, ALL)
     with pytest.raises(InvalidTransaction, match="capacity is 1"):
-        evaluate_proposal(TASKS, {**declarations, "B": Declaration(1, full)}, {}, ALL)
+        evaluate_proposal(TASKS, {**declarations, "B": Declaration(1, full)}, none, ALL)
     # a done leaf does not use capacity, and must stay with the robot that did it
+    done_b = Fixed(done={"t4.2.1": "B"})
     assert (
-        evaluate_proposal(TASKS, {**declarations, "B": Declaration(1, full)}, {"t4.2.1": "B"}, ALL)
-        == 5000
+        evaluate_proposal(TASKS, {**declarations, "B": Declaration(1, full)}, done_b, ALL) == 5000
     )
-    with pytest.raises(InvalidTransaction, match="stays with it"):
-        evaluate_proposal(TASKS, declarations, {"t4.1": "C"}, ALL)
+    with pytest.raises(InvalidTransaction, match="done by C and stays with it"):
+        evaluate_proposal(TASKS, declarations, Fixed(done={"t4.1": "C"}), ALL)
+
+
+def test_assigned_work_stays_and_lost_or_failing_robots_get_none() -> None:
+    full = {leaf: 1000 for leaf in [*ALL, "t1"]}
+    declarations = {r: Declaration(3, full) for r in "ABCD"}
+    with_t1 = {**ALL, "t1": "A"}
+    with pytest.raises(InvalidTransaction, match=r"t4\.1 is assigned to A and stays with it"):
+        evaluate_proposal(
+            TASKS, declarations, Fixed(pinned={"t4.1": "A"}), {**ALL, "t4.1": "D", "t4.3.2": "C"}
+        )
+    with pytest.raises(InvalidTransaction, match="t1 is assigned to A"):
+        evaluate_proposal(TASKS, declarations, Fixed(pinned={"t1": "A"}), ALL)  # dropped
+    assert evaluate_proposal(TASKS, declarations, Fixed(pinned={"t1": "A"}), with_t1) == 6000
+    with pytest.raises(InvalidTransaction, match="C is lost"):
+        evaluate_proposal(TASKS, declarations, Fixed(lost=frozenset({"C"})), with_t1)
+    with pytest.raises(InvalidTransaction, match="A failed t1"):
+        evaluate_proposal(TASKS, declarations, Fixed(banned={"t1": frozenset({"A"})}), with_t1)
+    # a lost robot keeps the leaves it did; a root of which only done leaves remain is
+    # unfinished work, not an invalid allocation
+    gone = Fixed(done={"t4.1": "C"}, lost=frozenset({"C"}))
+    assert evaluate_proposal(TASKS, declarations, gone, {"t4.1": "C", "t1": "A"}) == 2000
+    with pytest.raises(InvalidTransaction, match="in part"):
+        evaluate_proposal(TASKS, declarations, gone, {"t4.1": "C", "t4.2.1": "B", "t1": "A"})

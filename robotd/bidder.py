@@ -1,0 +1,138 @@
+"""The robot's embedded allocator, wired to its node: what bids, with no IO of its own.
+
+After every committed block on a chain the robot is a member of, the chain's allocator
+(``market.Allocator`` or ``propose.Proposer``, as the chain's genesis says) gets
+``Committed(state, in_flight)`` and answers with effects: transactions to submit, or a
+problem to solve. How a problem is solved is given (``Solver``): robotd runs the MILP in
+a worker thread, the simulator answers after a virtual delay. The answer comes back as
+``Solved``. ``update`` feeds ``ProfileChanged`` (``PATCH /robot``): a market robot whose
+capacity shrank withdraws its worst tasks, a proposing robot publishes its new capacity
+and the allocation is re-solved.
+
+The same ``Bidder`` runs in robotd (``robotd.agent.RobotAgent`` adds the robot's hooks)
+and in the simulator (``flotilla.chaos``).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import replace
+from typing import Any
+
+from alloc.allocation import get_provisional
+from alloc.market import Allocator, Committed, ProfileChanged, SubmitTxs
+from alloc.problem import Problem
+from alloc.propose import Proposer, Solve, Solved
+from alloc.utility import RobotProfile, get_playable_roles
+from chain.exceptions import ChainError
+from chain.model import CommittedBlock
+from chain.node import Node, PeerLog
+from chain.replica import Replica
+
+_log = logging.getLogger("flotilla.robot")
+
+Solver = Callable[[Problem, Callable[[dict[str, str]], None]], None]
+
+
+class Bidder:
+    def __init__(self, node: Node, profile: RobotProfile, solver: Solver) -> None:
+        self.node = node
+        self.profile = profile
+        self.solver = solver
+        self.allocators: dict[str, Allocator | Proposer] = {}
+        self.log = PeerLog(_log, {"peer": node.name})
+        node.observers.append(self.on_block)
+
+    def _allocator(self, rep: Replica) -> Allocator | Proposer:
+        alloc = self.allocators.get(rep.local_id)
+        if alloc is None:
+            kind = Proposer if rep.state.strategy == "propose" else Allocator
+            alloc = self.allocators[rep.local_id] = kind(self.profile)
+        return alloc
+
+    def on_block(self, rep: Replica, cblock: CommittedBlock, live: bool) -> None:
+        if live:
+            self.on_commit(rep)
+
+    def on_commit(self, rep: Replica) -> None:
+        if rep.private or self.node.name not in rep.state.members:
+            return
+        event = Committed(rep.state, in_flight=self.node.has_outbox(rep.local_id))
+        self._execute(rep, self._allocator(rep).on_event(event))
+        self.after_commit(rep)
+
+    def after_commit(self, rep: Replica) -> None:
+        """What else follows a block (robotd tells the robot's software of its tasks)."""
+
+    def kick(self) -> None:
+        """Plan on every chain as it is now (at start-up, after a reload)."""
+        for rep in list(self.node.replicas.values()):
+            self.on_commit(rep)
+
+    def update(self, **changes: Any) -> RobotProfile:
+        self.profile = replace(self.profile, **changes)
+        for local_id, alloc in list(self.allocators.items()):
+            rep = self.node.replicas.get(local_id)
+            if rep is None:
+                del self.allocators[local_id]
+                continue
+            event = Committed(rep.state, in_flight=self.node.has_outbox(local_id))
+            self._execute(rep, alloc.on_event(event))
+            self._execute(rep, alloc.on_event(ProfileChanged(self.profile)))
+        return self.profile
+
+    def _execute(self, rep: Replica, effects: list[Any]) -> None:
+        for effect in effects:
+            if isinstance(effect, SubmitTxs):
+                try:
+                    self.node.submit(rep.local_id, list(effect.payloads))
+                except ChainError as exc:
+                    # The state moved under the plan; the next commit re-plans.
+                    self.log.warning("allocator move refused on %s: %s", rep.local_id, exc)
+                    self._allocator(rep).in_flight = False
+            elif isinstance(effect, Solve):
+                local_id, key = rep.local_id, effect.problem.key
+
+                def solved(
+                    assignments: dict[str, str], local_id: str = local_id, key: str = key
+                ) -> None:
+                    self._solved(local_id, key, assignments)
+
+                self.solver(effect.problem, solved)
+
+    def _solved(self, local_id: str, key: str, assignments: dict[str, str]) -> None:
+        rep = self.node.replicas.get(local_id)
+        alloc = self.allocators.get(local_id)
+        if rep is None or alloc is None:
+            return
+        self._execute(rep, alloc.on_event(Solved(key, assignments)))
+
+    def held(self) -> dict[str, list[str]]:
+        out: dict[str, list[str]] = {}
+        for local_id, rep in self.node.replicas.items():
+            holders = get_provisional(rep.state)
+            mine = [leaf for leaf, robot in holders.items() if robot == self.node.name]
+            if mine:
+                out[local_id] = sorted(mine)
+        return out
+
+    def describe(self) -> dict[str, Any]:
+        p = self.profile
+        return {
+            "name": p.name,
+            "capabilities": sorted(p.capabilities),
+            "max_tasks": p.max_tasks,
+            "position": list(p.position),
+            "cost_per_unit": p.cost_per_unit,
+            "roles": {
+                local_id: get_playable_roles(p, rep.state.roles)
+                for local_id, rep in self.node.replicas.items()
+            },
+            "tasks": self.held(),
+            "done": {
+                local_id: sorted(leaf for leaf, r in rep.state.done.items() if r == p.name)
+                for local_id, rep in self.node.replicas.items()
+                if any(r == p.name for r in rep.state.done.values())
+            },
+        }

@@ -1,0 +1,94 @@
+"""The deterministic simulator (``flotilla.chaos``): the real nodes and allocators under
+seeded faults hold every invariant; a seed replays exactly; and the simulator bites: with
+the consensus broken on purpose it finds the broken agreement or the double vote."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from collections.abc import Callable
+
+import pytest
+
+import chain.consensus
+import chain.wal
+from flotilla.chaos import Result, describe, run_seed, run_seeds
+
+SEEDS = int(os.environ.get("FLOTILLA_CHAOS_SEEDS", "300"))
+FOUR = ("org", "USV1", "UAV1", "UAV2")
+
+
+def report(results: list[Result]) -> str:
+    lines = []
+    for r in results:
+        lines.append(f"{describe(r)}\n  replay: python -m flotilla.chaos --seed {r.seed} --verbose")
+        lines.extend(f"  {v}" for v in r.violations)
+    return "\n".join(lines)
+
+
+def test_every_invariant_holds_under_faults() -> None:
+    results = list(run_seeds(range(SEEDS), processes=2))
+    failed = [r for r in results if not r.ok]
+    assert not failed, report(failed)
+    faults = sum((r.faults for r in results), start=type(results[0].faults)())
+    for kind in ("crash", "crash-on-decide", "freeze", "partition", "loss", "disk", "equivocation"):
+        assert faults[kind] > 0, f"no {kind} was injected: the simulator tests less than it says"
+    outcomes = sum((r.outcomes for r in results), start=type(results[0].outcomes)())
+    assert outcomes["robots lost"] > 0 and outcomes["robots back"] > 0
+    assert outcomes["tasks done"] > 0 and outcomes["tasks failed"] > 0
+    assert sum(r.blocks for r in results) > 10 * SEEDS
+
+
+def test_a_seed_replays_exactly_even_in_another_interpreter() -> None:
+    first, again = run_seed(11), run_seed(11)
+    assert (first.digest, first.steps, first.blocks) == (again.digest, again.steps, again.blocks)
+    assert run_seed(12).digest != first.digest
+    out = subprocess.run(
+        [sys.executable, "-m", "flotilla.chaos", "--seed", "11", "--verbose"],
+        env={**os.environ, "PYTHONHASHSEED": "4242"},
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    ).stdout
+    assert f"digest {first.digest[:16]}" in out
+
+
+def first_failure(
+    seeds: range, predicate: Callable[[str], bool], **kwargs: object
+) -> Result | None:
+    for seed in seeds:
+        result = run_seed(seed, **kwargs)  # type: ignore[arg-type]
+        if any(predicate(v) for v in result.violations):
+            return result
+    return None
+
+
+def test_it_finds_broken_agreement_when_more_than_f_validators_lie() -> None:
+    # Two of four validators sign everything twice: beyond the one fault four can bear.
+    found = first_failure(
+        range(30), lambda v: "agreement" in v, validators=FOUR, liars=("UAV1", "UAV2")
+    )
+    assert found is not None, "two liars of four went unnoticed in 30 seeds"
+
+
+def test_it_finds_broken_agreement_without_the_lock(monkeypatch: pytest.MonkeyPatch) -> None:
+    start_round = chain.consensus._start_round
+
+    def forget(w: chain.consensus.Height, round_: int, effects: list) -> None:  # type: ignore[type-arg]
+        w.locked = w.valid = None  # neither the lock nor the valid value survive a round
+        start_round(w, round_, effects)
+
+    monkeypatch.setattr(chain.consensus, "_start_round", forget)
+    monkeypatch.setattr(chain.consensus, "may_prevote", lambda locked, block, vr: True)
+    found = first_failure(range(200), lambda v: "agreement" in v, validators=FOUR, liars=("UAV2",))
+    assert found is not None, "consensus without its lock rule went unnoticed in 200 seeds"
+
+
+def test_it_finds_a_validator_that_forgets_what_it_signed(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(chain.wal.VoteLog, "load", lambda self, height: [])
+    found = first_failure(
+        range(200), lambda v: "(honest) signed two" in v, validators=FOUR, liars=()
+    )
+    assert found is not None, "a restarted validator that re-votes went unnoticed in 200 seeds"
