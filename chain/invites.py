@@ -12,14 +12,34 @@ its ``organisations``, or, when that list is empty, the first organisation that 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 from chain.crypto import Signer, verify
 from chain.encoding import TAG_INVITE, TAG_PEER, decode, encode, sign_input
-from chain.exceptions import EncodingError, InvalidBlock
+from chain.exceptions import (
+    ChainError,
+    Conflict,
+    EncodingError,
+    InvalidBlock,
+    InvalidSignature,
+    NotFound,
+)
 from chain.model import KIND_ORGANISATION, KIND_ROBOT, CommittedBlock, Member, is_name
 from chain.rules import genesis_state
 from chain.store import BlockStore
-from chain.wire import MAX_BLOCK_BYTES, Kind, decode_message
+from chain.wire import (
+    MAX_BLOCK_BYTES,
+    PREFIX,
+    Kind,
+    decode_message,
+    key_invite,
+    key_invites,
+    key_peer,
+)
+
+if TYPE_CHECKING:
+    from chain.node import Node
+    from chain.replica import Replica
 
 
 @dataclass(frozen=True)
@@ -90,3 +110,127 @@ def trusts(org: Member, trusted: set[str], store: BlockStore) -> tuple[bool, boo
         store.set("trusted_org", org.key)
         return True, True
     return first == org.key, False
+
+
+def member_from_cards(name: str, replies: list[tuple[str, bytes]]) -> tuple[Member, list[str]]:
+    """The robot ``name`` from the peer cards that answered for it (and the reasons the
+    others were refused); two keys for one name is a ``Conflict``."""
+    found: dict[str, Member] = {}
+    refused = []
+    for _key, data in replies:
+        try:
+            card = parse_card(data)
+        except (ChainError, InvalidSignature) as exc:
+            refused.append(str(exc))
+            continue
+        if card.name == name:
+            found[card.key] = card
+    if not found:
+        raise NotFound(f"robot {name} is not reachable: its public key is unknown")
+    if len(found) > 1:
+        raise Conflict(f"two different keys claim the name {name}")
+    member = next(iter(found.values()))
+    if member.kind != KIND_ROBOT:
+        raise Conflict(f"{name} is a {member.kind}, not a robot")
+    return member, refused
+
+
+class Invitations:
+    """Both ends of invitations, on one daemon: an organisation serves its peer card and
+    invitations and pushes them when it shares a chain; a robot takes the ones it trusts
+    (joining on its own unless ``auto_join`` is off) and asks for them when it starts or
+    sees a peer appear."""
+
+    def __init__(self, node: Node) -> None:
+        self.node = node
+
+    def start(self) -> None:
+        node, t = self.node, self.node.transport
+        t.serve(key_peer(node.name), node.guard(self._serve_card))
+        if node.kind == KIND_ORGANISATION:
+            t.serve(key_invites("*", node.name), node.guard(self._serve_invites))
+        else:
+            t.subscribe(key_invite(node.name), node.guard(self._on_invite))
+            self.pull()
+
+    def load(self, chain_id: str, meta: dict[str, Any]) -> None:
+        node = self.node
+        try:
+            invite = parse_invite(bytes.fromhex(meta["invite"]), node.name)
+        except (ChainError, ValueError, KeyError) as exc:
+            node.log.warning("stored invitation %s unreadable: %s", chain_id, exc)
+            return
+        node.invites[chain_id] = invite
+        if meta.get("left"):
+            node.left.add(chain_id)
+
+    def _serve_card(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
+        return [(key_peer(self.node.name), card_bytes(self.node.signer, self.node.kind))]
+
+    def invitation(self, rep: Replica, robot: str) -> bytes:
+        genesis = self.node.store.blocks(rep.local_id, 0, 1)[0]
+        return invite_bytes(self.node.signer, rep.chain_id, robot, genesis)
+
+    def push(self, rep: Replica, robots: list[str]) -> None:
+        for robot in robots:
+            self.node.transport.publish(key_invite(robot), self.invitation(rep, robot))
+
+    def on_block(self, rep: Replica, cblock: CommittedBlock) -> None:
+        """The organisation invites the robots a committed ``share`` names."""
+        if rep.state.creator != self.node.name:
+            return
+        for tx in cblock.block.txs:
+            if tx.payload.get("kind") == "share":
+                self.push(rep, [m["name"] for m in tx.payload["members"]])
+
+    def _serve_invites(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
+        node = self.node
+        parts = key.split("/")
+        robot = parts[3] if len(parts) > 3 else ""
+        if not is_name(robot):
+            return []
+        out = []
+        for rep in node.replicas.values():
+            if rep.private or rep.state.creator != node.name:
+                continue
+            member = rep.state.members.get(robot)
+            if member is not None and member.kind == KIND_ROBOT:
+                out.append((key_invites(robot, node.name), self.invitation(rep, robot)))
+        return out
+
+    def _on_invite(self, key: str, data: bytes) -> None:
+        self.take(data)
+
+    def take(self, data: bytes) -> None:
+        node = self.node
+        try:
+            invite = parse_invite(data, node.name)
+        except (ChainError, InvalidSignature) as exc:
+            node.reject("invite", str(exc))
+            return
+        trusted, first = trusts(invite.org, node.trusted_orgs, node.store)
+        if first:
+            node.log.info(
+                "trusting organisation %s (%s…) on first use", invite.org.name, invite.org.key[:16]
+            )
+        if not trusted:
+            node.reject("invite", f"organisation {invite.org.name} is not trusted")
+            return
+        if invite.chain_id in node.replicas:
+            node.sync(node.replicas[invite.chain_id])
+            return
+        if invite.chain_id not in node.invites:
+            node.invites[invite.chain_id] = invite
+            node.store.put_chain(invite.chain_id, {"invite": data.hex()})
+            node.log.info("invited to %s by %s", invite.chain_id, invite.org.name)
+        if node.auto_join and invite.chain_id not in node.left:
+            node.join(invite.chain_id)
+
+    def pull(self) -> None:
+        node = self.node
+
+        def take(replies: list[tuple[str, bytes]]) -> None:
+            for _key, data in replies:
+                self.take(data)
+
+        node.transport.query(f"{PREFIX}/invites/{node.name}/*", node.guard(take), timeout_ms=2000)

@@ -9,10 +9,11 @@
   and partitions). Each delivery names the daemon it runs on (``owner``), so a simulator
   can hold a frozen daemon's work back and discard a crashed one's. Liveliness tokens are
   seen by every daemon the links say can reach their owner (``refresh`` after a change).
-- ``MemoryLog`` plays the validator for the allocation simulator and the pure-logic tests:
-  it signs transactions for named actors with their next sequence numbers and orders them
-  into blocks with the real ``build_block`` and ``apply_block``. Keys are derived from the
-  actors' names (``actor``), so a run is exactly reproducible.
+- ``MemoryLog`` plays the validators for the allocation simulator and the pure-logic
+  tests: it signs transactions for named actors with their next sequence numbers and
+  orders them into blocks with the real ``assemble_block`` and ``apply_block``, every
+  validator precommitting each one. Keys are derived from the actors' names (``actor``),
+  so a run is exactly reproducible.
 
 Nothing here reads a clock or draws a random number: time and chance are the scheduler's
 and the links' (arguments), so a simulation replays exactly from its seed.
@@ -28,8 +29,10 @@ from typing import Any, Protocol
 from chain.crypto import Signer
 from chain.exceptions import StorageError
 from chain.model import ChainState, CommittedBlock, Tx
-from chain.rules import apply_block, build_block, genesis_state, make_genesis, sign_tx
+from chain.rules import apply_block, assemble_block, genesis_state, make_genesis, sign_tx
 from chain.transport import LivelinessHandler, QueryHandler, RepliesHandler, SampleHandler
+from chain.validators import get_proposer
+from chain.votes import PRECOMMIT, make_commit, sign_vote
 from chain.wire import key_intersects, parse_parameters
 
 # --- the store ---------------------------------------------------------------------------
@@ -102,11 +105,7 @@ class MemoryStore:
 
     def put_pending(self, local_id: str, txs: list[tuple[int, bytes]]) -> None:
         self._write()
-        held = self.outbox.setdefault(local_id, {})
-        clash = [seq for seq, _ in txs if seq in held]
-        if clash:
-            raise StorageError(f"UNIQUE constraint failed: pending {clash[0]} of {local_id}")
-        held.update((seq, bytes(data)) for seq, data in txs)
+        self.outbox.setdefault(local_id, {}).update((seq, bytes(data)) for seq, data in txs)
 
     def pending(self, local_id: str) -> list[bytes]:
         held = self.outbox.get(local_id, {})
@@ -401,16 +400,26 @@ class MemoryLog:
         out is an error; otherwise it is recorded in ``rejected`` and its sender's sequence
         number is given back, as a real sender's outbox would be dropped."""
         self.clock += 10
-        proposal = build_block(self.state, txs, self.org, timestamp_ms=self.clock)
-        if proposal.rejected and strict:
-            reasons = [(t.sender, t.payload.get("kind"), r) for t, r in proposal.rejected]
+        state = self.state
+        proposer = get_proposer(state.validators, state.height + 1, 0)
+        made = assemble_block(state, txs, proposer, timestamp_ms=self.clock)
+        if made.rejected and strict:
+            reasons = [(t.sender, t.payload.get("kind"), r) for t, r in made.rejected]
             raise ValueError(f"transactions rejected: {reasons}")
-        self.rejected.extend(proposal.rejected)
-        self.state = apply_block(self.state, proposal.block)
-        self.blocks.append(proposal.block)
-        for sender in {t.sender for t, _ in proposal.rejected}:
+        self.rejected.extend(made.rejected)
+        # Every validator precommits it (they are actors here: their keys follow from
+        # their names).
+        h = made.block.header
+        votes = [
+            sign_vote(actor(v), PRECOMMIT, h.chain_id, h.height, 0, made.block.block_hash)
+            for v in state.validators
+        ]
+        cblock = CommittedBlock(made.block, make_commit(votes))
+        self.state = apply_block(state, cblock)
+        self.blocks.append(cblock)
+        for sender in {t.sender for t, _ in made.rejected}:
             self.seqs[sender] = self.state.seqs.get(sender, 0)
-        return proposal.block
+        return cblock
 
     def share(self, *robots: Signer) -> None:
         members = [{"name": r.name, "key": r.public_key, "kind": "robot"} for r in robots]

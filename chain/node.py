@@ -39,26 +39,23 @@ from chain.exceptions import (
     Conflict,
     EncodingError,
     InvalidBlock,
-    InvalidSignature,
     InvalidTransaction,
     NotFound,
     StorageError,
     UnknownChain,
 )
-from chain.invites import Invite, card_bytes, invite_bytes, parse_card, parse_invite, trusts
+from chain.invites import Invitations, Invite, member_from_cards
 from chain.liveness import LOST_AFTER_MS, Watch
 from chain.model import KIND_ORGANISATION, KIND_ROBOT, ChainState, CommittedBlock, Member, Tx
 from chain.model import is_name as is_valid_name
-from chain.payloads import validate_payload_shape
+from chain.outbox import Outbox
 from chain.replica import Replica
 from chain.rules import (
     Admission,
     admit_tx,
     apply_block,
-    apply_tx,
     genesis_state,
     make_genesis,
-    sign_tx,
     validate_commit,
 )
 from chain.store import BlockStore
@@ -67,16 +64,11 @@ from chain.transport import Transport
 from chain.votes import Evidence
 from chain.wal import VoteLog
 from chain.wire import (
-    MAX_TX_BYTES,
-    PREFIX,
     Kind,
     chain_of_key,
     decode_message,
     key_alive,
     key_chain,
-    key_invite,
-    key_invites,
-    key_peer,
     last_part,
 )
 
@@ -145,6 +137,8 @@ class Node:
         self.engine = Engine(self, timeouts)
         self.engine.on_evidence.append(self._report_evidence)
         self.watch = Watch(self, lost_after_ms)
+        self.outbox = Outbox(self)
+        self.invitations = Invitations(self)
         self._timers: set[Timer] = set()
         self._running = False
         self._last_catch_up = 0
@@ -155,7 +149,7 @@ class Node:
         """Rebuild every chain from the store, verifying each block again."""
         for local_id, meta in self.store.chains().items():
             if meta.get("invite"):
-                self._load_invite(local_id, meta)
+                self.invitations.load(local_id, meta)
                 continue
             rows = self.store.blocks(local_id)
             if not rows:
@@ -173,59 +167,27 @@ class Node:
             rep.perceiving = bool(meta.get("perceiving", True))
             rep.private = bool(meta.get("private", False))
             rep.source = meta.get("source")
-            self._load_outbox(rep)
+            self.outbox.load(rep)
             self.replicas[local_id] = rep
             self.log.info("loaded %s at height %d", local_id, rep.state.height)
-
-    def _load_outbox(self, rep: Replica) -> None:
-        """Own transactions signed before a restart and not yet committed: send them again."""
-        for data in self.store.pending(rep.local_id):
-            try:
-                tx = decode_message(Kind.TX, data)
-            except EncodingError as exc:
-                self.log.error("%s: unreadable pending transaction: %s", rep.local_id, exc)
-                continue
-            if tx.sender == self.name and tx.chain_id == rep.chain_id:
-                rep.outbox[tx.seq] = (tx, 0)
-        self._settle_outbox(rep)
-        if rep.outbox:
-            self.log.info(
-                "%s: %d transaction(s) pending from before", rep.local_id, len(rep.outbox)
-            )
-
-    def _load_invite(self, chain_id: str, meta: dict[str, Any]) -> None:
-        try:
-            invite = parse_invite(bytes.fromhex(meta["invite"]), self.name)
-        except (ChainError, ValueError, KeyError) as exc:
-            self.log.warning("stored invitation %s unreadable: %s", chain_id, exc)
-            return
-        self.invites[chain_id] = invite
-        if meta.get("left"):
-            self.left.add(chain_id)
 
     def start(self) -> None:
         """Declare the node on the network and start its periodic work."""
         t = self.transport
-        t.serve(key_peer(self.name), self._guard(self._serve_card))
-        t.subscribe(key_chain("*", "tx"), self._guard(self._on_tx_message))
-        t.subscribe(key_chain("*", "block"), self._guard(self._on_block_message))
-        t.subscribe(key_chain("*", "consensus"), self._guard(self._on_consensus_message))
-        t.serve(key_chain("*", f"blocks/{self.name}"), self._guard(self.syncer.serve))
-        if self.kind == KIND_ORGANISATION:
-            t.serve(key_invites("*", self.name), self._guard(self._serve_invites))
-        else:
-            t.subscribe(key_invite(self.name), self._guard(self._on_invite_message))
+        t.subscribe(key_chain("*", "tx"), self.guard(self._on_tx_message))
+        t.subscribe(key_chain("*", "block"), self.guard(self._on_block_message))
+        t.subscribe(key_chain("*", "consensus"), self.guard(self._on_consensus_message))
+        t.serve(key_chain("*", f"blocks/{self.name}"), self.guard(self.syncer.serve))
         self._running = True
         self.watch.start()
-        t.watch_liveliness(key_alive("*"), self._guard(self._on_liveliness))
+        t.watch_liveliness(key_alive("*"), self.guard(self._on_liveliness))
         t.declare_token(key_alive(self.name))
         self._last_catch_up = self.clock.now_ms()
         self.later(TICK_MS, self._tick)
         for rep in list(self.replicas.values()):
             self.engine.start_height(rep)
             self.sync(rep)
-        if self.kind == KIND_ROBOT:
-            self.pull_invites()
+        self.invitations.start()
 
     def stop(self) -> None:
         self._running = False
@@ -241,13 +203,13 @@ class Node:
             if holder:
                 self._timers.discard(holder[0])
             if self._running:
-                self._guard(fn)()
+                self.guard(fn)()
 
         timer = self.clock.call_later(delay_ms, run)
         holder.append(timer)
         self._timers.add(timer)
 
-    def _guard(self, fn: Callable[..., Any]) -> Callable[..., Any]:
+    def guard(self, fn: Callable[..., Any]) -> Callable[..., Any]:
         """A handler that fails is logged and counted; the node keeps running."""
 
         def run(*args: Any) -> Any:
@@ -271,10 +233,8 @@ class Node:
         for rep in list(self.replicas.values()):
             if rep.private:
                 continue
-            for seq, (tx, sent) in list(rep.outbox.items()):
-                if now - sent >= RESEND_AFTER_MS:
-                    rep.outbox[seq] = (tx, now)
-                    self._send_tx(rep, tx)
+            for tx in self.outbox.due(rep, now, RESEND_AFTER_MS):
+                self._send_tx(rep, tx)
             self.engine.tick(rep)
         self.watch.check()
         if now - self._last_catch_up >= CATCH_UP_EVERY_MS:
@@ -378,8 +338,8 @@ class Node:
         self.store.put_block(rep.local_id, 0, state.head_hash, encode(cblock.to_json()))
         self.replicas[rep.local_id] = rep
         self.log.info("createBlockchain %s, validators %s", rep.local_id, ", ".join(chosen))
-        for member in cblock.block.genesis.members if cblock.block.genesis else ():
-            self.transport.publish(key_invite(member.name), self._invite_bytes(rep, member.name))
+        genesis = cblock.block.genesis
+        self.invitations.push(rep, [m.name for m in genesis.members] if genesis else [])
         self.engine.start_height(rep)
         return rep
 
@@ -459,45 +419,19 @@ class Node:
 
     def projected(self, rep: Replica) -> ChainState:
         """The committed state with this node's own pending transactions applied."""
-        state = rep.state
-        for tx, _ in sorted(rep.outbox.values(), key=lambda item: item[0].seq):
-            try:
-                state = apply_tx(state, tx, state.height + 1)
-            except InvalidTransaction:
-                continue
-        return state
+        return self.outbox.projected(rep)
 
     def submit(self, local_id: str, payloads: list[dict[str, Any]]) -> list[str]:
         """insertTransaction: sign and send payloads, in order, all or none.
 
         Each is checked against the committed state plus this node's pending transactions,
-        so a call that would be rejected by the chain fails here with the reason."""
+        so a call that would be rejected by the chain fails here with the reason; what is
+        accepted is on disk before this returns (``chain.outbox``)."""
         rep = self.writable(local_id)
         if self.name not in rep.state.members:
             raise InvalidTransaction(f"{self.name} is not (yet) a member of {local_id}")
-        projected = self.projected(rep)
-        seq = rep.state.seqs.get(self.name, 0) + len(rep.outbox)
-        txs = []
-        for i, payload in enumerate(payloads):
-            validate_payload_shape(payload)
-            tx = sign_tx(self.signer, rep.chain_id, seq + 1 + i, payload)
-            size = len(encode(tx.to_json()))
-            if size > MAX_TX_BYTES:
-                raise InvalidTransaction(
-                    f"transaction of {size} bytes exceeds the {MAX_TX_BYTES} peers accept"
-                )
-            try:
-                projected = apply_tx(projected, tx, projected.height + 1)
-            except InvalidTransaction as exc:
-                where = f" (item {i})" if len(payloads) > 1 else ""
-                raise InvalidTransaction(f"{exc}{where}") from exc
-            txs.append(tx)
-        # Kept on disk before anything is acknowledged or sent: a restarted daemon resends
-        # them, and never signs another transaction with one of these sequence numbers.
-        self.store.put_pending(rep.local_id, [(tx.seq, encode(tx.to_json())) for tx in txs])
-        now = self.clock.now_ms()
+        txs = self.outbox.sign(rep, payloads)
         for tx in txs:
-            rep.outbox[tx.seq] = (tx, now)
             self._send_tx(rep, tx)
         return [tx.tx_id for tx in txs]
 
@@ -541,7 +475,7 @@ class Node:
         for tx in cblock.block.txs:
             rep.txs[tx.tx_id] = cblock.block.height
         rep.mempool.prune(state)
-        self._settle_outbox(rep)
+        displaced = self.outbox.settle(rep)
         for observer in list(self.observers):
             try:
                 observer(rep, cblock, live)
@@ -549,6 +483,8 @@ class Node:
                 if self.strict:
                     raise
                 self.log.exception("observer failed on %s", rep.local_id)
+        if displaced and self._running:
+            self.outbox.resign(rep, displaced)
 
     def _commit(
         self, rep: Replica, cblock: CommittedBlock, state: ChainState, *, announce: bool = False
@@ -561,8 +497,7 @@ class Node:
         self._adopt(rep, cblock, state, live=rep.perceiving)
         if announce:
             self.transport.publish(key_chain(rep.chain_id, "block"), data)
-        if rep.state.creator == self.name:
-            self._push_invites(rep, cblock)
+        self.invitations.on_block(rep, cblock)
         self.engine.start_height(rep)
 
     def decided(self, rep: Replica, cblock: CommittedBlock, state: ChainState) -> None:
@@ -580,39 +515,6 @@ class Node:
             VoteLog(self.store, rep.local_id).decided(cblock.block.height)
         except StorageError as exc:
             self.log.warning("could not prune the vote log of %s: %s", rep.local_id, exc)
-
-    def _settle_outbox(self, rep: Replica) -> None:
-        """Drop own transactions that are committed; drop the rest if the first can no
-        longer be committed (its sequence number would block every later one)."""
-        committed = rep.state.seqs.get(self.name, 0)
-        done = sorted(s for s in rep.outbox if s <= committed)
-        for seq in done:
-            tx, _ = rep.outbox.pop(seq)
-            if tx.tx_id not in rep.txs:  # only if the store lost it: then say so
-                self.metrics["tx-superseded"] += 1
-                self.log.error("%s: another transaction of ours took seq %d", rep.local_id, seq)
-        if rep.outbox:
-            first = min(rep.outbox)
-            tx, _ = rep.outbox[first]
-            try:
-                if first != committed + 1:
-                    raise InvalidTransaction(f"seq {first} after committed {committed}")
-                apply_tx(rep.state, tx, rep.state.height + 1)
-            except InvalidTransaction as exc:
-                self.log.warning(
-                    "dropping %d pending transaction(s) on %s: %s",
-                    len(rep.outbox),
-                    rep.local_id,
-                    exc,
-                )
-                self.metrics["tx-dropped"] += len(rep.outbox)
-                done.extend(rep.outbox)
-                rep.outbox.clear()
-        if done:
-            try:
-                self.store.drop_pending(rep.local_id, done)
-            except StorageError as exc:  # they stay on disk and are sent again: harmless
-                self.log.warning("could not forget settled transactions: %s", exc)
 
     def on_block(self, rep: Replica, cblock: CommittedBlock, *, fresh: bool) -> bool:
         """Verify and adopt a block that extends the head; True when adopted. A ``fresh``
@@ -730,90 +632,13 @@ class Node:
             return
         self.engine.on_message(rep, message)
 
-    # --- peers and invitations ---------------------------------------------------------
-
-    def _serve_card(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
-        return [(key_peer(self.name), card_bytes(self.signer, self.kind))]
-
-    def _invite_bytes(self, rep: Replica, robot: str) -> bytes:
-        genesis = self.store.blocks(rep.local_id, 0, 1)[0]
-        return invite_bytes(self.signer, rep.chain_id, robot, genesis)
-
-    def _push_invites(self, rep: Replica, cblock: CommittedBlock) -> None:
-        for tx in cblock.block.txs:
-            if tx.payload.get("kind") == "share":
-                for m in tx.payload["members"]:
-                    self.transport.publish(
-                        key_invite(m["name"]), self._invite_bytes(rep, m["name"])
-                    )
-
-    def _serve_invites(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
-        parts = key.split("/")
-        robot = parts[3] if len(parts) > 3 else ""
-        if not is_valid_name(robot):
-            return []
-        out = []
-        for rep in self.replicas.values():
-            if rep.private or rep.state.creator != self.name:
-                continue
-            member = rep.state.members.get(robot)
-            if member is not None and member.kind == KIND_ROBOT:
-                out.append((key_invites(robot, self.name), self._invite_bytes(rep, robot)))
-        return out
-
-    def _on_invite_message(self, key: str, data: bytes) -> None:
-        self._take_invite(data)
-
-    def _take_invite(self, data: bytes) -> None:
-        try:
-            invite = parse_invite(data, self.name)
-        except (ChainError, InvalidSignature) as exc:
-            self.reject("invite", str(exc))
-            return
-        trusted, first = trusts(invite.org, self.trusted_orgs, self.store)
-        if first:
-            self.log.info(
-                "trusting organisation %s (%s…) on first use", invite.org.name, invite.org.key[:16]
-            )
-        if not trusted:
-            self.reject("invite", f"organisation {invite.org.name} is not trusted")
-            return
-        if invite.chain_id in self.replicas:
-            self.sync(self.replicas[invite.chain_id])
-            return
-        if invite.chain_id not in self.invites:
-            self.invites[invite.chain_id] = invite
-            self.store.put_chain(invite.chain_id, {"invite": data.hex()})
-            self.log.info("invited to %s by %s", invite.chain_id, invite.org.name)
-        if self.auto_join and invite.chain_id not in self.left:
-            self.join(invite.chain_id)
-
-    def pull_invites(self) -> None:
-        def take(replies: list[tuple[str, bytes]]) -> None:
-            for _key, data in replies:
-                self._take_invite(data)
-
-        self.transport.query(f"{PREFIX}/invites/{self.name}/*", self._guard(take), timeout_ms=2000)
+    # --- peers ---------------------------------------------------------------------
 
     def members_from_cards(self, name: str, replies: list[tuple[str, bytes]]) -> Member:
-        """The robot ``name`` from the peer cards that answered for it; two keys for one
-        name is refused."""
-        found: dict[str, Member] = {}
-        for _key, data in replies:
-            try:
-                card = parse_card(data)
-            except (ChainError, InvalidSignature) as exc:
-                self.reject("peer-card", str(exc))
-                continue
-            if card.name == name:
-                found[card.key] = card
-        if not found:
-            raise NotFound(f"robot {name} is not reachable: its public key is unknown")
-        if len(found) > 1:
-            raise Conflict(f"two different keys claim the name {name}")
-        member = next(iter(found.values()))
-        if member.kind != KIND_ROBOT:
-            raise Conflict(f"{name} is a {member.kind}, not a robot")
+        """The robot ``name`` from the peer cards that answered for it."""
+        member, refused = member_from_cards(name, replies)
+        for reason in refused:
+            self.reject("peer-card", reason)
         return member
 
     def _on_liveliness(self, key: str, alive: bool) -> None:
@@ -833,4 +658,4 @@ class Node:
         for rep in list(self.replicas.values()):
             self.sync(rep)
         if self.kind == KIND_ROBOT:
-            self.pull_invites()
+            self.invitations.pull()

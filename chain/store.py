@@ -195,7 +195,9 @@ class SqliteStore:
     def put_pending(self, local_id: str, txs: list[tuple[int, bytes]]) -> None:
         with self._tx() as db:
             db.executemany(
-                "INSERT INTO pending(local_id, seq, data) VALUES(?, ?, ?)",
+                # A row already there at that number was dropped without being forgotten
+                # (the disk refused): the new transaction replaces it.
+                "INSERT OR REPLACE INTO pending(local_id, seq, data) VALUES(?, ?, ?)",
                 [(local_id, seq, data) for seq, data in txs],
             )
 

@@ -43,6 +43,10 @@ def make_config(
     conf.insert_json5("scouting/delay", json.dumps(0))
     # Detect a frozen peer within about a second instead of ten.
     conf.insert_json5("transport/link/tx/lease", json.dumps(1000))
+    # Try a lost connect endpoint again at least every second (the default backs off to
+    # four): a restarted organisation hears from its robots within a second or two.
+    retry = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
+    conf.insert_json5("connect/retry", json.dumps(retry))
     for key, value in (tls or {}).items():
         conf.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
     return conf

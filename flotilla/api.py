@@ -242,6 +242,9 @@ def allocation_json(rep: Replica) -> dict[str, Any]:
             tid: {"status": t.status, "robots": list(t.robots), "done": t.done}
             for tid, t in a.tasks.items()
         },
+        "lost": sorted(rep.state.lost),
+        "assigned": dict(sorted(rep.state.assigned.items())),
+        "failed": {leaf: sorted(r) for leaf, r in sorted(rep.state.failed.items())},
     }
 
 

@@ -22,9 +22,9 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from flotilla.client import Client
@@ -68,7 +68,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     chains.add_argument("--strategy", choices=["propose", "market"], default="propose")
     chains.add_argument(
-        "--wait", type=float, default=15.0, help="share: seconds to wait for robots to be reachable"
+        "--validators",
+        help="create: comma-separated members that validate (default: the organisation), "
+        "e.g. org,UAV1,UAV2,USV1",
+    )
+    chains.add_argument(
+        "--wait",
+        type=float,
+        default=15.0,
+        help="share, create --validators: seconds to wait for robots to be reachable",
     )
 
     tx = daemon_command("tx", help="insertTransaction: one or more terms, or --payload JSON")
@@ -253,6 +261,20 @@ def run_daemon_command(args: argparse.Namespace) -> int:
         client.close()
 
 
+def retry_unreachable(wait: float, call: Callable[[], Any]) -> Any:
+    """``call()``, again while a robot it names is still starting (not reachable yet)."""
+    from flotilla.client import CliError
+
+    deadline = time.monotonic() + wait
+    while True:
+        try:
+            return call()
+        except CliError as exc:
+            if "not reachable" not in str(exc) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
+
+
 def run_chains(client: Client, args: argparse.Namespace) -> int:
     from flotilla.client import CliError, cmd_chains_list
 
@@ -264,9 +286,10 @@ def run_chains(client: Client, args: argparse.Namespace) -> int:
     if args.action == "list":
         cmd_chains_list(client, print)
     elif args.action == "create":
-        result = client.request(
-            "POST", "/chains", json={"name": args.args[0], "strategy": args.strategy}
-        )
+        body: dict[str, Any] = {"name": args.args[0], "strategy": args.strategy}
+        if args.validators:
+            body["validators"] = [v.strip() for v in args.validators.split(",") if v.strip()]
+        result = retry_unreachable(args.wait, lambda: client.request("POST", "/chains", json=body))
         print(result["chain_id"])
     elif args.action == "show":
         print(
@@ -274,17 +297,10 @@ def run_chains(client: Client, args: argparse.Namespace) -> int:
         )
     elif args.action == "share":
         chain_id = client.resolve(args.args[0])
-        deadline = time.monotonic() + args.wait
-        while True:  # a robot that is still starting is not reachable yet: wait a little
-            try:
-                result = client.request(
-                    "POST", f"/chains/{chain_id}/share", json={"members": args.args[1:]}
-                )
-                break
-            except CliError as exc:
-                if "not reachable" not in str(exc) or time.monotonic() > deadline:
-                    raise
-                time.sleep(0.5)
+        members = {"members": args.args[1:]}
+        result = retry_unreachable(
+            args.wait, lambda: client.request("POST", f"/chains/{chain_id}/share", json=members)
+        )
         print(f"shared {chain_id} with {', '.join(result['members'])}")
     elif args.action == "join":
         print(client.request("POST", f"/chains/{args.args[0]}/join")["chain_id"])

@@ -76,6 +76,7 @@ class DaemonConfig(BaseModel):
     api_token: str | None = None
     log_level: str = "info"
     log_format: str = Field(default="text", pattern="^(text|json)$")
+    lost_after: float = Field(default=1.5, gt=0, le=3600)
 
     @field_validator("api")
     @classmethod

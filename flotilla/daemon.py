@@ -112,6 +112,7 @@ def create_app(
                 random_bytes=secrets.token_bytes,
                 trusted_orgs=trusted_orgs,
                 auto_join=auto_join,
+                lost_after_ms=int(config.lost_after * 1000),
             )
             tasks = TaskSet(node.log, node.metrics)
             app.state.node = node

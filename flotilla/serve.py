@@ -28,12 +28,19 @@ def common_parser(prog: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--api-token", help="bearer token (else FLOTILLA_API_TOKEN, else generated)")
     p.add_argument("--log-level", choices=["debug", "info", "warning", "error"])
     p.add_argument("--log-format", choices=["text", "json"], help="json: one object per line")
+    p.add_argument(
+        "--lost-after",
+        type=float,
+        help="seconds without a sign of a robot before this validator reports it (1.5)",
+    )
     return p
 
 
 def overrides_of(args: argparse.Namespace, extra: Sequence[str] = ()) -> dict[str, Any]:
     out: dict[str, Any] = {}
-    for key in ("name", "data_dir", "api", "api_token", "log_level", "log_format", *extra):
+    for key in (
+        "name", "data_dir", "api", "api_token", "log_level", "log_format", "lost_after", *extra
+    ):  # fmt: skip
         value = getattr(args, key, None)
         if value is not None:
             out[key] = value

@@ -64,15 +64,27 @@ def robot_router() -> APIRouter:
 
     @r.post("/robot/tasks/{leaf}/done", status_code=202, dependencies=Auth)
     async def task_done(leaf: str, node: NodeDep) -> dict[str, Any]:
-        """Report an allocated atomic task as carried out."""
-        for local_id, rep in node.replicas.items():
-            holder = get_provisional(rep.state).get(leaf)
-            if holder == node.name and leaf not in rep.state.done:
-                payload = {"kind": "done", "task": leaf, "robot": node.name}
-                return {"chain_id": local_id, "tx_ids": node.submit(local_id, [payload])}
-        raise NotFound(f"{node.name} holds no open task {leaf}")
+        """Report an allocated atomic task as carried out (it frees capacity)."""
+        return report_task(node, leaf, "done")
+
+    @r.post("/robot/tasks/{leaf}/failed", status_code=202, dependencies=Auth)
+    async def task_failed(leaf: str, node: NodeDep) -> dict[str, Any]:
+        """Report that this robot cannot carry out a task it holds: the task goes back to
+        the others (its whole root is planned again) and never to this robot again."""
+        return report_task(node, leaf, "failed")
 
     return r
+
+
+def report_task(node: Node, leaf: str, kind: str) -> dict[str, Any]:
+    for local_id, rep in node.replicas.items():
+        if rep.private:
+            continue
+        holder = get_provisional(rep.state).get(leaf)
+        if holder == node.name and leaf not in rep.state.done:
+            payload = {"kind": kind, "task": leaf, "robot": node.name}
+            return {"chain_id": local_id, "tx_ids": node.submit(local_id, [payload])}
+    raise NotFound(f"{node.name} holds no open task {leaf}")
 
 
 async def stream_desires(agent: RobotAgent, request: Request) -> AsyncIterator[dict[str, str]]:

@@ -152,3 +152,24 @@ def test_daemons_talk_over_zenoh_tls(tmp_path: Path) -> None:
             timeout=60, interval=0.2, what="USV1 to join over TLS",
         )  # fmt: skip
     assert "tls/localhost" in " ".join(cluster.daemons["USV1"].command())
+
+
+def test_chains_create_with_robots_among_the_validators(flooding: Cluster) -> None:
+    import json
+
+    url, token = flooding.daemons["org"].url, flooding.token
+    created = cli(
+        "chains", "create", "shared", "--validators", "org,UAV1,UAV2", "--wait", "30",
+        url=url, token=token,
+    )  # fmt: skip
+    assert created.returncode == 0, created.stderr
+    shown = cli("chains", "show", created.stdout.strip(), url=url)
+    assert shown.returncode == 0, shown.stderr
+    detail = json.loads(shown.stdout)
+    assert detail["validators"] == ["org", "UAV1", "UAV2"]
+    assert {m["name"] for m in detail["members"]} == {"org", "UAV1", "UAV2"}
+    missing = cli(
+        "chains", "create", "x", "--validators", "org,ghost", "--wait", "0", url=url, token=token
+    )
+    assert missing.returncode == 1
+    assert "robot ghost is not reachable" in missing.stderr

@@ -83,9 +83,19 @@ def test_restart_after_kill_9_reloads_and_catches_up(flooding: Cluster) -> None:
         timeout=TIMEOUT,
         what="the chain to move on",
     )
-    assert json_of(org.get(f"/chains/{chain_id}/allocation"))["status"] == "bidding"
+    # UAV2 is found lost: the allocation is final without it (nobody else can take t3).
+    without = Cluster(flooding.base, flooding.token)
+    without.daemons = {k: v for k, v in flooding.daemons.items() if k != "UAV2"}
+    views = wait_final(without, chain_id, TIMEOUT)
+    assert views["org"]["lost"] == ["UAV2"]
+    assert views["org"]["assignments"] == {"t1": "USV1", "t2": "UAV1"}
     flooding.start("UAV2")
     assert "loaded " + chain_id in uav2.logs()
+    eventually(
+        lambda: json_of(org.get(f"/chains/{chain_id}/allocation"))["lost"] == [],
+        timeout=TIMEOUT,
+        what="UAV2 back",
+    )
     views = wait_final(flooding, chain_id, TIMEOUT)
     assert len({(v["height"], v["head_hash"]) for v in views.values()}) == 1
     assert views["UAV2"]["assignments"] == PAPER_ALLOCATION

@@ -104,10 +104,9 @@ def test_pending_transactions_are_kept_by_sequence_until_dropped(store: BlockSto
     store.put_pending("c1", [(5, b"tx5")])
     store.put_pending("c2", [(1, b"other")])
     assert store.pending("c1") == [b"tx3", b"tx4", b"tx5"]
-    with pytest.raises(StorageError):
-        store.put_pending("c1", [(4, b"a second tx4")])  # a sequence number is used once
-    assert store.pending("c1") == [b"tx3", b"tx4", b"tx5"]
     store.drop_pending("c1", [3, 5, 9])
     assert store.pending("c1") == [b"tx4"]
+    store.put_pending("c1", [(4, b"tx4, signed again after a drop that was not forgotten")])
+    assert store.pending("c1") == [b"tx4, signed again after a drop that was not forgotten"]
     store.delete_chain("c1")
     assert store.pending("c1") == [] and store.pending("c2") == [b"other"]

@@ -1,0 +1,146 @@
+"""A daemon's own transactions, from signing until a block includes them.
+
+``sign`` checks payloads against the committed state plus the daemon's pending
+transactions (so a call the chain would refuse fails at once, with the reason), signs
+them with the next sequence numbers and keeps them on disk before anything is
+acknowledged or sent: a restarted daemon sends them again (``load``) and never signs a
+second transaction with a sequence number it used. ``settle`` runs after every block:
+what the block included leaves; if the first one left can no longer be committed, it and
+every later one are dropped (a sequence number that can never be filled blocks the rest);
+a transaction that lost its sequence number to another of ours (a store that forgot) is
+signed again with a new one, unless the chain would refuse it now.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+from chain.encoding import encode
+from chain.exceptions import ChainError, EncodingError, InvalidTransaction, StorageError
+from chain.model import ChainState, Tx
+from chain.payloads import validate_payload_shape
+from chain.rules import apply_tx, sign_tx
+from chain.wire import MAX_TX_BYTES, Kind, decode_message
+
+if TYPE_CHECKING:
+    from chain.node import Node
+    from chain.replica import Replica
+
+
+class Outbox:
+    def __init__(self, node: Node) -> None:
+        self.node = node
+
+    def projected(self, rep: Replica) -> ChainState:
+        """The committed state with this daemon's pending transactions applied."""
+        state = rep.state
+        for tx, _ in sorted(rep.outbox.values(), key=lambda item: item[0].seq):
+            try:
+                state = apply_tx(state, tx, state.height + 1)
+            except InvalidTransaction:
+                continue
+        return state
+
+    def sign(self, rep: Replica, payloads: list[dict[str, Any]]) -> list[Tx]:
+        """Sign ``payloads`` in order, all or none, and keep them (durably) until they are
+        committed."""
+        node = self.node
+        projected = self.projected(rep)
+        seq = rep.state.seqs.get(node.name, 0) + len(rep.outbox)
+        txs = []
+        for i, payload in enumerate(payloads):
+            validate_payload_shape(payload)
+            tx = sign_tx(node.signer, rep.chain_id, seq + 1 + i, payload)
+            size = len(encode(tx.to_json()))
+            if size > MAX_TX_BYTES:
+                raise InvalidTransaction(
+                    f"transaction of {size} bytes exceeds the {MAX_TX_BYTES} peers accept"
+                )
+            try:
+                projected = apply_tx(projected, tx, projected.height + 1)
+            except InvalidTransaction as exc:
+                where = f" (item {i})" if len(payloads) > 1 else ""
+                raise InvalidTransaction(f"{exc}{where}") from exc
+            txs.append(tx)
+        node.store.put_pending(rep.local_id, [(tx.seq, encode(tx.to_json())) for tx in txs])
+        now = node.clock.now_ms()
+        for tx in txs:
+            rep.outbox[tx.seq] = (tx, now)
+        return txs
+
+    def load(self, rep: Replica) -> None:
+        """Own transactions signed before a restart and not yet committed: kept again."""
+        node = self.node
+        for data in node.store.pending(rep.local_id):
+            try:
+                tx = decode_message(Kind.TX, data)
+            except EncodingError as exc:
+                node.log.error("%s: unreadable pending transaction: %s", rep.local_id, exc)
+                continue
+            if tx.sender == node.name and tx.chain_id == rep.chain_id:
+                rep.outbox[tx.seq] = (tx, 0)
+        self.settle(rep)
+        if rep.outbox:
+            node.log.info(
+                "%s: %d transaction(s) pending from before", rep.local_id, len(rep.outbox)
+            )
+
+    def due(self, rep: Replica, now: int, after_ms: int) -> list[Tx]:
+        """Pending transactions last sent ``after_ms`` ago or more (marked sent now)."""
+        out = []
+        for seq, (tx, sent) in sorted(rep.outbox.items()):
+            if now - sent >= after_ms:
+                rep.outbox[seq] = (tx, now)
+                out.append(tx)
+        return out
+
+    def settle(self, rep: Replica) -> list[dict[str, Any]]:
+        """After a block: forget what is committed or can no longer be; returns the payloads
+        of transactions another of ours displaced, to be signed again."""
+        node = self.node
+        committed = rep.state.seqs.get(node.name, 0)
+        gone = sorted(s for s in rep.outbox if s <= committed)
+        displaced = []
+        for seq in gone:
+            tx, _ = rep.outbox.pop(seq)
+            if tx.tx_id not in rep.txs:  # another of ours took its sequence number
+                node.metrics["tx-displaced"] += 1
+                displaced.append(dict(tx.payload))
+        if rep.outbox:
+            first = min(rep.outbox)
+            tx, _ = rep.outbox[first]
+            try:
+                if first != committed + 1:
+                    raise InvalidTransaction(f"seq {first} after committed {committed}")
+                apply_tx(rep.state, tx, rep.state.height + 1)
+            except InvalidTransaction as exc:
+                node.log.warning(
+                    "dropping %d pending transaction(s) on %s: %s",
+                    len(rep.outbox),
+                    rep.local_id,
+                    exc,
+                )
+                node.metrics["tx-dropped"] += len(rep.outbox)
+                gone.extend(rep.outbox)
+                rep.outbox.clear()
+        if gone:
+            try:
+                node.store.drop_pending(rep.local_id, gone)
+            except StorageError as exc:  # they are replaced when their numbers are reused
+                node.log.warning("could not forget settled transactions: %s", exc)
+        return displaced
+
+    def resign(self, rep: Replica, payloads: list[dict[str, Any]]) -> None:
+        """Sign again what another of our transactions displaced, if the chain still
+        accepts it; say so either way."""
+        for payload in payloads:
+            try:
+                self.node.submit(rep.local_id, [payload])
+                self.node.log.warning(
+                    "%s: a displaced %s signed again", rep.local_id, payload["kind"]
+                )
+            except ChainError as exc:
+                self.node.metrics["tx-refused"] += 1
+                self.node.log.error(
+                    "%s: a displaced %s is refused now: %s", rep.local_id, payload["kind"], exc
+                )
