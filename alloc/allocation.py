@@ -60,14 +60,16 @@ def get_unit_holders(state: ChainState) -> dict[str, tuple[str, int]]:
 
 
 def get_provisional(state: ChainState) -> dict[str, str]:
-    """Who holds each leaf now, before all-or-nothing is applied (market: unit winners)."""
+    """Who holds each leaf now, before all-or-nothing is applied: assigned work, and the
+    standing proposal (``propose``) or the units' winning bidders (``market``)."""
     if state.strategy == "propose":
-        return dict(state.best.assignments) if state.best is not None else {}
+        best = dict(state.best.assignments) if state.best is not None else {}
+        return {**best, **state.assigned}
     out: dict[str, str] = {}
     for unit_id, (robot, _value) in get_unit_holders(state).items():
         for leaf in state.units[unit_id].leaves:
             out[leaf] = robot
-    return out
+    return {**out, **state.assigned}
 
 
 def get_leaf_values(state: ChainState, assignments: dict[str, str]) -> dict[str, int]:

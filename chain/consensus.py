@@ -226,6 +226,7 @@ class Height:
     # equivocator's): they still count for the polka of their block.
     extra: dict[tuple[int, str], frozenset[str]] = field(default_factory=dict)
     fired: frozenset[tuple[str, int]] = frozenset()
+    ahead: dict[str, int] = field(default_factory=dict)  # validator -> a round far ahead
     signed: dict[tuple[int, str], Message] = field(default_factory=dict)
     evidence: frozenset[tuple[str, int, str]] = frozenset()
     now_ms: int = 0
@@ -255,6 +256,7 @@ class Height:
             dict(self.votes),  # the inner maps are copied when written (_add_vote)
             dict(self.extra),
             self.fired,
+            dict(self.ahead),
             dict(self.signed),
             self.evidence,
             self.now_ms,
@@ -282,12 +284,17 @@ def new_height(
     for record in records:
         msg = record.message
         if isinstance(msg, Proposal):
-            h.signed[(msg.round, "proposal")] = msg
-            h.proposals[msg.round] = msg
+            # Its own, or the one it locked on (kept so it can propose it again).
+            if msg.proposer == signer.name:
+                h.signed[(msg.round, "proposal")] = msg
+            h.proposals.setdefault(msg.round, msg)
             h.blocks[msg.block.block_hash] = msg.block
         else:
-            h.signed[(msg.round, msg.type)] = msg
-            _add_vote(h, msg)
+            if msg.validator == signer.name:
+                h.signed[(msg.round, msg.type)] = msg
+            _add_vote(h, msg)  # its own, or a prevote of the polka it locked on
+    if not h.signed:
+        return h
     h.round = max(r for r, _ in h.signed)
     types = {t for r, t in h.signed if r == h.round}
     h.step = (
@@ -297,9 +304,13 @@ def new_height(
         m for (r, t), m in h.signed.items() if t == PRECOMMIT and isinstance(m, Vote) and m.block
     ]
     if precommits:
+        # Its last precommit for a block is its lock: safety rests on keeping it, so it
+        # holds even if the block itself was not kept.
         last = max(precommits, key=lambda v: v.round)
-        if last.block is not None and last.block in h.blocks:
-            h.locked = h.valid = (last.round, last.block)
+        if last.block is not None:
+            h.locked = (last.round, last.block)
+            if last.block in h.blocks:
+                h.valid = h.locked
     return h
 
 
@@ -310,10 +321,17 @@ def resume(h: Height, now_ms: int) -> tuple[Height, list[Effect]]:
         return h, []
     w = h.copy()
     w.now_ms = now_ms
-    effects: list[Effect] = [Broadcast(m) for (r, _), m in sorted(w.signed.items()) if r == w.round]
+    effects: list[Effect] = _resend(w)
     effects.append(ScheduleTimeout(w.step, w.height, w.round, w.timeouts.of(w.step, w.round)))
     _advance(w, effects)
     return w, effects
+
+
+def _resend(w: Height) -> list[Effect]:
+    """What this validator signed in the current round and the one before: a peer still in
+    the previous round may need our precommit of it to end that round (2f + 1 precommits
+    arm its timeout), and one validator ahead of it is not enough to pull it along."""
+    return [Broadcast(m) for (r, _), m in sorted(w.signed.items()) if r >= w.round - 1]
 
 
 def step(h: Height, event: Event) -> tuple[Height, list[Effect]]:
@@ -336,7 +354,7 @@ def step(h: Height, event: Event) -> tuple[Height, list[Effect]]:
     elif isinstance(event, BlockBuilt):
         _on_block_built(w, event, effects)
     elif isinstance(event, Tick):
-        effects.extend(Broadcast(m) for (r, _), m in sorted(w.signed.items()) if r == w.round)
+        effects.extend(_resend(w))
     _advance(w, effects)
     return w, effects
 
@@ -351,7 +369,18 @@ def _admit(w: Height, msg: Message, effects: list[Effect]) -> bool:
         effects.append(Rejected(f"message for {msg.chain_id}@{msg.height}, not this height"))
         return False
     if msg.round > max(w.round, 0) + MAX_ROUNDS_AHEAD:
-        effects.append(Rejected(f"round {msg.round} too far ahead"))
+        # Not kept (memory stays bounded), but its round is: f + 1 validators that far
+        # ahead pull this one there, where their re-sent votes then count.
+        signer = msg.proposer if isinstance(msg, Proposal) else msg.validator
+        key = w.vset.keys.get(signer)
+        try:
+            if key is None:
+                raise InvalidSignature(signer)
+            verify_proposal(msg, key) if isinstance(msg, Proposal) else verify_vote(msg, key)
+        except InvalidSignature:
+            effects.append(Rejected(f"round {msg.round} too far ahead, and not signed"))
+            return False
+        w.ahead[signer] = max(w.ahead.get(signer, 0), msg.round)
         return False
     if isinstance(msg, Proposal):
         return _admit_proposal(w, msg, effects)
@@ -481,6 +510,16 @@ def _vote(w: Height, type_: str, block: str | None, effects: list[Effect]) -> No
         return
     v = sign_vote(w.signer, type_, w.chain.chain_id, w.height, w.round, block)
     w.signed[(w.round, type_)] = v
+    locks_on = w.proposals.get(w.round) if type_ == PRECOMMIT and block is not None else None
+    if locks_on is not None and locks_on.block.block_hash == block:
+        # What it locks on is kept with the vote: the block (to propose it again) and the
+        # polka (its proof of lock, for whoever it proposes it to, after a restart too).
+        if locks_on.proposer != w.me:
+            effects.append(Persist(Record(locks_on)))
+        polka = w.votes.get((w.round, PREVOTE), {})
+        for voter, prevote in sorted(polka.items()):
+            if voter != w.me and prevote.block == block:
+                effects.append(Persist(Record(prevote)))
     effects.append(Persist(Record(v)))
     effects.append(Broadcast(v))
     _admit(w, v, effects)
@@ -566,6 +605,8 @@ def _advance(w: Height, effects: list[Effect]) -> None:
             b = p.block.block_hash
             if p.valid_round == -1:  # line 22
                 ok = _acceptable(w, p.block) and may_prevote(w.locked, b, -1)
+            elif w.locked is not None and w.locked[1] == b:
+                ok = _acceptable(w, p.block)  # its own lock: prevoting it needs no proof
             elif _count_for(w, p.valid_round, PREVOTE, b) >= q:  # line 28
                 ok = _acceptable(w, p.block) and may_prevote(w.locked, b, p.valid_round)
             else:
@@ -632,6 +673,8 @@ def _later_round(w: Height) -> int | None:
     for rnd, p in w.proposals.items():
         if rnd > w.round:
             seen.setdefault(rnd, set()).add(p.proposer)
+    for rnd in {r for r in w.ahead.values() if r > w.round}:
+        seen.setdefault(rnd, set()).update(v for v, r in w.ahead.items() if r >= rnd)
     ready = [rnd for rnd, who in seen.items() if len(who) >= w.vset.skip]
     return max(ready) if ready else None
 

@@ -67,9 +67,7 @@ class MemoryStore:
         self._write()
         self.meta.pop(local_id, None)
         self.rows.pop(local_id, None)
-        self.outbox.pop(local_id, None)
-        for key in [k for k in self.log if k[0] == local_id]:
-            del self.log[key]
+        self.outbox.pop(local_id, None)  # the vote log stays (see SqliteStore)
 
     def put_block(self, local_id: str, height: int, block_hash: str, data: bytes) -> None:
         self._write()

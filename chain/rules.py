@@ -510,7 +510,10 @@ def _apply_agree(d: _Draft, sender: str, p: dict[str, Any]) -> None:
 
 
 def _holder(d: _Draft, leaf: str) -> str | None:
-    """Who holds ``leaf`` now: in the standing proposal, or as its unit's winning bidder."""
+    """Who holds ``leaf`` now: the robot it is assigned to, else the standing proposal's,
+    else its unit's winning bidder."""
+    if leaf in d.assigned:
+        return d.assigned[leaf]
     if d.base.strategy == "propose":
         return d.best.assignments.get(leaf) if d.best is not None else None
     unit = _unit_of(d, leaf)
@@ -592,6 +595,18 @@ def _release(d: _Draft, leaves: Iterable[str]) -> None:
         del d.assigned[leaf]
 
 
+def _revalue(d: _Draft) -> bool:
+    """Re-value the standing proposal; False (and unchanged) when it is no longer valid."""
+    if d.best is None:
+        return False
+    try:
+        value = evaluate_proposal(d.tasks, d.declarations, d.fixed(), d.best.assignments)
+    except InvalidTransaction:
+        return False
+    d.best = replace(d.best, value_milli=value)
+    return True
+
+
 def _reduce_best(d: _Draft, leaves: set[str]) -> None:
     """The standing proposal without the roots of ``leaves`` (re-valued), or none."""
     if d.best is None or not leaves:
@@ -614,7 +629,9 @@ def _active_robots(d: _Draft) -> list[str]:
 
 
 def _settle(d: _Draft) -> None:
-    """Every robot not lost agreed: the allocation is final, its whole roots assigned."""
+    """Every robot not lost agreed: the allocation is final, its whole roots assigned (on
+    top of what was assigned before and not released since). In a market, the losing bids
+    on assigned units are void: the holder keeps the unit whatever it bids later."""
     if d.base.strategy == "propose":
         holders = dict(d.best.assignments) if d.best is not None else {}
     else:
@@ -623,7 +640,13 @@ def _settle(d: _Draft) -> None:
             winner = get_winner(book)
             if winner is not None and unit_id in d.units:
                 holders.update(dict.fromkeys(d.units[unit_id].leaves, winner[0]))
-    d.assigned = complete_roots(d.tasks, holders)
+    d.assigned = {**complete_roots(d.tasks, holders), **d.assigned}
+    for unit_id, book in d.bids.items():
+        unit = d.units.get(unit_id)
+        owner = d.assigned.get(unit.leaves[0]) if unit is not None else None
+        if owner is not None:
+            for robot in [r for r in book if r != owner]:
+                del book[robot]
 
 
 def _apply_declare(d: _Draft, sender: str, p: dict[str, Any]) -> None:
@@ -649,13 +672,13 @@ def _apply_declare(d: _Draft, sender: str, p: dict[str, Any]) -> None:
         release.extend(leaves)
         load -= len(leaves)
     _release(d, release)
-    if d.best is not None:
-        # The standing allocation is re-valued under the new declaration, or shrinks.
-        try:
-            value = evaluate_proposal(d.tasks, d.declarations, d.fixed(), d.best.assignments)
-            d.best = replace(d.best, value_milli=value)
-        except InvalidTransaction:
-            _reduce_best(d, {leaf for leaf, r in d.best.assignments.items() if r == sender})
+    # The standing allocation is re-valued under the new declaration, or shrinks: by what
+    # was released, then by the rest of the sender's work that is not assigned.
+    if d.best is not None and not _revalue(d):
+        _reduce_best(d, set(release))
+    if d.best is not None and not _revalue(d):
+        held = {x for x, r in d.best.assignments.items() if r == sender and x not in d.assigned}
+        _reduce_best(d, held)
     d.changed(problem=True)
 
 
@@ -800,7 +823,9 @@ def assemble_block(
 
 
 @dataclass(frozen=True, slots=True)
-class Proposal:
+class Sealed:
+    """A block with its one-signature certificate, the state after it, what was left out."""
+
     block: CommittedBlock
     state: ChainState
     rejected: tuple[tuple[Tx, str], ...]
@@ -808,12 +833,12 @@ class Proposal:
 
 def build_block(
     state: ChainState, candidates: Iterable[Tx], signer: Signer, *, timestamp_ms: int
-) -> Proposal:
+) -> Sealed:
     """A next block sealed by ``signer`` alone: for chains where it is the only validator
     (the in-memory log, tests). Chains with several validators decide by consensus."""
     made = assemble_block(state, candidates, signer.name, timestamp_ms=timestamp_ms)
     sealed = seal(signer, made.block)
-    return Proposal(sealed, with_commit(made.state, sealed.commit), made.rejected)
+    return Sealed(sealed, with_commit(made.state, sealed.commit), made.rejected)
 
 
 def with_commit(state: ChainState, commit: Commit) -> ChainState:

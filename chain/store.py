@@ -142,8 +142,9 @@ class SqliteStore:
 
     def delete_chain(self, local_id: str) -> None:
         with self._tx() as db:
+            # The vote log stays: a validator that joins the chain again must not sign
+            # anything it signed differently before.
             db.execute("DELETE FROM blocks WHERE local_id = ?", (local_id,))
-            db.execute("DELETE FROM wal WHERE local_id = ?", (local_id,))
             db.execute("DELETE FROM pending WHERE local_id = ?", (local_id,))
             db.execute("DELETE FROM chains WHERE local_id = ?", (local_id,))
 

@@ -125,11 +125,12 @@ def evaluate_proposal(
     value = 0
     for leaf, robot in assignments.items():
         declaration = declarations.get(robot)
+        if leaf in done:  # work done: worth what its robot says now, if it says anything
+            value += declaration.utilities.get(leaf, 0) if declaration is not None else 0
+            continue
         if declaration is None or leaf not in declaration.utilities:
             raise InvalidTransaction(f"{robot} has not declared a utility for {leaf}")
         value += declaration.utilities[leaf]
-        if leaf in done:
-            continue
         if robot in fixed.lost:
             raise InvalidTransaction(f"{robot} is lost: it takes no task")
         if robot in fixed.banned.get(leaf, frozenset()):

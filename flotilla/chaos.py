@@ -56,7 +56,16 @@ from chain.mission import mission_payloads
 from chain.model import KIND_ORGANISATION, KIND_ROBOT, CommittedBlock, Member
 from chain.node import Node
 from chain.replica import Replica
-from chain.votes import Proposal, Vote, decode_consensus, sign_proposal, sign_vote
+from chain.validators import quorum
+from chain.votes import (
+    PRECOMMIT,
+    PREVOTE,
+    Proposal,
+    Vote,
+    decode_consensus,
+    sign_proposal,
+    sign_vote,
+)
 from chain.wire import MAX_CONSENSUS_BYTES, chain_of_key
 from robotd.bidder import Bidder
 
@@ -82,6 +91,7 @@ FAULTS = (
     "disk",
     "skew",
     "equivocation",
+    "death",
 )
 
 
@@ -235,6 +245,7 @@ class Config:
     validators: tuple[str, ...]
     robots: tuple[str, ...]
     liars: tuple[str, ...]
+    dead: str | None  # a robot validator that crashes during the faults and stays down
     fault_ms: int
     plan: list[tuple[int, str, dict[str, Any]]]  # (at, kind, details)
     work: list[tuple[int, str, dict[str, Any]]]  # what the peers are asked to do meanwhile
@@ -263,6 +274,12 @@ def make_config(
     liar = (rng.choice(drawn),) if len(drawn) >= 4 and rng.random() < 0.4 else ()
     validators = drawn if validators is None else validators
     liars = liar if liars is None else liars
+    # One fault in four validators is all they bear: a liar, or one that dies for good (then
+    # the other three must decide on their own, exactly a quorum, after the healing).
+    robot_validators = [v for v in validators if v != "org"]
+    dead = None
+    if not liars and len(validators) >= 4 and rng.random() < 0.3:
+        dead = rng.choice(robot_validators)
     plan: list[tuple[int, str, dict[str, Any]]] = []
     if faults:
         peers = ["org", *robots]
@@ -300,7 +317,10 @@ def make_config(
             work.append((at, rng.choice(["done", "failed"]), {"peer": who}))
         else:
             work.append((at, "note", {"peer": who, "n": at}))
-    return Config(seed, strategy, validators, robots, liars, fault_ms, plan, work)
+    if dead is not None:
+        plan.append((rng.randint(0, fault_ms - 500), "death", {"peer": dead}))
+        plan.sort(key=lambda p: p[0])
+    return Config(seed, strategy, validators, robots, liars, dead, fault_ms, plan, work)
 
 
 def _profile(name: str) -> RobotProfile:
@@ -342,6 +362,10 @@ class World:
         self.roots: dict[int, str] = {}
         self.history: dict[str, dict[int, str]] = {}  # what each peer committed, by height
         self.votes: dict[tuple[str, int, int, str], str | None] = {}
+        self.proposals: dict[tuple[int, int, str], int] = {}  # (h, r, block) -> valid round
+        self.polkas: dict[tuple[int, int, str], set[str]] = {}  # (h, r, block) -> prevoters
+        self.locks: dict[tuple[str, int], tuple[int, str]] = {}  # (validator, h) -> its lock
+        self.q = quorum(len(config.validators))
         self.digest = hashlib.sha256()
         self.chain_id: str | None = None
         self.outcomes: Counter[str] = Counter()
@@ -407,19 +431,49 @@ class World:
     # --- invariants ----------------------------------------------------------------
 
     def _tap(self, sender: str, key: str, data: bytes) -> None:
-        if not key.endswith("/consensus") or self.peers.get(sender, Peer("", "", actor("x"))).liar:
+        """Every consensus message anyone sends. An honest validator must never sign two
+        votes for one slot; it precommits a block only after a polka for it; and once it
+        precommitted a block, it prevotes another in a later round only for a proposal
+        that shows a polka for that one no older than its lock."""
+        if not key.endswith("/consensus"):
             return
         try:
             message = decode_consensus(decode(data, max_size=MAX_CONSENSUS_BYTES))
-        except Exception:
+        except ChainError:
+            return  # the peers refuse it too
+        if isinstance(message, Proposal):
+            self.proposals.setdefault(
+                (message.height, message.round, message.block.block_hash), message.valid_round
+            )
             return
-        if isinstance(message, Vote):
-            slot = (message.validator, message.height, message.round, message.type)
-            if slot in self.votes and self.votes[slot] != message.block:
-                self.violate(
-                    f"{message.validator} (honest) signed two {message.type}s at {slot[1:3]}"
-                )
-            self.votes.setdefault(slot, message.block)
+        h, r, block = message.height, message.round, message.block
+        if message.type == PREVOTE and block is not None:
+            self.polkas.setdefault((h, r, block), set()).add(message.validator)
+        if self.peers[sender].liar:
+            return
+        who = message.validator
+        slot = (who, h, r, message.type)
+        if slot in self.votes and self.votes[slot] != block:
+            self.violate(f"{who} (honest) signed two {message.type}s at {slot[1:3]}")
+        self.votes.setdefault(slot, block)
+        if block is None:
+            return
+        if message.type == PRECOMMIT:
+            if len(self.polkas.get((h, r, block), ())) < self.q:
+                self.violate(f"{who} precommitted at {(h, r)} without a polka")
+            last = self.locks.get((who, h))
+            if last is None or last[0] < r:
+                self.locks[(who, h)] = (r, block)
+            return
+        self._check_lock(who, h, r, block)
+
+    def _check_lock(self, who: str, h: int, r: int, block: str) -> None:
+        lock = self.locks.get((who, h))
+        if lock is None or lock[1] == block or lock[0] >= r:
+            return
+        vr = self.proposals.get((h, r, block), -1)
+        if vr < lock[0] or len(self.polkas.get((h, vr, block), ())) < self.q:
+            self.violate(f"lock broken: {who}, locked at {lock}, prevoted another at {(h, r)}")
 
     def _observe(self, peer: Peer, rep: Replica, cblock: CommittedBlock, live: bool) -> None:
         self._check_block(peer, rep, cblock)
@@ -548,9 +602,12 @@ class World:
         rep = org.replicas.get(self.chain_id or "") if org else None
         return rep is not None and bool(rep.state.tasks)
 
+    def _live(self) -> list[Peer]:
+        return [p for p in self.peers.values() if p.name != self.config.dead]
+
     def _converged(self) -> bool:
         views = []
-        for peer in self.peers.values():
+        for peer in self._live():
             if peer.node is None or self.chain_id not in peer.node.replicas:
                 return False
             rep = peer.node.replicas[self.chain_id]
@@ -566,7 +623,7 @@ class World:
             return False
         # Checked once more from scratch: every peer's own state has the agreed root, and
         # every peer computes the same allocation from it.
-        for peer, s in zip(self.peers.values(), views, strict=True):
+        for peer, s in zip(self._live(), views, strict=True):
             if s.state_root != self.roots[s.height]:
                 self.violate(f"state: {peer.name}'s state is not the one its head claims")
         if len({str(compute_allocation(s)) for s in views}) != 1:
@@ -597,6 +654,8 @@ class World:
             peer = self.peers[d["peer"]]
             self.crash(peer)
             later(d["ms"], lambda: self._restart(peer), owner=None)
+        elif kind == "death":
+            self.crash(self.peers[d["peer"]])  # and it never comes back
         elif kind == "crash-on-decide":
             self.armed[d["peer"]] = d["ms"]  # crashes the moment it next decides a block
         elif kind == "freeze":
@@ -645,7 +704,7 @@ class World:
                     peer.node.submit(self.chain_id, [report])
 
     def _restart(self, peer: Peer) -> None:
-        if peer.node is None:
+        if peer.node is None and peer.name != self.config.dead:
             self.start(peer)
 
     def _cut_off(self, name: str) -> None:
@@ -675,7 +734,7 @@ class World:
             peer.store.fail_writes = False
             if peer.name in self.scheduler.frozen:
                 self._thaw(peer.name)
-            if peer.node is None:
+            if peer.node is None and peer.name != self.config.dead:
                 self.start(peer)
             if peer.bidder is not None and peer.profile is not None:
                 peer.bidder.update(max_tasks=peer.profile.max_tasks)
@@ -736,9 +795,8 @@ class _Liar:
             self.plot.twins[message.block.block_hash] = twin_block.block_hash
             self.plot.twins[twin_block.block_hash] = message.block.block_hash
             twin: Proposal | Vote = sign_proposal(
-                self.signer, message.chain_id, message.height, message.round,
-                message.valid_round, twin_block, message.pol,
-            )  # fmt: skip
+                self.signer, message.chain_id, message.height, message.round, -1, twin_block
+            )
         else:
             if message.block is not None:
                 other = self.plot.twins.get(message.block)
@@ -787,7 +845,8 @@ def describe(result: Result) -> str:
     c = result.config
     return (
         f"seed {result.seed}: {c.strategy}, validators {','.join(c.validators)}, "
-        f"liars {','.join(c.liars) or '-'}, {dict(result.faults)}, {result.blocks} blocks, "
+        f"liars {','.join(c.liars) or '-'}, dead {c.dead or '-'}, {dict(result.faults)}, "
+        f"{result.blocks} blocks, "
         f"{result.virtual_ms / 1000:.1f} s virtual, {result.steps} steps, "
         f"digest {result.digest[:16]}"
     )
@@ -811,7 +870,8 @@ class Table:
         self.blocks += result.blocks
         layout = f"{len(result.config.validators)} validators"
         liars = len(result.config.liars)
-        self.layouts[layout + (f", {liars} lying" if liars else "")] += 1
+        extra = f", {liars} lying" if liars else ", 1 dead" if result.config.dead else ""
+        self.layouts[layout + extra] += 1
         if not result.ok:
             self.failed.append(result)
 

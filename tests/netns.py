@@ -2,7 +2,8 @@
 each on two bridges in a hub namespace. ``data`` carries Zenoh between the daemons (cut
 it to partition them); ``control`` carries the tests' REST calls, and this process
 reaches it through a veth of its own, so a partitioned daemon can still be asked what it
-sees. Everything is created by the test and removed by it."""
+sees (``cut`` one off; ``split`` them in two groups that still reach each other). Everything
+is created by the test and removed by it."""
 
 from __future__ import annotations
 
@@ -41,7 +42,7 @@ class Hosts:
         run("ip", "netns", "add", hub)
         self.made.append(hub)
         run("ip", "-n", hub, "link", "set", "lo", "up")
-        for bridge in ("br0", "br1"):
+        for bridge in ("br0", "br1", "br2"):
             run("ip", "-n", hub, "link", "add", bridge, "type", "bridge")
             run("ip", "-n", hub, "link", "set", bridge, "up")
         # This process's way in: a veth from here to the control bridge.
@@ -73,6 +74,16 @@ class Hosts:
 
     def mend(self, host: str) -> None:
         run("ip", "-n", self.ns("hub"), "link", "set", self.ports[host], "up")
+
+    def split(self, side: list[str]) -> None:
+        """Partition the data network in two: ``side`` on a bridge of its own (they still
+        reach each other), the rest where they were."""
+        for host in side:
+            run("ip", "-n", self.ns("hub"), "link", "set", self.ports[host], "master", "br2")
+
+    def heal(self, side: list[str]) -> None:
+        for host in side:
+            run("ip", "-n", self.ns("hub"), "link", "set", self.ports[host], "master", "br0")
 
     def destroy(self) -> None:
         for ns in reversed(self.made):

@@ -13,6 +13,7 @@ import pytest
 
 import chain.consensus
 import chain.wal
+import flotilla.chaos
 from flotilla.chaos import Result, describe, run_seed, run_seeds
 
 SEEDS = int(os.environ.get("FLOTILLA_CHAOS_SEEDS", "300"))
@@ -32,7 +33,16 @@ def test_every_invariant_holds_under_faults() -> None:
     failed = [r for r in results if not r.ok]
     assert not failed, report(failed)
     faults = sum((r.faults for r in results), start=type(results[0].faults)())
-    for kind in ("crash", "crash-on-decide", "freeze", "partition", "loss", "disk", "equivocation"):
+    for kind in (
+        "crash",
+        "crash-on-decide",
+        "freeze",
+        "partition",
+        "loss",
+        "disk",
+        "equivocation",
+        "death",
+    ):
         assert faults[kind] > 0, f"no {kind} was injected: the simulator tests less than it says"
     outcomes = sum((r.outcomes for r in results), start=type(results[0].outcomes)())
     assert outcomes["robots lost"] > 0 and outcomes["robots back"] > 0
@@ -82,8 +92,16 @@ def test_it_finds_broken_agreement_without_the_lock(monkeypatch: pytest.MonkeyPa
 
     monkeypatch.setattr(chain.consensus, "_start_round", forget)
     monkeypatch.setattr(chain.consensus, "may_prevote", lambda locked, block, vr: True)
-    found = first_failure(range(200), lambda v: "agreement" in v, validators=FOUR, liars=("UAV2",))
-    assert found is not None, "consensus without its lock rule went unnoticed in 200 seeds"
+    # The lock invariant (an honest validator prevotes another block than the one it
+    # precommitted, with no newer polka) sees it first; with that check off, the broken
+    # agreement itself: two blocks at one height.
+    found = first_failure(
+        range(100), lambda v: "lock broken" in v, validators=FOUR, liars=("UAV2",)
+    )
+    assert found is not None, "consensus without its lock rule went unnoticed in 100 seeds"
+    monkeypatch.setattr(flotilla.chaos.World, "_check_lock", lambda self, *args: None)
+    found = first_failure(range(300), lambda v: "agreement" in v, validators=FOUR, liars=("UAV2",))
+    assert found is not None, "two blocks at one height went unnoticed in 300 seeds"
 
 
 def test_it_finds_a_validator_that_forgets_what_it_signed(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -24,6 +24,7 @@ from chain.consensus import (
     Rejected,
     ScheduleTimeout,
     Step,
+    Tick,
     TimeoutFired,
     TxsAvailable,
     may_prevote,
@@ -35,7 +36,17 @@ from chain.exceptions import InvalidTransaction
 from chain.memory import actor
 from chain.model import ChainState, Member
 from chain.rules import apply_block, apply_tx, assemble_block, genesis_state, make_genesis, sign_tx
-from chain.votes import PREVOTE, Evidence, Message, Proposal, Vote, check_evidence, sign_vote
+from chain.votes import (
+    PRECOMMIT,
+    PREVOTE,
+    Evidence,
+    Message,
+    Proposal,
+    Vote,
+    check_evidence,
+    sign_proposal,
+    sign_vote,
+)
 
 NAMES = ("org", "USV1", "UAV1", "UAV2")
 SIGNERS = {n: actor(n) for n in NAMES}
@@ -179,30 +190,102 @@ def test_the_lock_rule() -> None:
     assert may_prevote((0, "A"), "B", 1)  # a later polka for B frees it
 
 
-def test_a_locked_validator_refuses_another_block_in_a_later_round() -> None:
-    net = Net.of(NAMES)
-    proposer0 = net.machines["org"].vset.proposer(1, 0)
-    lucky = next(n for n in NAMES if n != proposer0)
+def lock_one_in_round_zero(net: Net) -> str:
+    """Round 0 where every prevote reaches one validator only: it sees the polka, locks on
+    the block and precommits it; nobody decides. Returns it (neither round 0's proposer nor
+    round 1's, so round 1's proposer, who saw no polka, proposes another block)."""
+    vset = net.machines["org"].vset
+    lucky = next(n for n in NAMES if n not in (vset.proposer(1, 0), vset.proposer(1, 1)))
     net.start()
-    # Round 0: every prevote reaches `lucky` only; it sees the polka, locks and precommits.
     net.deliver(keep=lambda to, m: isinstance(m, Proposal) or to == lucky)
-    assert net.machines[lucky].locked is not None
-    locked_block = net.machines[lucky].locked[1]  # type: ignore[index]
-    assert not net.decided
-    # Everyone times out to round 1, where a different block is proposed afresh.
+    assert net.machines[lucky].locked is not None and not net.decided
     net.inbox.clear()
     for n in NAMES:
         if net.machines[n].step == Step.PREVOTE:
-            net.fire(Step.PREVOTE, 0, [n])
-    net.inbox.clear()
+            net.fire(Step.PREVOTE, 0, [n])  # the others: no polka seen, precommit nil
+    net.deliver(keep=lambda to, m: not isinstance(m, Vote) or m.type == PRECOMMIT)
+    return lucky
+
+
+def round_one_prevote_of(net: Net, lucky: str) -> Vote:
     net.txs = note(net.chain, "something else")
     net.fire(Step.PRECOMMIT, 0)
-    proposal1 = next(m for _, m in net.inbox if isinstance(m, Proposal) and m.round == 1)
-    if proposal1.block.block_hash == locked_block:
-        pytest.skip("round 1's proposer re-proposed the locked block (it saw the polka)")
+    fresh = next(m for _, m in net.inbox if isinstance(m, Proposal) and m.round == 1)
+    assert fresh.valid_round == -1 and fresh.block.block_hash != net.machines[lucky].locked[1]  # type: ignore[index]
     net.deliver(keep=lambda to, m: isinstance(m, Proposal))
     prevote = net.machines[lucky].signed[(1, PREVOTE)]
-    assert isinstance(prevote, Vote) and prevote.block is None  # locked: nil, not the new block
+    assert isinstance(prevote, Vote)
+    return prevote
+
+
+def test_a_locked_validator_refuses_another_block_in_a_later_round() -> None:
+    net = Net.of(NAMES)
+    lucky = lock_one_in_round_zero(net)
+    assert round_one_prevote_of(net, lucky).block is None  # locked: nil, not the new block
+
+
+def test_a_restarted_validator_keeps_its_lock() -> None:
+    """Its vote log holds its precommit and the proposal it locked on: a restart forgets
+    neither (a validator that came back unlocked could help decide a second block)."""
+    net = Net.of(NAMES)
+    lucky = lock_one_in_round_zero(net)
+    locked = net.machines[lucky].locked
+    net.machines[lucky] = again = new_height(
+        net.chain, SIGNERS[lucky], records=net.persisted[lucky]
+    )
+    assert again.locked == locked and again.valid == locked
+    assert locked is not None and locked[1] in again.blocks  # it can propose it again
+    assert round_one_prevote_of(net, lucky).block is None
+
+
+def test_a_locked_validator_prevotes_its_lock_again_without_the_proof() -> None:
+    """Whoever re-proposes the block a validator is locked on gets its prevote, even if
+    the polka itself is lost to it (a restart with a log that kept only its own votes):
+    otherwise three honest validators locked on one block could wait for ever."""
+    net = Net.of(NAMES)
+    lucky = lock_one_in_round_zero(net)
+    own = [r for r in net.persisted[lucky] if getattr(r.message, "validator", lucky) == lucky]
+    machine = new_height(net.chain, SIGNERS[lucky], records=own)
+    machine, _ = step(machine, TimeoutFired(Step.PRECOMMIT, 1, 0, NOW))  # on to round 1
+    assert machine.round == 1 and machine.locked is not None
+    block = machine.blocks[machine.locked[1]]
+    proposer = SIGNERS[machine.vset.proposer(1, 1)]
+    again = sign_proposal(proposer, net.chain.chain_id, 1, 1, 0, block)  # no proof of lock
+    machine, _ = step(machine, Received(again, NOW))
+    prevote = machine.signed[(1, PREVOTE)]
+    assert isinstance(prevote, Vote) and prevote.block == block.block_hash
+
+
+def test_a_quorum_one_round_apart_still_decides() -> None:
+    """UAV2 is down for good; the other three are exactly a quorum. One precommit lost
+    leaves two of them in round 0 with 2f precommits (no timeout armed) and org in round 1:
+    re-sending the previous round's votes brings them together."""
+    net = Net.of(NAMES)
+    del net.machines["UAV2"]
+    live = ("org", "USV1", "UAV1")
+    net.start(live)
+    net.inbox = [(to, m) for to, m in net.inbox if not isinstance(m, Proposal)]
+    net.fire(Step.PROPOSE, 0, live)
+    net.deliver()
+    net.timers.clear()
+    net.fire(Step.PREVOTE, 0, live)
+    lost = lambda to, m: not (isinstance(m, Vote) and m.type == PRECOMMIT and m.validator == "org")  # noqa: E731
+    net.deliver(keep=lost)
+    assert [n for n, t in net.timers if t.step == Step.PRECOMMIT] == ["org"]
+    net.timers.clear()
+    net.fire(Step.PRECOMMIT, 0, ["org"])
+    net.fire(Step.PROPOSE, 1, ["org"])
+    assert net.machines["org"].round == 1 and net.machines["USV1"].round == 0
+    for _ in range(20):  # healed: re-sends, every message delivered, every timer rings
+        for n in live:
+            net.feed(n, Tick(NOW))
+        net.deliver()
+        due, net.timers = net.timers, []
+        for n, t in due:
+            if n not in net.decided:
+                net.feed(n, TimeoutFired(t.step, t.height, t.round, NOW))
+        net.deliver()
+    assert set(net.decided) == set(live)
 
 
 def test_a_restarted_validator_resumes_its_round_and_never_signs_twice() -> None:
@@ -265,7 +348,9 @@ BAD_VOTES = {
         sign_vote(MALLORY, PREVOTE, c, 1, 0, None), validator="UAV1"
     ),
     "not this height": lambda c: sign_vote(SIGNERS["UAV1"], PREVOTE, c, 7, 0, None),
-    "too far ahead": lambda c: sign_vote(SIGNERS["UAV1"], PREVOTE, c, 1, 10_000, None),
+    "too far ahead, and not signed": lambda c: replace(
+        sign_vote(MALLORY, PREVOTE, c, 1, 10_000, None), validator="UAV1"
+    ),
     "not this height ": lambda c: sign_vote(SIGNERS["UAV1"], PREVOTE, "other-chain", 1, 0, None),
 }
 
@@ -308,16 +393,25 @@ def test_timeouts_grow_linearly_with_the_round() -> None:
     assert t.of(Step.PRECOMMIT, 4) - t.of(Step.PRECOMMIT, 3) == 500
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=400, deadline=None)
 @given(st.data())
 def test_agreement_whatever_is_lost_or_reordered(data: st.DataObject) -> None:
-    """However the network loses, delays and reorders messages, and whichever timeouts
-    fire, no two validators decide different blocks."""
+    """However the network loses, delays and reorders messages, whichever timeouts fire
+    and whoever restarts from its vote log, no two validators decide different blocks."""
     net = Net.of(NAMES)
     txs_a, txs_b = note(net.chain, "A"), note(net.chain, "B")
     net.start()
-    for _ in range(data.draw(st.integers(5, 40))):
-        action = data.draw(st.sampled_from(["deliver", "drop", "swap", "timeout", "other"]))
+    for _ in range(data.draw(st.integers(5, 60))):
+        action = data.draw(
+            st.sampled_from(["deliver", "deliver", "drop", "swap", "timeout", "restart"])
+        )
+        if action == "restart":
+            name = data.draw(st.sampled_from(NAMES))
+            if name not in net.decided:
+                machine = new_height(net.chain, SIGNERS[name], records=net.persisted.get(name, []))
+                net.machines[name], effects = resume(machine, NOW)
+                net.run(name, effects)
+            continue
         if action == "deliver" and net.inbox:
             to, msg = net.inbox.pop(data.draw(st.integers(0, len(net.inbox) - 1)))
             net.feed(to, Received(msg, NOW))

@@ -25,6 +25,7 @@ import pytest
 import yaml
 
 from flotilla.cluster import eventually
+from tests.netns import needs_root, run
 
 ROOT = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
@@ -56,16 +57,6 @@ def test_dockerfile_installs_what_the_commands_need() -> None:
     text = (ROOT / "Dockerfile").read_text()
     for part in ("chain", "alloc", "orgd", "robotd", "flotilla", "examples", "pip install"):
         assert part in text
-
-
-needs_root = pytest.mark.skipif(
-    os.geteuid() != 0 or shutil.which("ip") is None,
-    reason="network namespaces need root and iproute2",
-)
-
-
-def run(*args: str) -> None:
-    subprocess.run(args, check=True, capture_output=True, timeout=30)
 
 
 @dataclass

@@ -186,3 +186,52 @@ def test_a_minority_behind_a_partition_neither_commits_nor_forks(
     )
     chains = [fleet.headers(n, chain_id) for n in NAMES]
     assert all(c == chains[0] for c in chains)
+
+
+@needs_root
+def test_a_partition_into_two_halves_stops_both_and_forks_neither(
+    fleet: Fleet, hosts: Hosts
+) -> None:
+    """Two validators on each side: neither side is a quorum of three. Nothing commits on
+    either side (each still talks within itself), and once the halves meet again the chain
+    goes on as one."""
+
+    def create() -> str | None:
+        r = fleet.call("org", "POST", "/chains", {"name": "halves", "validators": NAMES})
+        return None if r.status_code == 404 else str(r.json()["chain_id"])
+
+    chain_id = eventually(create, timeout=TIMEOUT, interval=0.3, what="the chain")
+    eventually(
+        lambda: all(fleet.call(n, "GET", f"/chains/{chain_id}").status_code == 200 for n in NAMES),
+        timeout=TIMEOUT,
+        what="every robot to join",
+    )
+    heights = {n: fleet.get(n, f"/chains/{chain_id}")["height"] for n in NAMES}
+    side = ["UAV1", "UAV2"]
+    hosts.split(side)
+    try:
+        time.sleep(2)  # the links across lapse (their lease is a second)
+        notes = {
+            n: fleet.call(n, "POST", f"/chains/{chain_id}/transactions", {"payload": {"kind": "note", "data": n}})
+            for n in ("org", "UAV1")
+        }  # fmt: skip
+        assert all(r.status_code == 202 for r in notes.values())
+        time.sleep(4)  # several rounds: none may commit on either side
+        for n in NAMES:
+            assert fleet.get(n, f"/chains/{chain_id}")["height"] == heights[n], f"{n} committed"
+        trying = fleet.get("org", f"/chains/{chain_id}")["consensus"]
+        assert trying["step"] != "waiting" and trying["prevotes"] == 2  # its side, short of 3
+    finally:
+        hosts.heal(side)
+    for n, r in notes.items():
+        tx = r.json()["tx_ids"][0]
+        eventually(
+            lambda n=n, tx=tx: all(
+                fleet.get(m, f"/chains/{chain_id}/transactions/{tx}")["status"] == "committed"
+                for m in NAMES
+            ),
+            timeout=TIMEOUT,
+            what=f"{n}'s note committed everywhere",
+        )
+    chains = [fleet.headers(n, chain_id) for n in NAMES]
+    assert all(c == chains[0] for c in chains)

@@ -125,7 +125,7 @@ def test_a_task_done_frees_capacity_for_the_next() -> None:
 
 def test_losing_a_robot_takes_a_quorum_of_the_validators_and_any_sign_of_life_clears_it() -> None:
     sim = case_study("market")
-    org, usv1 = actor("org"), actor("USV1")
+    usv1 = actor("USV1")
     state = sim.log.state
     # Make USV1 a second validator, so one report is not enough (quorum of 2 is 2).
     sim.log.post([{"kind": "validators", "validators": ["org", "USV1"]}])
@@ -149,4 +149,84 @@ def test_losing_a_robot_takes_a_quorum_of_the_validators_and_any_sign_of_life_cl
                         {"kind": "liveness", "robot": "USV1", "alive": False})  # fmt: skip
     with pytest.raises(InvalidTransaction, match="does not report on itself"):
         apply_tx(now, on_itself, now.height + 1)
-    assert org.name in now.members
+
+
+TWO = {
+    "regions": {"A": [0, 0]},
+    "roles": {"r": ["c"]},
+    "tasks": [
+        {"id": "a", "name": "n", "region": "A", "role": "r"},
+        {"id": "b", "name": "n", "region": "A", "role": "r"},
+    ],
+}
+
+
+def two_robots(strategy: str) -> tuple[Any, Any, Any]:
+    from chain.memory import MemoryLog
+
+    log = MemoryLog.new(actor("org"), strategy=strategy)
+    x, y = actor("X"), actor("Y")
+    log.share(x, y)
+    log.post(mission_payloads(TWO))
+    return log, x, y
+
+
+def all_agree(log: Any, *robots: Any) -> None:
+    basis = log.state.last_change
+    log.commit([log.tx(r, {"kind": "agree", "basis": basis}) for r in robots])
+
+
+def test_a_market_holder_keeps_assigned_work_whatever_it_bids_later() -> None:
+    log, x, y = two_robots("market")
+    log.commit([
+        log.tx(x, {"kind": "bid", "task": "a", "value_milli": 10, "robot": "X"}),
+        log.tx(y, {"kind": "bid", "task": "a", "value_milli": 8, "robot": "Y"}),
+    ])  # fmt: skip
+    all_agree(log, x, y)
+    assert log.state.assigned == {"a": "X"}
+    assert dict(log.state.bids["a"]) == {"X": 10}  # the losing bid is void once final
+    log.commit([log.tx(x, {"kind": "bid", "task": "a", "value_milli": 1, "robot": "X"})])
+    assert get_provisional(log.state)["a"] == "X"
+    late = log.tx(y, {"kind": "done", "task": "a", "robot": "Y"})
+    with pytest.raises(InvalidTransaction, match="Y does not hold a"):
+        apply_tx(log.state, late, log.state.height + 1)
+
+
+def test_a_capacity_drop_releases_only_what_no_longer_fits_and_final_keeps_the_rest() -> None:
+    log, x, y = two_robots("propose")
+    log.commit([
+        log.tx(x, {"kind": "declare", "max_tasks": 2, "utilities": {"a": 5000, "b": 4000}}),
+        log.tx(y, {"kind": "declare", "max_tasks": 2, "utilities": {"a": 1000, "b": 1000}}),
+    ])  # fmt: skip
+    log.commit([log.tx(x, {"kind": "propose", "assignments": {"a": "X", "b": "X"}})])
+    all_agree(log, x, y)
+    assert log.state.assigned == {"a": "X", "b": "X"}
+    log.commit(
+        [log.tx(x, {"kind": "declare", "max_tasks": 1, "utilities": {"a": 5000, "b": 4000}})]
+    )
+    state = log.state
+    assert state.assigned == {"a": "X"}  # b was worth less to X: released
+    assert state.best is not None and dict(state.best.assignments) == {"a": "X"}
+    all_agree(log, x, y)
+    assert log.state.assigned == {"a": "X"}  # a later final does not wipe it
+
+
+def test_work_done_by_a_robot_that_can_no_longer_declare_it_blocks_no_proposal() -> None:
+    log, x, y = two_robots("propose")
+    log.commit([
+        log.tx(x, {"kind": "declare", "max_tasks": 2, "utilities": {"a": 5000, "b": 5000}}),
+        log.tx(y, {"kind": "declare", "max_tasks": 2, "utilities": {"a": 1000, "b": 1000}}),
+    ])  # fmt: skip
+    log.commit([log.tx(x, {"kind": "propose", "assignments": {"a": "X", "b": "X"}})])
+    log.commit([log.tx(x, {"kind": "done", "task": "a", "robot": "X"})])
+    log.commit([log.tx(x, {"kind": "declare", "max_tasks": 2, "utilities": {"b": 5000}})])
+    state = log.state
+    assert state.best is not None and dict(state.best.assignments) == {"a": "X", "b": "X"}
+    from alloc.problem import fixed_of
+    from chain.structure import evaluate_proposal
+
+    # a stays with X, worth nothing now; any allocation of b around it is valid
+    assert (
+        evaluate_proposal(state.tasks, state.declarations, fixed_of(state), {"a": "X", "b": "Y"})
+        == 1000
+    )

@@ -61,8 +61,8 @@ def test_the_vote_log_keeps_order_per_height_and_prunes(store: BlockStore) -> No
     store.prune_wal("c1", 6)
     assert store.wal("c1", 5) == [] and store.wal("c1", 6) == [b"d"]
     assert store.wal("c2", 5) == [b"other chain"]
-    store.delete_chain("c2")
-    assert store.wal("c2", 5) == []
+    store.delete_chain("c2")  # a validator that joins again must know what it signed
+    assert store.wal("c2", 5) == [b"other chain"]
 
 
 def test_sqlite_survives_reopening_and_is_private(tmp_path: Path) -> None:
