@@ -155,16 +155,18 @@ def test_organisation_killed_mid_auction_with_a_validator_frozen_then_back(
     chain_id = new_chain(fleet, robots, validators=FOUR, strategy="market")
     org = fleet.client("org")
     assert json_of(org.get(f"/chains/{chain_id}"))["validators"] == FOUR
-    json_of(org.post(f"/chains/{chain_id}/mission", json=CASE_STUDY_MISSION))
-    eventually(
-        lambda: json_of(httpx.get(f"{fleet.daemons['USV1'].url}/chains/{chain_id}"))["tasks"],
-        timeout=TIMEOUT,
-        what="the mission on USV1",
-    )
     uav2 = fleet.daemons["UAV2"]
     assert uav2.proc is not None
+    # Frozen before the mission, so it cannot have bid and agreed already (a race that let
+    # the allocation become final with UAV2 still in it): org, USV1 and UAV1 are a quorum.
     os.kill(uav2.proc.pid, signal.SIGSTOP)
     try:
+        json_of(org.post(f"/chains/{chain_id}/mission", json=CASE_STUDY_MISSION))
+        eventually(
+            lambda: json_of(httpx.get(f"{fleet.daemons['USV1'].url}/chains/{chain_id}"))["tasks"],
+            timeout=TIMEOUT,
+            what="the mission on USV1",
+        )
         fleet.daemons["org"].kill()
         stuck = only(fleet, ["USV1", "UAV1"])
         before = {
