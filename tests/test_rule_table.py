@@ -1,0 +1,583 @@
+"""Every chain rule, table-driven: for each rule of each payload kind, of the transaction
+envelope and of each block field, the valid case and the smallest invalid one, both
+checked through ``apply_block`` (the path every peer trusts a block by), not only
+through gossip admission.
+
+A valid case is committed by the in-memory log (``assemble_block`` then ``apply_block``
+with every validator's precommit) and its effect is checked. An invalid case is put in a
+block by a faulty proposer, who signs whatever it likes: the block carries the offending
+transaction and every validator's precommit, and ``apply_block`` must refuse it with the
+rule's reason and leave the state as it was.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Any
+
+import pytest
+
+from chain.crypto import Signer
+from chain.exceptions import InvalidBlock, InvalidTransaction
+from chain.memory import actor
+from chain.model import KIND_ROBOT, Block, ChainState, CommittedBlock, Member, Tx
+from chain.payloads import MAX_NOTE_BYTES
+from chain.rules import (
+    MAX_TXS_PER_BLOCK,
+    apply_block,
+    assemble_block,
+    compute_tx_root,
+    genesis_state,
+    make_genesis,
+    sign_tx,
+)
+from chain.terms import parse_term
+from chain.validators import get_proposer
+from chain.votes import PRECOMMIT, PREVOTE, Evidence, make_commit, sign_vote
+from tests.scenario import ORG, UAV1, UAV2, USV1, Scenario, case_study
+
+UAV3 = actor("UAV3")
+FOUR = ("org", "USV1", "UAV1", "UAV2")
+
+
+def member(signer: Signer) -> dict[str, str]:
+    return {"name": signer.name, "key": signer.public_key, "kind": KIND_ROBOT}
+
+
+def bid(robot: Signer, task: str, value: int = 5000) -> dict[str, Any]:
+    return {"kind": "bid", "task": task, "value_milli": value, "robot": robot.name}
+
+
+def leaf(kind: str, robot: Signer, task: str) -> dict[str, Any]:
+    return {"kind": kind, "task": task, "robot": robot.name}
+
+
+def at(tid: str, region: str = "regionA", role: str = "mapper") -> dict[str, Any]:
+    return {"id": tid, "name": "x", "type": "AT", "region": region, "role": role,
+            "reward_milli": 1000}  # fmt: skip
+
+
+def tree(tid: str, type_: str, *subtasks: dict[str, Any]) -> dict[str, Any]:
+    return {"id": tid, "name": "x", "type": type_, "subtasks": list(subtasks)}
+
+
+# --- the chains a case starts from ---------------------------------------------------
+
+
+def shared() -> Scenario:
+    sc = Scenario.new()
+    sc.share(USV1, UAV1, UAV2)
+    return sc
+
+
+def market() -> Scenario:
+    return case_study()
+
+
+def propose() -> Scenario:
+    return case_study(strategy="propose")
+
+
+def with_bids() -> Scenario:
+    """The case study's market with USV1 on t1 and UAV1 on t2."""
+    sc = case_study()
+    sc.commit([sc.tx(USV1, bid(USV1, "t1")), sc.tx(UAV1, bid(UAV1, "t2"))])
+    return sc
+
+
+def all_but_uav2_agreed() -> Scenario:
+    sc = case_study()
+    sc.commit([sc.tx(USV1, bid(USV1, "t1")), sc.tx(UAV1, bid(UAV1, "t2")),
+               sc.tx(UAV2, bid(UAV2, "t3"))])  # fmt: skip
+    basis = sc.state.last_change
+    sc.commit([sc.tx(r, {"kind": "agree", "basis": basis}) for r in (USV1, UAV1)])
+    return sc
+
+
+def with_t1_done() -> Scenario:
+    sc = with_bids()
+    sc.commit([sc.tx(USV1, leaf("done", USV1, "t1"))])
+    return sc
+
+
+def settled() -> Scenario:
+    """The case study's market, final: t1 USV1, t2 UAV1, t3 UAV2, all assigned."""
+    sc = case_study()
+    sc.commit([sc.tx(USV1, bid(USV1, "t1")), sc.tx(UAV1, bid(UAV1, "t2")),
+               sc.tx(UAV2, bid(UAV2, "t3"))])  # fmt: skip
+    basis = sc.state.last_change
+    sc.commit([sc.tx(r, {"kind": "agree", "basis": basis}) for r in (USV1, UAV1, UAV2)])
+    assert sc.state.assigned == {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}
+    return sc
+
+
+def with_t2_failed() -> Scenario:
+    sc = with_bids()
+    sc.commit([sc.tx(UAV1, leaf("failed", UAV1, "t2"))])
+    return sc
+
+
+def with_ds() -> Scenario:
+    """The market with a DS task t4 of two leaves (one bid buys both)."""
+    sc = case_study()
+    sc.commit([sc.tx(ORG, {"kind": "task", "task": tree("t4", "DS", at("t4.1"), at("t4.2"))})])
+    return sc
+
+
+def validators_four() -> Scenario:
+    """A market chain whose validators are org and the three robots (members at genesis)."""
+    members = tuple(Member(s.name, s.public_key, KIND_ROBOT) for s in (USV1, UAV1, UAV2))
+    genesis = make_genesis(
+        ORG, "four", created_ms=1_000, nonce="04", strategy="market",
+        validators=FOUR, members=members,
+    )  # fmt: skip
+    sc = Scenario(ORG, genesis, genesis_state(genesis))
+    sc.share(UAV3)
+    sc.post_terms(["region(regionA, [0, 0])", "role(mapper, [fly, camera])"])
+    sc.post_terms(["task(t2, takeImage, regionA, mapper)"])
+    return sc
+
+
+def with_one_suspicion() -> Scenario:
+    sc = validators_four()
+    sc.commit([sc.tx(USV1, {"kind": "liveness", "robot": "UAV3", "alive": False})])
+    return sc
+
+
+def with_two_suspicions() -> Scenario:
+    sc = with_one_suspicion()
+    sc.commit([sc.tx(UAV1, {"kind": "liveness", "robot": "UAV3", "alive": False})])
+    return sc
+
+
+def double_vote(signer: Signer, chain_id: str, height: int = 1) -> list[Any]:
+    a = sign_vote(signer, PREVOTE, chain_id, height, 0, "aa" * 32)
+    b = sign_vote(signer, PREVOTE, chain_id, height, 0, "bb" * 32)
+    return Evidence.of(a, b).to_json()
+
+
+# --- the table -------------------------------------------------------------------------
+
+Make = Callable[[Scenario], list[Tx]]
+Check = Callable[[ChainState], bool]
+
+
+@dataclass(frozen=True)
+class Case:
+    name: str
+    start: Callable[[], Scenario]
+    make: Make
+    reason: str | None = None  # None: valid
+    check: Check | None = None  # what a valid case must have done
+
+    def __str__(self) -> str:
+        return self.name
+
+
+def one(signer: Signer, payload: dict[str, Any]) -> Make:
+    """The next transaction of ``signer`` with ``payload``."""
+    return lambda sc: [sc.tx(signer, payload)]
+
+
+def raw(signer: Signer, seq: int, payload: dict[str, Any], chain_id: str | None = None) -> Make:
+    """A transaction with the given sequence number (and chain id)."""
+    return lambda sc: [sign_tx(signer, chain_id or sc.state.chain_id, seq, payload)]
+
+
+def some(*makes: Make) -> Make:
+    return lambda sc: [tx for make in makes for tx in make(sc)]
+
+
+NOTE = {"kind": "note", "data": 1}
+T4 = {"kind": "task", "task": at("t4")}
+
+
+CASES = [
+    # The envelope: chain, sender, signature, sequence, who may post what.
+    Case("envelope: a member's next transaction", market, one(USV1, NOTE),
+         check=lambda s: s.seqs["USV1"] == 1),
+    Case("envelope: signed for another chain", market, raw(USV1, 1, NOTE, "other-1"),
+         "wrong chain id"),
+    Case("envelope: from a stranger", market, one(actor("mallory"), NOTE),
+         "transaction from non-member mallory"),
+    Case("envelope: signed by another key", market,
+         lambda sc: [replace(sc.tx(USV1, NOTE), signature=sign_tx(UAV1, sc.state.chain_id, 1, NOTE).signature)],
+         "signature"),
+    Case("envelope: the first seq is 1", market, raw(USV1, 0, NOTE), "seq 0 from USV1, expected 1"),
+    Case("envelope: a replayed seq", with_bids, raw(USV1, 1, NOTE), "seq 1 from USV1, expected 2"),
+    Case("envelope: a gap in seqs", with_bids, raw(USV1, 3, NOTE), "seq 3 from USV1, expected 2"),
+    Case("envelope: seqs in order within a block", market, some(raw(USV1, 1, NOTE), raw(USV1, 2, NOTE)),
+         check=lambda s: s.seqs["USV1"] == 2),
+    Case("envelope: one seq twice in a block", market, some(raw(USV1, 1, NOTE), raw(USV1, 1, {**NOTE, "data": 2})),
+         "seq 1 from USV1, expected 2"),
+    Case("envelope: organisation kinds from a robot", market,
+         one(USV1, parse_term("region(regionC, [1, 1])")), "only the organisation org may post region"),
+    Case("envelope: robot kinds from the organisation", market, one(ORG, bid(ORG, "t1")),
+         "only robots may post bid"),
+    Case("envelope: a robot bids only as itself", market, one(UAV1, bid(USV1, "t1")),
+         "UAV1 may bid only as itself"),
+    Case("envelope: market kinds on a propose chain", propose, one(USV1, bid(USV1, "t1")),
+         "bid belongs to the market strategy"),
+    Case("envelope: propose kinds on a market chain", market,
+         one(USV1, {"kind": "declare", "max_tasks": 1, "utilities": {}}),
+         "declare belongs to the propose strategy"),
+    Case("envelope: validator kinds from a non-validator", market,
+         one(USV1, {"kind": "liveness", "robot": "UAV1", "alive": False}),
+         "only validators may post liveness"),
+    Case("envelope: an unknown kind", market, one(USV1, {"kind": "mint", "amount": 1}),
+         "unknown payload kind 'mint'"),
+    Case("envelope: a missing field", market, one(USV1, {"kind": "bid", "task": "t1", "robot": "USV1"}),
+         r"missing \['value_milli'\]"),
+    Case("envelope: an extra field", market, one(USV1, {**NOTE, "x": 1}), r"unexpected \['x'\]"),
+    # share
+    Case("share: a new robot", market, one(ORG, {"kind": "share", "members": [member(UAV3)]}),
+         check=lambda s: s.members["UAV3"].key == UAV3.public_key),
+    Case("share: a member again", market, one(ORG, {"kind": "share", "members": [member(USV1)]}),
+         "USV1 is already a member"),
+    Case("share: one name twice", market,
+         one(ORG, {"kind": "share", "members": [member(UAV3), member(UAV3)]}), "lists a member twice"),
+    Case("share: nobody", market, one(ORG, {"kind": "share", "members": []}), "non-empty list"),
+    Case("share: not a robot", market,
+         one(ORG, {"kind": "share", "members": [{**member(UAV3), "kind": "organisation"}]}),
+         "'UAV3' malformed"),
+    Case("share: a bad key", market,
+         one(ORG, {"kind": "share", "members": [{**member(UAV3), "key": "00"}]}), "'UAV3' malformed"),
+    # region
+    Case("region: a new one", market, one(ORG, parse_term("region(regionC, [1, 2])")),
+         check=lambda s: s.regions["regionC"] == (1000, 2000)),
+    Case("region: defined twice", market, one(ORG, parse_term("region(regionA, [1, 2])")),
+         "region regionA already defined"),
+    Case("region: one coordinate", market,
+         one(ORG, {"kind": "region", "name": "r", "position_milli": [1]}), r"\[x, y\] integers"),
+    Case("region: a bad name", market,
+         one(ORG, {"kind": "region", "name": "a b", "position_milli": [1, 2]}), "not a valid id"),
+    # role
+    Case("role: a new one", market, one(ORG, parse_term("role(pilot, [fly])")),
+         check=lambda s: s.roles["pilot"] == ("fly",)),
+    Case("role: defined twice", market, one(ORG, parse_term("role(mapper, [fly])")),
+         "role mapper already defined"),
+    Case("role: a capability twice", market,
+         one(ORG, {"kind": "role", "name": "r", "capabilities": ["fly", "fly"]}), "capability twice"),
+    Case("role: no capability", market,
+         one(ORG, {"kind": "role", "name": "r", "capabilities": []}), "non-empty list"),
+    # task
+    Case("task: a new one", market, one(ORG, T4), check=lambda s: "t4" in s.units),
+    Case("task: an id taken", market, one(ORG, {"kind": "task", "task": at("t1")}),
+         "task id t1 is already used in this chain"),
+    Case("task: an id taken by a subtask", with_ds, one(ORG, {"kind": "task", "task": at("t4.2")}),
+         "task id t4.2 is already used"),
+    Case("task: an unknown role", market, one(ORG, {"kind": "task", "task": at("t4", role="pilot")}),
+         "task t4: unknown role pilot"),
+    Case("task: an unknown region", market, one(ORG, {"kind": "task", "task": at("t4", region="regionZ")}),
+         "task t4: unknown region regionZ"),
+    Case("task: one id twice in a tree", market,
+         one(ORG, {"kind": "task", "task": tree("t4", "CN", at("t5"), at("t5"))}), "'t5' appears twice"),
+    Case("task: a DS holding a CN", market,
+         one(ORG, {"kind": "task", "task": tree("t4", "DS", tree("t5", "CN", at("t6")))}),
+         "DS task's subtasks must be AT or DS"),
+    Case("task: a compound without subtasks", market, one(ORG, {"kind": "task", "task": tree("t4", "CN")}),
+         "at least one subtask"),
+    # bid
+    Case("bid: an open unit", market, one(USV1, bid(USV1, "t1")),
+         check=lambda s: s.bids["t1"] == {"USV1": 5000}),
+    Case("bid: a bundle", with_ds, one(UAV1, bid(UAV1, "t4")), check=lambda s: s.bids["t4"] == {"UAV1": 5000}),
+    Case("bid: no such task", market, one(USV1, bid(USV1, "t9")), "t9 is not a task one robot can bid for$"),
+    Case("bid: a leaf inside a DS", with_ds, one(UAV1, bid(UAV1, "t4.1")), "bid for the DS task that contains it"),
+    Case("bid: the smallest value", market, one(USV1, bid(USV1, "t1", 1)), check=lambda s: s.bids["t1"] == {"USV1": 1}),
+    Case("bid: nothing", market, one(USV1, bid(USV1, "t1", 0)), "positive integer"),
+    Case("bid: a done task", with_t1_done, one(UAV1, bid(UAV1, "t1")), "task t1 is already done"),
+    Case("bid: work assigned to another", settled, one(UAV2, bid(UAV2, "t2", 9000)), "t2 is assigned to UAV1"),
+    Case("bid: one's own assigned work", settled, one(UAV1, bid(UAV1, "t2", 9000)),
+         check=lambda s: s.bids["t2"] == {"UAV1": 9000}),
+    Case("bid: a task one failed", with_t2_failed, one(UAV1, bid(UAV1, "t2")), "UAV1 failed t2: it is not given it again"),
+    Case("bid: a task another failed", with_t2_failed, one(UAV2, bid(UAV2, "t2")),
+         check=lambda s: s.bids["t2"] == {"UAV2": 5000}),
+    # withdraw
+    Case("withdraw: one's bid", with_bids, one(USV1, leaf("withdraw", USV1, "t1")),
+         check=lambda s: "USV1" not in s.bids.get("t1", {})),
+    Case("withdraw: no bid", with_bids, one(UAV2, leaf("withdraw", UAV2, "t1")), "UAV2 has no bid on t1 to withdraw"),
+    Case("withdraw: assigned work goes back", settled, one(UAV1, leaf("withdraw", UAV1, "t2")),
+         check=lambda s: "t2" not in s.assigned and s.assigned["t1"] == "USV1"),
+    # agree
+    Case("agree: on the last change", with_bids, lambda sc: [sc.tx(USV1, {"kind": "agree", "basis": sc.state.last_change})],
+         check=lambda s: s.agreed == {"USV1"}),
+    Case("agree: on a stale change counts for nothing", with_bids,
+         lambda sc: [sc.tx(USV1, {"kind": "agree", "basis": sc.state.last_change - 1})],
+         check=lambda s: s.agreed == frozenset() and s.seqs["USV1"] == 2),
+    Case("agree: on the block itself (basis = its height)", with_bids,
+         lambda sc: [sc.tx(USV1, {"kind": "agree", "basis": sc.state.height + 1})],
+         check=lambda s: s.agreed == frozenset()),
+    Case("agree: on a block to come", with_bids,
+         lambda sc: [sc.tx(USV1, {"kind": "agree", "basis": sc.state.height + 2})], "is in the future"),
+    Case("agree: a negative basis", market, one(USV1, {"kind": "agree", "basis": -1}), "non-negative height"),
+    Case("agree: the last robot's makes it final", all_but_uav2_agreed,
+         lambda sc: [sc.tx(UAV2, {"kind": "agree", "basis": sc.state.last_change})],
+         check=lambda s: s.assigned == {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}),
+    Case("agree: the last robot's on a stale change does not", all_but_uav2_agreed,
+         lambda sc: [sc.tx(UAV2, {"kind": "agree", "basis": sc.state.last_change - 1})],
+         check=lambda s: s.assigned == {} and s.agreed == {"USV1", "UAV1"}),
+    # done
+    Case("done: by the holder", with_bids, one(USV1, leaf("done", USV1, "t1")), check=lambda s: s.done == {"t1": "USV1"}),
+    Case("done: by another", with_bids, one(UAV1, leaf("done", UAV1, "t1")), "UAV1 does not hold t1"),
+    Case("done: twice", with_t1_done, one(USV1, leaf("done", USV1, "t1")), "task t1 is already done"),
+    Case("done: no such leaf", with_bids, one(USV1, leaf("done", USV1, "t9")), "no atomic task t9 in this chain"),
+    Case("done: assigned work", settled, one(UAV2, leaf("done", UAV2, "t3")), check=lambda s: s.done == {"t3": "UAV2"}),
+    # failed
+    Case("failed: by the holder", with_bids, one(UAV1, leaf("failed", UAV1, "t2")),
+         check=lambda s: s.failed == {"t2": frozenset({"UAV1"})} and "UAV1" not in s.bids.get("t2", {})),
+    Case("failed: by another", with_bids, one(UAV2, leaf("failed", UAV2, "t2")), "UAV2 does not hold t2"),
+    Case("failed: a done task", with_t1_done, one(USV1, leaf("failed", USV1, "t1")), "task t1 is already done"),
+    Case("failed: assigned work goes back", settled, one(UAV1, leaf("failed", UAV1, "t2")),
+         check=lambda s: "t2" not in s.assigned and s.failed["t2"] == {"UAV1"}),
+    # declare, propose
+    Case("declare: utilities for known leaves", propose,
+         one(USV1, {"kind": "declare", "max_tasks": 1, "utilities": {"t1": 5000}}),
+         check=lambda s: s.declarations["USV1"].utilities == {"t1": 5000}),
+    Case("declare: an unknown leaf", propose,
+         one(USV1, {"kind": "declare", "max_tasks": 1, "utilities": {"t9": 5000}}),
+         "declared utility for unknown task t9"),
+    Case("declare: a negative capacity", propose,
+         one(USV1, {"kind": "declare", "max_tasks": -1, "utilities": {}}), "max_tasks must be an integer"),
+    Case("propose: better than nothing", propose,
+         some(one(USV1, {"kind": "declare", "max_tasks": 1, "utilities": {"t1": 5000}}),
+              one(USV1, {"kind": "propose", "assignments": {"t1": "USV1"}})),
+         check=lambda s: s.best is not None and s.best.value_milli == 5000),
+    Case("propose: worth nothing", propose, one(USV1, {"kind": "propose", "assignments": {}}),
+         "proposal worth 0 does not beat the standing allocation worth 0"),
+    Case("propose: no better than the standing one", propose,
+         some(one(USV1, {"kind": "declare", "max_tasks": 1, "utilities": {"t1": 5000}}),
+              one(USV1, {"kind": "propose", "assignments": {"t1": "USV1"}}),
+              one(UAV1, {"kind": "propose", "assignments": {"t1": "USV1"}})),
+         "worth 5000 does not beat the standing allocation worth 5000"),
+    # note
+    Case("note: the largest", market, one(USV1, {"kind": "note", "data": "x" * (MAX_NOTE_BYTES - 2)}),
+         check=lambda s: s.seqs["USV1"] == 1),
+    Case("note: one byte too large", market, one(USV1, {"kind": "note", "data": "x" * (MAX_NOTE_BYTES - 1)}),
+         "exceeds"),
+    # validators
+    Case("validators: members", shared, one(ORG, {"kind": "validators", "validators": ["org", "USV1"]}),
+         check=lambda s: s.pending_validators == (s.height + 2, ("org", "USV1"))),
+    Case("validators: a stranger", shared, one(ORG, {"kind": "validators", "validators": ["org", "UAV3"]}),
+         "validator UAV3 is not a member of the chain"),
+    Case("validators: a name twice", shared, one(ORG, {"kind": "validators", "validators": ["org", "org"]}),
+         "lists a name twice"),
+    Case("validators: from a robot", shared, one(USV1, {"kind": "validators", "validators": ["USV1"]}),
+         "only the organisation"),
+    # liveness
+    Case("liveness: a validator loses sight of a robot", validators_four,
+         one(USV1, {"kind": "liveness", "robot": "UAV3", "alive": False}),
+         check=lambda s: s.suspicions == {"UAV3": {"USV1"}} and s.lost == frozenset()),
+    Case("liveness: the quorum's report makes it lost", with_two_suspicions,
+         one(UAV2, {"kind": "liveness", "robot": "UAV3", "alive": False}),
+         check=lambda s: s.lost == {"UAV3"} and "UAV3" not in s.suspicions),
+    Case("liveness: the same validator twice is not a quorum", with_two_suspicions,
+         one(UAV1, {"kind": "liveness", "robot": "UAV3", "alive": False}),
+         check=lambda s: s.lost == frozenset() and s.suspicions["UAV3"] == {"USV1", "UAV1"}),
+    Case("liveness: seen again", with_one_suspicion, one(USV1, {"kind": "liveness", "robot": "UAV3", "alive": True}),
+         check=lambda s: s.suspicions.get("UAV3", frozenset()) == frozenset()),
+    Case("liveness: a sign of life clears suspicions", with_two_suspicions, one(UAV3, NOTE),
+         check=lambda s: "UAV3" not in s.suspicions and s.lost == frozenset()),
+    Case("liveness: on itself", validators_four, one(USV1, {"kind": "liveness", "robot": "USV1", "alive": False}),
+         "a validator does not report on itself"),
+    Case("liveness: on the organisation", validators_four, one(USV1, {"kind": "liveness", "robot": "org", "alive": False}),
+         "org is not a robot of this chain"),
+    Case("liveness: on a stranger", validators_four, one(USV1, {"kind": "liveness", "robot": "UAV9", "alive": False}),
+         "UAV9 is not a robot of this chain"),
+    # evidence
+    Case("evidence: a validator's double vote", validators_four,
+         lambda sc: [sc.tx(USV1, {"kind": "evidence", "votes": double_vote(UAV2, sc.state.chain_id)})],
+         check=lambda s: ("UAV2", 1, 0, PREVOTE) in s.evidence),
+    Case("evidence: from a height not reached", validators_four,
+         lambda sc: [sc.tx(USV1, {"kind": "evidence", "votes": double_vote(UAV2, sc.state.chain_id, sc.state.height + 2)})],
+         "evidence from a height not reached yet"),
+    Case("evidence: against a stranger", validators_four,
+         lambda sc: [sc.tx(USV1, {"kind": "evidence", "votes": double_vote(actor("mallory"), sc.state.chain_id)})],
+         "evidence against mallory, not a member"),
+    Case("evidence: of another chain", validators_four,
+         lambda sc: [sc.tx(USV1, {"kind": "evidence", "votes": double_vote(UAV2, "other-1")})],
+         "not one validator's on this chain"),
+    Case("evidence: two votes that agree", validators_four,
+         lambda sc: [sc.tx(USV1, {"kind": "evidence", "votes": [sign_vote(UAV2, PREVOTE, sc.state.chain_id, 1, 0, "aa" * 32).to_json()] * 2})],
+         "do not conflict"),
+]  # fmt: skip
+
+
+def forge(sc: Scenario, txs: list[Tx]) -> CommittedBlock:
+    """The next block as a faulty proposer makes it: ``txs`` unchecked, a consistent
+    header (but for the state root: the transactions must be caught first) and every
+    validator's precommit."""
+    state = sc.state
+    proposer = get_proposer(state.validators, state.height + 1, 0)
+    empty = assemble_block(state, [], proposer, timestamp_ms=sc.clock + 10).block
+    header = replace(empty.header, tx_root=compute_tx_root(txs))
+    return certify(state, replace(empty, header=header, txs=tuple(txs)))
+
+
+def certify(
+    state: ChainState, block: Block, signers: tuple[str, ...] | None = None
+) -> CommittedBlock:
+    h = block.header
+    votes = [
+        sign_vote(actor(v), PRECOMMIT, h.chain_id, h.height, h.round, block.block_hash)
+        for v in (signers if signers is not None else state.validators)
+    ]
+    return CommittedBlock(block, make_commit(votes))
+
+
+@pytest.mark.parametrize("case", CASES, ids=str)
+def test_every_rule_through_apply_block(case: Case) -> None:
+    sc = case.start()
+    txs = case.make(sc)
+    if case.reason is None:
+        sc.commit(txs)  # strict: a transaction the rules leave out fails the test
+        assert case.check is not None
+        assert case.check(sc.state), case.name
+        return
+    before, snapshot = sc.state, sc.state.to_json()
+    with pytest.raises(InvalidBlock, match=case.reason):
+        apply_block(before, forge(sc, txs))
+    assert before.to_json() == snapshot
+
+
+def test_the_rows_name_every_payload_kind() -> None:
+    """A kind added without its rows here fails this."""
+    from chain.payloads import KINDS
+
+    named = {c.name.split(":")[0] for c in CASES}
+    assert named >= KINDS, sorted(KINDS - named)
+
+
+# --- block fields -------------------------------------------------------------------
+
+
+def _block(sc: Scenario, **header: Any) -> Block:
+    state = sc.state
+    proposer = get_proposer(state.validators, state.height + 1, 0)
+    made = assemble_block(state, [sc.tx(USV1, NOTE)], proposer, timestamp_ms=sc.clock + 10)
+    return replace(made.block, header=replace(made.block.header, **header))
+
+
+BlockEdit = Callable[[Scenario, Block], Block]
+
+
+def _header(**fields: Any) -> BlockEdit:
+    return lambda sc, b: replace(b, header=replace(b.header, **fields))
+
+
+BLOCK_CASES: list[tuple[str, BlockEdit, str]] = [
+    ("version", _header(version=1), "wrong version or chain id"),
+    ("chain id", _header(chain_id="other-1"), "wrong version or chain id"),
+    ("height skips one", lambda sc, b: replace(b, header=replace(b.header, height=sc.state.height + 2)), "does not follow"),
+    ("height repeats the head", lambda sc, b: replace(b, header=replace(b.header, height=sc.state.height)), "does not follow"),
+    ("parent", _header(parent="ab" * 32), "parent hash does not match the head"),
+    ("timestamp equal to the parent's", lambda sc, b: replace(b, header=replace(b.header, timestamp_ms=sc.state.head_timestamp_ms)),
+     "timestamp not after the parent's"),
+    ("proposer", _header(proposer="USV1"), "USV1 is not the proposer"),
+    ("validators hash", _header(validators_hash="00" * 32), "validators hash mismatch"),
+    ("transaction root", _header(tx_root="00" * 32), "transaction root mismatch"),
+    ("state root", _header(state_root="00" * 32), "state root mismatch"),
+    ("parent certificate missing", lambda sc, b: replace(b, last_commit=None), "does not carry its parent's certificate"),
+    ("parent certificate for another block",
+     lambda sc, b: replace(b, last_commit=replace(b.last_commit, block_hash="ab" * 32)), "does not carry its parent's certificate"),
+    ("parent certificate hash", _header(parent_commit="00" * 32), "parent commit does not match"),
+]  # fmt: skip
+
+
+def test_the_honest_block_applies() -> None:
+    """The counterpart of every row below: the same block, unaltered, is accepted."""
+    sc = market()
+    block = _block(sc)
+    after = apply_block(sc.state, certify(sc.state, block))
+    assert after.height == sc.state.height + 1 and after.seqs["USV1"] == 1
+
+
+@pytest.mark.parametrize(("field", "edit", "reason"), BLOCK_CASES, ids=[c[0] for c in BLOCK_CASES])
+def test_every_block_field_through_apply_block(field: str, edit: BlockEdit, reason: str) -> None:
+    sc = market()
+    before, snapshot = sc.state, sc.state.to_json()
+    with pytest.raises(InvalidBlock, match=reason):
+        apply_block(before, certify(before, edit(sc, _block(sc))))
+    assert before.to_json() == snapshot
+
+
+def test_a_genesis_block_cannot_follow_the_head() -> None:
+    sc = market()
+    with pytest.raises(InvalidBlock, match="a genesis block can only start a chain"):
+        apply_block(sc.state, sc.genesis)
+
+
+def test_transactions_per_block_up_to_the_limit() -> None:
+    sc = market()
+    chain_id = sc.state.chain_id
+    txs = [sign_tx(USV1, chain_id, i + 1, NOTE) for i in range(MAX_TXS_PER_BLOCK + 1)]
+    before = sc.state
+    with pytest.raises(InvalidBlock, match="too many transactions"):
+        apply_block(before, forge(sc, txs))
+    full = sc.commit(txs[:MAX_TXS_PER_BLOCK])
+    assert len(full.block.txs) == MAX_TXS_PER_BLOCK
+    assert sc.state.seqs["USV1"] == MAX_TXS_PER_BLOCK
+
+
+# --- certificates: who signs, how many ------------------------------------------------
+
+
+def test_a_quorum_of_four_is_three_precommits() -> None:
+    sc = validators_four()
+    block = _block(sc)
+    after = apply_block(sc.state, certify(sc.state, block, ("org", "USV1", "UAV1")))
+    assert after.height == sc.state.height + 1
+    with pytest.raises(InvalidBlock, match="2 votes, quorum is 3"):
+        apply_block(sc.state, certify(sc.state, block, ("org", "USV1")))
+    with pytest.raises(InvalidBlock, match="UAV3 is not a validator"):
+        apply_block(sc.state, certify(sc.state, block, ("org", "USV1", "UAV3")))
+
+
+def test_a_certificate_for_another_block_or_an_earlier_round() -> None:
+    sc = market()
+    block = _block(sc)
+    other = _block(sc, timestamp_ms=sc.clock + 99)
+    wrong = CommittedBlock(block, certify(sc.state, other).commit)
+    with pytest.raises(InvalidBlock, match="commit certificate is for another block"):
+        apply_block(sc.state, wrong)
+    later = replace(block, header=replace(block.header, round=1))
+    h = later.header
+    early = make_commit([sign_vote(ORG, PRECOMMIT, h.chain_id, h.height, 0, later.block_hash)])
+    with pytest.raises(InvalidBlock, match="commit round comes before the block's"):
+        apply_block(sc.state, CommittedBlock(later, early))
+    forged = replace(certify(sc.state, block).commit, signatures={"org": "11" * 64})
+    with pytest.raises(InvalidBlock, match="bad vote signature from org"):
+        apply_block(sc.state, CommittedBlock(block, forged))
+
+
+# --- the genesis ----------------------------------------------------------------------
+
+GENESIS_CASES: list[tuple[str, dict[str, Any], str]] = [
+    ("a member twice", {"members": (Member("USV1", USV1.public_key, KIND_ROBOT),) * 2},
+     "names a member twice"),
+    ("a validator twice", {"validators": ("org", "org")}, "names a validator twice"),
+    ("a validator not a member", {"validators": ("org", "USV1")}, "validator USV1 is not a member"),
+    ("a member without a robot's kind", {"members": (Member("USV1", USV1.public_key, "organisation"),)},
+     "genesis member USV1 must be a robot"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("what", "fields", "reason"), GENESIS_CASES, ids=[c[0] for c in GENESIS_CASES]
+)
+def test_genesis_rules(what: str, fields: dict[str, Any], reason: str) -> None:
+    with pytest.raises(InvalidTransaction, match=reason):
+        make_genesis(ORG, "g", created_ms=1, nonce="00", **fields)
+
+
+def test_the_genesis_creator_is_an_organisation() -> None:
+    good = make_genesis(ORG, "g", created_ms=1, nonce="00", validators=("org", "USV1"),
+                        members=(Member("USV1", USV1.public_key, KIND_ROBOT),))  # fmt: skip
+    assert genesis_state(good).validators == ("org", "USV1")
+    info = good.block.genesis
+    assert info is not None
+    robot_made = replace(info, creator=replace(info.creator, kind=KIND_ROBOT))
+    from chain.rules import validate_genesis_info
+
+    with pytest.raises(InvalidTransaction, match="the creator of a chain is an organisation"):
+        validate_genesis_info(robot_made)
