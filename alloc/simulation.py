@@ -114,17 +114,24 @@ class Simulation:
             if block:
                 self.log.commit(block, strict=False)
 
+    def step(self) -> bool:
+        """One round: every robot sees the chain and sends what it would; False when none
+        had anything to send."""
+        batches: list[list[Tx]] = []
+        for name in sorted(self.agents):
+            event = Committed(self.log.state, in_flight=False)
+            payloads = run_agent(self.agents[name], event, self.solve)
+            if payloads:
+                batches.append([self.log.tx(self.signers[name], p) for p in payloads])
+        if not batches:
+            return False
+        self._commit(batches)
+        return True
+
     def run(self, max_rounds: int = 10_000) -> None:
         for _ in range(max_rounds):
-            batches: list[list[Tx]] = []
-            for name in sorted(self.agents):
-                event = Committed(self.log.state, in_flight=False)
-                payloads = run_agent(self.agents[name], event, self.solve)
-                if payloads:
-                    batches.append([self.log.tx(self.signers[name], p) for p in payloads])
-            if not batches:
+            if not self.step():
                 return
-            self._commit(batches)
         raise RuntimeError(f"no end after {max_rounds} rounds")
 
     def change(self, profile: RobotProfile) -> None:

@@ -45,6 +45,10 @@ class StorageError(ChainError):
     pass
 
 
+class CorruptStore(StorageError):
+    """The store holds something that does not verify: the daemon refuses to start on it."""
+
+
 class UnknownChain(ChainError):
     pass
 

@@ -37,6 +37,7 @@ from chain.engine import Engine
 from chain.exceptions import (
     ChainError,
     Conflict,
+    CorruptStore,
     EncodingError,
     InvalidBlock,
     InvalidTransaction,
@@ -146,7 +147,8 @@ class Node:
     # --- lifecycle ---------------------------------------------------------------------
 
     def load(self) -> None:
-        """Rebuild every chain from the store, verifying each block again."""
+        """Rebuild every chain from the store, verifying each block again; a chain that
+        does not verify is a ``CorruptStore`` (nothing is loaded)."""
         for local_id, meta in self.store.chains().items():
             if meta.get("invite"):
                 self.invitations.load(local_id, meta)
@@ -154,16 +156,23 @@ class Node:
             rows = self.store.blocks(local_id)
             if not rows:
                 continue
+            height, name = 0, "?"
             try:
                 genesis = decode_message(Kind.BLOCK, rows[0])
                 state = genesis_state(genesis)
+                name = state.genesis.name
                 rep = Replica(local_id, state, [state.head_hash], signers=[(state.creator,)])
                 for row in rows[1:]:
+                    height += 1
                     cblock = decode_message(Kind.BLOCK, row)
                     self._adopt(rep, cblock, apply_block(rep.state, cblock), live=False)
             except ChainError as exc:
-                self.log.error("chain %s in the store does not verify: %s", local_id, exc)
-                continue
+                # Never serve, extend or re-sign on top of a chain that does not verify
+                # (a damaged disk, or a hand-edited file): the operator decides.
+                raise CorruptStore(
+                    f"chain {name} ({local_id}) in the store does not verify at height "
+                    f"{height}: {exc}"
+                ) from exc
             rep.perceiving = bool(meta.get("perceiving", True))
             rep.private = bool(meta.get("private", False))
             rep.source = meta.get("source")

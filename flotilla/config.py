@@ -174,7 +174,7 @@ def _from_env(env: Mapping[str, str], cls: type[DaemonConfig]) -> dict[str, Any]
         if key in _LIST_KEYS:
             out[key] = [v.strip() for v in value.split(",") if v.strip()]
         elif key == "position":
-            out[key] = [float(v) for v in value.split(",")]
+            out[key] = parse_position(value, f"FLOTILLA_{key.upper()}")
         else:
             out[key] = value
     zenoh: dict[str, Any] = {}
@@ -185,6 +185,14 @@ def _from_env(env: Mapping[str, str], cls: type[DaemonConfig]) -> dict[str, Any]
     if zenoh:
         out["zenoh"] = zenoh
     return out
+
+
+def parse_position(text: str, where: str) -> list[float]:
+    """``x,y`` as two numbers, or a ``ConfigError`` naming ``where`` it came from."""
+    try:
+        return [float(v) for v in text.split(",")]
+    except ValueError:
+        raise ConfigError(f"{where} must be x,y (two numbers), not {text!r}") from None
 
 
 def _merge(base: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:

@@ -17,10 +17,12 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 
 from fastapi import APIRouter, FastAPI
-from fastapi.responses import FileResponse
+from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
+from starlette.types import ASGIApp, Receive, Scope, Send
 
 from chain.clock import LoopClock
+from chain.exceptions import CorruptStore
 from chain.keys import load_or_create_signer
 from chain.node import Node
 from chain.store import SqliteStore
@@ -80,6 +82,35 @@ def configure_logging(level: str, fmt: str = "text", peer: str = "-") -> None:
     root.setLevel(level.upper())
 
 
+ASIDE = "move {path} aside to start afresh (keep it for inspection; the key in node.key stays)"
+
+
+class RefuseWhenFatal:
+    """Every request is a 503 with the reason once start-up was refused (the moment
+    before the server stops): nothing is served from a store that does not verify."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        fatal = getattr(scope["app"].state, "fatal", None) if scope["type"] == "http" else None
+        if fatal is None:
+            await self.app(scope, receive, send)
+            return
+        body = JSONResponse({"detail": f"this daemon did not start: {fatal}"}, status_code=503)
+        await body(scope, receive, send)
+
+
+def refuse(app: FastAPI, reason: str) -> None:
+    """Start-up cannot go on: say why once, serve nothing, and have the server stop
+    (``serve`` then exits 2 with the reason)."""
+    log.error("%s", reason)
+    app.state.fatal = reason
+    stop = getattr(app.state, "stop_server", None)
+    if stop is not None:
+        stop()
+
+
 def create_app(
     config: DaemonConfig,
     kind: str,
@@ -94,7 +125,13 @@ def create_app(
         config.data_dir.mkdir(parents=True, exist_ok=True)
         app.state.api_token = resolve_token(config)
         signer = load_or_create_signer(config.name, config.data_dir)
-        store = SqliteStore(config.data_dir / "chains.sqlite3")
+        path = config.data_dir / "chains.sqlite3"
+        try:
+            store = SqliteStore(path)
+        except CorruptStore as exc:
+            refuse(app, f"{exc}; {ASIDE.format(path=path)}")
+            yield
+            return
         tls = config.zenoh.tls.zenoh_settings() if config.zenoh.tls else None
         transport = ZenohTransport(
             config.zenoh.listen, config.zenoh.connect, multicast=config.zenoh.multicast, tls=tls
@@ -119,7 +156,12 @@ def create_app(
             app.state.percepts = Percepts(node, node.metrics)
             app.state.history = History(node)
             app.state.fleet = Fleet(node)
-            node.load()
+            try:
+                node.load()
+            except CorruptStore as exc:
+                refuse(app, f"{path}: {exc}; {ASIDE.format(path=path)}")
+                yield
+                return
             if setup is not None:
                 setup(app, node, tasks)
             node.start()
@@ -143,6 +185,7 @@ def create_app(
         lifespan=lifespan,
     )
     install_error_handlers(app)
+    app.add_middleware(RefuseWhenFatal)
     app.include_router(controller_router())
     app.mount("/static", StaticFiles(directory=WEB), name="static")
 

@@ -2,7 +2,8 @@
 
 ``Percepts`` watches the node (it is one of its observers) and hands every percept of a
 perceived chain to the listeners' queues (the SSE streams of ``GET /chains/{id}/events``).
-A listener that falls 1000 events behind is told it lagged and dropped, never waited for.
+A listener that falls 1000 events behind is told it lagged (and the height to resume
+from) and dropped, never waited for; what it was given before has no gap.
 ``past`` rebuilds the percepts of stored blocks, so a client that resumes from a height
 misses nothing. ``History`` keeps how each chain's allocation changed, block by block.
 """
@@ -10,7 +11,6 @@ misses nothing. ``History`` keeps how each chain's allocation changed, block by 
 from __future__ import annotations
 
 import asyncio
-import contextlib
 from collections import Counter
 from typing import Any
 
@@ -63,7 +63,8 @@ class Percepts:
         node.observers.append(self.on_block)
 
     def listen(self, local_id: str | None) -> asyncio.Queue[dict[str, Any]]:
-        queue: asyncio.Queue[dict[str, Any]] = asyncio.Queue(maxsize=QUEUE_SIZE)
+        # One place more than a listener may fall behind: room for the lagged notice.
+        queue: asyncio.Queue[dict[str, Any]] = asyncio.Queue(maxsize=QUEUE_SIZE + 1)
         self.listeners[queue] = local_id
         return queue
 
@@ -79,14 +80,15 @@ class Percepts:
         for queue, chain in list(self.listeners.items()):
             if chain not in (None, local_id):
                 continue
-            try:
+            if queue.qsize() < QUEUE_SIZE:
                 queue.put_nowait(event)
-            except asyncio.QueueFull:
-                self.metrics["percepts-dropped"] += 1
-                self.listeners.pop(queue, None)
-                with contextlib.suppress(asyncio.QueueFull):
-                    queue.get_nowait()
-                    queue.put_nowait({"type": "lagged", "chain": local_id})
+                continue
+            # Everything before this event was queued, nothing after it will be: the
+            # client resumes with ?from=<resume_from> (and may see that block's first
+            # transactions twice: they carry their tx_id).
+            self.metrics["percepts-dropped"] += 1
+            self.listeners.pop(queue, None)
+            queue.put_nowait({"type": "lagged", "chain": local_id, "resume_from": event["height"]})
 
     def past(self, rep: Replica, start: int, stop: int) -> list[dict[str, Any]]:
         """Percepts of the stored blocks ``start..stop`` (for a client that resumes)."""

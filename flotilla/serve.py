@@ -83,5 +83,10 @@ def serve(
             timeout_graceful_shutdown=3,
         )
     )
+    app.state.stop_server = lambda: setattr(server, "should_exit", True)
     server.run()
+    fatal = getattr(app.state, "fatal", None)
+    if fatal is not None:
+        print(f"{parser.prog}: {fatal}", file=sys.stderr)
+        return 2
     return 0 if server.started else 1

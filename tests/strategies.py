@@ -1,11 +1,14 @@
-"""Hypothesis strategies for random missions and robots."""
+"""Hypothesis strategies for random missions and robots, and the optimum by enumeration."""
 
 from __future__ import annotations
 
+import itertools
 from typing import Any
 
 from hypothesis import strategies as st
 
+from alloc.problem import Problem
+from chain.exceptions import InvalidTransaction
 from chain.model import Declaration, TaskNode
 from chain.payloads import parse_task
 
@@ -41,3 +44,27 @@ def problems(
         utilities = {leaf: draw(st.integers(-3, 6)) * 1000 for leaf in playable}
         declarations[f"R{r}"] = Declaration(draw(st.integers(0, 4)), utilities)
     return tasks, declarations
+
+
+def enumerable(problem: Problem, limit: int = 50_000) -> bool:
+    """Small enough for ``brute_force``."""
+    return (len(problem.declarations) + 1) ** len(problem.units) <= limit
+
+
+def brute_force(problem: Problem) -> int:
+    """The best value of any valid allocation, by trying every robot (or none) for every
+    unit: independent of the solvers it checks."""
+    units, robots = problem.units, [None, *sorted(problem.declarations)]
+    best = 0
+    for choice in itertools.product(robots, repeat=len(units)):
+        assignments = {
+            leaf: robot
+            for unit, robot in zip(units, choice, strict=True)
+            if robot
+            for leaf in unit.leaves
+        }
+        try:
+            best = max(best, problem.value(assignments))
+        except InvalidTransaction:
+            continue
+    return best

@@ -105,7 +105,7 @@ async def test_unknown_chains_are_404(org: httpx.AsyncClient) -> None:
         ({}, "exactly one"),
         ([], "1 to 1000"),
         ([{"term": "role(a, [b])"}, {"term": "role(a, [c])"}], "already defined (item 1)"),
-        ("not an object", ""),
+        ("not an object", "Input should be a valid list"),
     ],
 )
 async def test_malformed_transactions_are_422_with_a_reason(
@@ -143,8 +143,11 @@ async def test_malformed_transactions_are_422_with_a_reason(
             },
             "already used",
         ),
-        ({"regions": {"r": ["a", 0]}}, ""),
-        ({"tasks": [{"id": "t1", "name": "x", "region": "r", "role": "m", "reward": "lots"}]}, ""),
+        ({"regions": {"r": ["a", 0]}}, "['body', 'regions', 'r', 0]"),
+        (
+            {"tasks": [{"id": "t1", "name": "x", "region": "r", "role": "m", "reward": "lots"}]},
+            "['body', 'tasks', 0, 'reward']",
+        ),
         ({}, "empty"),
         ({"terms": ["bid(t1, 5"]}, "position"),
         (
@@ -197,7 +200,10 @@ async def test_malformed_transactions_are_422_with_a_reason(
             },
             "belong on its AT subtasks",
         ),
-        ({"tasks": [{"id": "t8", "type": "XX", "subtasks": []}]}, ""),
+        (
+            {"tasks": [{"id": "t8", "type": "XX", "subtasks": []}]},
+            "Input should be 'AT', 'DS', 'CN' or 'CM'",
+        ),
     ],
 )
 async def test_bad_missions_are_rejected_whole(

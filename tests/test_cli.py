@@ -77,12 +77,14 @@ def test_errors_are_clear_and_exit_codes_distinct(flooding: Cluster) -> None:
     assert "cannot reach" in unreachable.stderr
     usage = cli("chains", "share", "onlyone", url=url)
     assert usage.returncode == 2
+    assert "flotilla chains: chains share CHAIN ROBOT [ROBOT...]" in usage.stderr
     created = cli("chains", "create", "c0", url=url, token=flooding.token).stdout.strip()
     ghost = cli("chains", "share", created, "ghost", "--wait", "1", url=url, token=flooding.token)
     assert ghost.returncode == 1
     assert "ghost is not reachable" in ghost.stderr
     missing = cli("mission", "post", "x", "/nonexistent.json", url=url, token=flooding.token)
     assert missing.returncode == 2
+    assert "flotilla mission: /nonexistent.json not found" in missing.stderr
     created = cli("chains", "create", "c1", url=url, token=flooding.token)
     syntax = cli("tx", created.stdout.strip(), "bid(t1 5)", url=url, token=flooding.token)
     assert syntax.returncode == 1
@@ -104,11 +106,15 @@ def test_help_lists_every_command() -> None:
         "certs",
     ):
         assert command in out
-    assert cli("nonsense").returncode == 2
+    nonsense = cli("nonsense")
+    assert nonsense.returncode == 2
+    assert "invalid choice: 'nonsense'" in nonsense.stderr
 
 
 def test_keys(tmp_path: Path) -> None:
-    assert cli("keys", "show", str(tmp_path)).returncode == 1
+    none = cli("keys", "show", str(tmp_path))
+    assert none.returncode == 1
+    assert f"flotilla keys: no key in {tmp_path} (flotilla keys generate {tmp_path})" in none.stderr
     made = cli("keys", "generate", str(tmp_path))
     assert made.returncode == 0
     assert cli("keys", "show", str(tmp_path)).stdout == made.stdout

@@ -70,7 +70,21 @@ def test_cli_exits_2_with_a_message_on_bad_config(
     path.write_text('name = "r"\ndata_dir = "d"\nmax_tasks = "many"')
     assert robotd_main(["--config", str(path)]) == 2
     assert "max_tasks" in capsys.readouterr().err
-    assert robotd_main(["--config", str(path), "--position", "1,x"]) == 2
+    good = tmp_path / "good.toml"
+    good.write_text('name = "r"\ndata_dir = "d"')
+    assert robotd_main(["--config", str(good), "--position", "1,x"]) == 2
+    assert "--position must be x,y (two numbers), not '1,x'" in capsys.readouterr().err
+    assert robotd_main(["--config", str(good), "--position", "1,2,3"]) == 2
+    assert "position: Tuple should have at most 2 items" in capsys.readouterr().err
+
+
+def test_a_bad_position_in_the_environment_is_named(tmp_path: Path) -> None:
+    path = tmp_path / "r.toml"
+    path.write_text('name = "r"\ndata_dir = "d"')
+    with pytest.raises(ConfigError, match="FLOTILLA_POSITION must be x,y"):
+        load_config(RobotConfig, path, env={"FLOTILLA_POSITION": "1,x"})
+    config = load_config(RobotConfig, path, env={"FLOTILLA_POSITION": "1.5,-2"})
+    assert config.position == (1.5, -2.0)
 
 
 def test_token_from_config_env_or_generated_file(tmp_path: Path) -> None:

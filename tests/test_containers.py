@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import secrets
 import shlex
 import shutil
 import signal
 import subprocess
 import sys
+import tomllib
 import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -53,10 +55,45 @@ def test_compose_file_matches_the_compose_schema() -> None:
             assert "--zenoh-connect tcp/org:7447" in service["command"]  # by service name
 
 
+def dockerfile(text: str) -> list[tuple[str, list[str]]]:
+    """(INSTRUCTION, arguments) for each instruction (comments and continuations handled)."""
+    joined = re.sub(r"\\\n", " ", "\n".join(
+        line for line in text.splitlines() if not line.lstrip().startswith("#")
+    ))  # fmt: skip
+    return [
+        (parts[0].upper(), shlex.split(parts[1]) if len(parts) > 1 else [])
+        for line in joined.splitlines()
+        if (parts := line.strip().split(None, 1))
+    ]
+
+
 def test_dockerfile_installs_what_the_commands_need() -> None:
-    text = (ROOT / "Dockerfile").read_text()
-    for part in ("chain", "alloc", "orgd", "robotd", "flotilla", "examples", "pip install"):
-        assert part in text
+    """The image is built from Python 3.11, copies every package pyproject.toml installs
+    (and the examples the compose file's configs come from) before `pip install .`, has
+    the console scripts the compose services run, and exposes the ports they publish."""
+    steps = dockerfile((ROOT / "Dockerfile").read_text())
+    assert steps[0][0] == "FROM" and steps[0][1][0].startswith("python:3.11")
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    packages = {p.rstrip("*") for p in project["tool"]["setuptools"]["packages"]["find"]["include"]}
+    install = next(
+        i for i, (op, args) in enumerate(steps) if op == "RUN" and args[:2] == ["pip", "install"]
+    )
+    assert steps[install][1][-1] == "."
+    copied = {src.rstrip("/") for op, args in steps[:install] if op == "COPY" for src in args[:-1]}
+    assert packages | {"pyproject.toml", "README.md", "examples"} <= copied, copied
+    for path in copied:
+        assert (ROOT / path).exists(), (
+            f"the Dockerfile copies {path}, which is not in the repository"
+        )
+    scripts = set(project["project"]["scripts"])
+    exposed = {port for op, args in steps if op == "EXPOSE" for port in args}
+    for name, service in COMPOSE["services"].items():
+        assert shlex.split(service["command"])[0] in scripts, name
+        for mapping in service.get("ports", []):
+            assert str(mapping).split(":")[-1] in exposed, (name, mapping)
+    assert dockerfile("# c\nFROM a\nRUN pip \\\n  install .\n") == [
+        ("FROM", ["a"]), ("RUN", ["pip", "install", "."])
+    ]  # fmt: skip
 
 
 @dataclass

@@ -263,6 +263,43 @@ def test_percepts_replay_the_whole_auction_over_sse(flooding: Cluster) -> None:
     uav2 = [t for t in terms if t.endswith("UAV2)")]
     assert uav2 == ["bid(t2, 4, UAV2)", "withdraw(t2, UAV2)", "bid(t3, 3, UAV2)"]
     assert {"bid(t1, 5, USV1)", "bid(t2, 5, UAV1)"} <= set(terms)
+    # a client that reconnects from a height h > 0 gets everything from h on, replayed
+    # then live, with no gap and no repeat
+    h = height // 2
+    assert h > 0
+    with httpx.stream(
+        "GET",
+        f"{flooding.daemons['UAV1'].url}/chains/{chain_id}/events?from={h}",
+        timeout=httpx.Timeout(10, read=30),
+    ) as response:
+        stream = iter_sse(response)
+        assert next(stream)[0] == "hello"
+        resumed = []
+        for _ in range(len(events) + 10):
+            event = json.loads(next(stream)[1])
+            resumed.append(event)
+            if event["type"] == "block" and event["height"] == height:
+                break
+        assert resumed == [e for e in events if e["height"] >= h]
+        json_of(
+            flooding.client("org").post(
+                f"/chains/{chain_id}/transactions",
+                json={"payload": {"kind": "note", "data": "live"}},
+            )
+        )
+        live: list[dict] = []
+        note_height = None
+        for _ in range(1000):
+            live.append(json.loads(next(stream)[1]))
+            if live[-1]["type"] == "transaction" and live[-1]["payload"].get("data") == "live":
+                note_height = live[-1]["height"]
+            if live[-1]["type"] == "block" and live[-1]["height"] == note_height:
+                break
+    assert note_height is not None
+    blocks = [e["height"] for e in live if e["type"] == "block"]
+    assert blocks == list(range(height + 1, note_height + 1))  # no gap, no repeat
+    tx_ids = [e["tx_id"] for e in resumed + live if e["type"] == "transaction"]
+    assert len(tx_ids) == len(set(tx_ids))
     # and live: a new transaction reaches a listening robot as a percept
     org = flooding.client("org")
     with httpx.stream(

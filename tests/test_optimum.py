@@ -2,37 +2,20 @@
 
 from __future__ import annotations
 
-import itertools
 import json
 from pathlib import Path
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 
 from alloc.greedy import solve_greedy
 from alloc.optimum import solve_optimum
 from alloc.problem import Problem
-from chain.exceptions import InvalidTransaction
+from alloc.simulation import setup_chain
 from flotilla.cli import main as flotilla_main
 from flotilla.cluster import EXAMPLES
-from tests.strategies import problems
-
-
-def brute_force(problem: Problem) -> int:
-    units, robots = problem.units, [None, *sorted(problem.declarations)]
-    best = 0
-    for choice in itertools.product(robots, repeat=len(units)):
-        assignments = {
-            leaf: robot
-            for unit, robot in zip(units, choice, strict=True)
-            if robot
-            for leaf in unit.leaves
-        }
-        try:
-            best = max(best, problem.value(assignments))
-        except InvalidTransaction:
-            continue
-    return best
+from flotilla.instances import load_instance
+from tests.strategies import brute_force, enumerable, problems
 
 
 @settings(max_examples=80, deadline=None)
@@ -40,8 +23,7 @@ def brute_force(problem: Problem) -> int:
 def test_the_milp_finds_the_brute_force_optimum(instance: tuple) -> None:
     tasks, declarations = instance
     problem = Problem(tasks, declarations)
-    if (len(problem.declarations) + 1) ** len(problem.units) > 50_000:
-        return
+    assume(enumerable(problem))
     solution = solve_optimum(problem)
     assert solution.optimal
     assert solution.value_milli == problem.value(solution.assignments)  # valid by the chain's rules
@@ -82,18 +64,36 @@ def test_bad_instance_files_exit_2(
         assert needle in capsys.readouterr().err
 
 
+def example_problem() -> Problem:
+    mission, robots = load_instance(EXAMPLES / "instance.json")
+    state = setup_chain(mission, robots, "propose").state
+    return Problem.from_profiles(state, {r.name: r for r in robots})
+
+
+def test_the_example_optimum_is_the_brute_force_one(capsys: pytest.CaptureFixture[str]) -> None:
+    best = brute_force(example_problem())
+    assert best > 0
+    assert flotilla_main(["optimum", str(EXAMPLES / "instance.json")]) == 0
+    assert round(json.loads(capsys.readouterr().out)["value"] * 1000) == best
+
+
 @pytest.mark.parametrize("strategy", ["propose", "market"])
 def test_simulate_cli_prints_the_contract_shape(
     strategy: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    """Both strategies end on an allocation valid by the chain's rules, worth what the
+    command says; ``propose`` on the optimum, found here by enumeration."""
     assert flotilla_main(["simulate", str(EXAMPLES / "instance.json"), "--strategy", strategy]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["status"] == "final"
-    assert isinstance(out["rounds"], int)
+    assert isinstance(out["rounds"], int) and out["rounds"] >= 1
     assert out["transactions"] > 0
-    assert set(out["assignments"]) <= {"t1", "t2", "t3", "t4.1", "t4.2", "t5.1", "t5.2"}
-    assert flotilla_main(["optimum", str(EXAMPLES / "instance.json")]) == 0
-    optimum = json.loads(capsys.readouterr().out)
-    assert out["value"] <= optimum["value"]
+    problem = example_problem()
+    value = problem.value(out["assignments"])  # raises unless valid
+    assert round(out["value"] * 1000) == value
+    best = brute_force(problem)
     if strategy == "propose":
-        assert out["value"] == optimum["value"]
+        assert value == best
+    else:  # the market is not optimal (issue 11), but it allocates
+        assert 0 < value <= best
+        assert len(out["assignments"]) >= 3

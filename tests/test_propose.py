@@ -6,7 +6,7 @@ import random
 from dataclasses import replace
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from alloc.allocation import compute_allocation
@@ -27,7 +27,7 @@ from tests.scenario import (
     UAV2,
     case_study,
 )
-from tests.strategies import ROLES, task_trees
+from tests.strategies import ROLES, brute_force, enumerable, task_trees
 
 DECLARED = {
     "USV1": {"t1": 5000},
@@ -157,6 +157,31 @@ def test_a_capacity_change_makes_the_allocation_adapt(strategy: str) -> None:
     assert result.assignments == {"t0": "A", "t1": "B", "t2": "B"}
 
 
+@pytest.mark.parametrize("strategy", ["propose", "market"])
+def test_a_capacity_change_mid_auction(strategy: str) -> None:
+    """A's capacity drops from 3 to 1 after the first round, before anything is final: A
+    keeps its best task (t0, worth 9 to it), B takes the others (worth 1 each to B): 11,
+    the best there is (A on t1 instead would give 8 + 2)."""
+    mission = {
+        "regions": {"a": [0, 0]},
+        "roles": ROLES,
+        "tasks": [
+            {"id": f"t{i}", "name": "job", "region": "a", "role": "mapper"} for i in range(3)
+        ],
+    }
+    a = RobotProfile("A", frozenset({"fly", "camera"}), 3, utilities={"t0": 9, "t1": 8, "t2": 7})
+    b = RobotProfile("B", frozenset({"fly", "camera"}), 3, utilities={"t0": 1, "t1": 1, "t2": 1})
+    sim = Simulation(mission, [a, b], strategy)
+    assert sim.step()
+    assert sim.result().status == "bidding"
+    sim.change(replace(a, max_tasks=1))
+    sim.run()
+    result = sim.result()
+    assert result.status == "final"
+    assert result.assignments == {"t0": "A", "t1": "B", "t2": "B"}
+    assert result.value_milli == 11_000
+
+
 @st.composite
 def instances(draw: st.DrawFn) -> tuple[dict, list[RobotProfile]]:
     tasks = [draw(task_trees(f"t{i}")) for i in range(draw(st.integers(1, 4)))]
@@ -210,8 +235,9 @@ def test_propose_reaches_the_optimum_and_every_peer_agrees(instance: tuple) -> N
     assert result.status == "final"
     state = result.state
     profiles = {r.name: r for r in robots}
-    optimum = solve_optimum(Problem.from_profiles(state, profiles)).value_milli
-    assert result.value_milli == optimum
+    problem = Problem.from_profiles(state, profiles)
+    assume(enumerable(problem))
+    assert result.value_milli == brute_force(problem)
     validate_assignment(state.tasks, result.assignments)
     assert result.rejected == 0  # turn-taking: no wasted proposals
 

@@ -105,3 +105,38 @@ def test_assigned_work_stays_and_lost_or_failing_robots_get_none() -> None:
     assert evaluate_proposal(TASKS, declarations, gone, {"t4.1": "C", "t1": "A"}) == 2000
     with pytest.raises(InvalidTransaction, match="in part"):
         evaluate_proposal(TASKS, declarations, gone, {"t4.1": "C", "t4.2.1": "B", "t1": "A"})
+
+
+def test_a_cn_violation_names_both_children() -> None:
+    with pytest.raises(InvalidTransaction, match=r"CN task t4: A plays both t4\.1 and t4\.3"):
+        validate_assignment(TASKS, {**ALL, "t4.3.1": "A"})
+
+
+def test_every_root_is_checked_after_one_of_done_work_only() -> None:
+    """A root of which only done leaves are given passes; the roots after it are still
+    checked, whatever their order."""
+    for order in (["t4", "t1", "t5"], ["t5", "t4", "t1"]):
+        tasks = {**TASKS, "t5": parse_task({"id": "t5", "name": "pair", "type": "CN",
+                                            "subtasks": [at("t5.1"), at("t5.2")]})}  # fmt: skip
+        tasks = {k: tasks[k] for k in order}
+        unfinished = {"t4.1": "A", "t1": "A", "t5.1": "B"}  # t5 in part, nothing of it done
+        with pytest.raises(InvalidTransaction, match=r"task t5 is allocated in part"):
+            validate_assignment(tasks, unfinished, {"t4.1": "A"})
+        validate_assignment(
+            tasks, {"t4.1": "A", "t1": "A", "t5.1": "B", "t5.2": "C"}, {"t4.1": "A"}
+        )
+
+
+def test_complete_roots_keeps_every_valid_root_after_an_invalid_one() -> None:
+    tasks = {"t4": LEVEE, "t1": parse_task(at("t1")), "t2": parse_task(at("t2"))}
+    broken = {**ALL, "t4.3.1": "A"}  # t4 breaks its CN rule
+    assert complete_roots(tasks, {**broken, "t1": "Z", "t2": "Y"}) == {"t1": "Z", "t2": "Y"}
+
+
+def test_done_work_of_a_robot_that_declared_nothing_is_worth_nothing() -> None:
+    """Its robot is gone from the declarations: the leaf stays with it, worth 0 (not an
+    error, not a guess)."""
+    tasks = {"t1": parse_task(at("t1")), "t2": parse_task(at("t2"))}
+    declarations = {"A": Declaration(1, {"t2": 3000})}
+    value = evaluate_proposal(tasks, declarations, Fixed(done={"t1": "X"}), {"t1": "X", "t2": "A"})
+    assert value == 3000
