@@ -6,7 +6,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from flotilla.config import RobotConfig
+from flotilla.config import RobotConfig, parse_position
 from flotilla.serve import common_parser, serve
 from robotd.app import create_robot_app
 
@@ -15,7 +15,7 @@ def _convert(overrides: dict[str, Any]) -> dict[str, Any]:
     if "capabilities" in overrides:
         overrides["capabilities"] = [c for c in overrides["capabilities"].split(",") if c]
     if "position" in overrides:
-        overrides["position"] = [float(v) for v in overrides["position"].split(",")]
+        overrides["position"] = parse_position(overrides["position"], "--position")
     return overrides
 
 
