@@ -6,7 +6,7 @@ STAMP   := $(VENV)/.installed
 
 SEEDS   ?= 1000
 
-.PHONY: demo test check lint format bench bench-quality chaos clean
+.PHONY: demo test check lint format bench bench-quality chaos mutation clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PY) >/dev/null 2>&1 || { echo "need $(PY)"; exit 1; }
@@ -39,8 +39,11 @@ bench: $(STAMP)
 chaos: $(STAMP)
 	$(BIN)/python -m flotilla.chaos --seeds $(SEEDS) --processes 2
 
+mutation: $(STAMP)
+	$(BIN)/python -m tools.mutation
+
 bench-quality: $(STAMP)
 	$(BIN)/python -m bench.quality --scale
 
 clean:
-	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache build *.egg-info
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache build *.egg-info mutants
