@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
+import re
 
 import pytest
 from hypothesis import given, settings
@@ -215,3 +217,51 @@ def test_the_fast_canonical_check_agrees_with_rfc8785(value: object) -> None:
         if other != canonical:
             with pytest.raises(EncodingError):
                 decode(other, max_size=1 << 20)
+
+
+def _h(data: bytes) -> bytes:
+    return hashlib.sha256(data).digest()
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 5])
+def test_merkle_root_by_its_definition(n: int) -> None:
+    """Computed here from the definition (leaves prefixed 0, nodes 1, the last of an odd
+    level paired with itself), over distinct leaves so that order and pairing show."""
+    leaves = [hashlib.sha256(bytes([i])).hexdigest() for i in range(n)]
+    level = [_h(b"\x00" + bytes.fromhex(x)) for x in leaves]
+    while len(level) > 1:
+        pairs = [(level[i], level[i + 1] if i + 1 < len(level) else level[i])
+                 for i in range(0, len(level), 2)]  # fmt: skip
+        level = [_h(b"\x01" + a + b) for a, b in pairs]
+    assert merkle_root(leaves) == level[0].hex()
+    if n > 1:
+        assert merkle_root(leaves[::-1]) != merkle_root(leaves)  # the order counts
+
+
+def test_decode_takes_exactly_max_size_bytes() -> None:
+    data = encode([1] * 10)
+    assert decode(data, max_size=len(data)) == [1] * 10
+    with pytest.raises(
+        EncodingError, match=f"message of {len(data)} bytes exceeds {len(data) - 1}"
+    ):
+        decode(data, max_size=len(data) - 1)
+
+
+def test_decoded_values_that_cannot_be_encoded_are_not_canonical() -> None:
+    for data in (b"[9007199254740992]", b"[" * 70 + b"]" * 70):
+        with pytest.raises(EncodingError, match=r"not in canonical form \(RFC 8785\)"):
+            decode(data, max_size=1 << 20)
+    assert decode(b"[9007199254740991]", max_size=64) == [MAX_INT]
+
+
+def test_milli_messages_rounding_and_bounds() -> None:
+    cases = [(True, "a boolean is not an amount"), (float("inf"), "amount must be finite"),
+             ("abc", "not a number: 'abc'"), ("9007199254740.992", "amount 9007199254740.992 too large")]  # fmt: skip
+    for bad, message in cases:
+        with pytest.raises(EncodingError, match=re.escape(message)):
+            to_milli(bad)  # type: ignore[arg-type]
+    assert to_milli("9007199254740.991") == MAX_INT
+    assert [to_milli(x) for x in ("0.0005", "0.0015", "-0.0025", "1.2345")] == [0, 2, -2, 1234]
+    assert from_milli(2000) == 2 and isinstance(from_milli(2000), int)
+    assert from_milli(-3000) == -3 and isinstance(from_milli(-3000), int)
+    assert from_milli(2500) == 2.5 and from_milli(1) == 0.001

@@ -22,7 +22,7 @@ from chain.crypto import Signer
 from chain.exceptions import InvalidBlock, InvalidTransaction
 from chain.memory import actor
 from chain.model import KIND_ROBOT, Block, ChainState, CommittedBlock, Member, Tx
-from chain.payloads import MAX_NOTE_BYTES
+from chain.payloads import MAX_NOTE_BYTES, validate_payload_shape
 from chain.rules import (
     MAX_TXS_PER_BLOCK,
     apply_block,
@@ -168,7 +168,7 @@ class Case:
     name: str
     start: Callable[[], Scenario]
     make: Make
-    reason: str | None = None  # None: valid
+    reason: str | None = None  # the whole message of the rule that refuses it; None: valid
     check: Check | None = None  # what a valid case must have done
 
     def __str__(self) -> str:
@@ -203,7 +203,7 @@ CASES = [
          "transaction from non-member mallory"),
     Case("envelope: signed by another key", market,
          lambda sc: [replace(sc.tx(USV1, NOTE), signature=sign_tx(UAV1, sc.state.chain_id, 1, NOTE).signature)],
-         "signature"),
+         "signature does not verify"),
     Case("envelope: the first seq is 1", market, raw(USV1, 0, NOTE), "seq 0 from USV1, expected 1"),
     Case("envelope: a replayed seq", with_bids, raw(USV1, 1, NOTE), "seq 1 from USV1, expected 2"),
     Case("envelope: a gap in seqs", with_bids, raw(USV1, 3, NOTE), "seq 3 from USV1, expected 2"),
@@ -218,74 +218,74 @@ CASES = [
     Case("envelope: a robot bids only as itself", market, one(UAV1, bid(USV1, "t1")),
          "UAV1 may bid only as itself"),
     Case("envelope: market kinds on a propose chain", propose, one(USV1, bid(USV1, "t1")),
-         "bid belongs to the market strategy"),
+         "bid belongs to the market strategy; this chain uses propose"),
     Case("envelope: propose kinds on a market chain", market,
          one(USV1, {"kind": "declare", "max_tasks": 1, "utilities": {}}),
-         "declare belongs to the propose strategy"),
+         "declare belongs to the propose strategy; this chain uses market"),
     Case("envelope: validator kinds from a non-validator", market,
          one(USV1, {"kind": "liveness", "robot": "UAV1", "alive": False}),
          "only validators may post liveness"),
     Case("envelope: an unknown kind", market, one(USV1, {"kind": "mint", "amount": 1}),
-         "unknown payload kind 'mint'"),
+         "unknown payload kind 'mint'; known: ['agree', 'bid', 'declare', 'done', 'evidence', 'failed', 'liveness', 'note', 'propose', 'region', 'role', 'share', 'task', 'validators', 'withdraw']"),
     Case("envelope: a missing field", market, one(USV1, {"kind": "bid", "task": "t1", "robot": "USV1"}),
-         r"missing \['value_milli'\]"),
-    Case("envelope: an extra field", market, one(USV1, {**NOTE, "x": 1}), r"unexpected \['x'\]"),
+         "bid payload fields wrong (missing ['value_milli'], unexpected [])"),
+    Case("envelope: an extra field", market, one(USV1, {**NOTE, "x": 1}), "note payload fields wrong (missing [], unexpected ['x'])"),
     # share
     Case("share: a new robot", market, one(ORG, {"kind": "share", "members": [member(UAV3)]}),
          check=lambda s: s.members["UAV3"].key == UAV3.public_key),
     Case("share: a member again", market, one(ORG, {"kind": "share", "members": [member(USV1)]}),
          "USV1 is already a member"),
     Case("share: one name twice", market,
-         one(ORG, {"kind": "share", "members": [member(UAV3), member(UAV3)]}), "lists a member twice"),
-    Case("share: nobody", market, one(ORG, {"kind": "share", "members": []}), "non-empty list"),
+         one(ORG, {"kind": "share", "members": [member(UAV3), member(UAV3)]}), "share lists a member twice"),
+    Case("share: nobody", market, one(ORG, {"kind": "share", "members": []}), "share needs a non-empty list of members"),
     Case("share: not a robot", market,
          one(ORG, {"kind": "share", "members": [{**member(UAV3), "kind": "organisation"}]}),
-         "'UAV3' malformed"),
+         "shared member 'UAV3' malformed"),
     Case("share: a bad key", market,
-         one(ORG, {"kind": "share", "members": [{**member(UAV3), "key": "00"}]}), "'UAV3' malformed"),
+         one(ORG, {"kind": "share", "members": [{**member(UAV3), "key": "00"}]}), "shared member 'UAV3' malformed"),
     # region
     Case("region: a new one", market, one(ORG, parse_term("region(regionC, [1, 2])")),
          check=lambda s: s.regions["regionC"] == (1000, 2000)),
     Case("region: defined twice", market, one(ORG, parse_term("region(regionA, [1, 2])")),
          "region regionA already defined"),
     Case("region: one coordinate", market,
-         one(ORG, {"kind": "region", "name": "r", "position_milli": [1]}), r"\[x, y\] integers"),
+         one(ORG, {"kind": "region", "name": "r", "position_milli": [1]}), "region position_milli must be [x, y] integers"),
     Case("region: a bad name", market,
-         one(ORG, {"kind": "region", "name": "a b", "position_milli": [1, 2]}), "not a valid id"),
+         one(ORG, {"kind": "region", "name": "a b", "position_milli": [1, 2]}), "region name 'a b' is not a valid id"),
     # role
     Case("role: a new one", market, one(ORG, parse_term("role(pilot, [fly])")),
          check=lambda s: s.roles["pilot"] == ("fly",)),
     Case("role: defined twice", market, one(ORG, parse_term("role(mapper, [fly])")),
          "role mapper already defined"),
     Case("role: a capability twice", market,
-         one(ORG, {"kind": "role", "name": "r", "capabilities": ["fly", "fly"]}), "capability twice"),
+         one(ORG, {"kind": "role", "name": "r", "capabilities": ["fly", "fly"]}), "role lists a capability twice"),
     Case("role: no capability", market,
-         one(ORG, {"kind": "role", "name": "r", "capabilities": []}), "non-empty list"),
+         one(ORG, {"kind": "role", "name": "r", "capabilities": []}), "role capabilities must be a non-empty list of ids"),
     # task
     Case("task: a new one", market, one(ORG, T4), check=lambda s: "t4" in s.units),
     Case("task: an id taken", market, one(ORG, {"kind": "task", "task": at("t1")}),
          "task id t1 is already used in this chain"),
     Case("task: an id taken by a subtask", with_ds, one(ORG, {"kind": "task", "task": at("t4.2")}),
-         "task id t4.2 is already used"),
+         "task id t4.2 is already used in this chain"),
     Case("task: an unknown role", market, one(ORG, {"kind": "task", "task": at("t4", role="pilot")}),
          "task t4: unknown role pilot"),
     Case("task: an unknown region", market, one(ORG, {"kind": "task", "task": at("t4", region="regionZ")}),
          "task t4: unknown region regionZ"),
     Case("task: one id twice in a tree", market,
-         one(ORG, {"kind": "task", "task": tree("t4", "CN", at("t5"), at("t5"))}), "'t5' appears twice"),
+         one(ORG, {"kind": "task", "task": tree("t4", "CN", at("t5"), at("t5"))}), "task id 't5' appears twice"),
     Case("task: a DS holding a CN", market,
          one(ORG, {"kind": "task", "task": tree("t4", "DS", tree("t5", "CN", at("t6")))}),
-         "DS task's subtasks must be AT or DS"),
+         "task t4: a DS task's subtasks must be AT or DS"),
     Case("task: a compound without subtasks", market, one(ORG, {"kind": "task", "task": tree("t4", "CN")}),
-         "at least one subtask"),
+         "task t4: a CN task needs at least one subtask"),
     # bid
     Case("bid: an open unit", market, one(USV1, bid(USV1, "t1")),
          check=lambda s: s.bids["t1"] == {"USV1": 5000}),
     Case("bid: a bundle", with_ds, one(UAV1, bid(UAV1, "t4")), check=lambda s: s.bids["t4"] == {"UAV1": 5000}),
-    Case("bid: no such task", market, one(USV1, bid(USV1, "t9")), "t9 is not a task one robot can bid for$"),
-    Case("bid: a leaf inside a DS", with_ds, one(UAV1, bid(UAV1, "t4.1")), "bid for the DS task that contains it"),
+    Case("bid: no such task", market, one(USV1, bid(USV1, "t9")), "t9 is not a task one robot can bid for"),
+    Case("bid: a leaf inside a DS", with_ds, one(UAV1, bid(UAV1, "t4.1")), "t4.1 is not a task one robot can bid for (bid for the DS task that contains it)"),
     Case("bid: the smallest value", market, one(USV1, bid(USV1, "t1", 1)), check=lambda s: s.bids["t1"] == {"USV1": 1}),
-    Case("bid: nothing", market, one(USV1, bid(USV1, "t1", 0)), "positive integer"),
+    Case("bid: nothing", market, one(USV1, bid(USV1, "t1", 0)), "bid value_milli must be a positive integer"),
     Case("bid: a done task", with_t1_done, one(UAV1, bid(UAV1, "t1")), "task t1 is already done"),
     Case("bid: work assigned to another", settled, one(UAV2, bid(UAV2, "t2", 9000)), "t2 is assigned to UAV1"),
     Case("bid: one's own assigned work", settled, one(UAV1, bid(UAV1, "t2", 9000)),
@@ -309,8 +309,8 @@ CASES = [
          lambda sc: [sc.tx(USV1, {"kind": "agree", "basis": sc.state.height + 1})],
          check=lambda s: s.agreed == frozenset()),
     Case("agree: on a block to come", with_bids,
-         lambda sc: [sc.tx(USV1, {"kind": "agree", "basis": sc.state.height + 2})], "is in the future"),
-    Case("agree: a negative basis", market, one(USV1, {"kind": "agree", "basis": -1}), "non-negative height"),
+         lambda sc: [sc.tx(USV1, {"kind": "agree", "basis": sc.state.height + 2})], "agree basis 6 is in the future"),
+    Case("agree: a negative basis", market, one(USV1, {"kind": "agree", "basis": -1}), "agree basis must be a non-negative height"),
     Case("agree: the last robot's makes it final", all_but_uav2_agreed,
          lambda sc: [sc.tx(UAV2, {"kind": "agree", "basis": sc.state.last_change})],
          check=lambda s: s.assigned == {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}),
@@ -338,7 +338,7 @@ CASES = [
          one(USV1, {"kind": "declare", "max_tasks": 1, "utilities": {"t9": 5000}}),
          "declared utility for unknown task t9"),
     Case("declare: a negative capacity", propose,
-         one(USV1, {"kind": "declare", "max_tasks": -1, "utilities": {}}), "max_tasks must be an integer"),
+         one(USV1, {"kind": "declare", "max_tasks": -1, "utilities": {}}), "declare max_tasks must be an integer from 0 to 10000"),
     Case("propose: better than nothing", propose,
          some(one(USV1, {"kind": "declare", "max_tasks": 1, "utilities": {"t1": 5000}}),
               one(USV1, {"kind": "propose", "assignments": {"t1": "USV1"}})),
@@ -349,21 +349,21 @@ CASES = [
          some(one(USV1, {"kind": "declare", "max_tasks": 1, "utilities": {"t1": 5000}}),
               one(USV1, {"kind": "propose", "assignments": {"t1": "USV1"}}),
               one(UAV1, {"kind": "propose", "assignments": {"t1": "USV1"}})),
-         "worth 5000 does not beat the standing allocation worth 5000"),
+         "proposal worth 5000 does not beat the standing allocation worth 5000"),
     # note
     Case("note: the largest", market, one(USV1, {"kind": "note", "data": "x" * (MAX_NOTE_BYTES - 2)}),
          check=lambda s: s.seqs["USV1"] == 1),
     Case("note: one byte too large", market, one(USV1, {"kind": "note", "data": "x" * (MAX_NOTE_BYTES - 1)}),
-         "exceeds"),
+         "note data of 16385 bytes exceeds 16384"),
     # validators
     Case("validators: members", shared, one(ORG, {"kind": "validators", "validators": ["org", "USV1"]}),
          check=lambda s: s.pending_validators == (s.height + 2, ("org", "USV1"))),
     Case("validators: a stranger", shared, one(ORG, {"kind": "validators", "validators": ["org", "UAV3"]}),
          "validator UAV3 is not a member of the chain"),
     Case("validators: a name twice", shared, one(ORG, {"kind": "validators", "validators": ["org", "org"]}),
-         "lists a name twice"),
+         "validators lists a name twice"),
     Case("validators: from a robot", shared, one(USV1, {"kind": "validators", "validators": ["USV1"]}),
-         "only the organisation"),
+         "only the organisation org may post validators"),
     # liveness
     Case("liveness: a validator loses sight of a robot", validators_four,
          one(USV1, {"kind": "liveness", "robot": "UAV3", "alive": False}),
@@ -396,10 +396,10 @@ CASES = [
          "evidence against mallory, not a member"),
     Case("evidence: of another chain", validators_four,
          lambda sc: [sc.tx(USV1, {"kind": "evidence", "votes": double_vote(UAV2, "other-1")})],
-         "not one validator's on this chain"),
+         "evidence: evidence votes are not one validator's on this chain"),
     Case("evidence: two votes that agree", validators_four,
          lambda sc: [sc.tx(USV1, {"kind": "evidence", "votes": [sign_vote(UAV2, PREVOTE, sc.state.chain_id, 1, 0, "aa" * 32).to_json()] * 2})],
-         "do not conflict"),
+         "evidence: evidence votes do not conflict"),
 ]  # fmt: skip
 
 
@@ -435,8 +435,10 @@ def test_every_rule_through_apply_block(case: Case) -> None:
         assert case.check(sc.state), case.name
         return
     before, snapshot = sc.state, sc.state.to_json()
-    with pytest.raises(InvalidBlock, match=case.reason):
+    with pytest.raises(InvalidBlock) as refused:
         apply_block(before, forge(sc, txs))
+    message = str(refused.value)  # the rule's whole message, after "transaction <id>: "
+    assert message == case.reason or message.endswith(f": {case.reason}"), message
     assert before.to_json() == snapshot
 
 
@@ -465,22 +467,27 @@ def _header(**fields: Any) -> BlockEdit:
     return lambda sc, b: replace(b, header=replace(b.header, **fields))
 
 
-BLOCK_CASES: list[tuple[str, BlockEdit, str]] = [
+BLOCK_CASES: list[tuple[str, BlockEdit, str]] = [  # {h}: the head's height
     ("version", _header(version=1), "wrong version or chain id"),
     ("chain id", _header(chain_id="other-1"), "wrong version or chain id"),
-    ("height skips one", lambda sc, b: replace(b, header=replace(b.header, height=sc.state.height + 2)), "does not follow"),
-    ("height repeats the head", lambda sc, b: replace(b, header=replace(b.header, height=sc.state.height)), "does not follow"),
+    ("height skips one", lambda sc, b: replace(b, header=replace(b.header, height=sc.state.height + 2)),
+     "height {h2} does not follow {h}"),
+    ("height repeats the head", lambda sc, b: replace(b, header=replace(b.header, height=sc.state.height)),
+     "height {h} does not follow {h}"),
     ("parent", _header(parent="ab" * 32), "parent hash does not match the head"),
     ("timestamp equal to the parent's", lambda sc, b: replace(b, header=replace(b.header, timestamp_ms=sc.state.head_timestamp_ms)),
      "timestamp not after the parent's"),
-    ("proposer", _header(proposer="USV1"), "USV1 is not the proposer"),
+    ("proposer", _header(proposer="USV1"), "USV1 is not the proposer at height {h1}"),
     ("validators hash", _header(validators_hash="00" * 32), "validators hash mismatch"),
     ("transaction root", _header(tx_root="00" * 32), "transaction root mismatch"),
-    ("state root", _header(state_root="00" * 32), "state root mismatch"),
-    ("parent certificate missing", lambda sc, b: replace(b, last_commit=None), "does not carry its parent's certificate"),
+    ("state root", _header(state_root="00" * 32), "state root mismatch: this peer derives a different state"),
+    ("parent certificate missing", lambda sc, b: replace(b, last_commit=None),
+     "the block does not carry its parent's certificate"),
     ("parent certificate for another block",
-     lambda sc, b: replace(b, last_commit=replace(b.last_commit, block_hash="ab" * 32)), "does not carry its parent's certificate"),
-    ("parent certificate hash", _header(parent_commit="00" * 32), "parent commit does not match"),
+     lambda sc, b: replace(b, last_commit=replace(b.last_commit, block_hash="ab" * 32)),
+     "the block does not carry its parent's certificate"),
+    ("parent certificate hash", _header(parent_commit="00" * 32),
+     "parent commit does not match the certificate the block carries"),
 ]  # fmt: skip
 
 
@@ -496,14 +503,16 @@ def test_the_honest_block_applies() -> None:
 def test_every_block_field_through_apply_block(field: str, edit: BlockEdit, reason: str) -> None:
     sc = market()
     before, snapshot = sc.state, sc.state.to_json()
-    with pytest.raises(InvalidBlock, match=reason):
+    with pytest.raises(InvalidBlock) as refused:
         apply_block(before, certify(before, edit(sc, _block(sc))))
+    h = before.height
+    assert str(refused.value) == reason.format(h=h, h1=h + 1, h2=h + 2)
     assert before.to_json() == snapshot
 
 
 def test_a_genesis_block_cannot_follow_the_head() -> None:
     sc = market()
-    with pytest.raises(InvalidBlock, match="a genesis block can only start a chain"):
+    with pytest.raises(InvalidBlock, match=r"^a genesis block can only start a chain$"):
         apply_block(sc.state, sc.genesis)
 
 
@@ -512,7 +521,7 @@ def test_transactions_per_block_up_to_the_limit() -> None:
     chain_id = sc.state.chain_id
     txs = [sign_tx(USV1, chain_id, i + 1, NOTE) for i in range(MAX_TXS_PER_BLOCK + 1)]
     before = sc.state
-    with pytest.raises(InvalidBlock, match="too many transactions"):
+    with pytest.raises(InvalidBlock, match=r"^too many transactions$"):
         apply_block(before, forge(sc, txs))
     full = sc.commit(txs[:MAX_TXS_PER_BLOCK])
     assert len(full.block.txs) == MAX_TXS_PER_BLOCK
@@ -527,9 +536,9 @@ def test_a_quorum_of_four_is_three_precommits() -> None:
     block = _block(sc)
     after = apply_block(sc.state, certify(sc.state, block, ("org", "USV1", "UAV1")))
     assert after.height == sc.state.height + 1
-    with pytest.raises(InvalidBlock, match="2 votes, quorum is 3"):
+    with pytest.raises(InvalidBlock, match=r"^2 votes, quorum is 3$"):
         apply_block(sc.state, certify(sc.state, block, ("org", "USV1")))
-    with pytest.raises(InvalidBlock, match="UAV3 is not a validator"):
+    with pytest.raises(InvalidBlock, match=r"^UAV3 is not a validator$"):
         apply_block(sc.state, certify(sc.state, block, ("org", "USV1", "UAV3")))
 
 
@@ -538,15 +547,15 @@ def test_a_certificate_for_another_block_or_an_earlier_round() -> None:
     block = _block(sc)
     other = _block(sc, timestamp_ms=sc.clock + 99)
     wrong = CommittedBlock(block, certify(sc.state, other).commit)
-    with pytest.raises(InvalidBlock, match="commit certificate is for another block"):
+    with pytest.raises(InvalidBlock, match=r"^commit certificate is for another block$"):
         apply_block(sc.state, wrong)
     later = replace(block, header=replace(block.header, round=1))
     h = later.header
     early = make_commit([sign_vote(ORG, PRECOMMIT, h.chain_id, h.height, 0, later.block_hash)])
-    with pytest.raises(InvalidBlock, match="commit round comes before the block's"):
+    with pytest.raises(InvalidBlock, match=r"^commit round comes before the block's$"):
         apply_block(sc.state, CommittedBlock(later, early))
     forged = replace(certify(sc.state, block).commit, signatures={"org": "11" * 64})
-    with pytest.raises(InvalidBlock, match="bad vote signature from org"):
+    with pytest.raises(InvalidBlock, match=r"^bad vote signature from org$"):
         apply_block(sc.state, CommittedBlock(block, forged))
 
 
@@ -554,11 +563,11 @@ def test_a_certificate_for_another_block_or_an_earlier_round() -> None:
 
 GENESIS_CASES: list[tuple[str, dict[str, Any], str]] = [
     ("a member twice", {"members": (Member("USV1", USV1.public_key, KIND_ROBOT),) * 2},
-     "names a member twice"),
-    ("a validator twice", {"validators": ("org", "org")}, "names a validator twice"),
-    ("a validator not a member", {"validators": ("org", "USV1")}, "validator USV1 is not a member"),
+     "a genesis names a member twice"),
+    ("a validator twice", {"validators": ("org", "org")}, "a genesis names a validator twice"),
+    ("a validator not a member", {"validators": ("org", "USV1")}, "validator USV1 is not a member of the chain"),
     ("a member without a robot's kind", {"members": (Member("USV1", USV1.public_key, "organisation"),)},
-     "genesis member USV1 must be a robot"),
+     "genesis member USV1 must be a robot with a key"),
 ]  # fmt: skip
 
 
@@ -566,8 +575,9 @@ GENESIS_CASES: list[tuple[str, dict[str, Any], str]] = [
     ("what", "fields", "reason"), GENESIS_CASES, ids=[c[0] for c in GENESIS_CASES]
 )
 def test_genesis_rules(what: str, fields: dict[str, Any], reason: str) -> None:
-    with pytest.raises(InvalidTransaction, match=reason):
+    with pytest.raises(InvalidTransaction) as refused:
         make_genesis(ORG, "g", created_ms=1, nonce="00", **fields)
+    assert str(refused.value) == reason
 
 
 def test_the_genesis_creator_is_an_organisation() -> None:
@@ -579,5 +589,77 @@ def test_the_genesis_creator_is_an_organisation() -> None:
     robot_made = replace(info, creator=replace(info.creator, kind=KIND_ROBOT))
     from chain.rules import validate_genesis_info
 
-    with pytest.raises(InvalidTransaction, match="the creator of a chain is an organisation"):
+    with pytest.raises(InvalidTransaction, match=r"^the creator of a chain is an organisation$"):
         validate_genesis_info(robot_made)
+
+
+# --- payload shapes at their bounds -----------------------------------------------------
+# Checked by ``validate_payload_shape`` (the first thing ``apply_tx`` does with a payload,
+# so each is reached through ``apply_block`` as the envelope rows above show), here
+# directly, because some bounds are larger than a block.
+
+
+def _many(n: int, value: Any) -> dict[str, Any]:
+    return {f"t{i}": value for i in range(n)}
+
+
+_KEY = USV1.public_key
+SHAPES: list[tuple[str, dict[str, Any], str | None]] = [
+    ("bid: the largest value", bid(USV1, "t1", 2**53 - 1), None),
+    ("bid: a boolean value", {**bid(USV1, "t1"), "value_milli": True}, "bid value_milli must be a positive integer"),
+    ("bid: a string value", {**bid(USV1, "t1"), "value_milli": "5"}, "bid value_milli must be a positive integer"),
+    ("bid: a malformed robot", {**bid(USV1, "t1"), "robot": "a b"}, "task or robot malformed"),
+    ("bid: a malformed task", {**bid(USV1, "t1"), "task": "a b"}, "task or robot malformed"),
+    ("withdraw: a malformed robot", {"kind": "withdraw", "task": "t1", "robot": "a b"}, "task or robot malformed"),
+    ("share: a member without its kind", {"kind": "share", "members": [{"name": "X", "key": _KEY}]},
+     "each shared member is {name, key, kind}"),
+    ("share: a member that is not an object", {"kind": "share", "members": ["X"]},
+     "each shared member is {name, key, kind}"),
+    ("role: a bad name", {"kind": "role", "name": "a b", "capabilities": ["fly"]}, "role name 'a b' is not a valid id"),
+    ("declare: the largest capacity", {"kind": "declare", "max_tasks": 10_000, "utilities": {}}, None),
+    ("declare: one more", {"kind": "declare", "max_tasks": 10_001, "utilities": {}},
+     "declare max_tasks must be an integer from 0 to 10000"),
+    ("declare: utilities as a list", {"kind": "declare", "max_tasks": 1, "utilities": []},
+     "declare utilities must be an object {leaf: value_milli}"),
+    ("declare: as many utilities as allowed", {"kind": "declare", "max_tasks": 1, "utilities": _many(20_000, 1)}, None),
+    ("declare: one utility more", {"kind": "declare", "max_tasks": 1, "utilities": _many(20_001, 1)},
+     "declare utilities must be an object {leaf: value_milli}"),
+    ("declare: a utility that is no integer", {"kind": "declare", "max_tasks": 1, "utilities": {"t1": "x"}},
+     "declared utility for 't1' malformed"),
+    ("declare: a malformed leaf", {"kind": "declare", "max_tasks": 1, "utilities": {"a b": 1}},
+     "declared utility for 'a b' malformed"),
+    ("propose: assignments as a list", {"kind": "propose", "assignments": []},
+     "propose assignments must be an object {leaf: robot}"),
+    ("propose: as many leaves as allowed", {"kind": "propose", "assignments": _many(20_000, "R")}, None),
+    ("propose: one leaf more", {"kind": "propose", "assignments": _many(20_001, "R")},
+     "propose assignments must be an object {leaf: robot}"),
+    ("propose: a malformed robot", {"kind": "propose", "assignments": {"t1": "a b"}},
+     "proposed assignment 't1' -> 'a b' malformed"),
+    ("propose: a malformed leaf", {"kind": "propose", "assignments": {"a b": "R"}},
+     "proposed assignment 'a b' -> 'R' malformed"),
+    ("agree: on the genesis", {"kind": "agree", "basis": 0}, None),
+    ("note: data that cannot be signed", {"kind": "note", "data": 1.5},
+     "note data: floats are not allowed in signed data; use integer milli-units"),
+    ("validators: as many as allowed", {"kind": "validators", "validators": [f"V{i}" for i in range(100)]}, None),
+    ("validators: one more", {"kind": "validators", "validators": [f"V{i}" for i in range(101)]},
+     "at most 100 validators"),
+    ("validators: none", {"kind": "validators", "validators": []},
+     "validators must be a non-empty list of member names"),
+    ("liveness: alive that is no boolean", {"kind": "liveness", "robot": "USV1", "alive": "yes"},
+     "liveness is {robot: name, alive: true|false}"),
+    ("liveness: a malformed robot", {"kind": "liveness", "robot": "a b", "alive": True},
+     "liveness is {robot: name, alive: true|false}"),
+    ("evidence: not two votes", {"kind": "evidence", "votes": {}}, "evidence: evidence is a list of two votes"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("what", "payload", "reason"), SHAPES, ids=[c[0] for c in SHAPES])
+def test_payload_shapes_at_their_bounds(
+    what: str, payload: dict[str, Any], reason: str | None
+) -> None:
+    if reason is None:
+        validate_payload_shape(payload)
+        return
+    with pytest.raises(InvalidTransaction) as refused:
+        validate_payload_shape(payload)
+    assert str(refused.value) == reason
