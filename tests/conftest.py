@@ -7,8 +7,15 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 
 from flotilla.cluster import Cluster, flooding_cluster
+
+# Under `make mutation` (tests copied into mutants/): the same examples for every mutant,
+# so a mutant is killed or not by the code, never by the draw.
+if Path(__file__).resolve().parent.parent.name == "mutants":
+    settings.register_profile("mutation", derandomize=True, deadline=None)
+    settings.load_profile("mutation")
 
 
 @pytest.fixture

@@ -99,6 +99,19 @@ class Fleet:
             b["block"]["header"] for b in self.get(name, f"/chains/{chain_id}/blocks?limit=500")
         ]
 
+    def one_chain(self, chain_id: str) -> None:
+        """Every peer holds the same header at every height it has (no fork; a peer may be
+        a block or two behind while read), and they come to the same head."""
+        chains = [self.headers(n, chain_id) for n in NAMES]
+        for chain in chains:
+            shorter = min(len(chain), len(chains[0]))
+            assert chain[:shorter] == chains[0][:shorter]
+        eventually(
+            lambda: len({self.get(n, f"/chains/{chain_id}")["head_hash"] for n in NAMES}) == 1,
+            timeout=TIMEOUT,
+            what="one head everywhere",
+        )
+
 
 @pytest.fixture
 def fleet(hosts: Hosts, tmp_path: Path) -> Iterator[Fleet]:
@@ -184,8 +197,7 @@ def test_a_minority_behind_a_partition_neither_commits_nor_forks(
         fleet.get("UAV2", f"/chains/{chain_id}/transactions/{note.json()['tx_ids'][0]}")["status"]
         == "committed"
     )
-    chains = [fleet.headers(n, chain_id) for n in NAMES]
-    assert all(c == chains[0] for c in chains)
+    fleet.one_chain(chain_id)
 
 
 @needs_root
@@ -216,11 +228,19 @@ def test_a_partition_into_two_halves_stops_both_and_forks_neither(
             for n in ("org", "UAV1")
         }  # fmt: skip
         assert all(r.status_code == 202 for r in notes.values())
-        time.sleep(4)  # several rounds: none may commit on either side
+        # several rounds' time: none may commit on either side. org has started the
+        # height (it has transactions to order) and never sees more than its side's two
+        # votes of a kind, short of the three a decision needs. (How many of them it has
+        # seen at a given moment depends on Zenoh: a cut link stalls what it receives for
+        # a few seconds, see the README.)
+        samples = []
+        for _ in range(40):
+            samples.append(fleet.get("org", f"/chains/{chain_id}")["consensus"])
+            time.sleep(0.1)
+        assert all(c["step"] != "waiting" for c in samples), samples
+        assert all(c["prevotes"] <= 2 and c["precommits"] <= 2 for c in samples), samples
         for n in NAMES:
             assert fleet.get(n, f"/chains/{chain_id}")["height"] == heights[n], f"{n} committed"
-        trying = fleet.get("org", f"/chains/{chain_id}")["consensus"]
-        assert trying["step"] != "waiting" and trying["prevotes"] == 2  # its side, short of 3
     finally:
         hosts.heal(side)
     for n, r in notes.items():
@@ -233,5 +253,4 @@ def test_a_partition_into_two_halves_stops_both_and_forks_neither(
             timeout=TIMEOUT,
             what=f"{n}'s note committed everywhere",
         )
-    chains = [fleet.headers(n, chain_id) for n in NAMES]
-    assert all(c == chains[0] for c in chains)
+    fleet.one_chain(chain_id)
