@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+from collections.abc import Iterator
 from typing import Any
 
 import httpx
@@ -232,6 +234,16 @@ def test_a_deleted_chain_stays_deleted_until_joined_again(flooding: Cluster) -> 
     assert joined["head_hash"] == result["views"]["org"]["head_hash"]
 
 
+@contextlib.contextmanager
+def percept_stream(url: str) -> Iterator[Iterator[tuple[str, str]]]:
+    """An SSE stream of percepts, past its hello: (event, data) pairs."""
+    with httpx.stream("GET", url, timeout=httpx.Timeout(10, read=30)) as response:
+        assert response.status_code == 200
+        stream = iter_sse(response)
+        assert next(stream)[0] == "hello"
+        yield stream
+
+
 def read_percepts(url: str, until_height: int) -> list[dict[str, Any]]:
     """Percepts from an SSE stream up to the block at ``until_height``."""
     events = []
@@ -267,13 +279,9 @@ def test_percepts_replay_the_whole_auction_over_sse(flooding: Cluster) -> None:
     # then live, with no gap and no repeat
     h = height // 2
     assert h > 0
-    with httpx.stream(
-        "GET",
-        f"{flooding.daemons['UAV1'].url}/chains/{chain_id}/events?from={h}",
-        timeout=httpx.Timeout(10, read=30),
-    ) as response:
-        stream = iter_sse(response)
-        assert next(stream)[0] == "hello"
+    with percept_stream(
+        f"{flooding.daemons['UAV1'].url}/chains/{chain_id}/events?from={h}"
+    ) as stream:
         resumed = []
         for _ in range(len(events) + 10):
             event = json.loads(next(stream)[1])
@@ -302,13 +310,7 @@ def test_percepts_replay_the_whole_auction_over_sse(flooding: Cluster) -> None:
     assert len(tx_ids) == len(set(tx_ids))
     # and live: a new transaction reaches a listening robot as a percept
     org = flooding.client("org")
-    with httpx.stream(
-        "GET",
-        f"{flooding.daemons['USV1'].url}/chains/{chain_id}/events",
-        timeout=httpx.Timeout(10, read=30),
-    ) as response:
-        stream = iter_sse(response)
-        assert next(stream)[0] == "hello"
+    with percept_stream(f"{flooding.daemons['USV1'].url}/chains/{chain_id}/events") as stream:
         json_of(
             org.post(
                 f"/chains/{chain_id}/transactions",
