@@ -607,10 +607,11 @@ def _revalue(d: _Draft) -> bool:
     return True
 
 
-def _reduce_best(d: _Draft, leaves: set[str]) -> None:
-    """The standing proposal without the roots of ``leaves`` (re-valued), or none."""
+def _reduce_best(d: _Draft, leaves: set[str], *, or_none: bool = True) -> bool:
+    """The standing proposal without the roots of ``leaves`` (re-valued); when that is not
+    valid, none (``or_none``) or the proposal as it was. True when it was reduced."""
     if d.best is None or not leaves:
-        return
+        return False
     roots = {d.leaves[leaf].root for leaf in leaves if leaf in d.leaves}
     kept = {
         leaf: r
@@ -619,9 +620,12 @@ def _reduce_best(d: _Draft, leaves: set[str]) -> None:
     }
     try:
         value = evaluate_proposal(d.tasks, d.declarations, d.fixed(), kept)
-        d.best = replace(d.best, assignments=kept, value_milli=value)
     except InvalidTransaction:
-        d.best = None
+        if or_none:
+            d.best = None
+        return False
+    d.best = replace(d.best, assignments=kept, value_milli=value)
+    return True
 
 
 def _active_robots(d: _Draft) -> list[str]:
@@ -673,12 +677,10 @@ def _apply_declare(d: _Draft, sender: str, p: dict[str, Any]) -> None:
         load -= len(leaves)
     _release(d, release)
     # The standing allocation is re-valued under the new declaration, or shrinks: by what
-    # was released, then by the rest of the sender's work that is not assigned.
-    if d.best is not None and not _revalue(d):
-        _reduce_best(d, set(release))
-    if d.best is not None and not _revalue(d):
+    # was released, else by that and the rest of the sender's work that is not assigned.
+    if d.best is not None and not _revalue(d) and not _reduce_best(d, set(release), or_none=False):
         held = {x for x, r in d.best.assignments.items() if r == sender and x not in d.assigned}
-        _reduce_best(d, held)
+        _reduce_best(d, set(release) | held)
     d.changed(problem=True)
 
 

@@ -125,11 +125,11 @@ def with_ds() -> Scenario:
     return sc
 
 
-def validators_four() -> Scenario:
-    """A market chain whose validators are org and the three robots (members at genesis)."""
+def validators_four(strategy: str = "market") -> Scenario:
+    """A chain whose validators are org and the three robots (members at genesis)."""
     members = tuple(Member(s.name, s.public_key, KIND_ROBOT) for s in (USV1, UAV1, UAV2))
     genesis = make_genesis(
-        ORG, "four", created_ms=1_000, nonce="04", strategy="market",
+        ORG, "four", created_ms=1_000, nonce="04", strategy=strategy,
         validators=FOUR, members=members,
     )  # fmt: skip
     sc = Scenario(ORG, genesis, genesis_state(genesis))

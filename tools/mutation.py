@@ -79,7 +79,10 @@ def results() -> list[Mutant]:
 
 def changed_lines(name: str) -> tuple[str, str]:
     """The line a mutant removes and the one it adds (stripped; several joined by ' / ')."""
-    diff = mutmut("show", name).splitlines()
+    try:
+        diff = mutmut("show", name).splitlines()
+    except SystemExit:  # mutmut is writing its results (a run under way): try once more
+        diff = mutmut("show", name).splitlines()
     body = [d for d in diff if not d.startswith(("---", "+++", "# "))]
     before = " / ".join(d[1:].strip() for d in body if d.startswith("-"))
     after = " / ".join(d[1:].strip() for d in body if d.startswith("+"))
