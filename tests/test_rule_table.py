@@ -19,11 +19,13 @@ from typing import Any
 import pytest
 
 from chain.crypto import Signer
+from chain.encoding import encode, merkle_root
 from chain.exceptions import InvalidBlock, InvalidTransaction
 from chain.memory import actor
 from chain.model import KIND_ROBOT, Block, ChainState, CommittedBlock, Member, Tx
 from chain.payloads import MAX_NOTE_BYTES, validate_payload_shape
 from chain.rules import (
+    BLOCK_TX_BYTES,
     MAX_TXS_PER_BLOCK,
     apply_block,
     assemble_block,
@@ -31,6 +33,7 @@ from chain.rules import (
     genesis_state,
     make_genesis,
     sign_tx,
+    validate_block,
 )
 from chain.terms import parse_term
 from chain.validators import get_proposer
@@ -439,6 +442,8 @@ def test_every_rule_through_apply_block(case: Case) -> None:
         apply_block(before, forge(sc, txs))
     message = str(refused.value)  # the rule's whole message, after "transaction <id>: "
     assert message == case.reason or message.endswith(f": {case.reason}"), message
+    if message != case.reason:
+        assert message.split(": ")[0] in {f"transaction {t.tx_id[:12]}" for t in txs}
     assert before.to_json() == snapshot
 
 
@@ -501,12 +506,19 @@ def test_the_honest_block_applies() -> None:
 
 @pytest.mark.parametrize(("field", "edit", "reason"), BLOCK_CASES, ids=[c[0] for c in BLOCK_CASES])
 def test_every_block_field_through_apply_block(field: str, edit: BlockEdit, reason: str) -> None:
+    """Through ``apply_block`` (a committed block) and ``validate_block`` (a proposal, as
+    a validator checks it before voting): the same reason."""
     sc = market()
     before, snapshot = sc.state, sc.state.to_json()
-    with pytest.raises(InvalidBlock) as refused:
-        apply_block(before, certify(before, edit(sc, _block(sc))))
+    block = edit(sc, _block(sc))
     h = before.height
-    assert str(refused.value) == reason.format(h=h, h1=h + 1, h2=h + 2)
+    expected = reason.format(h=h, h1=h + 1, h2=h + 2)
+    with pytest.raises(InvalidBlock) as refused:
+        apply_block(before, certify(before, block))
+    assert str(refused.value) == expected
+    with pytest.raises(InvalidBlock) as proposed:
+        validate_block(before, block)
+    assert str(proposed.value) == expected
     assert before.to_json() == snapshot
 
 
@@ -514,6 +526,53 @@ def test_a_genesis_block_cannot_follow_the_head() -> None:
     sc = market()
     with pytest.raises(InvalidBlock, match=r"^a genesis block can only start a chain$"):
         apply_block(sc.state, sc.genesis)
+    with pytest.raises(InvalidBlock, match=r"^a genesis block can only start a chain$"):
+        validate_block(sc.state, sc.genesis.block)
+
+
+def test_an_assembled_block_and_the_state_after_it() -> None:
+    """The proposer's block: its transactions under their Merkle root, a timestamp just
+    after the parent's when the clock says earlier, and the state it leads to (the block
+    as head, the parent's certificate until its own is known)."""
+    sc = market()
+    state = sc.state
+    txs = [sc.tx(USV1, NOTE), sc.tx(UAV1, NOTE)]
+    made = assemble_block(state, txs, "org", timestamp_ms=0)
+    header = made.block.header
+    assert header.tx_root == merkle_root([t.tx_id for t in txs]) != merkle_root([])
+    assert header.timestamp_ms == state.head_timestamp_ms + 1
+    assert made.state.head_hash == made.block.block_hash
+    assert made.state.head_timestamp_ms == header.timestamp_ms
+    assert made.state.head_commit == state.head_commit
+    checked = validate_block(state, made.block)
+    assert checked.head_commit == state.head_commit and checked.state_root == header.state_root
+    assert assemble_block(state, [], "org", timestamp_ms=state.head_timestamp_ms + 50).block.header.timestamp_ms == (
+        state.head_timestamp_ms + 50)  # fmt: skip
+
+
+def test_an_assembled_block_stops_at_the_limits_and_the_rest_waits() -> None:
+    sc = market()
+    state = sc.state
+    many = [sign_tx(USV1, state.chain_id, i + 1, NOTE) for i in range(MAX_TXS_PER_BLOCK + 5)]
+    made = assemble_block(state, many, "org", timestamp_ms=0)
+    assert made.block.txs == tuple(many[:MAX_TXS_PER_BLOCK]) and made.rejected == ()
+    # by bytes: notes as large as they may be, the last one sized to fill the block exactly
+    big = {"kind": "note", "data": "x" * (MAX_NOTE_BYTES - 2)}
+    size = len(encode(sign_tx(USV1, state.chain_id, 999, big).to_json()))
+    n = BLOCK_TX_BYTES // size
+    txs = [sign_tx(USV1, state.chain_id, i + 1, big) for i in range(n)]
+    room = BLOCK_TX_BYTES - sum(len(encode(t.to_json())) for t in txs)
+    filler = None
+    for k in range(room + 1):
+        candidate = sign_tx(USV1, state.chain_id, n + 1, {"kind": "note", "data": "y" * k})
+        if len(encode(candidate.to_json())) == room:
+            filler = candidate
+            break
+    assert filler is not None
+    extra = sign_tx(USV1, state.chain_id, n + 2, {"kind": "note", "data": 1})
+    made = assemble_block(state, [*txs, filler, extra], "org", timestamp_ms=0)
+    assert made.block.txs == (*txs, filler)  # exactly full; the next waits
+    assert sum(len(encode(t.to_json())) for t in made.block.txs) == BLOCK_TX_BYTES
 
 
 def test_transactions_per_block_up_to_the_limit() -> None:
