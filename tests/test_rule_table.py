@@ -722,3 +722,30 @@ def test_payload_shapes_at_their_bounds(
     with pytest.raises(InvalidTransaction) as refused:
         validate_payload_shape(payload)
     assert str(refused.value) == reason
+
+
+@pytest.mark.parametrize("fault", ["transactions", "parent certificate", "height"])
+def test_a_genesis_block_is_height_0_with_a_genesis_and_nothing_else(fault: str) -> None:
+    sc = market()
+    genesis = sc.genesis
+    block = genesis.block
+    if fault == "transactions":
+        block = replace(block, txs=(sc.tx(USV1, NOTE),))
+    elif fault == "parent certificate":
+        block = replace(block, last_commit=genesis.commit)
+    else:
+        block = replace(block, header=replace(block.header, height=1))
+    with pytest.raises(InvalidBlock) as refused:
+        genesis_state(CommittedBlock(block, genesis.commit))
+    assert str(refused.value) == "a genesis block has height 0, a genesis and no transactions"
+
+
+def test_a_task_records_its_leaves_and_marks_the_problem_changed() -> None:
+    sc = market()
+    state = sc.state
+    assert state.leaves["t1"].name == "collectWater" and state.leaves["t1"].role == "collector"
+    assert state.problem_height == state.height == state.last_change
+    sc.commit([sc.tx(USV1, bid(USV1, "t1"))])  # a bid changes the allocation, not the problem
+    assert sc.state.last_change == sc.state.height and sc.state.problem_height == state.height
+    sc.commit([sc.tx(ORG, T4)])
+    assert sc.state.problem_height == sc.state.height
