@@ -749,3 +749,19 @@ def test_a_task_records_its_leaves_and_marks_the_problem_changed() -> None:
     assert sc.state.last_change == sc.state.height and sc.state.problem_height == state.height
     sc.commit([sc.tx(ORG, T4)])
     assert sc.state.problem_height == sc.state.height
+
+
+def test_a_genesis_is_checked_against_its_chain_and_its_own_rules() -> None:
+    from chain.rules import compute_genesis_header, seal, validate_genesis
+
+    sc = market()
+    with pytest.raises(InvalidBlock) as refused:
+        validate_genesis(sc.genesis, "other-1")
+    assert str(refused.value) == "genesis does not match the chain id"
+    info = sc.genesis.block.genesis
+    assert info is not None
+    twice = replace(info, validators=("org", "org"))
+    forged = seal(ORG, Block(compute_genesis_header(twice), (), twice))
+    with pytest.raises(InvalidBlock) as refused:
+        genesis_state(forged)
+    assert str(refused.value) == "a genesis names a validator twice"
