@@ -765,3 +765,26 @@ def test_a_genesis_is_checked_against_its_chain_and_its_own_rules() -> None:
     with pytest.raises(InvalidBlock) as refused:
         genesis_state(forged)
     assert str(refused.value) == "a genesis names a validator twice"
+
+
+def test_a_genesis_header_certificate_and_kind() -> None:
+    from chain.rules import seal, validate_commit
+
+    sc = market()
+    genesis = sc.genesis
+    with pytest.raises(InvalidBlock) as refused:
+        genesis_state(sc.blocks[-1])
+    assert str(refused.value) == "not a genesis block"
+    moved = replace(genesis.block, header=replace(genesis.block.header, timestamp_ms=7))
+    with pytest.raises(InvalidBlock) as refused:
+        genesis_state(seal(ORG, moved))
+    assert str(refused.value) == "genesis header does not match its genesis"
+    with pytest.raises(InvalidBlock) as refused:
+        genesis_state(seal(ORG, genesis.block, 1))
+    assert str(refused.value) == "a genesis block is signed in round 0"
+    # a block decided in a late round is as final as one decided at once
+    block = _block(sc)
+    late = sign_vote(ORG, PRECOMMIT, block.header.chain_id, block.height, 200, block.block_hash)
+    state = sc.state
+    validate_commit(state.members, state.validators, state.chain_id, block.height,
+                    block.block_hash, make_commit([late]))  # fmt: skip
