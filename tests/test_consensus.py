@@ -27,12 +27,13 @@ from chain.consensus import (
     Tick,
     TimeoutFired,
     TxsAvailable,
+    describe,
     may_prevote,
     new_height,
     resume,
     step,
 )
-from chain.exceptions import InvalidTransaction
+from chain.exceptions import EncodingError, InvalidTransaction
 from chain.memory import actor
 from chain.model import ChainState, Member
 from chain.rules import apply_block, apply_tx, assemble_block, genesis_state, make_genesis, sign_tx
@@ -299,7 +300,14 @@ def test_a_restarted_validator_resumes_its_round_and_never_signs_twice() -> None
     assert again.round == 0 and again.step == Step.PREVOTE
     resumed, effects = resume(again, NOW)
     assert Broadcast(before) in effects  # the same vote, sent again
-    assert any(isinstance(e, ScheduleTimeout) and e.step == Step.PREVOTE for e in effects)
+    timeout = again.timeouts.of(Step.PREVOTE, 0)
+    assert ScheduleTimeout(Step.PREVOTE, 1, 0, timeout) in effects
+    assert resumed.now_ms == NOW
+    # a machine that had not started its height, or does not sign, has nothing to resume
+    fresh = new_height(net.chain, SIGNERS[name])
+    assert resume(fresh, NOW) == (fresh, [])
+    watcher = new_height(net.chain, None, records=log)
+    assert resume(watcher, NOW)[1] == []
     # a nil prevote is what a fresh machine would sign on a timeout; the log forbids it
     after, effects = step(resumed, TimeoutFired(Step.PROPOSE, 1, 0, NOW))
     assert after.signed[(0, PREVOTE)] == before
@@ -426,3 +434,44 @@ def test_agreement_whatever_is_lost_or_reordered(data: st.DataObject) -> None:
     net.deliver()
     hashes = {d.block.block.block_hash for d in net.decided.values()}
     assert len(hashes) <= 1, "two blocks decided at one height"
+
+
+def test_every_record_of_the_vote_log_reads_back_as_written() -> None:
+    """What the vote log keeps (a proposal, a prevote, a nil precommit) survives its JSON
+    form, and anything else is refused with the reason."""
+    net = Net.of(NAMES)
+    net.start()
+    net.deliver()
+    records = [r for rs in net.persisted.values() for r in rs]
+    kinds = {type(r.message).__name__ for r in records}
+    assert kinds == {"Proposal", "Vote"}
+    nil = Record(sign_vote(SIGNERS["UAV1"], PRECOMMIT, net.chain.chain_id, 1, 0, None))
+    for record in [*records, nil]:
+        assert Record.from_json(record.to_json()) == record
+        assert set(record.to_json()) == {"signed"}
+    for bad, reason in [
+        ([], "a vote log record is {signed}"),
+        ({"signed": {}, "x": 1}, "a vote log record is {signed}"),
+        ({"signed": {"proposal": 1}}, None),
+        ({"signed": {"vote": 1, "signature": "00"}}, "vote body malformed"),
+    ]:
+        with pytest.raises(EncodingError) as refused:
+            Record.from_json(bad)
+        if reason is not None:
+            assert str(refused.value) == reason
+
+
+def test_describe_shows_where_a_height_stands() -> None:
+    net = Net.of(NAMES)
+    before = describe(net.machines["USV1"])
+    proposer = net.machines["USV1"].vset.proposer(1, 0)
+    assert before == {"height": 1, "round": -1, "step": "waiting", "locked": None,
+                      "prevotes": 0, "precommits": 0, "proposer": proposer}  # fmt: skip
+    net.start()
+    net.deliver()
+    after = describe(net.machines["USV1"])
+    block = net.decided["USV1"].block.block.block_hash
+    assert after["height"] == 1 and after["round"] == 0 and after["step"] == "decided"
+    assert after["locked"] == {"round": 0, "block": block}
+    assert after["prevotes"] == 4 and after["precommits"] >= 3
+    assert after["proposer"] == proposer
