@@ -475,3 +475,39 @@ def test_describe_shows_where_a_height_stands() -> None:
     assert after["locked"] == {"round": 0, "block": block}
     assert after["prevotes"] == 4 and after["precommits"] >= 3
     assert after["proposer"] == proposer
+
+
+def test_a_locked_validator_proposes_its_block_again_with_the_proof_of_lock() -> None:
+    """The validator locked in round 0 becomes proposer rounds later: it proposes the same
+    block again, with valid round 0 and the round-0 prevotes for it (its proof of lock); a
+    block built late or for another round changes nothing; a tick re-sends what it signed
+    in this round and the one before only."""
+    net = Net.of(NAMES)
+    lucky = lock_one_in_round_zero(net)
+    machine = net.machines[lucky]
+    locked = machine.locked
+    assert locked is not None
+    r = next(r for r in range(2, 8) if machine.vset.proposer(1, r) == lucky)
+    for round_ in range(r):
+        for kind in (Step.PROPOSE, Step.PREVOTE, Step.PRECOMMIT):
+            machine, _ = step(machine, TimeoutFired(kind, 1, round_, NOW))
+    assert machine.round == r
+    proposal = machine.signed[(r, "proposal")]
+    assert isinstance(proposal, Proposal)
+    assert proposal.block.block_hash == locked[1] and proposal.valid_round == 0
+    polka = [v for v in proposal.pol if v.type == PREVOTE and v.round == 0 and v.block == locked[1]]
+    assert len(polka) >= 3
+    other = assemble_block(
+        net.chain, note(net.chain, "late"), lucky, timestamp_ms=NOW, round_=r
+    ).block
+    for late in (BlockBuilt(r, other, NOW), BlockBuilt(r - 1, other, NOW)):
+        after, effects = step(machine, late)
+        assert after.signed[(r, "proposal")] == proposal
+        assert not any(
+            isinstance(e, Broadcast) and isinstance(e.message, Proposal) for e in effects
+        )
+    _, effects = step(machine, Tick(NOW))
+    sent = [e.message for e in effects if isinstance(e, Broadcast)]
+    assert {m.round for m in sent} == {r - 1, r}
+    expected = [m for (rr, _), m in machine.signed.items() if rr >= r - 1]
+    assert len(sent) == len(expected) and all(m in expected for m in sent)
