@@ -366,8 +366,16 @@ BAD_VOTES = {
 @pytest.mark.parametrize("reason", sorted(BAD_VOTES))
 def test_bad_votes_are_rejected_and_change_nothing(reason: str) -> None:
     h = new_height(chain_of(NAMES), SIGNERS["org"])
-    after, effects = step(h, Received(BAD_VOTES[reason](h.chain.chain_id), NOW))
-    assert any(isinstance(e, Rejected) and reason.strip() in e.reason for e in effects), effects
+    c = h.chain.chain_id
+    after, effects = step(h, Received(BAD_VOTES[reason](c), NOW))
+    exact = {
+        "not a validator": "vote from mallory, not a validator",
+        "not signed by UAV1": "vote not signed by UAV1",
+        "not this height": f"message for {c}@7, not this height",
+        "too far ahead, and not signed": "round 10000 too far ahead, and not signed",
+        "not this height ": "message for other-chain@1, not this height",
+    }[reason]
+    assert [e for e in effects if isinstance(e, Rejected)] == [Rejected(exact)], effects
     assert after.votes == h.votes and after.step == Step.WAITING
 
 
@@ -511,3 +519,52 @@ def test_a_locked_validator_proposes_its_block_again_with_the_proof_of_lock() ->
     assert {m.round for m in sent} == {r - 1, r}
     expected = [m for (rr, _), m in machine.signed.items() if rr >= r - 1]
     assert len(sent) == len(expected) and all(m in expected for m in sent)
+
+
+def _bad_proposals(net: Net) -> dict[str, tuple[list[Proposal], str]]:
+    """Proposals a validator must refuse, each with the reason it gives (the ones before
+    the last in the list are sent first, and are fine)."""
+    from chain.votes import sign_proposal
+
+    chain_id = net.chain.chain_id
+    vset = net.machines["org"].vset
+    p0, p1 = vset.proposer(1, 0), vset.proposer(1, 1)
+    impostor = next(n for n in NAMES if n != p0)
+    block0 = assemble_block(net.chain, net.txs, p0, timestamp_ms=NOW).block
+    other0 = assemble_block(net.chain, note(net.chain, "other"), p0, timestamp_ms=NOW).block
+    block1 = assemble_block(net.chain, net.txs, p1, timestamp_ms=NOW, round_=1).block
+    good = sign_proposal(SIGNERS[p0], chain_id, 1, 0, -1, block0)
+    forged_pol = replace(
+        sign_vote(MALLORY, PREVOTE, chain_id, 1, 0, block0.block_hash), validator="UAV1"
+    )
+    stranger_pol = sign_vote(MALLORY, PREVOTE, chain_id, 1, 0, block0.block_hash)
+    return {
+        "impostor": ([sign_proposal(SIGNERS[impostor], chain_id, 1, 0, -1, block0)],
+                     f"{impostor} is not the proposer of round 0"),
+        "unsigned": ([replace(sign_proposal(SIGNERS[impostor], chain_id, 1, 0, -1, block0), proposer=p0)],
+                     f"proposal of round 0 not signed by {p0}"),
+        "later block": ([sign_proposal(SIGNERS[p0], chain_id, 1, 0, -1, block1)],
+                        "a proposal's block cannot come from a later round"),
+        "second": ([good, sign_proposal(SIGNERS[p0], chain_id, 1, 0, -1, other0)],
+                   f"second proposal from {p0} for round 0"),
+        "forged proof": ([sign_proposal(SIGNERS[p1], chain_id, 1, 1, 0, block0, (forged_pol,))],
+                         "proposal of round 1 with a forged proof of lock"),
+        "stranger's proof": ([sign_proposal(SIGNERS[p1], chain_id, 1, 1, 0, block0, (stranger_pol,))],
+                             "proposal of round 1 with a forged proof of lock"),
+    }  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "case", ["impostor", "unsigned", "later block", "second", "forged proof", "stranger's proof"]
+)
+def test_bad_proposals_are_rejected_with_the_reason_and_change_nothing(case: str) -> None:
+    net = Net.of(NAMES)
+    sent, reason = _bad_proposals(net)[case]
+    h = net.machines["org"]
+    for p in sent[:-1]:
+        h, _ = step(h, Received(p, NOW))
+    before = (dict(h.proposals), dict(h.blocks), h.step, h.round)
+    after, effects = step(h, Received(sent[-1], NOW))
+    assert [e for e in effects if isinstance(e, Rejected)] == [Rejected(reason)]
+    assert (after.proposals, after.blocks, after.step, after.round) == before
+    assert not any(isinstance(e, (Broadcast, Persist)) for e in effects)
