@@ -567,8 +567,8 @@ def _acceptable(w: Height, block: Block) -> bool:
 
 def may_prevote(locked: tuple[int, str] | None, block: str, valid_round: int) -> bool:
     """The lock rule: a locked validator prevotes only its locked block, unless the
-    proposal shows a polka for another block in a round after the lock (then the lock is
-    stale: a quorum has moved on)."""
+    proposal shows a polka for another block from the lock's round or later (then the lock
+    is stale: a quorum has moved on; Tendermint's ``lockedRound <= vr``)."""
     if locked is None:
         return True
     return locked[1] == block or locked[0] <= valid_round

@@ -189,6 +189,7 @@ def test_the_lock_rule() -> None:
     assert not may_prevote((0, "A"), "B", -1)  # locked on A: nothing else without a polka
     assert not may_prevote((2, "A"), "B", 1)  # a polka older than the lock does not free it
     assert may_prevote((0, "A"), "B", 1)  # a later polka for B frees it
+    assert may_prevote((1, "A"), "B", 1)  # so does one from the lock's own round
 
 
 def lock_one_in_round_zero(net: Net) -> str:
@@ -568,3 +569,103 @@ def test_bad_proposals_are_rejected_with_the_reason_and_change_nothing(case: str
     assert [e for e in effects if isinstance(e, Rejected)] == [Rejected(reason)]
     assert (after.proposals, after.blocks, after.step, after.round) == before
     assert not any(isinstance(e, (Broadcast, Persist)) for e in effects)
+
+
+def started(net: Net, name: str) -> Height:
+    """``name``'s machine in round 0, step propose, proposal not yet seen."""
+    h, _ = step(net.machines[name], TxsAvailable(NOW))
+    assert h.step == Step.PROPOSE and h.round == 0
+    return h
+
+
+def non_proposer(net: Net) -> str:
+    return next(n for n in NAMES if n != net.machines["org"].vset.proposer(1, 0))
+
+
+def test_a_slot_is_signed_once_whatever_comes_later() -> None:
+    """A validator that already signed its prevote of the round (before a restart, say)
+    sends that one again when a timeout would have it sign nil: never two."""
+    net = Net.of(NAMES)
+    name = non_proposer(net)
+    h = started(net, name)
+    block = assemble_block(net.chain, net.txs, h.vset.proposer(1, 0), timestamp_ms=NOW).block
+    earlier = sign_vote(SIGNERS[name], PREVOTE, net.chain.chain_id, 1, 0, block.block_hash)
+    h.signed[(0, PREVOTE)] = earlier
+    after, effects = step(h, TimeoutFired(Step.PROPOSE, 1, 0, NOW))
+    assert after.signed[(0, PREVOTE)] == earlier
+    assert [e for e in effects if isinstance(e, Broadcast)] == [Broadcast(earlier)]
+    assert not any(isinstance(e, Persist) for e in effects)
+
+
+def test_timeouts_of_another_round_or_step_do_nothing() -> None:
+    net = Net.of(NAMES)
+    name = non_proposer(net)
+    h = started(net, name)
+    for t in (TimeoutFired(Step.PREVOTE, 1, 0, NOW), TimeoutFired(Step.PROPOSE, 1, 1, NOW),
+              TimeoutFired(Step.PROPOSE, 2, 0, NOW)):  # fmt: skip
+        after, effects = step(h, t)
+        assert (after.step, after.round, after.signed) == (h.step, h.round, h.signed), t
+        assert effects == []
+    after, effects = step(h, TimeoutFired(Step.PROPOSE, 1, 0, NOW))
+    nil = after.signed[(0, PREVOTE)]
+    assert isinstance(nil, Vote) and nil.block is None and after.step == Step.PREVOTE
+    assert [e for e in effects if isinstance(e, Persist)] == [
+        Persist(Record(nil))
+    ]  # the vote alone
+
+
+def test_an_invalid_or_future_block_gets_a_nil_prevote_every_time() -> None:
+    """A proposal whose block the rules refuse, or stamped more than MAX_DRIFT_MS ahead,
+    gets a nil prevote (and stays refused when a valid block was checked first); one
+    exactly at the drift bound is fine."""
+    from chain.consensus import MAX_DRIFT_MS
+    from chain.votes import sign_proposal
+
+    net = Net.of(NAMES)
+    name = non_proposer(net)
+    p0 = net.machines["org"].vset.proposer(1, 0)
+    good = assemble_block(net.chain, net.txs, p0, timestamp_ms=NOW).block
+    bad = replace(good, header=replace(good.header, state_root="00" * 32))
+    at_bound = assemble_block(net.chain, net.txs, p0, timestamp_ms=NOW + MAX_DRIFT_MS).block
+    ahead = assemble_block(net.chain, net.txs, p0, timestamp_ms=NOW + MAX_DRIFT_MS + 1).block
+    cases = [(good, good.block_hash), (bad, None), (at_bound, at_bound.block_hash), (ahead, None)]
+    for block, expected in cases:
+        h = started(net, name)
+        _valid_first = assemble_block(net.chain, note(net.chain, "x"), p0, timestamp_ms=NOW).block
+        from chain.consensus import _valid
+
+        assert _valid(h, _valid_first) is not None  # a valid block checked (and cached) first
+        p = sign_proposal(SIGNERS[p0], net.chain.chain_id, 1, 0, -1, block)
+        after, _ = step(h, Received(p, NOW))
+        prevote = after.signed[(0, PREVOTE)]
+        assert isinstance(prevote, Vote) and prevote.block == expected, block.header
+        again, _ = step(after, Received(p, NOW))  # seen twice: the same verdict
+        assert again.signed[(0, PREVOTE)] == prevote
+
+
+def test_a_decision_holds_its_certificate_and_ends_the_height() -> None:
+    net = Net.of(NAMES)
+    net.start()
+    net.deliver()
+    for name, decided in net.decided.items():
+        assert net.machines[name].step == Step.DECIDED
+        assert decided.state.head_commit == decided.block.commit
+        assert decided.state.head_hash == decided.block.block.block_hash
+
+
+def test_a_lock_is_kept_with_its_proposal_and_polka_only() -> None:
+    """What a validator persists when it precommits a block: the proposal (unless its
+    own), the others' prevotes for that block (not for anything else), then the vote."""
+    net = Net.of(NAMES)
+    lucky = lock_one_in_round_zero(net)
+    locked = net.machines[lucky].locked
+    assert locked is not None
+    records = [r.message for r in net.persisted[lucky]]
+    precommit = net.machines[lucky].signed[(0, PRECOMMIT)]
+    assert isinstance(precommit, Vote) and precommit.block == locked[1]
+    i = records.index(precommit)
+    kept = records[:i]
+    proposals = [m for m in kept if isinstance(m, Proposal)]
+    assert [p.block.block_hash for p in proposals] == [locked[1]]
+    others = [m for m in kept if isinstance(m, Vote) and m.validator != lucky]
+    assert len(others) >= 2 and all(v.type == PREVOTE and v.block == locked[1] for v in others)
