@@ -669,3 +669,31 @@ def test_a_lock_is_kept_with_its_proposal_and_polka_only() -> None:
     assert [p.block.block_hash for p in proposals] == [locked[1]]
     others = [m for m in kept if isinstance(m, Vote) and m.validator != lucky]
     assert len(others) >= 2 and all(v.type == PREVOTE and v.block == locked[1] for v in others)
+
+
+def test_an_equivocators_prevote_in_a_proof_of_lock_still_counts_for_its_polka() -> None:
+    """V saw UAV2 prevote block A in round 0. Round 1's proposal re-proposes block B with a
+    proof of lock: round-0 prevotes for B from the three others, UAV2's among them (so
+    UAV2 voted twice: evidence). The proof is a polka all the same, and V prevotes B."""
+    from chain.votes import sign_proposal
+
+    net = Net.of(NAMES)
+    vset = net.machines["org"].vset
+    p0, p1 = vset.proposer(1, 0), vset.proposer(1, 1)
+    v = next(n for n in NAMES if n not in (p1, "UAV2"))
+    chain_id = net.chain.chain_id
+    block_a = assemble_block(net.chain, net.txs, p0, timestamp_ms=NOW).block
+    block_b = assemble_block(net.chain, note(net.chain, "b"), p0, timestamp_ms=NOW).block
+    h = started(net, v)
+    seen = sign_vote(SIGNERS["UAV2"], PREVOTE, chain_id, 1, 0, block_a.block_hash)
+    h, _ = step(h, Received(seen, NOW))
+    for kind in (Step.PROPOSE, Step.PREVOTE, Step.PRECOMMIT):
+        h, _ = step(h, TimeoutFired(kind, 1, 0, NOW))
+    assert h.round == 1 and h.locked is None
+    pol = tuple(sign_vote(SIGNERS[n], PREVOTE, chain_id, 1, 0, block_b.block_hash)
+                for n in NAMES if n != v)  # fmt: skip
+    proposal = sign_proposal(SIGNERS[p1], chain_id, 1, 1, 0, block_b, pol)
+    after, effects = step(h, Received(proposal, NOW))
+    assert any(isinstance(e, Misbehaviour) and e.evidence.validator == "UAV2" for e in effects)
+    prevote = after.signed.get((1, PREVOTE))
+    assert isinstance(prevote, Vote) and prevote.block == block_b.block_hash
