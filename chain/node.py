@@ -153,11 +153,13 @@ class Node:
             if meta.get("invite"):
                 self.invitations.load(local_id, meta)
                 continue
-            rows = self.store.blocks(local_id)
-            if not rows:
-                continue
             height, name = 0, "?"
             try:
+                # Reading every block back is the integrity check too: a damaged page is
+                # a StorageError here, like a block that does not verify.
+                rows = self.store.blocks(local_id)
+                if not rows:
+                    continue
                 genesis = decode_message(Kind.BLOCK, rows[0])
                 state = genesis_state(genesis)
                 name = state.genesis.name

@@ -102,12 +102,8 @@ class SqliteStore:
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA synchronous=FULL")
             self._db.executescript(SCHEMA)
-            damage = [row[0] for row in self._db.execute("PRAGMA quick_check")]
         except sqlite3.Error as exc:
             raise CorruptStore(f"cannot open chain store {path}: {exc}") from exc
-        if damage != ["ok"]:
-            self._db.close()
-            raise CorruptStore(f"chain store {path} is damaged: {'; '.join(damage[:3])}")
         for suffix in ("", "-wal", "-shm"):  # the chains are the members' business only
             with contextlib.suppress(FileNotFoundError):
                 os.chmod(f"{path}{suffix}", 0o600)

@@ -14,7 +14,7 @@ import pytest
 import chain.consensus
 import chain.wal
 import flotilla.chaos
-from flotilla.chaos import Result, describe, run_seed, run_seeds
+from flotilla.chaos import FAULTS, Result, describe, run_seed, run_seeds
 
 SEEDS = int(os.environ.get("FLOTILLA_CHAOS_SEEDS", "300"))
 FOUR = ("org", "USV1", "UAV1", "UAV2")
@@ -33,16 +33,7 @@ def test_every_invariant_holds_under_faults() -> None:
     failed = [r for r in results if not r.ok]
     assert not failed, report(failed)
     faults = sum((r.faults for r in results), start=type(results[0].faults)())
-    for kind in (
-        "crash",
-        "crash-on-decide",
-        "freeze",
-        "partition",
-        "loss",
-        "disk",
-        "equivocation",
-        "death",
-    ):
+    for kind in FAULTS:
         assert faults[kind] > 0, f"no {kind} was injected: the simulator tests less than it says"
     outcomes = sum((r.outcomes for r in results), start=type(results[0].outcomes)())
     assert outcomes["robots lost"] > 0 and outcomes["robots back"] > 0

@@ -99,6 +99,24 @@ class Fleet:
             b["block"]["header"] for b in self.get(name, f"/chains/{chain_id}/blocks?limit=500")
         ]
 
+    def new_chain(self, body: dict[str, Any]) -> str:
+        """A chain created by org (retried while a robot validator is not reachable yet)
+        and joined by every robot."""
+
+        def create() -> str | None:
+            r = self.call("org", "POST", "/chains", body)
+            return None if r.status_code == 404 else str(r.json()["chain_id"])
+
+        chain_id: str = eventually(create, timeout=TIMEOUT, interval=0.3, what="the chain")
+        eventually(
+            lambda: all(
+                self.call(n, "GET", f"/chains/{chain_id}").status_code == 200 for n in NAMES
+            ),
+            timeout=TIMEOUT,
+            what="every robot to join",
+        )
+        return chain_id
+
     def one_chain(self, chain_id: str) -> None:
         """Every peer holds the same header at every height it has (no fork; a peer may be
         a block or two behind while read), and they come to the same head."""
@@ -136,18 +154,7 @@ def final_everywhere(fleet: Fleet, chain_id: str, names: list[str]) -> dict[str,
 def test_a_minority_behind_a_partition_neither_commits_nor_forks(
     fleet: Fleet, hosts: Hosts, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    def create() -> str | None:
-        r = fleet.call(
-            "org", "POST", "/chains", {"name": "flood", "validators": NAMES, "strategy": "market"}
-        )
-        return None if r.status_code == 404 else str(r.json()["chain_id"])
-
-    chain_id = eventually(create, timeout=TIMEOUT, interval=0.3, what="the chain")
-    eventually(
-        lambda: all(fleet.call(n, "GET", f"/chains/{chain_id}").status_code == 200 for n in NAMES),
-        timeout=TIMEOUT,
-        what="every robot to join",
-    )
+    chain_id = fleet.new_chain({"name": "flood", "validators": NAMES, "strategy": "market"})
     assert (
         fleet.call("org", "POST", f"/chains/{chain_id}/mission", CASE_STUDY_MISSION).status_code
         == 202
@@ -208,21 +215,16 @@ def test_a_partition_into_two_halves_stops_both_and_forks_neither(
     either side (each still talks within itself), and once the halves meet again the chain
     goes on as one."""
 
-    def create() -> str | None:
-        r = fleet.call("org", "POST", "/chains", {"name": "halves", "validators": NAMES})
-        return None if r.status_code == 404 else str(r.json()["chain_id"])
-
-    chain_id = eventually(create, timeout=TIMEOUT, interval=0.3, what="the chain")
-    eventually(
-        lambda: all(fleet.call(n, "GET", f"/chains/{chain_id}").status_code == 200 for n in NAMES),
-        timeout=TIMEOUT,
-        what="every robot to join",
-    )
+    chain_id = fleet.new_chain({"name": "halves", "validators": NAMES})
     heights = {n: fleet.get(n, f"/chains/{chain_id}")["height"] for n in NAMES}
     side = ["UAV1", "UAV2"]
     hosts.split(side)
     try:
-        time.sleep(2)  # the links across lapse (their lease is a second)
+        eventually(  # the links across lapse (their lease is a second)
+            lambda: not set(side) & set(fleet.get("org", "/health")["peers"]),
+            timeout=TIMEOUT,
+            what="org to lose sight of the other side",
+        )
         notes = {
             n: fleet.call(n, "POST", f"/chains/{chain_id}/transactions", {"payload": {"kind": "note", "data": n}})
             for n in ("org", "UAV1")

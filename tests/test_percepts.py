@@ -3,7 +3,6 @@ lagged and dropped, never waited for; the others go on."""
 
 from __future__ import annotations
 
-import asyncio
 from collections import Counter
 from types import SimpleNamespace
 from typing import Any, cast
@@ -46,4 +45,3 @@ def test_a_listener_that_falls_behind_is_told_and_dropped() -> None:
     assert keeping_up.empty()
     percepts.unlisten(keeping_up)
     assert keeping_up not in percepts.listeners
-    asyncio.run(asyncio.sleep(0))  # the queues need no running loop to be filled

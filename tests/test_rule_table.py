@@ -89,6 +89,12 @@ def with_bids() -> Scenario:
     return sc
 
 
+def with_t1_done() -> Scenario:
+    sc = with_bids()
+    sc.commit([sc.tx(USV1, leaf("done", USV1, "t1"))])
+    return sc
+
+
 def all_but_uav2_agreed() -> Scenario:
     sc = case_study()
     sc.commit([sc.tx(USV1, bid(USV1, "t1")), sc.tx(UAV1, bid(UAV1, "t2")),
@@ -98,19 +104,10 @@ def all_but_uav2_agreed() -> Scenario:
     return sc
 
 
-def with_t1_done() -> Scenario:
-    sc = with_bids()
-    sc.commit([sc.tx(USV1, leaf("done", USV1, "t1"))])
-    return sc
-
-
 def settled() -> Scenario:
     """The case study's market, final: t1 USV1, t2 UAV1, t3 UAV2, all assigned."""
-    sc = case_study()
-    sc.commit([sc.tx(USV1, bid(USV1, "t1")), sc.tx(UAV1, bid(UAV1, "t2")),
-               sc.tx(UAV2, bid(UAV2, "t3"))])  # fmt: skip
-    basis = sc.state.last_change
-    sc.commit([sc.tx(r, {"kind": "agree", "basis": basis}) for r in (USV1, UAV1, UAV2)])
+    sc = all_but_uav2_agreed()
+    sc.commit([sc.tx(UAV2, {"kind": "agree", "basis": sc.state.last_change})])
     assert sc.state.assigned == {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}
     return sc
 
