@@ -545,7 +545,8 @@ def _apply_failed(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     if unit is not None:
         d.bids.get(unit.id, {}).pop(sender, None)
     _release(d, [leaf])
-    _reduce_best(d, {leaf})
+    if d.best is not None:
+        d.best = _reduced(d, d.best, {leaf})
     d.changed(problem=True)
 
 
@@ -584,7 +585,7 @@ def _lose(d: _Draft, robot: str) -> None:
     _release(d, [leaf for leaf, r in d.assigned.items() if r == robot and leaf not in d.done])
     if d.best is not None:
         held = {leaf for leaf, r in d.best.assignments.items() if r == robot}
-        _reduce_best(d, held - set(d.done))
+        d.best = _reduced(d, d.best, held - set(d.done))
     d.changed(problem=True)
 
 
@@ -595,37 +596,20 @@ def _release(d: _Draft, leaves: Iterable[str]) -> None:
         del d.assigned[leaf]
 
 
-def _revalue(d: _Draft) -> bool:
-    """Re-value the standing proposal; False (and unchanged) when it is no longer valid."""
-    if d.best is None:
-        return False
-    try:
-        value = evaluate_proposal(d.tasks, d.declarations, d.fixed(), d.best.assignments)
-    except InvalidTransaction:
-        return False
-    d.best = replace(d.best, value_milli=value)
-    return True
-
-
-def _reduce_best(d: _Draft, leaves: set[str], *, or_none: bool = True) -> bool:
-    """The standing proposal without the roots of ``leaves`` (re-valued); when that is not
-    valid, none (``or_none``) or the proposal as it was. True when it was reduced."""
-    if d.best is None or not leaves:
-        return False
+def _reduced(d: _Draft, best: Best, leaves: set[str]) -> Best | None:
+    """``best`` without the roots of ``leaves``, valued under the draft as it is now; None
+    when that is not a valid allocation any more."""
     roots = {d.leaves[leaf].root for leaf in leaves if leaf in d.leaves}
     kept = {
         leaf: r
-        for leaf, r in d.best.assignments.items()
+        for leaf, r in best.assignments.items()
         if d.leaves[leaf].root not in roots or leaf in d.done
     }
     try:
         value = evaluate_proposal(d.tasks, d.declarations, d.fixed(), kept)
     except InvalidTransaction:
-        if or_none:
-            d.best = None
-        return False
-    d.best = replace(d.best, assignments=kept, value_milli=value)
-    return True
+        return None
+    return replace(best, assignments=kept, value_milli=value)
 
 
 def _active_robots(d: _Draft) -> list[str]:
@@ -678,9 +662,13 @@ def _apply_declare(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     _release(d, release)
     # The standing allocation is re-valued under the new declaration, or shrinks: by what
     # was released, else by that and the rest of the sender's work that is not assigned.
-    if d.best is not None and not _revalue(d) and not _reduce_best(d, set(release), or_none=False):
+    if d.best is not None:
         held = {x for x, r in d.best.assignments.items() if r == sender and x not in d.assigned}
-        _reduce_best(d, set(release) | held)
+        d.best = (
+            _reduced(d, d.best, set())
+            or _reduced(d, d.best, set(release))
+            or _reduced(d, d.best, set(release) | held)
+        )
     d.changed(problem=True)
 
 

@@ -7,14 +7,21 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from hypothesis import settings
+from hypothesis import Phase, settings
 
 from flotilla.cluster import Cluster, flooding_cluster
 
 # Under `make mutation` (tests copied into mutants/): the same examples for every mutant,
-# so a mutant is killed or not by the code, never by the draw.
+# so a mutant is killed or not by the code, never by the draw; no shrinking (a failing
+# example kills the mutant, the smallest one is not needed) and no example database.
 if Path(__file__).resolve().parent.parent.name == "mutants":
-    settings.register_profile("mutation", derandomize=True, deadline=None)
+    settings.register_profile(
+        "mutation",
+        derandomize=True,
+        deadline=None,
+        database=None,
+        phases=[Phase.explicit, Phase.generate],
+    )
     settings.load_profile("mutation")
 
 

@@ -785,3 +785,34 @@ def test_a_genesis_header_certificate_and_kind() -> None:
     state = sc.state
     validate_commit(state.members, state.validators, state.chain_id, block.height,
                     block.block_hash, make_commit([late]))  # fmt: skip
+
+
+def test_a_genesis_names_a_known_strategy_and_carries_nothing_else() -> None:
+    with pytest.raises(InvalidTransaction) as refused:
+        make_genesis(ORG, "g", created_ms=1, nonce="00", strategy="lottery")
+    assert str(refused.value) == "strategy must be one of ['propose', 'market']"
+    genesis = make_genesis(ORG, "g", created_ms=1, nonce="00")
+    assert genesis.block.txs == () and genesis.block.genesis is not None
+    assert genesis.block.genesis.members == () and genesis.block.genesis.validators == ("org",)
+    assert genesis_state(genesis).strategy == "propose"
+
+
+def test_apply_tx_refuses_a_stranger_with_its_own_reason() -> None:
+    """``apply_block`` refuses a stranger before its signature is checked; ``apply_tx`` (the
+    projection of pending work) has its own check."""
+    from chain.rules import apply_tx
+
+    sc = market()
+    stranger = sign_tx(actor("mallory"), sc.state.chain_id, 1, NOTE)
+    with pytest.raises(InvalidTransaction) as refused:
+        apply_tx(sc.state, stranger, sc.state.height + 1)
+    assert str(refused.value) == "mallory is not a member of the chain"
+
+
+def test_the_state_counts_every_transaction_applied() -> None:
+    sc = market()
+    before = sc.state.tx_count
+    sc.commit([sc.tx(USV1, NOTE), sc.tx(UAV1, NOTE), sc.tx(USV1, NOTE)])
+    assert sc.state.tx_count == before + 3
+    sc.commit([sc.tx(UAV2, NOTE)])
+    assert sc.state.tx_count == before + 4
