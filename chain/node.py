@@ -360,6 +360,13 @@ class Node:
         rep = self.writable(local_id)
         if rep.state.creator != self.name:
             raise Conflict("only the chain's creator shares it")
+        for m in members:
+            known = rep.state.members.get(m.name)
+            if known is not None and known.key != m.key:
+                raise Conflict(
+                    f"{m.name} is a member of this chain with key {known.key[:16]}..., "
+                    f"not {m.key[:16]}...: another key is another robot"
+                )
         new = [m for m in members if m.name not in rep.state.members]
         if not new:
             return []

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import secrets
 from collections.abc import AsyncIterator, Callable
 from typing import Annotated, Any, Literal
 
@@ -39,6 +38,7 @@ from chain.terms import parse_term
 from chain.wire import key_peer
 from flotilla.aio import query, until_done
 from flotilla.fleet import Fleet
+from flotilla.guard import UNAUTHORIZED, token_matches
 from flotilla.percepts import History, Percepts
 
 MAX_BATCH = 1000
@@ -72,13 +72,14 @@ def get_node(request: Request) -> Node:
 
 
 def require_token(request: Request) -> None:
+    """Checked by ``RequestGuard`` before the body is read, and here again, so a route is
+    never reached without it (and ``/docs`` shows which calls need it)."""
     expected: str = request.app.state.api_token
-    header = request.headers.get("authorization", "")
-    scheme, _, token = header.partition(" ")
-    if scheme.lower() != "bearer" or not secrets.compare_digest(token.strip(), expected):
+    header = request.headers.get("authorization", "").encode("latin-1")
+    if not token_matches(header, expected):
         raise HTTPException(
             status_code=401,
-            detail="missing or wrong bearer token (Authorization: Bearer <token>)",
+            detail=UNAUTHORIZED,
             headers={"WWW-Authenticate": "Bearer"},
         )
 
@@ -295,15 +296,27 @@ def controller_router() -> APIRouter:
 
     @r.post("/chains/{chain_id}/share", dependencies=Auth, summary="shareBlockchain")
     async def share(chain_id: str, body: ShareRequest, node: NodeDep) -> dict[str, Any]:
-        node.writable(chain_id)
+        rep = node.writable(chain_id)
         members = []
         for item in body.members:
             if isinstance(item, MemberIn):
                 members.append(Member(item.name, item.key, KIND_ROBOT))
-            else:
+                continue
+            try:
                 members.append(await resolve_member(node, item))
+            except (NotFound, Conflict):
+                known = rep.state.members.get(item)
+                if known is None:
+                    raise
+                members.append(known)  # a member already; not reachable (or not alone) now
         tx_ids = node.share(chain_id, members)
-        return {"chain_id": chain_id, "tx_ids": tx_ids, "members": [m.name for m in members]}
+        already = sorted(m.name for m in members if m.name in rep.state.members)
+        return {
+            "chain_id": chain_id,
+            "tx_ids": tx_ids,
+            "members": [m.name for m in members],
+            "already_members": already,
+        }
 
     @r.post("/chains/{chain_id}/join", dependencies=Auth, summary="joinBlockchain")
     async def join(chain_id: str, node: NodeDep) -> dict[str, Any]:

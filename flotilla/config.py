@@ -74,6 +74,10 @@ class DaemonConfig(BaseModel):
     api: str = "127.0.0.1:8000"
     zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
     api_token: str | None = None
+    api_token_file: Path | None = None
+    api_body_limit: int = Field(default=1 << 20, ge=1024, le=1 << 30)
+    api_rate: float = Field(default=100.0, ge=0, le=1e6)
+    api_burst: int = Field(default=200, ge=1, le=1_000_000)
     log_level: str = "info"
     log_format: str = Field(default="text", pattern="^(text|json)$")
     lost_after: float = Field(default=1.5, gt=0, le=3600)
@@ -226,8 +230,9 @@ def load_config(
     except ValueError as exc:
         raise ConfigError(f"environment: {exc}") from exc
     data = _merge(data, {k: v for k, v in (overrides or {}).items() if v is not None})
-    if path is not None and "data_dir" in data and not Path(data["data_dir"]).is_absolute():
-        data["data_dir"] = str(Path(path).parent / data["data_dir"])
+    for key in ("data_dir", "api_token_file"):
+        if path is not None and key in data and not Path(data[key]).is_absolute():
+            data[key] = str(Path(path).parent / data[key])
     tls = data.get("zenoh", {}).get("tls") if isinstance(data.get("zenoh"), dict) else None
     if path is not None and isinstance(tls, dict):
         for key, value in tls.items():
@@ -245,13 +250,21 @@ def load_config(
 
 
 def resolve_token(config: DaemonConfig, env: Mapping[str, str] | None = None) -> str:
-    """The API token: from the config, else ``FLOTILLA_API_TOKEN``, else generated once into
-    ``<data_dir>/api_token`` (mode 0600)."""
+    """The API token: from the config, else ``FLOTILLA_API_TOKEN``, else the first line of
+    ``api_token_file``, else generated once into ``<data_dir>/api_token`` (mode 0600)."""
     if config.api_token:
         return config.api_token
     env = os.environ if env is None else env
     if env.get("FLOTILLA_API_TOKEN"):
         return env["FLOTILLA_API_TOKEN"]
+    if config.api_token_file is not None:
+        try:
+            token = config.api_token_file.read_text().strip()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"api_token_file {config.api_token_file}: {exc}") from exc
+        if not token:
+            raise ConfigError(f"api_token_file {config.api_token_file} is empty")
+        return token
     path = config.data_dir / TOKEN_FILE
     if not path.exists():
         write_secret(path, secrets.token_urlsafe(32).encode())

@@ -29,8 +29,9 @@ from chain.store import SqliteStore
 from chain.zenoh_transport import ZenohTransport
 from flotilla.aio import TaskSet
 from flotilla.api import controller_router, install_error_handlers
-from flotilla.config import DaemonConfig, resolve_token
+from flotilla.config import ConfigError, DaemonConfig, resolve_token
 from flotilla.fleet import Fleet
+from flotilla.guard import RequestGuard
 from flotilla.percepts import History, Percepts
 
 log = logging.getLogger("flotilla.daemon")
@@ -101,6 +102,14 @@ class RefuseWhenFatal:
         await body(scope, receive, send)
 
 
+def private(path: Path, mode: int) -> None:
+    """Group and others lose every right to ``path`` (the keys, token and chains in it)."""
+    current = path.stat().st_mode & 0o777
+    if current & 0o077:
+        path.chmod(mode)
+        log.info("%s was mode %o, now %o", path, current, mode)
+
+
 def refuse(app: FastAPI, reason: str) -> None:
     """Start-up cannot go on: say why once, serve nothing, and have the server stop
     (``serve`` then exits 2 with the reason)."""
@@ -123,7 +132,13 @@ def create_app(
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         config.data_dir.mkdir(parents=True, exist_ok=True)
-        app.state.api_token = resolve_token(config)
+        private(config.data_dir, 0o700)
+        try:
+            app.state.api_token = resolve_token(config)
+        except ConfigError as exc:
+            refuse(app, str(exc))
+            yield
+            return
         signer = load_or_create_signer(config.name, config.data_dir)
         path = config.data_dir / "chains.sqlite3"
         try:
@@ -185,6 +200,12 @@ def create_app(
         lifespan=lifespan,
     )
     install_error_handlers(app)
+    app.add_middleware(
+        RequestGuard,
+        body_limit=config.api_body_limit,
+        rate=config.api_rate,
+        burst=config.api_burst,
+    )
     app.add_middleware(RefuseWhenFatal)
     app.include_router(controller_router())
     app.mount("/static", StaticFiles(directory=WEB), name="static")

@@ -25,7 +25,17 @@ def common_parser(prog: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--api", help="REST API host:port")
     p.add_argument("--zenoh-listen", action="append", help="Zenoh endpoint to listen on")
     p.add_argument("--zenoh-connect", action="append", help="Zenoh endpoint to connect to")
-    p.add_argument("--api-token", help="bearer token (else FLOTILLA_API_TOKEN, else generated)")
+    p.add_argument(
+        "--api-token",
+        help="bearer token (shows in the process list: prefer FLOTILLA_API_TOKEN or "
+        "--api-token-file; else one is generated into <data-dir>/api_token)",
+    )
+    p.add_argument("--api-token-file", help="read the bearer token from this file")
+    p.add_argument("--api-body-limit", type=int, help="largest request body in bytes (1048576)")
+    p.add_argument(
+        "--api-rate", type=float, help="changing calls a second per client, 0: no limit (100)"
+    )
+    p.add_argument("--api-burst", type=int, help="changing calls a client may make at once (200)")
     p.add_argument("--log-level", choices=["debug", "info", "warning", "error"])
     p.add_argument("--log-format", choices=["text", "json"], help="json: one object per line")
     p.add_argument(
@@ -39,7 +49,8 @@ def common_parser(prog: str, description: str) -> argparse.ArgumentParser:
 def overrides_of(args: argparse.Namespace, extra: Sequence[str] = ()) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key in (
-        "name", "data_dir", "api", "api_token", "log_level", "log_format", "lost_after", *extra
+        "name", "data_dir", "api", "api_token", "api_token_file", "api_body_limit", "api_rate",
+        "api_burst", "log_level", "log_format", "lost_after", *extra
     ):  # fmt: skip
         value = getattr(args, key, None)
         if value is not None:

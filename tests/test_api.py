@@ -291,6 +291,39 @@ async def test_sharing_with_an_unreachable_robot_is_404(org: httpx.AsyncClient) 
     assert bad.status_code == 422
 
 
+async def test_a_member_shared_again_with_another_key_is_a_409(org: httpx.AsyncClient) -> None:
+    from chain.crypto import Signer
+
+    chain_id = await new_chain(org)
+    first, second = (Signer.from_seed("USV1", bytes([n]) * 32) for n in (1, 2))
+    url = f"/chains/{chain_id}/share"
+    shared = await org.post(url, json={"members": [{"name": "USV1", "key": first.public_key}]},
+                            headers=AUTH)  # fmt: skip
+    assert shared.status_code == 200 and len(shared.json()["tx_ids"]) == 1
+    await eventually(lambda: _is_member(org, chain_id, "USV1"), timeout=20)
+    again = await org.post(url, json={"members": [{"name": "USV1", "key": first.public_key}]},
+                           headers=AUTH)  # fmt: skip
+    assert again.status_code == 200
+    assert again.json()["tx_ids"] == [] and again.json()["already_members"] == ["USV1"]
+    # by name alone, unreachable: a member already, nothing to do (and it says so)
+    by_name = await org.post(url, json={"members": ["USV1"]}, headers=AUTH)
+    assert by_name.status_code == 200 and by_name.json()["already_members"] == ["USV1"]
+    rekeyed = await org.post(url, json={"members": [{"name": "USV1", "key": second.public_key}]},
+                             headers=AUTH)  # fmt: skip
+    assert rekeyed.status_code == 409
+    assert rekeyed.json()["detail"] == (
+        f"USV1 is a member of this chain with key {first.public_key[:16]}..., "
+        f"not {second.public_key[:16]}...: another key is another robot"
+    )
+    members = (await org.get(f"/chains/{chain_id}")).json()["members"]
+    assert next(m for m in members if m["name"] == "USV1")["key"] == first.public_key
+
+
+async def _is_member(org: httpx.AsyncClient, chain_id: str, name: str) -> bool:
+    members = (await org.get(f"/chains/{chain_id}")).json()["members"]
+    return any(m["name"] == name for m in members)
+
+
 async def test_a_transaction_too_big_for_the_wire_is_refused(org: httpx.AsyncClient) -> None:
     chain_id = await new_chain(org)
     notes = [{"payload": {"kind": "note", "data": "x" * 16_000}}]

@@ -22,6 +22,8 @@ def daemons(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Cluster,
     cluster = Cluster(Path(tmp_path_factory.mktemp("fuzz")), secrets.token_urlsafe(12))
     cluster.add("org", "orgd", EXAMPLES / "org.toml")
     cluster.add("USV1", "robotd", EXAMPLES / "USV1.toml", connect_to="org")
+    for daemon in cluster.daemons.values():  # every example reaches the routes (body limit on)
+        daemon.extra_args = ["--api-rate", "0"]
     with cluster.running():
         org = cluster.client("org")
         chain_id = json_of(org.post("/chains", json={"name": "fuzz", "strategy": "market"}))[
