@@ -3,21 +3,29 @@
 Keyed by (sender, sequence number): a transaction sent twice is kept once, and a
 transaction that arrives before its predecessors (a sequence gap) waits for them.
 ``candidates`` offers each sender's transactions in sequence, starting after the sender's
-last committed one, so a block never holds a gap. Bounded: when full, new senders'
-transactions are refused (the senders resend until they are committed).
+last committed one, so a block never holds a gap, and takes the senders in turn (every
+sender's first, then every sender's second, ...), so one sender's flood does not keep the
+others out of a block. Bounded, in all and per sender: a sender holds at most
+``per_sender`` places (more than a whole mission's batch), so a flooding member fills its
+own share and not the pool; refused transactions are resent until they are committed.
 """
 
 from __future__ import annotations
 
+from collections import Counter
+
 from chain.model import ChainState, Tx
 
 MAX_MEMPOOL = 10_000
+MAX_PER_SENDER = 1_500
 
 
 class Mempool:
-    def __init__(self, limit: int = MAX_MEMPOOL) -> None:
+    def __init__(self, limit: int = MAX_MEMPOOL, per_sender: int = MAX_PER_SENDER) -> None:
         self.limit = limit
+        self.per_sender = per_sender
         self._txs: dict[tuple[str, int], Tx] = {}
+        self._held: Counter[str] = Counter()
 
     def __len__(self) -> int:
         return len(self._txs)
@@ -25,34 +33,48 @@ class Mempool:
     def __contains__(self, key: object) -> bool:
         return key in self._txs
 
-    def add(self, tx: Tx) -> bool:
-        """Keep ``tx``; False when the pool is full (a transaction already held is kept)."""
+    def add(self, tx: Tx) -> str | None:
+        """Keep ``tx``, or say why not: the pool is full, or the sender's share of it (a
+        transaction already held is kept)."""
         key = (tx.sender, tx.seq)
         if key in self._txs:
-            return True
+            return None
+        if self._held[tx.sender] >= self.per_sender:
+            return f"{tx.sender} holds its {self.per_sender} places in the mempool"
         if len(self._txs) >= self.limit:
-            return False
+            return "mempool full"
         self._txs[key] = tx
-        return True
+        self._held[tx.sender] += 1
+        return None
+
+    def held_by(self, sender: str) -> int:
+        return self._held[sender]
+
+    def _drop(self, keys: list[tuple[str, int]]) -> None:
+        for key in keys:
+            del self._txs[key]
+            self._held[key[0]] -= 1
+            if not self._held[key[0]]:
+                del self._held[key[0]]
 
     def prune(self, state: ChainState) -> None:
         """Forget what ``state`` has committed."""
-        for key in [k for k in self._txs if k[1] <= state.seqs.get(k[0], 0)]:
-            del self._txs[key]
+        self._drop([k for k in self._txs if k[1] <= state.seqs.get(k[0], 0)])
 
     def candidates(self, state: ChainState) -> list[Tx]:
-        """Transactions that may follow ``state``: each sender's, in sequence, no gap."""
+        """Transactions that may follow ``state``: each sender's in sequence with no gap,
+        the senders in turn."""
         self.prune(state)
-        expected = dict(state.seqs)
-        out: list[Tx] = []
-        for (sender, seq), tx in sorted(self._txs.items(), key=lambda kv: kv[0][1]):
+        committed = state.seqs
+        ready: list[tuple[int, str, Tx]] = []
+        expected = dict(committed)
+        for (sender, seq), tx in sorted(self._txs.items()):
             if seq == expected.get(sender, 0) + 1:
-                out.append(tx)
+                ready.append((seq - committed.get(sender, 0), sender, tx))
                 expected[sender] = seq
-        return out
+        return [tx for _, _, tx in sorted(ready, key=lambda r: (r[0], r[1]))]
 
     def drop_from(self, sender: str, seq: int) -> None:
         """A block left ``sender``'s transaction ``seq`` out: it re-signs from there, so
         this one and its successors are obsolete."""
-        for key in [k for k in self._txs if k[0] == sender and k[1] >= seq]:
-            del self._txs[key]
+        self._drop([k for k in self._txs if k[0] == sender and k[1] >= seq])

@@ -61,6 +61,7 @@ from chain.rules import (
 )
 from chain.store import BlockStore
 from chain.sync import Done, Syncer
+from chain.throttle import ThrottledLog
 from chain.transport import Transport
 from chain.votes import Evidence
 from chain.wal import VoteLog
@@ -126,6 +127,7 @@ class Node:
         self.peer_watchers: list[Callable[[str, bool], None]] = []  # (peer, alive) on change
         self.left: set[str] = set()  # chains deleted here: never re-joined automatically
         self.log = PeerLog(_log, {"peer": self.name})
+        self.rejections = ThrottledLog(self.log)
         self.syncer = Syncer(
             self.name,
             store,
@@ -248,6 +250,7 @@ class Node:
                 self._send_tx(rep, tx)
             self.engine.tick(rep)
         self.watch.check()
+        self.rejections.flush(now)
         if now - self._last_catch_up >= CATCH_UP_EVERY_MS:
             self._last_catch_up = now
             for rep in list(self.replicas.values()):
@@ -593,7 +596,7 @@ class Node:
 
     def reject(self, what: str, reason: str) -> None:
         self.metrics[f"rejected-{what}"] += 1
-        self.log.warning("rejected %s: %s", what, reason)
+        self.rejections.rejected(what, reason, self.clock.now_ms())
 
     def _chain_of(self, key: str) -> Replica | None:
         chain_id = chain_of_key(key)
@@ -620,8 +623,9 @@ class Node:
             return
         # A FUTURE transaction (a sequence gap) waits in the mempool for its predecessors;
         # the producer takes each sender's transactions only in sequence.
-        if not rep.mempool.add(tx):
-            self.reject("tx", "mempool full")
+        refused = rep.mempool.add(tx)
+        if refused is not None:
+            self.reject("tx", f"{tx.sender}#{tx.seq}: {refused}")
             return
         self.engine.wake(rep)
 

@@ -142,3 +142,42 @@ def test_bad_messages_are_rejected_counted_and_harmless(flooding: Cluster, attac
         timeout=TIMEOUT,
         what="every peer to commit the next block",
     )
+
+
+def test_a_keyless_flood_is_counted_not_logged_line_by_line(
+    flooding: Cluster, attacker: Any
+) -> None:
+    """20,000 transactions from no member (half of them under a member's name, with a
+    signature that does not verify): every one counted, a few log lines and a summary, and
+    the chain goes on for its members meanwhile."""
+    chain_id = run_case_study(flooding, lambda line: None, timeout=TIMEOUT)["chain_id"]
+    before = heads(flooding, chain_id)
+    mallory = actor("mallory")
+    tx_key = f"flotilla/v1/chain/{chain_id}/tx"
+    stranger = [sign_tx(mallory, chain_id, n, {"kind": "note", "data": n}) for n in range(1, 101)]
+    messages = [encode(tx.to_json()) for tx in stranger]
+    messages += [encode(Tx(chain_id, "USV1", tx.seq, tx.payload, tx.signature).to_json())
+                 for tx in stranger]  # fmt: skip
+    sent = 0
+    for _ in range(100):
+        for data in messages:
+            attacker.put(tx_key, data)
+            sent += 1
+    # a member's transaction still commits, during the flood's aftermath
+    json_of(flooding.client("org").post(
+        f"/chains/{chain_id}/transactions", json={"payload": {"kind": "note", "data": "member"}}))  # fmt: skip
+    eventually(
+        lambda: metrics(flooding, "org").get("rejected-tx", 0) >= sent * 0.9,
+        timeout=TIMEOUT,
+        what="the flood to be counted",
+    )
+    eventually(
+        lambda: len(h := heads(flooding, chain_id)) == 1 and next(iter(h))[0] > next(iter(before))[0],
+        timeout=TIMEOUT,
+        what="every peer to commit the member's note",
+    )  # fmt: skip
+    eventually(lambda: "more in 10 s, not logged one by one" in flooding.daemons["org"].logs(),
+               timeout=30, what="the summary line")  # fmt: skip
+    lines = [line for line in flooding.daemons["org"].logs().splitlines() if "rejected tx" in line]
+    assert len(lines) < 40, len(lines)
+    assert flooding.daemons["org"].alive()
