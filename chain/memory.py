@@ -49,12 +49,15 @@ class MemoryStore:
     kv: dict[str, str] = field(default_factory=dict)
     fail_writes: bool = False
     closed: bool = False
+    failing: str | None = None
 
     def _write(self) -> None:
         if self.closed:
             raise StorageError("store is closed")
         if self.fail_writes:
-            raise StorageError("database or disk is full")
+            self.failing = "database or disk is full"
+            raise StorageError(self.failing)
+        self.failing = None
 
     def put_chain(self, local_id: str, meta: dict[str, Any]) -> None:
         self._write()

@@ -24,6 +24,7 @@ rejected, logged and counted in ``Node.metrics``, and the node keeps running.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from collections import Counter
 from collections.abc import Callable, Iterable
@@ -251,6 +252,9 @@ class Node:
             self.engine.tick(rep)
         self.watch.check()
         self.rejections.flush(now)
+        if self.store.failing is not None:  # see whether the disk works again
+            with contextlib.suppress(StorageError):
+                self.store.set("probe", str(now))
         if now - self._last_catch_up >= CATCH_UP_EVERY_MS:
             self._last_catch_up = now
             for rep in list(self.replicas.values()):

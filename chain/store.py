@@ -62,7 +62,10 @@ CREATE TABLE IF NOT EXISTS kv (
 
 
 class BlockStore(Protocol):
-    """What a node keeps on disk."""
+    """What a node keeps on disk. ``failing`` is why the last write failed (the disk full,
+    an I/O error), None again once a write succeeds."""
+
+    failing: str | None
 
     def put_chain(self, local_id: str, meta: dict[str, Any]) -> None: ...
 
@@ -104,6 +107,7 @@ class SqliteStore:
             self._db.executescript(SCHEMA)
         except sqlite3.Error as exc:
             raise CorruptStore(f"cannot open chain store {path}: {exc}") from exc
+        self.failing: str | None = None
         for suffix in ("", "-wal", "-shm"):  # the chains are the members' business only
             with contextlib.suppress(FileNotFoundError):
                 os.chmod(f"{path}{suffix}", 0o600)
@@ -117,7 +121,10 @@ class SqliteStore:
         except sqlite3.Error as exc:
             if self._db.in_transaction:
                 self._db.execute("ROLLBACK")
+            if not isinstance(exc, sqlite3.IntegrityError):  # a clash is no fault of the disk
+                self.failing = str(exc)
             raise StorageError(str(exc)) from exc
+        self.failing = None
 
     def _read(self, sql: str, args: tuple[Any, ...]) -> list[Any]:
         try:

@@ -257,8 +257,10 @@ def controller_router() -> APIRouter:
 
     @r.get("/health", summary="Liveness, identity and counters (no token needed)")
     async def health(node: NodeDep) -> dict[str, Any]:
+        problems = [] if node.store.failing is None else [f"storage: {node.store.failing}"]
         return {
-            "status": "ok",
+            "status": "degraded" if problems else "ok",
+            "problems": problems,
             "name": node.name,
             "kind": node.kind,
             "public_key": node.signer.public_key,
