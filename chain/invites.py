@@ -176,12 +176,15 @@ class Invitations:
             self.node.transport.publish(key_invite(robot), self.invitation(rep, robot))
 
     def on_block(self, rep: Replica, cblock: CommittedBlock) -> None:
-        """The organisation invites the robots a committed ``share`` names."""
+        """The organisation invites the robots a committed ``share`` names, and a robot it
+        gave a new key (``rekey``)."""
         if rep.state.creator != self.node.name:
             return
         for tx in cblock.block.txs:
             if tx.payload.get("kind") == "share":
                 self.push(rep, [m["name"] for m in tx.payload["members"]])
+            elif tx.payload.get("kind") == "rekey":
+                self.push(rep, [tx.payload["member"]])
 
     def _serve_invites(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
         node = self.node

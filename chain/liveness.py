@@ -43,7 +43,7 @@ class Watch:
 
     def check(self) -> None:
         for rep in list(self.node.replicas.values()):
-            if self.node.is_validator(rep) and self.node.name in rep.state.members:
+            if self.node.is_validator(rep) and self.node.is_member(rep):
                 self._check(rep)
 
     def _check(self, rep: Replica) -> None:

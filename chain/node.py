@@ -275,6 +275,12 @@ class Node:
             raise Conflict(f"{local_id} is a private copy (duplicateBlockchain): read-only")
         return rep
 
+    def is_member(self, rep: Replica) -> bool:
+        """Whether ``rep`` names this daemon a member under its own key (a daemon that lost
+        its key signs nothing the chain would take until the organisation re-keys it)."""
+        member = rep.state.members.get(self.name)
+        return member is not None and member.key == self.signer.public_key
+
     def is_validator(self, rep: Replica) -> bool:
         """Whether this daemon validates the next block of ``rep``."""
         return self.name in rep.state.validators and not rep.private
@@ -380,6 +386,20 @@ class Node:
         payload = {"kind": "share", "members": [m.to_json() for m in new]}
         return self.submit(local_id, [payload])
 
+    def remove_member(self, local_id: str, name: str) -> list[str]:
+        """Take a robot off the chain (its work goes back to the others)."""
+        self._creator_only(local_id, "removes members")
+        return self.submit(local_id, [{"kind": "remove", "member": name}])
+
+    def rekey_member(self, local_id: str, member: Member) -> list[str]:
+        """Give a robot a new key: from the block on, only that key signs for its name."""
+        self._creator_only(local_id, "re-keys members")
+        return self.submit(local_id, [{"kind": "rekey", "member": member.name, "key": member.key}])
+
+    def _creator_only(self, local_id: str, what: str) -> None:
+        if self.writable(local_id).state.creator != self.name:
+            raise Conflict(f"only the chain's creator {what}")
+
     def join(self, chain_id: str, done: Done | None = None) -> Replica:
         """joinBlockchain: take an invitation, fetch the chain from the peers (``done``
         when the first catch-up ends)."""
@@ -453,8 +473,15 @@ class Node:
         so a call that would be rejected by the chain fails here with the reason; what is
         accepted is on disk before this returns (``chain.outbox``)."""
         rep = self.writable(local_id)
-        if self.name not in rep.state.members:
-            raise InvalidTransaction(f"{self.name} is not (yet) a member of {local_id}")
+        if not self.is_member(rep):
+            member = rep.state.members.get(self.name)
+            raise InvalidTransaction(
+                f"{self.name} is not (yet) a member of {local_id}"
+                if member is None
+                else f"{local_id} names {self.name} with another key ({member.key[:16]}...): "
+                "the organisation must re-key it to this daemon's key "
+                f"({self.signer.public_key[:16]}...)"
+            )
         txs = self.outbox.sign(rep, payloads)
         for tx in txs:
             self._send_tx(rep, tx)
@@ -471,7 +498,7 @@ class Node:
         """Record a double vote on the chain (once per validator and height from here)."""
         key = (evidence.validator, evidence.first.height)
         recorded = (evidence.validator, *evidence.first.slot) in rep.state.evidence
-        if recorded or key in rep.reported or self.name not in rep.state.members:
+        if recorded or key in rep.reported or not self.is_member(rep):
             return
         rep.reported.add(key)
         try:

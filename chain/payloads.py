@@ -20,6 +20,8 @@ refers to) are in ``chain.rules``. Amounts are integers in thousandths (``*_mill
     evidence  any member    votes: [vote, vote], one validator's two votes for one slot
     liveness  validator     robot, alive: lost sight of a robot (false) or seen it again
     failed    robot         task (a leaf it holds), robot (= sender): it cannot do it
+    remove    organisation  member: a robot (not a validator) taken off the chain
+    rekey     organisation  member, key: the robot's new public key (the old one signs no more)
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from chain.exceptions import EncodingError, InvalidTransaction
 from chain.model import KIND_ROBOT, TaskNode, is_id, is_name
 from chain.votes import Evidence
 
-ORG_KINDS = frozenset({"share", "region", "role", "task", "validators"})
+ORG_KINDS = frozenset({"share", "region", "role", "task", "validators", "remove", "rekey"})
 ROBOT_KINDS = frozenset({"bid", "withdraw", "declare", "agree", "done", "failed"})
 VALIDATOR_KINDS = frozenset({"liveness"})
 ANY_KINDS = frozenset({"note", "propose", "evidence"})
@@ -64,6 +66,8 @@ _FIELDS: dict[str, set[str]] = {
     "evidence": {"votes"},
     "liveness": {"robot", "alive"},
     "failed": {"task", "robot"},
+    "remove": {"member"},
+    "rekey": {"member", "key"},
 }
 
 
@@ -191,6 +195,17 @@ def _evidence(p: dict[str, Any]) -> None:
         raise InvalidTransaction(f"evidence: {exc}") from exc
 
 
+def _remove(p: dict[str, Any]) -> None:
+    if not is_name(p["member"]):
+        raise InvalidTransaction(f"{p['kind']} member {p['member']!r} is not a valid name")
+
+
+def _rekey(p: dict[str, Any]) -> None:
+    _remove(p)
+    if not is_public_key(p["key"]):
+        raise InvalidTransaction("rekey key must be a public key (64 hex digits)")
+
+
 _CHECKS = {
     "share": _share,
     "region": _region,
@@ -207,6 +222,8 @@ _CHECKS = {
     "evidence": _evidence,
     "liveness": _liveness,
     "failed": _task_robot,
+    "remove": _remove,
+    "rekey": _rekey,
 }
 
 

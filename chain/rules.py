@@ -576,10 +576,15 @@ def _apply_liveness(d: _Draft, sender: str, p: dict[str, Any]) -> None:
 
 
 def _lose(d: _Draft, robot: str) -> None:
-    """``robot`` is gone: its bids, its open place in the allocation and its assigned work
-    go back to the others (done work stays its own)."""
+    """``robot`` is gone: its work goes back to the others (``_give_back``)."""
     d.lost.add(robot)
     d.suspicions.pop(robot, None)
+    _give_back(d, robot)
+
+
+def _give_back(d: _Draft, robot: str) -> None:
+    """``robot``'s bids, its open place in the allocation and its assigned work go back to
+    the others (done work stays its own)."""
     for book in d.bids.values():
         book.pop(robot, None)
     _release(d, [leaf for leaf, r in d.assigned.items() if r == robot and leaf not in d.done])
@@ -697,6 +702,44 @@ def _apply_validators(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     d.pending_validators = (d.height + VALIDATOR_CHANGE_DELAY, names)
 
 
+def _robot_not_validator(d: _Draft, name: str, kind: str) -> None:
+    member = d.members.get(name)
+    if member is None or member.kind != KIND_ROBOT:
+        raise InvalidTransaction(f"{name} is not a robot of this chain")
+    pending = d.pending_validators[1] if d.pending_validators is not None else ()
+    if name in d.base.validators or name in pending:
+        raise InvalidTransaction(f"{name} is a validator: change the validators before {kind}")
+
+
+def _apply_remove(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    """The organisation takes a robot off the chain: its work goes back to the others and
+    the allocation no longer waits for it. Its sequence number stays, so its old
+    transactions cannot be replayed if it is shared again."""
+    robot = p["member"]
+    _robot_not_validator(d, robot, "remove")
+    _give_back(d, robot)
+    del d.members[robot]
+    d.declarations.pop(robot, None)
+    d.suspicions.pop(robot, None)
+    d.lost.discard(robot)
+    d.agreed.discard(robot)
+
+
+def _apply_rekey(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    """The organisation replaces a robot's key (it lost its disk, or its key is known to
+    others): from this block on only the new key signs for the name, the old one for
+    nothing. What the robot holds stays its own; it numbers its transactions on."""
+    robot, key = p["member"], p["key"]
+    _robot_not_validator(d, robot, "rekey")
+    if d.members[robot].key == key:
+        raise InvalidTransaction(f"{robot} has that key already")
+    owner = next((m.name for m in d.members.values() if m.key == key), None)
+    if owner is not None:
+        raise InvalidTransaction(f"that key is {owner}'s")
+    d.members[robot] = Member(robot, key, KIND_ROBOT)
+    d.suspicions.pop(robot, None)
+
+
 def _apply_evidence(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     """Two conflicting votes signed by one validator, recorded once (several validators
     may report the same: the later reports are accepted and change nothing)."""
@@ -729,6 +772,8 @@ _APPLY = {
     "evidence": _apply_evidence,
     "liveness": _apply_liveness,
     "failed": _apply_failed,
+    "remove": _apply_remove,
+    "rekey": _apply_rekey,
 }
 
 

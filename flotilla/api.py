@@ -138,6 +138,14 @@ class ShareRequest(Strict):
     members: list[str | MemberIn] = Field(min_length=1, max_length=1000)
 
 
+class RekeyRequest(Strict):
+    key: str | None = Field(
+        default=None,
+        description="the robot's new public key; omitted: asked of the robot over Zenoh",
+        pattern="^[0-9a-f]{64}$",
+    )
+
+
 class PerceivingRequest(Strict):
     perceiving: bool
 
@@ -172,7 +180,7 @@ def chain_summary(node: Node, rep: Replica) -> dict[str, Any]:
         "source": rep.source,
         "height": s.height,
         "head_hash": s.head_hash,
-        "member": node.name in s.members,
+        "member": node.is_member(rep),
     }
 
 
@@ -318,6 +326,36 @@ def controller_router() -> APIRouter:
             "tx_ids": tx_ids,
             "members": [m.name for m in members],
             "already_members": already,
+        }
+
+    @r.delete(
+        "/chains/{chain_id}/members/{name}",
+        status_code=202,
+        dependencies=Auth,
+        summary="Remove a robot from the chain (its work goes back to the others)",
+    )
+    async def remove_member(chain_id: str, name: str, node: NodeDep) -> dict[str, Any]:
+        return {"chain_id": chain_id, "tx_ids": node.remove_member(chain_id, name)}
+
+    @r.put(
+        "/chains/{chain_id}/members/{name}",
+        status_code=202,
+        dependencies=Auth,
+        summary="Give a robot a new key (given, or asked of the robot over Zenoh)",
+    )
+    async def rekey_member(
+        chain_id: str, name: str, body: RekeyRequest, node: NodeDep
+    ) -> dict[str, Any]:
+        node.writable(chain_id)
+        member = (
+            Member(name, body.key, KIND_ROBOT)
+            if body.key is not None
+            else await resolve_member(node, name)
+        )
+        return {
+            "chain_id": chain_id,
+            "key": member.key,
+            "tx_ids": node.rekey_member(chain_id, member),
         }
 
     @r.post("/chains/{chain_id}/join", dependencies=Auth, summary="joinBlockchain")

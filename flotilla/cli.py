@@ -1,7 +1,7 @@
 """``flotilla``: the command-line client.
 
     flotilla demo                          the paper's case study on four daemons
-    flotilla chains [create|show|share|delete|join]
+    flotilla chains [create|show|share|remove|rekey|delete|join]
     flotilla tx CHAIN TERM...              insertTransaction (the paper's terms or --payload)
     flotilla mission post CHAIN FILE       a mission as JSON, TOML or terms
     flotilla watch CHAIN                   a live table of tasks and holders
@@ -60,11 +60,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="market: the paper's auction (default here); propose: Flotilla's default",
     )
 
-    chains = daemon_command("chains", help="list, create, show, share, join or delete chains")
+    chains = daemon_command(
+        "chains", help="list, create, show, share, remove, rekey, join or delete chains"
+    )
     chains.add_argument("action", nargs="?", default="list",
-                        choices=["list", "create", "show", "share", "join", "delete"])  # fmt: skip
+                        choices=["list", "create", "show", "share", "remove", "rekey", "join",
+                                 "delete"])  # fmt: skip
     chains.add_argument(
-        "args", nargs="*", help="create NAME | show CHAIN | share CHAIN ROBOT... | ..."
+        "args",
+        nargs="*",
+        help="create NAME | show CHAIN | share CHAIN ROBOT... | remove CHAIN ROBOT | "
+        "rekey CHAIN ROBOT | join CHAIN | delete CHAIN",
+    )
+    chains.add_argument(
+        "--key", help="rekey: the robot's new public key (default: ask the robot over Zenoh)"
     )
     chains.add_argument("--strategy", choices=["propose", "market"], default="propose")
     chains.add_argument(
@@ -283,6 +292,8 @@ def run_chains(client: Client, args: argparse.Namespace) -> int:
         raise CliError(f"chains {args.action} takes one argument", 2)
     if args.action == "share" and len(args.args) < 2:
         raise CliError("chains share CHAIN ROBOT [ROBOT...]", 2)
+    if args.action in ("remove", "rekey") and len(args.args) != 2:
+        raise CliError(f"chains {args.action} CHAIN ROBOT", 2)
     if args.action == "list":
         cmd_chains_list(client, print)
     elif args.action == "create":
@@ -302,6 +313,18 @@ def run_chains(client: Client, args: argparse.Namespace) -> int:
             args.wait, lambda: client.request("POST", f"/chains/{chain_id}/share", json=members)
         )
         print(f"shared {chain_id} with {', '.join(result['members'])}")
+    elif args.action == "remove":
+        chain_id, robot = client.resolve(args.args[0]), args.args[1]
+        client.request("DELETE", f"/chains/{chain_id}/members/{robot}")
+        print(f"removing {robot} from {chain_id}")
+    elif args.action == "rekey":
+        chain_id, robot = client.resolve(args.args[0]), args.args[1]
+        body = {} if args.key is None else {"key": args.key}
+        result = retry_unreachable(
+            args.wait,
+            lambda: client.request("PUT", f"/chains/{chain_id}/members/{robot}", json=body),
+        )
+        print(f"re-keying {robot} on {chain_id} to {result['key']}")
     elif args.action == "join":
         print(client.request("POST", f"/chains/{args.args[0]}/join")["chain_id"])
     elif args.action == "delete":

@@ -56,7 +56,7 @@ class Bidder:
             self.on_commit(rep)
 
     def on_commit(self, rep: Replica) -> None:
-        if rep.private or self.node.name not in rep.state.members:
+        if rep.private or not self.node.is_member(rep):
             return
         event = Committed(rep.state, in_flight=self.node.has_outbox(rep.local_id))
         self._execute(rep, self._allocator(rep).on_event(event))

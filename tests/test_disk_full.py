@@ -71,8 +71,8 @@ def test_a_full_disk_refuses_acknowledges_nothing_and_recovers(small_disk: Path)
             outcomes.append(r.status_code)
             assert r.status_code in (202, 503), r.text
             if r.status_code == 202:
-                eventually(lambda: health(org)["status"] == "degraded" or
-                           json_of(org.get(f"/chains/{chain_id}"))["height"] > height,
+                eventually(lambda h=height: health(org)["status"] == "degraded" or
+                           json_of(org.get(f"/chains/{chain_id}"))["height"] > h,
                            timeout=TIMEOUT, what="the block or a degraded disk")  # fmt: skip
             ballast.unlink()
             eventually(

@@ -151,6 +151,20 @@ def with_two_suspicions() -> Scenario:
     return sc
 
 
+def usv1_to_validate() -> Scenario:
+    """USV1 named a validator, from two heights on."""
+    sc = shared()
+    sc.commit([sc.tx(ORG, {"kind": "validators", "validators": ["org", "USV1"]})])
+    return sc
+
+
+def rekeyed() -> Scenario:
+    """The settled market with UAV2's key replaced by UAV3's (a robot that lost its disk)."""
+    sc = settled()
+    sc.commit([sc.tx(ORG, {"kind": "rekey", "member": "UAV2", "key": UAV3.public_key})])
+    return sc
+
+
 def double_vote(signer: Signer, chain_id: str, height: int = 1) -> list[Any]:
     a = sign_vote(signer, PREVOTE, chain_id, height, 0, "aa" * 32)
     b = sign_vote(signer, PREVOTE, chain_id, height, 0, "bb" * 32)
@@ -226,7 +240,7 @@ CASES = [
          one(USV1, {"kind": "liveness", "robot": "UAV1", "alive": False}),
          "only validators may post liveness"),
     Case("envelope: an unknown kind", market, one(USV1, {"kind": "mint", "amount": 1}),
-         "unknown payload kind 'mint'; known: ['agree', 'bid', 'declare', 'done', 'evidence', 'failed', 'liveness', 'note', 'propose', 'region', 'role', 'share', 'task', 'validators', 'withdraw']"),
+         "unknown payload kind 'mint'; known: ['agree', 'bid', 'declare', 'done', 'evidence', 'failed', 'liveness', 'note', 'propose', 'region', 'rekey', 'remove', 'role', 'share', 'task', 'validators', 'withdraw']"),
     Case("envelope: a missing field", market, one(USV1, {"kind": "bid", "task": "t1", "robot": "USV1"}),
          "bid payload fields wrong (missing ['value_milli'], unexpected [])"),
     Case("envelope: an extra field", market, one(USV1, {**NOTE, "x": 1}), "note payload fields wrong (missing [], unexpected ['x'])"),
@@ -384,6 +398,50 @@ CASES = [
          "org is not a robot of this chain"),
     Case("liveness: on a stranger", validators_four, one(USV1, {"kind": "liveness", "robot": "UAV9", "alive": False}),
          "UAV9 is not a robot of this chain"),
+    # remove
+    Case("remove: a robot's work goes back and final no longer waits for it", settled,
+         one(ORG, {"kind": "remove", "member": "UAV2"}),
+         check=lambda s: "UAV2" not in s.members and s.seqs["UAV2"] == 2
+         and s.assigned == {"t1": "USV1", "t2": "UAV1"}
+         and all("UAV2" not in book for book in s.bids.values())
+         and s.active_robots() == ["UAV1", "USV1"] and not s.agreed),
+    Case("remove: its declaration and place in the proposal go", lambda: case_study(strategy="propose"),
+         some(one(UAV1, {"kind": "declare", "max_tasks": 1, "utilities": {"t2": 5000}}),
+              one(ORG, {"kind": "remove", "member": "UAV1"})),
+         check=lambda s: "UAV1" not in s.declarations and "UAV1" not in s.members),
+    Case("remove: the organisation", market, one(ORG, {"kind": "remove", "member": "org"}),
+         "org is not a robot of this chain"),
+    Case("remove: a stranger", market, one(ORG, {"kind": "remove", "member": "UAV9"}),
+         "UAV9 is not a robot of this chain"),
+    Case("remove: a validator", validators_four, one(ORG, {"kind": "remove", "member": "USV1"}),
+         "USV1 is a validator: change the validators before remove"),
+    Case("remove: a validator to be", usv1_to_validate, one(ORG, {"kind": "remove", "member": "USV1"}),
+         "USV1 is a validator: change the validators before remove"),
+    Case("remove: from a robot", market, one(USV1, {"kind": "remove", "member": "UAV1"}),
+         "only the organisation org may post remove"),
+    Case("remove: a malformed name", market, one(ORG, {"kind": "remove", "member": "a b"}),
+         "remove member 'a b' is not a valid name"),
+    # rekey
+    Case("rekey: a new key; what the robot holds stays its own", settled,
+         one(ORG, {"kind": "rekey", "member": "UAV2", "key": UAV3.public_key}),
+         check=lambda s: s.members["UAV2"].key == UAV3.public_key and s.seqs["UAV2"] == 2
+         and s.assigned["t3"] == "UAV2"),
+    Case("rekey: the new key signs for the name, numbering on", rekeyed,
+         lambda sc: [sign_tx(replace(UAV3, name="UAV2"), sc.state.chain_id, 3, NOTE)],
+         check=lambda s: s.seqs["UAV2"] == 3),
+    Case("rekey: the old key signs no more", rekeyed, raw(UAV2, 3, NOTE), "signature does not verify"),
+    Case("rekey: the same key", market, one(ORG, {"kind": "rekey", "member": "USV1", "key": USV1.public_key}),
+         "USV1 has that key already"),
+    Case("rekey: another member's key", market, one(ORG, {"kind": "rekey", "member": "USV1", "key": UAV1.public_key}),
+         "that key is UAV1's"),
+    Case("rekey: the organisation", market, one(ORG, {"kind": "rekey", "member": "org", "key": UAV3.public_key}),
+         "org is not a robot of this chain"),
+    Case("rekey: a validator", validators_four, one(ORG, {"kind": "rekey", "member": "UAV1", "key": actor("x").public_key}),
+         "UAV1 is a validator: change the validators before rekey"),
+    Case("rekey: a malformed key", market, one(ORG, {"kind": "rekey", "member": "USV1", "key": "00"}),
+         "rekey key must be a public key (64 hex digits)"),
+    Case("rekey: from a robot", market, one(USV1, {"kind": "rekey", "member": "USV1", "key": UAV3.public_key}),
+         "only the organisation org may post rekey"),
     # evidence
     Case("evidence: a validator's double vote", validators_four,
          lambda sc: [sc.tx(USV1, {"kind": "evidence", "votes": double_vote(UAV2, sc.state.chain_id)})],

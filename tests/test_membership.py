@@ -1,0 +1,121 @@
+"""Members over time, on real daemons: a robot that lost its disk (a new key) is refused
+until the organisation re-keys it, then takes part as the new key only; a robot that never
+agrees holds `final` open until the organisation removes it."""
+
+from __future__ import annotations
+
+import os
+import secrets
+import shutil
+import signal
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+
+from flotilla.cluster import Cluster, eventually, flooding_cluster, json_of
+from flotilla.demo import run_case_study, wait_final
+
+TIMEOUT = 60
+FLOTILLA = [sys.executable, "-m", "flotilla.cli"]
+
+
+@pytest.fixture
+def fleet(tmp_path: Path) -> Iterator[Cluster]:
+    """The case study with robots never found lost on their own (only removal helps)."""
+    cluster = flooding_cluster(tmp_path, secrets.token_urlsafe(16))
+    for daemon in cluster.daemons.values():
+        daemon.extra_args = ["--lost-after", "3600"]
+    with cluster.running():
+        yield cluster
+
+
+def cli(cluster: Cluster, *args: str) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "FLOTILLA_URL": cluster.daemons["org"].url,
+           "FLOTILLA_API_TOKEN": cluster.token}  # fmt: skip
+    return subprocess.run([*FLOTILLA, *args], capture_output=True, text=True, env=env,
+                          timeout=60, check=False)  # fmt: skip
+
+
+def key_of(cluster: Cluster, name: str) -> str:
+    return str(json_of(httpx.get(f"{cluster.daemons[name].url}/health"))["public_key"])
+
+
+def member_key(cluster: Cluster, chain_id: str, name: str) -> str | None:
+    members = json_of(httpx.get(f"{cluster.daemons['org'].url}/chains/{chain_id}"))["members"]
+    return next((m["key"] for m in members if m["name"] == name), None)
+
+
+def test_a_robot_that_lost_its_disk_is_rekeyed_and_goes_on_as_the_new_key(
+    fleet: Cluster,
+) -> None:
+    chain_id = run_case_study(fleet, lambda line: None, timeout=TIMEOUT)["chain_id"]
+    uav2 = fleet.daemons["UAV2"]
+    old_key = key_of(fleet, "UAV2")
+    uav2.kill()
+    shutil.rmtree(uav2.data_dir)  # its disk is gone: a new key on restart
+    fleet.start("UAV2")
+    new_key = key_of(fleet, "UAV2")
+    assert new_key != old_key
+    # sharing it again by name finds the new key: a 409 with the reason, not a silent 200
+    again = fleet.client("org").post(f"/chains/{chain_id}/share", json={"members": ["UAV2"]})
+    assert again.status_code == 409, again.text
+    assert again.json()["detail"].startswith(
+        f"UAV2 is a member of this chain with key {old_key[:16]}"
+    )
+    # it joins (the organisation still invites the name) but may not write as UAV2
+    robot = httpx.Client(base_url=uav2.url, headers={"Authorization": f"Bearer {fleet.token}"})
+    with robot:
+        eventually(lambda: robot.get(f"/chains/{chain_id}").status_code == 200,
+                   timeout=TIMEOUT, what="UAV2 to join again")  # fmt: skip
+        assert robot.get(f"/chains/{chain_id}").json()["member"] is False
+        refused = robot.post("/robot/tasks/t3/done")
+        assert refused.status_code == 422, refused.text
+        assert "names UAV2 with another key" in refused.json()["detail"]
+        # the organisation re-keys it (asking the robot for its key over Zenoh)
+        done = cli(fleet, "chains", "rekey", "bcTaskAlloc1", "UAV2")
+        assert done.returncode == 0, done.stderr
+        assert done.stdout.strip() == f"re-keying UAV2 on {chain_id} to {new_key}"
+        eventually(lambda: member_key(fleet, chain_id, "UAV2") == new_key,
+                   timeout=TIMEOUT, what="the new key on the chain")  # fmt: skip
+        eventually(lambda: robot.get(f"/chains/{chain_id}").json()["member"] is True,
+                   timeout=TIMEOUT, what="UAV2 to see itself a member again")  # fmt: skip
+        # its task is still its own: it reports it done, as the new key
+        assert robot.get("/robot").json()["tasks"] == {chain_id: ["t3"]}
+        ok = robot.post("/robot/tasks/t3/done")
+        assert ok.status_code == 202, ok.text
+    views = wait_final(fleet, chain_id, TIMEOUT)
+    assert all(v["tasks"]["t3"]["done"] for v in views.values())
+
+
+def test_a_robot_that_never_agrees_is_removed_and_final_comes_without_it(
+    fleet: Cluster,
+) -> None:
+    chain_id = run_case_study(fleet, lambda line: None, timeout=TIMEOUT)["chain_id"]
+    usv1 = fleet.daemons["USV1"]
+    assert usv1.proc is not None
+    os.kill(usv1.proc.pid, signal.SIGSTOP)  # alive to Zenoh's eyes for a while, silent
+    try:
+        org = fleet.client("org")
+        json_of(org.post(f"/chains/{chain_id}/transactions",
+                         json={"term": "task(t4, takeImage, regionB, mapper)"}))  # fmt: skip
+        live = Cluster(fleet.base, fleet.token)
+        live.daemons = {n: d for n, d in fleet.daemons.items() if n != "USV1"}
+        eventually(lambda: json_of(org.get(f"/chains/{chain_id}/allocation"))["status"] == "bidding",
+                   timeout=TIMEOUT, what="the new task to be bid for")  # fmt: skip
+        with pytest.raises(TimeoutError):
+            wait_final(live, chain_id, 4)  # USV1 holds final open
+        removed = cli(fleet, "chains", "remove", "bcTaskAlloc1", "USV1")
+        assert removed.returncode == 0, removed.stderr
+        assert removed.stdout.strip() == f"removing USV1 from {chain_id}"
+        views = wait_final(live, chain_id, TIMEOUT)
+        for view in views.values():
+            # t1 went back (no one else can collect water); the rest stays as it was
+            assert view["assignments"] == {"t2": "UAV1", "t3": "UAV2"}
+            assert view["tasks"]["t1"]["status"] == "unallocated"
+        assert member_key(fleet, chain_id, "USV1") is None
+    finally:
+        os.kill(usv1.proc.pid, signal.SIGCONT)
