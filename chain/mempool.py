@@ -7,7 +7,10 @@ last committed one, so a block never holds a gap, and takes the senders in turn 
 sender's first, then every sender's second, ...), so one sender's flood does not keep the
 others out of a block. Bounded, in all and per sender: a sender holds at most
 ``per_sender`` places (more than a whole mission's batch), so a flooding member fills its
-own share and not the pool; refused transactions are resent until they are committed.
+own share and not the pool; and in bytes a second per sender (a token bucket on the
+caller's clock: ``rate_bytes`` a second, bursts of ``burst_bytes``, far above what a
+mission needs), so a member posting notes as fast as it can grows every peer's store by
+that much and no more. Refused transactions are resent until they are committed.
 """
 
 from __future__ import annotations
@@ -18,14 +21,24 @@ from chain.model import ChainState, Tx
 
 MAX_MEMPOOL = 10_000
 MAX_PER_SENDER = 1_500
+RATE_BYTES = 512 * 1024
+BURST_BYTES = 4 * 1024 * 1024
 
 
 class Mempool:
-    def __init__(self, limit: int = MAX_MEMPOOL, per_sender: int = MAX_PER_SENDER) -> None:
+    def __init__(
+        self,
+        limit: int = MAX_MEMPOOL,
+        per_sender: int = MAX_PER_SENDER,
+        rate_bytes: int = RATE_BYTES,
+        burst_bytes: int = BURST_BYTES,
+    ) -> None:
         self.limit = limit
         self.per_sender = per_sender
+        self.rate_bytes, self.burst_bytes = rate_bytes, burst_bytes
         self._txs: dict[tuple[str, int], Tx] = {}
         self._held: Counter[str] = Counter()
+        self._budget: dict[str, tuple[float, int]] = {}  # sender -> (bytes left, at ms)
 
     def __len__(self) -> int:
         return len(self._txs)
@@ -33,9 +46,10 @@ class Mempool:
     def __contains__(self, key: object) -> bool:
         return key in self._txs
 
-    def add(self, tx: Tx) -> str | None:
-        """Keep ``tx``, or say why not: the pool is full, or the sender's share of it (a
-        transaction already held is kept)."""
+    def add(self, tx: Tx, size: int = 0, now_ms: int = 0) -> str | None:
+        """Keep ``tx`` (``size`` bytes, arriving at ``now_ms``), or say why not: the pool
+        is full, or the sender's share of it, or of the byte rate (a transaction already
+        held is kept)."""
         key = (tx.sender, tx.seq)
         if key in self._txs:
             return None
@@ -43,6 +57,12 @@ class Mempool:
             return f"{tx.sender} holds its {self.per_sender} places in the mempool"
         if len(self._txs) >= self.limit:
             return "mempool full"
+        left, at = self._budget.get(tx.sender, (float(self.burst_bytes), now_ms))
+        left = min(float(self.burst_bytes), left + max(0, now_ms - at) * self.rate_bytes / 1000)
+        if size > left:
+            self._budget[tx.sender] = (left, now_ms)
+            return f"{tx.sender} is over its {self.rate_bytes} bytes a second"
+        self._budget[tx.sender] = (left - size, now_ms)
         self._txs[key] = tx
         self._held[tx.sender] += 1
         return None

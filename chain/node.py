@@ -654,7 +654,7 @@ class Node:
             return
         # A FUTURE transaction (a sequence gap) waits in the mempool for its predecessors;
         # the producer takes each sender's transactions only in sequence.
-        refused = rep.mempool.add(tx)
+        refused = rep.mempool.add(tx, len(data), self.clock.now_ms())
         if refused is not None:
             self.reject("tx", f"{tx.sender}#{tx.seq}: {refused}")
             return

@@ -27,6 +27,9 @@ if TYPE_CHECKING:
     from chain.replica import Replica
 
 
+RESEND_WINDOW = 256
+
+
 class Outbox:
     def __init__(self, node: Node) -> None:
         self.node = node
@@ -86,9 +89,10 @@ class Outbox:
             )
 
     def due(self, rep: Replica, now: int, after_ms: int) -> list[Tx]:
-        """Pending transactions last sent ``after_ms`` ago or more (marked sent now)."""
+        """Pending transactions last sent ``after_ms`` ago or more (marked sent now): of the
+        first ``RESEND_WINDOW`` only, since none after them can commit before them."""
         out = []
-        for seq, (tx, sent) in sorted(rep.outbox.items()):
+        for seq, (tx, sent) in sorted(rep.outbox.items())[:RESEND_WINDOW]:
             if now - sent >= after_ms:
                 rep.outbox[seq] = (tx, now)
                 out.append(tx)

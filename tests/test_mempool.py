@@ -88,3 +88,21 @@ def test_refusals_are_logged_a_few_at_a_time_then_summarised(
         assert caplog.records[-1].getMessage() == "rejected tx: again"
         throttled.flush(now_ms=11_000)  # block's window ended with nothing held back
         assert len(caplog.records) == 6
+
+
+def test_a_sender_gets_its_byte_rate_and_no_more() -> None:
+    sc = case_study()
+    start = sc.state.seqs.get("USV1", 0) + 1
+    pool = Mempool(rate_bytes=1000, burst_bytes=3000)
+    txs = notes(sc, USV1, range(start, start + 8))
+    assert [pool.add(tx, 1000, now_ms=0) for tx in txs[:4]] == [None, None, None,
+            "USV1 is over its 1000 bytes a second"]  # fmt: skip
+    assert pool.add(txs[3], 1000, now_ms=999) == "USV1 is over its 1000 bytes a second"
+    assert pool.add(txs[3], 1000, now_ms=1000) is None  # a second later, a second's worth
+    other = notes(
+        sc, UAV1, range(sc.state.seqs.get("UAV1", 0) + 1, sc.state.seqs.get("UAV1", 0) + 2)
+    )
+    assert pool.add(other[0], 3000, now_ms=1000) is None  # each sender its own budget
+    assert pool.add(txs[4], 10, now_ms=1_000_000) is None  # never more than the burst saved
+    assert [pool.add(tx, 1000, now_ms=1_000_000) for tx in txs[5:8]] == [None, None,
+            "USV1 is over its 1000 bytes a second"]  # fmt: skip

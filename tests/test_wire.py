@@ -4,6 +4,7 @@ daemons over Zenoh are rejected, counted, and change nothing; the daemons keep r
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Iterator
 from dataclasses import replace
 from typing import Any
@@ -181,3 +182,37 @@ def test_a_keyless_flood_is_counted_not_logged_line_by_line(
     lines = [line for line in flooding.daemons["org"].logs().splitlines() if "rejected tx" in line]
     assert len(lines) < 40, len(lines)
     assert flooding.daemons["org"].alive()
+
+
+def test_a_member_spamming_notes_gets_its_byte_rate_and_the_others_go_on(
+    flooding: Cluster,
+) -> None:
+    """USV1 posts 24 MB of notes at once through its own API: the validator takes its
+    burst (4 MiB) and 512 KiB a second after it, so the chain (every peer's store) grows by
+    that and no more, and another member's note commits meanwhile."""
+    chain_id = run_case_study(flooding, lambda line: None, timeout=TIMEOUT)["chain_id"]
+    org = flooding.client("org")
+    before = json_of(org.get(f"/chains/{chain_id}"))["transactions"]
+    usv1 = flooding.client("USV1")
+    batch = [{"payload": {"kind": "note", "data": "x" * 15_000}} for _ in range(60)]
+    started = time.monotonic()
+    for _ in range(27):
+        r = usv1.post(f"/chains/{chain_id}/transactions", json=batch)
+        assert r.status_code == 202, r.text
+    uav1 = flooding.client("UAV1")
+    mine = json_of(uav1.post(f"/chains/{chain_id}/transactions",
+                             json={"payload": {"kind": "note", "data": "UAV1 here"}}))  # fmt: skip
+    eventually(
+        lambda: uav1.get(f"/chains/{chain_id}/transactions/{mine['tx_ids'][0]}").status_code == 200,
+        timeout=TIMEOUT,
+        what="UAV1's note to commit during the spam",
+    )
+    time.sleep(3)
+    elapsed = time.monotonic() - started
+    committed = json_of(org.get(f"/chains/{chain_id}"))["transactions"] - before
+    # each note is over 15,000 bytes: the burst and the rate bound how many went in
+    allowed = (4 * 2**20 + elapsed * 512 * 2**10) / 15_000 + 2  # + UAV1's note, rounding
+    assert 0 < committed <= allowed, (committed, allowed, elapsed)
+    assert committed < 27 * 60 / 2  # far from all of it
+    assert metrics(flooding, "org")["rejected-tx"] > 0
+    assert json_of(usv1.get(f"/chains/{chain_id}"))["pending"] > 0  # the rest waits, kept
