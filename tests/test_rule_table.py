@@ -151,6 +151,13 @@ def with_two_suspicions() -> Scenario:
     return sc
 
 
+def with_uav3_lost() -> Scenario:
+    sc = with_two_suspicions()
+    sc.commit([sc.tx(UAV2, {"kind": "liveness", "robot": "UAV3", "alive": False})])
+    assert sc.state.lost == {"UAV3"}
+    return sc
+
+
 def usv1_to_validate() -> Scenario:
     """USV1 named a validator, from two heights on."""
     sc = shared()
@@ -392,6 +399,9 @@ CASES = [
          check=lambda s: s.suspicions.get("UAV3", frozenset()) == frozenset()),
     Case("liveness: a sign of life clears suspicions", with_two_suspicions, one(UAV3, NOTE),
          check=lambda s: "UAV3" not in s.suspicions and s.lost == frozenset()),
+    Case("liveness: a report on a robot already lost changes nothing", with_uav3_lost,
+         one(ORG, {"kind": "liveness", "robot": "UAV3", "alive": False}),
+         check=lambda s: s.lost == {"UAV3"} and s.last_change < s.height and "UAV3" not in s.suspicions),
     Case("liveness: on itself", validators_four, one(USV1, {"kind": "liveness", "robot": "USV1", "alive": False}),
          "a validator does not report on itself"),
     Case("liveness: on the organisation", validators_four, one(USV1, {"kind": "liveness", "robot": "org", "alive": False}),
