@@ -1,6 +1,9 @@
 # The paper's flooding case study, one container per daemon on its own network.
 # Zenoh endpoints are explicit and use the service names (multicast scouting is off).
 # The API token comes from FLOTILLA_API_TOKEN (set it in your shell or an .env file).
+# Robots take invitations only from an organisation they enrolled with: once up, run for
+# each robot `flotilla enrol code USV1` (orgd, port 8000) and give the code to the robot:
+# `flotilla enrol join org <code> --url http://localhost:8101` (see the README).
 
 x-daemon: &daemon
   build: .

@@ -5,12 +5,12 @@ resolves a robot's name to its key from the card before it shares a chain with i
 invitation is signed by the organisation, names one robot and carries the chain's genesis
 block, so the robot can verify the chain it joins from the first block on. The robot
 accepts an invitation only from an organisation it trusts (``trusts``): one of the keys in
-its ``organisations``, or, when that list is empty, the first organisation that invites it
-(remembered in its store).
+its ``organisations``, or one it enrolled with (``chain.enrol``).
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -100,16 +100,24 @@ def parse_invite(data: bytes, me: str) -> Invite:
     return Invite(body["chain"], Member(org["name"], org["key"], KIND_ORGANISATION), genesis, data)
 
 
-def trusts(org: Member, trusted: set[str], store: BlockStore) -> tuple[bool, bool]:
-    """Whether a robot accepts invitations from ``org``, and whether it just started to
-    (trust on first use, when ``trusted`` is empty)."""
-    if trusted:
-        return org.key in trusted, False
-    first = store.get("trusted_org")
-    if first is None:
-        store.set("trusted_org", org.key)
-        return True, True
-    return first == org.key, False
+LEGACY_TRUSTED = "trusted_org"  # trusted on first use before enrolment: still honoured
+ENROLLED = "enrolled_orgs"
+
+
+def enrolled_orgs(store: BlockStore) -> set[str]:
+    """The organisation keys a robot enrolled with (``chain.enrol``), and the one it trusted
+    on first use before enrolment existed."""
+    keys = set(json.loads(store.get(ENROLLED) or "[]"))
+    legacy = store.get(LEGACY_TRUSTED)
+    if legacy is not None:
+        keys.add(legacy)
+    return keys
+
+
+def trusts(org: Member, trusted: set[str], store: BlockStore) -> bool:
+    """Whether a robot accepts invitations from ``org``: a key in its ``organisations`` or
+    one it enrolled with. Nobody else: no trust on first use."""
+    return org.key in trusted or org.key in enrolled_orgs(store)
 
 
 def member_from_cards(name: str, replies: list[tuple[str, bytes]]) -> tuple[Member, list[str]]:
@@ -211,13 +219,12 @@ class Invitations:
         except (ChainError, InvalidSignature) as exc:
             node.reject("invite", str(exc))
             return
-        trusted, first = trusts(invite.org, node.trusted_orgs, node.store)
-        if first:
-            node.log.info(
-                "trusting organisation %s (%s…) on first use", invite.org.name, invite.org.key[:16]
+        if not trusts(invite.org, node.trusted_orgs, node.store):
+            node.reject(
+                "invite",
+                f"organisation {invite.org.name} ({invite.org.key[:16]}...) is not trusted: "
+                "enrol this robot with it (flotilla enrol join) or list its key in organisations",
             )
-        if not trusted:
-            node.reject("invite", f"organisation {invite.org.name} is not trusted")
             return
         if invite.chain_id in node.replicas:
             node.sync(node.replicas[invite.chain_id])

@@ -35,6 +35,7 @@ from chain.consensus import Timeouts, describe
 from chain.crypto import Signer
 from chain.encoding import encode
 from chain.engine import Engine
+from chain.enrol import Enrolments
 from chain.exceptions import (
     ChainError,
     Conflict,
@@ -143,6 +144,7 @@ class Node:
         self.watch = Watch(self, lost_after_ms)
         self.outbox = Outbox(self)
         self.invitations = Invitations(self)
+        self.enrolments = Enrolments(self)
         self._timers: set[Timer] = set()
         self._running = False
         self._last_catch_up = 0
@@ -202,6 +204,7 @@ class Node:
             self.engine.start_height(rep)
             self.sync(rep)
         self.invitations.start()
+        self.enrolments.start()
 
     def stop(self) -> None:
         self._running = False

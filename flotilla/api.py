@@ -482,9 +482,13 @@ async def queued_events(
 
 
 async def resolve_member(node: Node, name: str, timeout_ms: int = 2000) -> Member:
-    """A robot's public key from its signed peer card, asked over the network."""
+    """A robot's public key: the one pinned to its name when it enrolled, else from its
+    signed peer card, asked over the network."""
     if not is_name(name):
         raise InvalidTransaction(f"member name {name!r} is not a valid name")
+    pinned = node.enrolments.pinned(name)
+    if pinned is not None:  # enrolled: its key is known, whoever answers to the name now
+        return Member(name, pinned, KIND_ROBOT)
     return node.members_from_cards(name, await query(node.transport, key_peer(name), timeout_ms))
 
 

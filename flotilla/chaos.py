@@ -398,6 +398,7 @@ class World:
             random_bytes=peer.rng.randbytes,
             strict=True,
             timeouts=self.timeouts,
+            trusted_orgs=(actor("org").public_key,),  # the robots' `organisations`
         )
         node.observers.append(partial(self._observe, peer))
         node.load()

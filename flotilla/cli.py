@@ -2,6 +2,7 @@
 
     flotilla demo                          the paper's case study on four daemons
     flotilla chains [create|show|share|remove|rekey|delete|join]
+    flotilla enrol [code|pin|join]
     flotilla tx CHAIN TERM...              insertTransaction (the paper's terms or --payload)
     flotilla mission post CHAIN FILE       a mission as JSON, TOML or terms
     flotilla watch CHAIN                   a live table of tasks and holders
@@ -40,8 +41,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    def daemon_command(name: str, help: str) -> argparse.ArgumentParser:
-        p = sub.add_parser(name, help=help)
+    def daemon_command(
+        name: str, help: str, description: str | None = None
+    ) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help, description=description)
         p.add_argument(
             "--url", default=os.environ.get("FLOTILLA_URL", DEFAULT_URL), help="daemon API"
         )
@@ -87,6 +90,16 @@ def build_parser() -> argparse.ArgumentParser:
         default=15.0,
         help="share, create --validators: seconds to wait for robots to be reachable",
     )
+
+    enrol = daemon_command(
+        "enrol",
+        help="enrol a robot: a one-time code on orgd (code), the code on the robot (join)",
+        description="On orgd: `enrol code ROBOT` prints a one-time code, `enrol pin ROBOT KEY` "
+        "pins a key you already know. On the robot (--url of robotd): `enrol join ORG CODE`.",
+    )
+    enrol.add_argument("action", choices=["code", "pin", "join"])
+    enrol.add_argument("args", nargs="+", help="code ROBOT | pin ROBOT KEY | join ORG CODE")
+    enrol.add_argument("--ttl", type=float, default=600, help="code: seconds it stays valid")
 
     tx = daemon_command("tx", help="insertTransaction: one or more terms, or --payload JSON")
     tx.add_argument("chain")
@@ -235,6 +248,8 @@ def run_daemon_command(args: argparse.Namespace) -> int:
     try:
         if args.command == "chains":
             return run_chains(client, args)
+        if args.command == "enrol":
+            return run_enrol(client, args)
         if args.command == "tx":
             items = [{"term": t} for t in args.terms]
             for text in args.payload:
@@ -282,6 +297,36 @@ def retry_unreachable(wait: float, call: Callable[[], Any]) -> Any:
             if "not reachable" not in str(exc) or time.monotonic() > deadline:
                 raise
             time.sleep(0.5)
+
+
+def run_enrol(client: Client, args: argparse.Namespace) -> int:
+    from flotilla.client import CliError
+
+    want = {"code": 1, "pin": 2, "join": 2}[args.action]
+    if len(args.args) != want:
+        usage = {"code": "ROBOT", "pin": "ROBOT KEY", "join": "ORG CODE"}[args.action]
+        raise CliError(f"enrol {args.action} {usage}", 2)
+    if args.action == "code":
+        body = {"robot": args.args[0], "ttl_s": args.ttl}
+        result = client.request("POST", "/enrolments", json=body)
+        print(result["code"])
+        print(
+            f"give it to {result['robot']} within {args.ttl:g} s: flotilla --url <robot> "
+            f"enrol join {result['organisation']} {result['code']}  (this organisation's key: "
+            f"{result['key']})",
+            file=sys.stderr,
+        )
+    elif args.action == "pin":
+        result = client.request(
+            "POST", "/enrolments", json={"robot": args.args[0], "key": args.args[1]}
+        )
+        print(f"{result['robot']} is pinned to {result['key']}")
+    else:
+        result = client.request(
+            "POST", "/enrol", json={"organisation": args.args[0], "code": args.args[1]}
+        )
+        print(f"enrolled with {result['organisation']} ({result['key']})")
+    return 0
 
 
 def run_chains(client: Client, args: argparse.Namespace) -> int:

@@ -23,6 +23,8 @@ from typing import IO, Any, TypeVar
 
 import httpx
 
+from chain.keys import load_or_create_signer
+
 T = TypeVar("T")
 
 
@@ -170,9 +172,21 @@ class Cluster:
         return daemon
 
     def env(self) -> dict[str, str]:
+        """The daemons' environment: the shared token, and for the robots the keys of the
+        cluster's organisations (enrolment by configuration: each organisation's key is
+        made here, before its daemon first starts)."""
         env = dict(os.environ)
         env["FLOTILLA_API_TOKEN"] = self.token
+        env["FLOTILLA_ORGANISATIONS"] = ",".join(self.org_keys())
         return env
+
+    def org_keys(self) -> list[str]:
+        keys = []
+        for daemon in self.daemons.values():
+            if daemon.kind == "orgd":
+                daemon.data_dir.mkdir(parents=True, exist_ok=True)
+                keys.append(load_or_create_signer(daemon.name, daemon.data_dir).public_key)
+        return keys
 
     def start(self, *names: str, timeout: float = 30.0) -> None:
         for name in names or list(self.daemons):

@@ -15,6 +15,7 @@ from typing import Any, Literal
 from fastapi import APIRouter, FastAPI
 from pydantic import Field
 
+from chain.enrol import new_code
 from chain.exceptions import InvalidTransaction
 from chain.mission import mission_payloads as chain_mission_payloads
 from chain.model import KIND_ORGANISATION
@@ -73,6 +74,48 @@ def mission_payloads(node: Node, chain_id: str, mission: MissionIn) -> list[dict
     return payloads
 
 
+class EnrolmentIn(Strict):
+    robot: str = Field(pattern=r"^[A-Za-z0-9_-]{1,64}$", examples=["UAV1"])
+    key: str | None = Field(
+        default=None,
+        pattern="^[0-9a-f]{64}$",
+        description="pin this key to the robot's name at once (no code)",
+    )
+    ttl_s: float = Field(default=600, gt=0, le=7 * 24 * 3600, description="the code's life")
+
+
+def enrolment_router() -> APIRouter:
+    r = APIRouter(tags=["enrolment"])
+
+    @r.post("/enrolments", status_code=201, dependencies=Auth)
+    async def enrol_robot(body: EnrolmentIn, node: NodeDep) -> dict[str, Any]:
+        """A one-time code the robot enrols with (``flotilla enrol join``), or, with
+        ``key``, the robot's key pinned to its name at once."""
+        if body.key is not None:
+            node.enrolments.pin(body.robot, body.key)
+            return {"robot": body.robot, "key": body.key}
+        code = new_code(node.random_bytes)
+        node.enrolments.issue(body.robot, code, int(body.ttl_s * 1000))
+        return {
+            "robot": body.robot,
+            "code": code,
+            "organisation": node.name,
+            "key": node.signer.public_key,
+            "expires_in_s": body.ttl_s,
+        }
+
+    @r.get("/enrolments/{robot}", summary="The key pinned to a robot's name, if any")
+    async def enrolment(robot: str, node: NodeDep) -> dict[str, Any]:
+        pending = node.enrolments.pending(robot)
+        return {
+            "robot": robot,
+            "key": node.enrolments.pinned(robot),
+            "code_pending": pending is not None,
+        }
+
+    return r
+
+
 def mission_router() -> APIRouter:
     r = APIRouter(tags=["mission"])
 
@@ -96,4 +139,4 @@ def mission_router() -> APIRouter:
 
 
 def create_org_app(config: OrgConfig) -> FastAPI:
-    return create_app(config, KIND_ORGANISATION, routers=(mission_router(),))
+    return create_app(config, KIND_ORGANISATION, routers=(mission_router(), enrolment_router()))

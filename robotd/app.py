@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from typing import Any
 
 from fastapi import APIRouter, FastAPI, Request
@@ -13,10 +13,12 @@ from sse_starlette.sse import EventSourceResponse
 
 from alloc.allocation import get_provisional
 from alloc.utility import RobotProfile
+from chain.enrol import Enrolled, enrol
 from chain.exceptions import NotFound
+from chain.invites import enrolled_orgs
 from chain.model import KIND_ROBOT
 from chain.node import Node
-from flotilla.aio import TaskSet
+from flotilla.aio import TaskSet, until_done
 from flotilla.api import Auth, NodeDep, Strict, queued_events
 from flotilla.config import RobotConfig
 from flotilla.daemon import create_app
@@ -33,6 +35,15 @@ class RobotPatch(Strict):
         if value is not None and not all(math.isfinite(v) for v in value):
             raise ValueError("position must be finite")
         return value
+
+
+class EnrolIn(Strict):
+    organisation: str = Field(pattern=r"^[A-Za-z0-9_-]{1,64}$", examples=["org"])
+    code: str = Field(min_length=8, max_length=100, examples=["ABCD-EFGH-..."])
+
+
+def trusted(node: Node) -> set[str]:
+    return set(node.trusted_orgs) | enrolled_orgs(node.store)
 
 
 def get_agent(request: Request) -> RobotAgent:
@@ -61,6 +72,20 @@ def robot_router() -> APIRouter:
         if changes:
             agent.update(**changes)
         return agent.describe()
+
+    @r.post("/enrol", dependencies=Auth, summary="Enrol with an organisation by its one-time code")
+    async def enrol_with(body: EnrolIn, node: NodeDep) -> dict[str, Any]:
+        """Prove the code to the organisation over Zenoh; from then on this robot takes
+        invitations from that organisation's key (and from its configured ones) only."""
+
+        def start(done: Callable[[Enrolled | Exception], None]) -> None:
+            enrol(node, body.organisation, body.code, done)
+
+        result = await until_done(start, timeout=10)
+        if isinstance(result, Exception):
+            raise result
+        org = result.organisation
+        return {"organisation": org.name, "key": org.key, "trusted": sorted(trusted(node))}
 
     @r.post("/robot/tasks/{leaf}/done", status_code=202, dependencies=Auth)
     async def task_done(leaf: str, node: NodeDep) -> dict[str, Any]:

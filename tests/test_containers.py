@@ -185,6 +185,16 @@ def test_the_compose_topology_runs_the_case_study_across_namespaces(
         eventually(
             lambda: operator("chains").returncode == 0, timeout=60, interval=0.2, what="orgd's API"
         )
+        # each robot is enrolled: a one-time code from orgd, handed to the robot
+        for robot in ("USV1", "UAV1", "UAV2"):
+            eventually(lambda r=robot: operator("chains", url=f"http://{r}:8000").returncode == 0,
+                       timeout=60, interval=0.2, what=f"{robot}'s API")  # fmt: skip
+            code = operator("enrol", "code", robot)
+            assert code.returncode == 0, code.stderr
+            joined = operator(
+                "enrol", "join", "org", code.stdout.strip(), url=f"http://{robot}:8000"
+            )
+            assert joined.returncode == 0, joined.stderr
         created = operator("chains", "create", "bcTaskAlloc1", "--strategy", "market")
         assert created.returncode == 0, created.stderr + (tmp_path / "org.log").read_text()
         shared = operator("chains", "share", "bcTaskAlloc1", "USV1", "UAV1", "UAV2", "--wait", "60")

@@ -18,6 +18,7 @@ import httpx
 import pytest
 
 from alloc.case_study import CASE_STUDY_MISSION
+from chain.keys import load_or_create_signer
 from flotilla.cluster import EXAMPLES, eventually
 from tests.netns import Hosts, needs_root
 
@@ -47,7 +48,9 @@ class Fleet:
         return f"http://{self.hosts.control[name]}:8000"
 
     def start(self) -> None:
-        env = {**os.environ, "FLOTILLA_API_TOKEN": self.token}
+        (self.base / "org").mkdir(parents=True, exist_ok=True)
+        org_key = load_or_create_signer("org", self.base / "org").public_key
+        env = {**os.environ, "FLOTILLA_API_TOKEN": self.token, "FLOTILLA_ORGANISATIONS": org_key}
         org_data = self.hosts.data["org"]
         for name in NAMES:
             kind = "orgd" if name == "org" else "robotd"
