@@ -34,6 +34,7 @@ def make_config(
     *,
     multicast: bool = False,
     tls: dict[str, Any] | None = None,
+    tls_only: bool = False,
 ) -> Any:
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps("peer"))
@@ -49,6 +50,8 @@ def make_config(
     conf.insert_json5("connect/retry", json.dumps(retry))
     for key, value in (tls or {}).items():
         conf.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
+    if tls_only:  # Zenoh then opens, accepts and dials no link but TLS
+        conf.insert_json5("transport/link/protocols", json.dumps(["tls"]))
     return conf
 
 
@@ -60,8 +63,9 @@ class ZenohTransport:
         *,
         multicast: bool = False,
         tls: dict[str, Any] | None = None,
+        tls_only: bool = False,
     ) -> None:
-        self._config = make_config(listen, connect, multicast=multicast, tls=tls)
+        self._config = make_config(listen, connect, multicast=multicast, tls=tls, tls_only=tls_only)
         self._session: Any = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._declared: list[Any] = []

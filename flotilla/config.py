@@ -19,7 +19,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from chain.crypto import is_public_key
 from chain.keys import read_secret, write_secret
@@ -57,6 +57,17 @@ class ZenohConfig(BaseModel):
     connect: list[str] = Field(default_factory=list)
     multicast: bool = False
     tls: TlsConfig | None = None
+    require_tls: bool = False  # refuse every link that is not TLS (Zenoh enforces it too)
+
+    @model_validator(mode="after")
+    def _tls_only(self) -> ZenohConfig:
+        if self.require_tls:
+            plain = [e for e in self.listen + self.connect if not e.startswith("tls/")]
+            if plain:
+                raise ValueError(f"require_tls: endpoint {plain[0]!r} is not tls/host:port")
+            if self.tls is None:
+                raise ValueError("require_tls needs [zenoh.tls] (make it with flotilla certs)")
+        return self
 
     @field_validator("listen", "connect")
     @classmethod

@@ -149,7 +149,11 @@ def create_app(
             return
         tls = config.zenoh.tls.zenoh_settings() if config.zenoh.tls else None
         transport = ZenohTransport(
-            config.zenoh.listen, config.zenoh.connect, multicast=config.zenoh.multicast, tls=tls
+            config.zenoh.listen,
+            config.zenoh.connect,
+            multicast=config.zenoh.multicast,
+            tls=tls,
+            tls_only=config.zenoh.require_tls,
         )
         await transport.open()
         tasks: TaskSet | None = None

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from cryptography import x509
 
-from flotilla.cluster import CASE_STUDY_ROBOTS, EXAMPLES, Cluster, eventually, free_port
+from flotilla.cluster import CASE_STUDY_ROBOTS, EXAMPLES, Cluster, _script, eventually, free_port
 from flotilla.demo import PAPER_ALLOCATION
 
 FLOTILLA = [str(Path(sys.executable).parent / "flotilla")]
@@ -132,12 +132,16 @@ def test_certs_make_a_verifiable_chain(tmp_path: Path) -> None:
     assert oct((out / "USV1.key").stat().st_mode & 0o777) == "0o600"
 
 
-def test_daemons_talk_over_zenoh_tls(tmp_path: Path) -> None:
+def test_daemons_talk_over_zenoh_tls_and_refuse_any_other_link(tmp_path: Path) -> None:
     certs = tmp_path / "certs"
     assert cli("certs", "--out", str(certs), "org", "USV1").returncode == 0
     configs = {}
     for name in ("org", "USV1"):
-        text = (EXAMPLES / f"{name}.toml").read_text()
+        text = (
+            (EXAMPLES / f"{name}.toml")
+            .read_text()
+            .replace("[zenoh]", "[zenoh]\nrequire_tls = true")
+        )
         tls = (
             f'[zenoh.tls]\nroot_ca_certificate = "{certs / "ca.pem"}"\n'
             f'listen_certificate = "{certs / f"{name}.pem"}"\nlisten_private_key = "{certs / f"{name}.key"}"\n'
@@ -158,6 +162,14 @@ def test_daemons_talk_over_zenoh_tls(tmp_path: Path) -> None:
             timeout=60, interval=0.2, what="USV1 to join over TLS",
         )  # fmt: skip
     assert "tls/localhost" in " ".join(cluster.daemons["USV1"].command())
+    # with require_tls, a plain endpoint is a configuration error: nothing starts
+    plain = subprocess.run(
+        [*_script("orgd"), "--config", str(configs["org"]), "--data-dir", str(tmp_path / "p"),
+         "--zenoh-listen", "tcp/127.0.0.1:7999"],
+        capture_output=True, text=True, timeout=60, check=False,
+    )  # fmt: skip
+    assert plain.returncode == 2
+    assert "require_tls: endpoint 'tcp/127.0.0.1:7999' is not tls/host:port" in plain.stderr
 
 
 def test_chains_create_with_robots_among_the_validators(flooding: Cluster) -> None:
