@@ -1,14 +1,15 @@
 """Enrolment: a robot and its organisation learn each other's keys by an explicit act, not
 by trusting whoever speaks first.
 
-1. The organisation issues a one-time code for a robot's name (``Enrolments.issue``: kept
-   only hashed, with an expiry, in its store) and the operator hands it to the robot.
+1. The organisation issues a one-time code for a robot's name (``Enrolments.issue``: its
+   SHA-256, the key both sides MAC with, kept with an expiry in the store, which is the
+   daemon's alone) and the operator hands it to the robot.
 2. The robot proves it holds the code without sending it: it asks the organisation's
    enrolment queryable (``flotilla/v1/enrol/<org>/<robot>``) with its signed peer card and
    an HMAC-SHA256 of the card under the code.
 3. The organisation checks the card and the proof (once: the code is then spent; before
-   it expires; five wrong proofs void it), pins the robot's key to its name and answers with
-   its own signed card and an HMAC of it under the code.
+   it expires; wrong proofs are refused and counted), pins the robot's key to its name and
+   answers with its own signed card and an HMAC of it under the code.
 4. The robot checks the answer's signature and MAC (an organisation without the code, an
    impostor, gets nowhere) and from then on takes invitations from that key (and from any
    key in its ``organisations``), from no other.
@@ -40,8 +41,6 @@ from chain.wire import MAX_SMALL_BYTES, PREFIX
 if TYPE_CHECKING:
     from chain.node import Node
 
-MAX_FAILURES = 5
-
 
 def key_enrol(org: str, robot: str) -> str:
     return f"{PREFIX}/enrol/{org}/{robot}"
@@ -60,8 +59,17 @@ def secret_of(code: str) -> str:
     return hashlib.sha256(plain.encode()).hexdigest()
 
 
-def mac(secret: str, data: bytes) -> str:
-    return hmac.new(secret.encode(), data, hashlib.sha256).hexdigest()
+def mac(secret: str, data: bytes, role: str) -> str:
+    """HMAC-SHA256 of ``data`` under ``secret``, for ``role`` ("robot": its proof; "org": the
+    answer), so that one can never be passed off as the other."""
+    return hmac.new(secret.encode(), role.encode() + b"\0" + data, hashlib.sha256).hexdigest()
+
+
+def same(expected: str, given: object) -> bool:
+    """``given`` is ``expected``, compared in constant time, whatever ``given`` is."""
+    return isinstance(given, str) and hmac.compare_digest(
+        expected.encode(), given.encode("utf-8", "replace")
+    )
 
 
 @dataclass(frozen=True)
@@ -85,7 +93,7 @@ class Enrolments:
         """Remember ``code`` (hashed) for ``robot`` for ``ttl_ms``; a new code replaces the
         last one."""
         expires = self.wall_ms() + ttl_ms
-        record = {"secret": secret_of(code), "expires_ms": expires, "failures": 0}
+        record = {"secret": secret_of(code), "expires_ms": expires}
         self.node.store.set(f"enrol-code/{robot}", json.dumps(record))
 
     def _spend(self, robot: str) -> None:
@@ -112,7 +120,7 @@ class Enrolments:
             return [(key, encode({"refused": str(exc)}))]
         card = card_bytes(node.signer, node.kind)
         return [(key, encode({"card": decode(card, max_size=MAX_SMALL_BYTES),
-                              "mac": mac(secret, card)}))]  # fmt: skip
+                              "mac": mac(secret, card, "org")}))]  # fmt: skip
 
     def _check(self, robot: str, params: dict[str, str]) -> str:
         """The secret the proof in ``params`` was made with, once checked and spent."""
@@ -132,12 +140,9 @@ class Enrolments:
         if card.name != robot or card.kind != KIND_ROBOT:
             raise _Refused(f"the card is {card.kind} {card.name}'s, not robot {robot}'s")
         secret = str(record["secret"])
-        if not hmac.compare_digest(mac(secret, card_data), params.get("proof", "")):
-            record["failures"] += 1
-            if record["failures"] >= MAX_FAILURES:
-                self._spend(robot)
-                raise _Refused(f"{MAX_FAILURES} wrong proofs: the code is void, issue a new one")
-            self.node.store.set(f"enrol-code/{robot}", json.dumps(record))
+        if not same(mac(secret, card_data, "robot"), params.get("proof", "")):
+            # Counted (metrics) but never voiding the code: anyone on the mesh could then
+            # void it, and 120 random bits need no lockout.
             raise _Refused("the proof does not match the code")
         self._spend(robot)
         self.pin(robot, card.key)
@@ -153,15 +158,16 @@ def enrol(node: Node, org: str, code: str, done: Callable[[Enrolled | Exception]
     organisation it now trusts, or the reason it does not."""
     card = card_bytes(node.signer, node.kind)
     secret = secret_of(code)
-    selector = f"{key_enrol(org, node.name)}?card={card.hex()};proof={mac(secret, card)}"
+    proof = mac(secret, card, "robot")
+    selector = f"{key_enrol(org, node.name)}?card={card.hex()};proof={proof}"
 
     def on_replies(replies: list[tuple[str, bytes]]) -> None:
         reasons = []
         for _key, data in replies:
             try:
                 organisation = _answer(org, secret, data)
-            except (ChainError, InvalidSignature) as exc:
-                reasons.append(str(exc))
+            except Exception as exc:  # any answer may be a forgery: the next one is tried
+                reasons.append(str(exc) or type(exc).__name__)
                 continue
             keys = set(json.loads(node.store.get(ENROLLED) or "[]")) | {organisation.key}
             node.store.set(ENROLLED, json.dumps(sorted(keys)))
@@ -185,7 +191,7 @@ def _answer(org: str, secret: str, data: bytes) -> Member:
         raise EncodingError("enrolment answer malformed")
     card = encode(obj["card"])
     member = parse_card(card)
-    if not hmac.compare_digest(mac(secret, card), str(obj["mac"])):
+    if not same(mac(secret, card, "org"), obj["mac"]):
         raise ChainError("the answer was not made with the code: not the organisation")
     if member.name != org or member.kind != KIND_ORGANISATION or not is_public_key(member.key):
         raise ChainError(f"the answer is from {member.kind} {member.name}, not organisation {org}")

@@ -1,7 +1,7 @@
 """Who a daemon is, and how a robot is invited to a chain.
 
-A peer card is a daemon's signed claim of its name, public key and kind; the organisation
-resolves a robot's name to its key from the card before it shares a chain with it. An
+A peer card is a daemon's signed claim of its name, public key and kind (a robot shows
+it when it enrols, ``chain.enrol``; the organisation shows its own in answer). An
 invitation is signed by the organisation, names one robot and carries the chain's genesis
 block, so the robot can verify the chain it joins from the first block on. The robot
 accepts an invitation only from an organisation it trusts (``trusts``): one of the keys in
@@ -18,11 +18,9 @@ from chain.crypto import Signer, verify
 from chain.encoding import TAG_INVITE, TAG_PEER, decode, encode, sign_input
 from chain.exceptions import (
     ChainError,
-    Conflict,
     EncodingError,
     InvalidBlock,
     InvalidSignature,
-    NotFound,
 )
 from chain.model import KIND_ORGANISATION, KIND_ROBOT, CommittedBlock, Member, is_name
 from chain.rules import genesis_state
@@ -118,29 +116,6 @@ def trusts(org: Member, trusted: set[str], store: BlockStore) -> bool:
     """Whether a robot accepts invitations from ``org``: a key in its ``organisations`` or
     one it enrolled with. Nobody else: no trust on first use."""
     return org.key in trusted or org.key in enrolled_orgs(store)
-
-
-def member_from_cards(name: str, replies: list[tuple[str, bytes]]) -> tuple[Member, list[str]]:
-    """The robot ``name`` from the peer cards that answered for it (and the reasons the
-    others were refused); two keys for one name is a ``Conflict``."""
-    found: dict[str, Member] = {}
-    refused = []
-    for _key, data in replies:
-        try:
-            card = parse_card(data)
-        except (ChainError, InvalidSignature) as exc:
-            refused.append(str(exc))
-            continue
-        if card.name == name:
-            found[card.key] = card
-    if not found:
-        raise NotFound(f"robot {name} is not reachable: its public key is unknown")
-    if len(found) > 1:
-        raise Conflict(f"two different keys claim the name {name}")
-    member = next(iter(found.values()))
-    if member.kind != KIND_ROBOT:
-        raise Conflict(f"{name} is a {member.kind}, not a robot")
-    return member, refused
 
 
 class Invitations:

@@ -47,7 +47,7 @@ from chain.exceptions import (
     StorageError,
     UnknownChain,
 )
-from chain.invites import Invitations, Invite, member_from_cards
+from chain.invites import Invitations, Invite
 from chain.liveness import LOST_AFTER_MS, Watch
 from chain.model import KIND_ORGANISATION, KIND_ROBOT, ChainState, CommittedBlock, Member, Tx
 from chain.model import is_name as is_valid_name
@@ -529,6 +529,9 @@ class Node:
         rep.signers.append(state.last_validators)
         for tx in cblock.block.txs:
             rep.txs[tx.tx_id] = cblock.block.height
+            if tx.payload.get("kind") in ("rekey", "remove"):
+                # what the member's old key signed can never commit; its new key resends
+                rep.mempool.drop_from(str(tx.payload["member"]), 0)
         rep.mempool.prune(state)
         displaced = self.outbox.settle(rep)
         for observer in list(self.observers):
@@ -689,13 +692,6 @@ class Node:
         self.engine.on_message(rep, message)
 
     # --- peers ---------------------------------------------------------------------
-
-    def members_from_cards(self, name: str, replies: list[tuple[str, bytes]]) -> Member:
-        """The robot ``name`` from the peer cards that answered for it."""
-        member, refused = member_from_cards(name, replies)
-        for reason in refused:
-            self.reject("peer-card", reason)
-        return member
 
     def _on_liveliness(self, key: str, alive: bool) -> None:
         peer = last_part(key)

@@ -374,6 +374,19 @@ def apply_tx(state: ChainState, tx: Tx, height: int) -> ChainState:
     return draft.freeze(state.head_hash, state.head_timestamp_ms, state.head_commit, block=False)
 
 
+def _apply_signed(d: _Draft, tx: Tx) -> None:
+    """``tx`` signed by its sender's key as the draft has it now (a ``rekey`` earlier in
+    the block counts), then applied."""
+    member = d.members.get(tx.sender)
+    if member is None:
+        raise InvalidTransaction(f"transaction from non-member {tx.sender}")
+    try:
+        verify(member.key, tx.signature, tx.sign_input())
+    except InvalidSignature as exc:
+        raise InvalidTransaction(str(exc)) from exc
+    _apply_tx(d, tx)
+
+
 def _apply_tx(d: _Draft, tx: Tx) -> None:
     # Every rule checks before it writes, so a failing transaction leaves the draft as it was.
     if tx.chain_id != d.base.chain_id:
@@ -717,9 +730,9 @@ def _apply_remove(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     transactions cannot be replayed if it is shared again."""
     robot = p["member"]
     _robot_not_validator(d, robot, "remove")
+    d.declarations.pop(robot, None)  # first: what is left of the allocation is valued without it
     _give_back(d, robot)
     del d.members[robot]
-    d.declarations.pop(robot, None)
     d.suspicions.pop(robot, None)
     d.lost.discard(robot)
     d.agreed.discard(robot)
@@ -832,7 +845,7 @@ def assemble_block(
         if size + tx_bytes > BLOCK_TX_BYTES:
             break  # the rest waits for the next block: a block no peer accepts helps nobody
         try:
-            _apply_tx(draft, tx)
+            _apply_signed(draft, tx)
         except InvalidTransaction as exc:
             rejected.append((tx, str(exc)))
             continue
@@ -945,13 +958,9 @@ def validate_block(state: ChainState, block: Block) -> ChainState:
         raise InvalidBlock("transaction root mismatch")
     draft = _Draft.of(state, h.height)
     for tx in block.txs:
-        member = draft.members.get(tx.sender)
-        if member is None:
-            raise InvalidBlock(f"transaction from non-member {tx.sender}")
         try:
-            verify(member.key, tx.signature, tx.sign_input())
-            _apply_tx(draft, tx)
-        except (InvalidSignature, InvalidTransaction) as exc:
+            _apply_signed(draft, tx)
+        except InvalidTransaction as exc:
             raise InvalidBlock(f"transaction {tx.tx_id[:12]}: {exc}") from exc
     after = draft.freeze(block.block_hash, h.timestamp_ms, state.head_commit, block=True)
     if after.state_root != h.state_root:

@@ -35,8 +35,7 @@ from chain.model import KIND_ROBOT, Member, is_name
 from chain.node import Node
 from chain.replica import Replica
 from chain.terms import parse_term
-from chain.wire import key_peer
-from flotilla.aio import query, until_done
+from flotilla.aio import until_done
 from flotilla.fleet import Fleet
 from flotilla.guard import UNAUTHORIZED, token_matches
 from flotilla.percepts import History, Percepts
@@ -312,13 +311,11 @@ def controller_router() -> APIRouter:
             if isinstance(item, MemberIn):
                 members.append(Member(item.name, item.key, KIND_ROBOT))
                 continue
-            try:
+            known = rep.state.members.get(item)
+            if known is not None and node.enrolments.pinned(item) is None:
+                members.append(known)  # on the chain already: the chain knows its key
+            else:
                 members.append(await resolve_member(node, item))
-            except (NotFound, Conflict):
-                known = rep.state.members.get(item)
-                if known is None:
-                    raise
-                members.append(known)  # a member already; not reachable (or not alone) now
         tx_ids = node.share(chain_id, members)
         already = sorted(m.name for m in members if m.name in rep.state.members)
         return {
@@ -346,12 +343,18 @@ def controller_router() -> APIRouter:
     async def rekey_member(
         chain_id: str, name: str, body: RekeyRequest, node: NodeDep
     ) -> dict[str, Any]:
-        node.writable(chain_id)
+        rep = node.writable(chain_id)
         member = (
             Member(name, body.key, KIND_ROBOT)
             if body.key is not None
             else await resolve_member(node, name)
         )
+        current = rep.state.members.get(name)
+        if body.key is None and current is not None and current.key == member.key:
+            raise Conflict(
+                f"{name}'s enrolled key is the one on the chain already: enrol it again "
+                f"(flotilla enrol code {name}) to pin its new key, then re-key it"
+            )
         return {
             "chain_id": chain_id,
             "key": member.key,
@@ -481,15 +484,17 @@ async def queued_events(
         yield event
 
 
-async def resolve_member(node: Node, name: str, timeout_ms: int = 2000) -> Member:
-    """A robot's public key: the one pinned to its name when it enrolled, else from its
-    signed peer card, asked over the network."""
+async def resolve_member(node: Node, name: str) -> Member:
+    """A robot by its name: the key pinned to it when it enrolled (``chain.enrol``)."""
     if not is_name(name):
         raise InvalidTransaction(f"member name {name!r} is not a valid name")
     pinned = node.enrolments.pinned(name)
-    if pinned is not None:  # enrolled: its key is known, whoever answers to the name now
-        return Member(name, pinned, KIND_ROBOT)
-    return node.members_from_cards(name, await query(node.transport, key_peer(name), timeout_ms))
+    if pinned is None:  # no trust on first use: whoever answers to a name is not believed
+        raise Conflict(
+            f"robot {name} is not enrolled with {node.name}: enrol it (flotilla enrol code "
+            f'{name}) or name it with its key ({{"name": "{name}", "key": ...}})'
+        )
+    return Member(name, pinned, KIND_ROBOT)
 
 
 async def stream_percepts(

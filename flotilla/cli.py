@@ -26,6 +26,7 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+from urllib.parse import quote
 
 if TYPE_CHECKING:
     from flotilla.client import Client
@@ -360,14 +361,16 @@ def run_chains(client: Client, args: argparse.Namespace) -> int:
         print(f"shared {chain_id} with {', '.join(result['members'])}")
     elif args.action == "remove":
         chain_id, robot = client.resolve(args.args[0]), args.args[1]
-        client.request("DELETE", f"/chains/{chain_id}/members/{robot}")
+        client.request("DELETE", f"/chains/{chain_id}/members/{quote(robot, safe='')}")
         print(f"removing {robot} from {chain_id}")
     elif args.action == "rekey":
         chain_id, robot = client.resolve(args.args[0]), args.args[1]
         body = {} if args.key is None else {"key": args.key}
         result = retry_unreachable(
             args.wait,
-            lambda: client.request("PUT", f"/chains/{chain_id}/members/{robot}", json=body),
+            lambda: client.request(
+                "PUT", f"/chains/{chain_id}/members/{quote(robot, safe='')}", json=body
+            ),
         )
         print(f"re-keying {robot} on {chain_id} to {result['key']}")
     elif args.action == "join":

@@ -193,6 +193,21 @@ class Cluster:
             self.daemons[name].start(self.env())
         for name in names or list(self.daemons):
             self.wait_healthy(name, timeout)
+        self.pin(*names)
+
+    def pin(self, *names: str) -> None:
+        """Enrol the cluster's robots (``names``, default all) with its running
+        organisations by their keys (``flotilla enrol pin``, as an operator who read them
+        with ``flotilla keys show`` would)."""
+        robots = [n for n in names or list(self.daemons) if self.daemons[n].kind == "robotd"]
+        for org in self.daemons.values():
+            if org.kind != "orgd" or not org.alive():
+                continue
+            for robot in robots:
+                key = httpx.get(f"{self.daemons[robot].url}/health", timeout=5).json()
+                json_of(httpx.post(f"{org.url}/enrolments", timeout=5,
+                                   json={"robot": robot, "key": key["public_key"]},
+                                   headers={"Authorization": f"Bearer {self.token}"}))  # fmt: skip
 
     def wait_healthy(self, name: str, timeout: float = 30.0) -> None:
         daemon = self.daemons[name]

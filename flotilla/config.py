@@ -3,7 +3,7 @@
 Every key can be set three ways; later ones win:
     file   ``--config PATH`` (TOML)
     env    ``FLOTILLA_<KEY>`` (``FLOTILLA_MAX_TASKS=2``; lists comma-separated;
-           ``FLOTILLA_ZENOH_LISTEN``, ``FLOTILLA_ZENOH_CONNECT``)
+           ``FLOTILLA_ZENOH_LISTEN``, ``FLOTILLA_ZENOH_CONNECT``, ``FLOTILLA_ZENOH_REQUIRE_TLS``)
     flag   ``--max-tasks 2`` (see ``orgd --help``, ``robotd --help``)
 A bad value is a ``ConfigError`` naming the key and the reason; nothing starts.
 """
@@ -197,6 +197,8 @@ def _from_env(env: Mapping[str, str], cls: type[DaemonConfig]) -> dict[str, Any]
         value = env.get(f"FLOTILLA_ZENOH_{key.upper()}")
         if value is not None:
             zenoh[key] = [v.strip() for v in value.split(",") if v.strip()]
+    if env.get("FLOTILLA_ZENOH_REQUIRE_TLS") is not None:
+        zenoh["require_tls"] = env["FLOTILLA_ZENOH_REQUIRE_TLS"]
     if zenoh:
         out["zenoh"] = zenoh
     return out

@@ -2,10 +2,12 @@
 
 A call that changes something (any method but GET, HEAD and OPTIONS) is, in this order:
 
-1. rate-limited per client address (a token bucket: ``api_rate`` calls a second, bursts of
+1. authenticated (``Authorization: Bearer <token>``, compared in constant time as bytes,
+   so a token in any encoding is a 401, never an error), before the body is read; wrong
+   tokens are rate-limited per client address in a bucket of their own, so guessing is
+   slow and a stranger's flood never uses up the operator's calls;
+2. rate-limited per client address (a token bucket: ``api_rate`` calls a second, bursts of
    ``api_burst``): over it, 429 with ``Retry-After``;
-2. authenticated (``Authorization: Bearer <token>``, compared in constant time as bytes,
-   so a token in any encoding is a 401, never an error): before the body is read;
 3. limited in size (``api_body_limit`` bytes): a declared ``Content-Length`` over the limit
    is refused at once, and a body without one is counted while it streams in and refused
    the moment it passes the limit (413). Only a body within the limit reaches the app.
@@ -66,6 +68,10 @@ class _TooLarge(Exception):
     pass
 
 
+class _Gone(Exception):
+    pass
+
+
 class RequestGuard:
     def __init__(
         self,
@@ -79,6 +85,7 @@ class RequestGuard:
         self.app = app
         self.body_limit = body_limit
         self.limiter = RateLimiter(rate, burst, clock) if rate > 0 else None
+        self.guesses = RateLimiter(rate, burst, clock) if rate > 0 else None
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope["method"] in SAFE_METHODS:
@@ -87,18 +94,22 @@ class RequestGuard:
         state = scope["app"].state
         node = getattr(state, "node", None)
         metrics: Counter[str] = node.metrics if node is not None else Counter()
-        if self.limiter is not None:
-            client = scope["client"][0] if scope.get("client") else "-"
-            wait = self.limiter.take(client)
-            if wait > 0:
-                metrics["api-rate-limited"] += 1
-                retry = str(math.ceil(wait))
-                await _refuse(scope, receive, send, 429, f"too many requests from {client}; "
-                              f"retry in {retry} s", {"Retry-After": retry})  # fmt: skip
-                return
+        client = scope["client"][0] if scope.get("client") else "-"
         headers = dict(scope["headers"])
         expected: str | None = getattr(state, "api_token", None)
-        if expected is None or not token_matches(headers.get(b"authorization", b""), expected):
+        authorized = expected is not None and token_matches(
+            headers.get(b"authorization", b""), expected
+        )
+        bucket = self.limiter if authorized else self.guesses
+        wait = bucket.take(client) if bucket is not None else 0.0
+        if wait > 0:
+            metrics["api-rate-limited"] += 1
+            retry = str(math.ceil(wait))
+            what = "requests" if authorized else "requests with a wrong token"
+            await _refuse(scope, receive, send, 429, f"too many {what} from {client}; "
+                          f"retry in {retry} s", {"Retry-After": retry})  # fmt: skip
+            return
+        if not authorized:
             metrics["api-unauthorized"] += 1
             await _refuse(scope, receive, send, 401, UNAUTHORIZED, {"WWW-Authenticate": "Bearer"})
             return
@@ -114,6 +125,8 @@ class RequestGuard:
             metrics["api-too-large"] += 1
             await _refuse(scope, receive, send, 413, too_large)
             return
+        except _Gone:
+            return
         await self.app(scope, _replay(body, receive), send)
 
     async def _read(self, receive: Receive) -> bytes:
@@ -122,7 +135,7 @@ class RequestGuard:
         while True:
             message = await receive()
             if message["type"] != "http.request":
-                return b"".join(chunks)  # the client went away; the app sees an empty body
+                raise _Gone  # the client went away: nothing to answer
             chunk = message.get("body", b"")
             size += len(chunk)
             if size > self.body_limit:

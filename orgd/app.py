@@ -110,7 +110,8 @@ def enrolment_router() -> APIRouter:
         return {
             "robot": robot,
             "key": node.enrolments.pinned(robot),
-            "code_pending": pending is not None,
+            "code_pending": pending is not None
+            and pending["expires_ms"] >= node.enrolments.wall_ms(),
         }
 
     return r

@@ -7,7 +7,7 @@ import math
 from collections.abc import AsyncIterator, Callable
 from typing import Any
 
-from fastapi import APIRouter, FastAPI, Request
+from fastapi import APIRouter, FastAPI, HTTPException, Request
 from pydantic import Field, field_validator
 from sse_starlette.sse import EventSourceResponse
 
@@ -81,7 +81,10 @@ def robot_router() -> APIRouter:
         def start(done: Callable[[Enrolled | Exception], None]) -> None:
             enrol(node, body.organisation, body.code, done)
 
-        result = await until_done(start, timeout=10)
+        try:
+            result = await until_done(start, timeout=10)
+        except TimeoutError:
+            raise HTTPException(504, f"no answer from {body.organisation} in 10 s") from None
         if isinstance(result, Exception):
             raise result
         org = result.organisation

@@ -264,11 +264,11 @@ async def test_reads_of_missing_blocks_and_transactions_are_404(org: httpx.Async
 async def test_create_chain_validation(org: httpx.AsyncClient) -> None:
     bad_name = await org.post("/chains", json={"name": "has space"}, headers=AUTH)
     assert bad_name.status_code == 422
-    unreachable = await org.post(
+    unenrolled = await org.post(
         "/chains", json={"name": "c", "validators": ["org", "UAV1"]}, headers=AUTH
     )
-    assert unreachable.status_code == 404
-    assert "robot UAV1 is not reachable" in unreachable.json()["detail"]
+    assert unenrolled.status_code == 409
+    assert "robot UAV1 is not enrolled with org" in unenrolled.json()["detail"]
     bad = await org.post(
         "/chains", json={"name": "c", "validators": ["org", "no way"]}, headers=AUTH
     )
@@ -280,11 +280,14 @@ async def test_create_chain_validation(org: httpx.AsyncClient) -> None:
     assert ok.json()["validators"] == ["org"]
 
 
-async def test_sharing_with_an_unreachable_robot_is_404(org: httpx.AsyncClient) -> None:
+async def test_sharing_a_robot_not_enrolled_by_name_is_a_409(org: httpx.AsyncClient) -> None:
     chain_id = await new_chain(org)
     r = await org.post(f"/chains/{chain_id}/share", json={"members": ["ghost"]}, headers=AUTH)
-    assert r.status_code == 404
-    assert "ghost" in r.json()["detail"]
+    assert r.status_code == 409
+    assert r.json()["detail"] == (
+        "robot ghost is not enrolled with org: enrol it (flotilla enrol code ghost) or name it "
+        'with its key ({"name": "ghost", "key": ...})'
+    )
     bad = await org.post(
         f"/chains/{chain_id}/share", json={"members": [{"name": "x", "key": "zz"}]}, headers=AUTH
     )
@@ -305,7 +308,7 @@ async def test_a_member_shared_again_with_another_key_is_a_409(org: httpx.AsyncC
                            headers=AUTH)  # fmt: skip
     assert again.status_code == 200
     assert again.json()["tx_ids"] == [] and again.json()["already_members"] == ["USV1"]
-    # by name alone, unreachable: a member already, nothing to do (and it says so)
+    # by name alone: a member already (not enrolled here), nothing to do, and it says so
     by_name = await org.post(url, json={"members": ["USV1"]}, headers=AUTH)
     assert by_name.status_code == 200 and by_name.json()["already_members"] == ["USV1"]
     rekeyed = await org.post(url, json={"members": [{"name": "USV1", "key": second.public_key}]},

@@ -81,7 +81,9 @@ def test_errors_are_clear_and_exit_codes_distinct(flooding: Cluster) -> None:
     created = cli("chains", "create", "c0", url=url, token=flooding.token).stdout.strip()
     ghost = cli("chains", "share", created, "ghost", "--wait", "1", url=url, token=flooding.token)
     assert ghost.returncode == 1
-    assert "ghost is not reachable" in ghost.stderr
+    assert (
+        "robot ghost is not enrolled with org: enrol it (flotilla enrol code ghost)" in ghost.stderr
+    )
     missing = cli("mission", "post", "x", "/nonexistent.json", url=url, token=flooding.token)
     assert missing.returncode == 2
     assert "flotilla mission: /nonexistent.json not found" in missing.stderr
@@ -190,4 +192,4 @@ def test_chains_create_with_robots_among_the_validators(flooding: Cluster) -> No
         "chains", "create", "x", "--validators", "org,ghost", "--wait", "0", url=url, token=token
     )
     assert missing.returncode == 1
-    assert "robot ghost is not reachable" in missing.stderr
+    assert "robot ghost is not enrolled with org" in missing.stderr

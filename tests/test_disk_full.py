@@ -63,7 +63,7 @@ def test_a_full_disk_refuses_acknowledges_nothing_and_recovers(small_disk: Path)
         ballast.unlink()
         eventually(lambda: health(org)["status"] == "ok", timeout=TIMEOUT, what="health ok")
         # the disk fills between the acknowledgement and the block: the block waits for room
-        outcomes = []
+        outcomes: list[object] = []
         for leave_kb in (16, 24, 32):
             height = json_of(org.get(f"/chains/{chain_id}"))["height"]
             ballast = fill(small_disk, leave_kb)
@@ -71,9 +71,17 @@ def test_a_full_disk_refuses_acknowledges_nothing_and_recovers(small_disk: Path)
             outcomes.append(r.status_code)
             assert r.status_code in (202, 503), r.text
             if r.status_code == 202:
-                eventually(lambda h=height: health(org)["status"] == "degraded" or
-                           json_of(org.get(f"/chains/{chain_id}"))["height"] > h,
-                           timeout=TIMEOUT, what="the block or a degraded disk")  # fmt: skip
+
+                def met(h: int = height) -> str | None:
+                    if health(org)["status"] == "degraded":
+                        return "degraded"
+                    return (
+                        "committed"
+                        if json_of(org.get(f"/chains/{chain_id}"))["height"] > h
+                        else None
+                    )
+
+                outcomes.append(eventually(met, timeout=TIMEOUT, what="the block or a full disk"))
             ballast.unlink()
             eventually(
                 lambda: json_of(org.get(f"/chains/{chain_id}"))["pending"] == 0,
@@ -84,6 +92,7 @@ def test_a_full_disk_refuses_acknowledges_nothing_and_recovers(small_disk: Path)
                 tx_id = r.json()["tx_ids"][0]
                 committed = json_of(org.get(f"/chains/{chain_id}/transactions/{tx_id}"))
                 assert committed["height"] > height
-        assert 202 in outcomes, outcomes  # at least one acknowledgement met the full disk
+        # at least one acknowledgement met the full disk (and was committed all the same)
+        assert "degraded" in outcomes, outcomes
         eventually(lambda: health(org)["status"] == "ok", timeout=TIMEOUT, what="health ok")
         assert cluster.daemons["org"].alive()

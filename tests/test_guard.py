@@ -144,12 +144,19 @@ def test_changing_calls_are_rate_limited_per_client(tmp_path: Path) -> None:
         refused = client.post("/chains", json={"name": "c9"})
         assert refused.json()["detail"].startswith("too many requests from 127.0.0.1; retry in")
         assert 1 <= int(refused.headers["retry-after"]) <= 2
-        # wrong tokens count against the same bucket: no guessing at full speed
-        stranger = httpx.post(f"{daemon.url}/chains", json={"name": "x"}, timeout=5)
-        assert stranger.status_code == 429
+        # wrong tokens have a bucket of their own: no guessing at full speed, and a
+        # stranger's flood from the same address takes nothing from the operator's
+        guesses = [httpx.post(f"{daemon.url}/chains", json={"name": "x"}, timeout=5)
+                   for _ in range(5)]  # fmt: skip
+        assert [g.status_code for g in guesses] == [401, 401, 401, 429, 429]
+        assert (
+            guesses[3]
+            .json()["detail"]
+            .startswith("too many requests with a wrong token from 127.0.0.1; retry in")
+        )
         # reads are never limited
         assert all(client.get("/chains").status_code == 200 for _ in range(10))
-        assert client.get("/health").json()["metrics"]["api-rate-limited"] == 4
+        assert client.get("/health").json()["metrics"]["api-rate-limited"] == 5
 
 
 def test_the_rate_limiter_refills_at_its_rate() -> None:

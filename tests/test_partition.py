@@ -72,6 +72,10 @@ class Fleet:
                 timeout=TIMEOUT,
                 what=f"{name}'s API",
             )
+        for name in NAMES[1:]:  # enrolled by their keys (flotilla enrol pin)
+            key = self.get(name, "/health")["public_key"]
+            pinned = self.call("org", "POST", "/enrolments", {"robot": name, "key": key})
+            assert pinned.status_code == 201, pinned.text
 
     def stop(self) -> None:
         for proc in self.procs.values():

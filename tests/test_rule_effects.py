@@ -301,3 +301,35 @@ def test_seen_again_then_lost_again_within_one_block() -> None:
     assert sc.state.suspicions == {"UAV3": frozenset({"UAV1", "UAV2"})}
     assert sc.state.lost == frozenset()
     assert sc.state.validators == FOUR
+
+
+# --- members re-keyed and removed ---------------------------------------------------------
+
+
+def test_a_transaction_signed_with_a_key_rekeyed_away_is_left_out_of_blocks() -> None:
+    """The old key's transaction, admitted before the rekey, is rejected by the proposer
+    (not built into a block every peer would refuse), in the rekey's block and after it."""
+    from chain.rules import assemble_block
+
+    sc = case_study()
+    old = sc.tx(USV1, NOTE)  # signed by USV1's key, not yet committed
+    rekey = sc.tx(ORG, {"kind": "rekey", "member": "USV1", "key": UAV3.public_key})
+    made = assemble_block(sc.state, [rekey, old], "org", timestamp_ms=sc.clock + 10)
+    assert made.block.txs == (rekey,)
+    assert [(tx, reason) for tx, reason in made.rejected] == [(old, "signature does not verify")]
+    sc.commit([rekey])
+    later = assemble_block(sc.state, [old], "org", timestamp_ms=sc.clock + 10)
+    assert later.block.txs == () and later.rejected[0][1] == "signature does not verify"
+
+
+def test_a_removed_robots_done_work_stays_but_is_worth_nothing_to_the_allocation() -> None:
+    sc = case_study(strategy="propose")
+    sc.commit([sc.tx(UAV1, {"kind": "declare", "max_tasks": 1, "utilities": {"t2": 5000}})])
+    sc.commit([sc.tx(UAV1, {"kind": "propose", "assignments": {"t2": "UAV1"}})])
+    sc.commit([sc.tx(UAV1, leaf("done", UAV1, "t2"))])
+    assert sc.state.best is not None and sc.state.best.value_milli == 5000
+    sc.commit([sc.tx(ORG, {"kind": "remove", "member": "UAV1"})])
+    best = sc.state.best
+    assert best is not None and best.assignments == {"t2": "UAV1"}  # done stays done
+    assert best.value_milli == 0  # valued without the removed robot's declaration
+    assert sc.state.done == {"t2": "UAV1"} and "UAV1" not in sc.state.declarations
