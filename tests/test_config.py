@@ -130,4 +130,7 @@ def test_require_tls_from_the_environment_refuses_a_plain_endpoint(tmp_path: Pat
     env = {"FLOTILLA_ZENOH_REQUIRE_TLS": "true", "FLOTILLA_ZENOH_LISTEN": "tcp/127.0.0.1:1"}
     with pytest.raises(ConfigError) as refused:
         load_config(OrgConfig, None, env=env, overrides={"name": "o", "data_dir": str(tmp_path)})
-    assert "zenoh: Value error, require_tls: endpoint 'tcp/127.0.0.1:1' is not tls/host:port" in str(refused.value)
+    assert (
+        "zenoh: Value error, require_tls: endpoint 'tcp/127.0.0.1:1' is not tls/host:port"
+        in str(refused.value)
+    )
