@@ -734,8 +734,7 @@ def _apply_remove(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     _give_back(d, robot)
     del d.members[robot]
     d.suspicions.pop(robot, None)
-    d.lost.discard(robot)
-    d.agreed.discard(robot)
+    d.lost.discard(robot)  # (and no agreement stands: _give_back voided them all)
 
 
 def _apply_rekey(d: _Draft, sender: str, p: dict[str, Any]) -> None:

@@ -333,3 +333,13 @@ def test_a_removed_robots_done_work_stays_but_is_worth_nothing_to_the_allocation
     assert best is not None and best.assignments == {"t2": "UAV1"}  # done stays done
     assert best.value_milli == 0  # valued without the removed robot's declaration
     assert sc.state.done == {"t2": "UAV1"} and "UAV1" not in sc.state.declarations
+
+
+def test_a_failed_leaf_leaves_the_rest_of_the_standing_proposal() -> None:
+    sc = case_study(strategy="propose")
+    sc.commit([sc.tx(USV1, {"kind": "declare", "max_tasks": 1, "utilities": {"t1": 5000}}),
+               sc.tx(UAV1, {"kind": "declare", "max_tasks": 1, "utilities": {"t2": 4000}})])  # fmt: skip
+    sc.commit([sc.tx(UAV1, {"kind": "propose", "assignments": {"t1": "USV1", "t2": "UAV1"}})])
+    sc.commit([sc.tx(UAV1, leaf("failed", UAV1, "t2"))])
+    best = sc.state.best
+    assert best is not None and best.assignments == {"t1": "USV1"} and best.value_milli == 5000

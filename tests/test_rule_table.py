@@ -419,6 +419,10 @@ CASES = [
          some(one(UAV1, {"kind": "declare", "max_tasks": 1, "utilities": {"t2": 5000}}),
               one(ORG, {"kind": "remove", "member": "UAV1"})),
          check=lambda s: "UAV1" not in s.declarations and "UAV1" not in s.members),
+    Case("remove: a robot under suspicion", with_one_suspicion, one(ORG, {"kind": "remove", "member": "UAV3"}),
+         check=lambda s: "UAV3" not in s.members and s.suspicions == {}),
+    Case("remove: a lost robot", with_uav3_lost, one(ORG, {"kind": "remove", "member": "UAV3"}),
+         check=lambda s: "UAV3" not in s.members and s.lost == frozenset()),
     Case("remove: the organisation", market, one(ORG, {"kind": "remove", "member": "org"}),
          "org is not a robot of this chain"),
     Case("remove: a stranger", market, one(ORG, {"kind": "remove", "member": "UAV9"}),
@@ -434,8 +438,11 @@ CASES = [
     # rekey
     Case("rekey: a new key; what the robot holds stays its own", settled,
          one(ORG, {"kind": "rekey", "member": "UAV2", "key": UAV3.public_key}),
-         check=lambda s: s.members["UAV2"].key == UAV3.public_key and s.seqs["UAV2"] == 2
-         and s.assigned["t3"] == "UAV2"),
+         check=lambda s: s.members["UAV2"] == Member("UAV2", UAV3.public_key, KIND_ROBOT)
+         and s.seqs["UAV2"] == 2 and s.assigned["t3"] == "UAV2"),
+    Case("rekey: suspicions of the old key lapse", with_one_suspicion,
+         one(ORG, {"kind": "rekey", "member": "UAV3", "key": actor("UAV3-new").public_key}),
+         check=lambda s: s.suspicions == {} and s.members["UAV3"].key == actor("UAV3-new").public_key),
     Case("rekey: the new key signs for the name, numbering on", rekeyed,
          lambda sc: [sign_tx(replace(UAV3, name="UAV2"), sc.state.chain_id, 3, NOTE)],
          check=lambda s: s.seqs["UAV2"] == 3),
