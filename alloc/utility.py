@@ -41,6 +41,9 @@ def compute_utility(profile: RobotProfile, leaf: Leaf, state: ChainState) -> int
     caps = state.roles.get(leaf.role)
     if caps is None or not can_play(profile, caps):
         return None
+    me = state.members.get(profile.name)
+    if me is not None and not me.attested_for(caps):  # the organisation says it cannot
+        return None
     if leaf.id in profile.utilities:
         return to_milli(profile.utilities[leaf.id])
     region = state.regions.get(leaf.region)

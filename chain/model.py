@@ -53,12 +53,23 @@ def _want(obj: object, keys: set[str], what: str) -> dict[str, Any]:
 
 @dataclass(frozen=True, slots=True)
 class Member:
+    """A name with a key. ``capabilities``: what the organisation attests the robot can do
+    (``share`` or ``attest``); None: not attested, the robot's own claim stands."""
+
     name: str
     key: str
     kind: str
+    capabilities: tuple[str, ...] | None = None
 
-    def to_json(self) -> dict[str, str]:
-        return {"name": self.name, "key": self.key, "kind": self.kind}
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"name": self.name, "key": self.key, "kind": self.kind}
+        if self.capabilities is not None:
+            out["capabilities"] = list(self.capabilities)
+        return out
+
+    def attested_for(self, needs: tuple[str, ...]) -> bool:
+        """Whether the organisation lets this member play a role that ``needs`` these."""
+        return self.capabilities is None or set(needs) <= set(self.capabilities)
 
 
 def _member(obj: object, what: str) -> Member:

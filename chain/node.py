@@ -399,6 +399,12 @@ class Node:
         self._creator_only(local_id, "re-keys members")
         return self.submit(local_id, [{"kind": "rekey", "member": member.name, "key": member.key}])
 
+    def attest_member(self, local_id: str, name: str, capabilities: list[str]) -> list[str]:
+        """State what a robot can do: it bids and is allocated only for roles within it."""
+        self._creator_only(local_id, "attests members")
+        payload = {"kind": "attest", "member": name, "capabilities": capabilities}
+        return self.submit(local_id, [payload])
+
     def _creator_only(self, local_id: str, what: str) -> None:
         if self.writable(local_id).state.creator != self.name:
             raise Conflict(f"only the chain's creator {what}")

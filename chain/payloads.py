@@ -5,7 +5,7 @@ of its kind and nothing else (no state): the stateful rules (who may send it, wh
 refers to) are in ``chain.rules``. Amounts are integers in thousandths (``*_milli``).
 
     kind      sender        fields
-    share     organisation  members: [{name, key, kind: "robot"}]
+    share     organisation  members: [{name, key, kind: "robot", capabilities?: [id]}]
     region    organisation  name, position_milli: [x, y]
     role      organisation  name, capabilities: [str]
     task      organisation  task: a task tree (AT, DS, CN, CM)
@@ -22,6 +22,7 @@ refers to) are in ``chain.rules``. Amounts are integers in thousandths (``*_mill
     failed    robot         task (a leaf it holds), robot (= sender): it cannot do it
     remove    organisation  member: a robot (not a validator) taken off the chain
     rekey     organisation  member, key: the robot's new public key (the old one signs no more)
+    attest    organisation  member, capabilities: [id], what the robot may play roles with
 """
 
 from __future__ import annotations
@@ -34,7 +35,9 @@ from chain.exceptions import EncodingError, InvalidTransaction
 from chain.model import KIND_ROBOT, TaskNode, is_id, is_name
 from chain.votes import Evidence
 
-ORG_KINDS = frozenset({"share", "region", "role", "task", "validators", "remove", "rekey"})
+ORG_KINDS = frozenset(
+    {"share", "region", "role", "task", "validators", "remove", "rekey", "attest"}
+)
 ROBOT_KINDS = frozenset({"bid", "withdraw", "declare", "agree", "done", "failed"})
 VALIDATOR_KINDS = frozenset({"liveness"})
 ANY_KINDS = frozenset({"note", "propose", "evidence"})
@@ -68,7 +71,9 @@ _FIELDS: dict[str, set[str]] = {
     "failed": {"task", "robot"},
     "remove": {"member"},
     "rekey": {"member", "key"},
+    "attest": {"member", "capabilities"},
 }
+MAX_CAPABILITIES = 64
 
 
 def _is_int(value: object) -> bool:
@@ -96,10 +101,12 @@ def _share(p: dict[str, Any]) -> None:
         raise InvalidTransaction("share needs a non-empty list of members")
     names = set()
     for m in members:
-        if not isinstance(m, dict) or set(m) != {"name", "key", "kind"}:
-            raise InvalidTransaction("each shared member is {name, key, kind}")
+        if not isinstance(m, dict) or set(m) - {"capabilities"} != {"name", "key", "kind"}:
+            raise InvalidTransaction("each shared member is {name, key, kind[, capabilities]}")
         if not is_name(m["name"]) or not is_public_key(m["key"]) or m["kind"] != KIND_ROBOT:
             raise InvalidTransaction(f"shared member {m.get('name')!r} malformed")
+        if "capabilities" in m:
+            _capabilities(m["capabilities"], f"shared member {m['name']!r} capabilities")
         names.add(m["name"])
     if len(names) != len(members):
         raise InvalidTransaction("share lists a member twice")
@@ -200,6 +207,23 @@ def _remove(p: dict[str, Any]) -> None:
         raise InvalidTransaction(f"{p['kind']} member {p['member']!r} is not a valid name")
 
 
+def _capabilities(caps: object, what: str) -> None:
+    if (
+        not isinstance(caps, list)
+        or len(caps) > MAX_CAPABILITIES
+        or not all(isinstance(c, str) and is_id(c) for c in caps)
+        or len(set(caps)) != len(caps)
+    ):
+        raise InvalidTransaction(
+            f"{what} must be a list of at most {MAX_CAPABILITIES} distinct ids"
+        )
+
+
+def _attest(p: dict[str, Any]) -> None:
+    _remove(p)
+    _capabilities(p["capabilities"], "attest capabilities")
+
+
 def _rekey(p: dict[str, Any]) -> None:
     _remove(p)
     if not is_public_key(p["key"]):
@@ -224,6 +248,7 @@ _CHECKS = {
     "failed": _task_robot,
     "remove": _remove,
     "rekey": _rekey,
+    "attest": _attest,
 }
 
 

@@ -429,8 +429,19 @@ def _apply_share(d: _Draft, sender: str, p: dict[str, Any]) -> None:
         if m["name"] in d.members:
             raise InvalidTransaction(f"{m['name']} is already a member")
     for m in p["members"]:
-        d.members[m["name"]] = Member(m["name"], m["key"], m["kind"])
+        caps = tuple(m["capabilities"]) if "capabilities" in m else None
+        d.members[m["name"]] = Member(m["name"], m["key"], m["kind"], caps)
     d.changed()
+
+
+def _attested(d: _Draft, robot: str, leaf: str) -> None:
+    """``robot`` may play ``leaf``'s role by what the organisation attests of it."""
+    role = d.leaves[leaf].role
+    needs = d.roles.get(role, ())
+    if not d.members[robot].attested_for(needs):
+        caps = d.members[robot].capabilities or ()
+        missing = ", ".join(sorted(set(needs) - set(caps)))
+        raise InvalidTransaction(f"{robot} is not attested for {leaf}: role {role} needs {missing}")
 
 
 def _apply_region(d: _Draft, sender: str, p: dict[str, Any]) -> None:
@@ -497,6 +508,7 @@ def _apply_bid(d: _Draft, sender: str, p: dict[str, Any]) -> None:
             raise InvalidTransaction(f"{leaf} is assigned to {holder}")
         if sender in d.failed.get(leaf, frozenset()):
             raise InvalidTransaction(f"{sender} failed {leaf}: it is not given it again")
+        _attested(d, sender, leaf)
     d.bids.setdefault(p["task"], {})[sender] = p["value_milli"]
     d.changed()
 
@@ -659,6 +671,9 @@ def _apply_declare(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     unknown = sorted(set(p["utilities"]) - set(d.leaves))
     if unknown:
         raise InvalidTransaction(f"declared utility for unknown task {unknown[0]}")
+    for leaf, value in sorted(p["utilities"].items()):
+        if value > 0:
+            _attested(d, sender, leaf)
     declaration = Declaration(p["max_tasks"], dict(p["utilities"]))
     d.declarations[sender] = declaration
     # Assigned work it can no longer do, is worth nothing to it now, or it has no room for
@@ -748,8 +763,31 @@ def _apply_rekey(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     owner = next((m.name for m in d.members.values() if m.key == key), None)
     if owner is not None:
         raise InvalidTransaction(f"that key is {owner}'s")
-    d.members[robot] = Member(robot, key, KIND_ROBOT)
+    d.members[robot] = replace(d.members[robot], key=key)
     d.suspicions.pop(robot, None)
+
+
+def _apply_attest(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    """The organisation states what a robot can do: from this block on it bids, declares
+    and is proposed only for roles within that; what it held or bid outside it goes back."""
+    robot = p["member"]
+    member = d.members.get(robot)
+    if member is None or member.kind != KIND_ROBOT:
+        raise InvalidTransaction(f"{robot} is not a robot of this chain")
+    member = d.members[robot] = replace(member, capabilities=tuple(p["capabilities"]))
+    out = {x for x, leaf in d.leaves.items() if not member.attested_for(d.roles.get(leaf.role, ()))}
+    for unit_id, book in d.bids.items():
+        if robot in book and set(d.units[unit_id].leaves) & out:
+            del book[robot]
+    declaration = d.declarations.get(robot)
+    if declaration is not None:
+        kept = {x: v for x, v in declaration.utilities.items() if x not in out}
+        d.declarations[robot] = replace(declaration, utilities=kept)
+    _release(d, [x for x, r in d.assigned.items() if r == robot and x in out and x not in d.done])
+    if d.best is not None:
+        held = {x for x, r in d.best.assignments.items() if r == robot and x in out}
+        d.best = _reduced(d, d.best, held - set(d.done))
+    d.changed(problem=True)
 
 
 def _apply_evidence(d: _Draft, sender: str, p: dict[str, Any]) -> None:
@@ -786,6 +824,7 @@ _APPLY = {
     "failed": _apply_failed,
     "remove": _apply_remove,
     "rekey": _apply_rekey,
+    "attest": _apply_attest,
 }
 
 

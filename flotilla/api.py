@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import json
 from collections.abc import AsyncIterator, Callable
+from dataclasses import replace
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Path, Query, Request
@@ -130,7 +131,17 @@ class CreateChain(Strict):
 
 class MemberIn(Strict):
     name: str
-    key: str
+    key: str | None = Field(default=None, description="omitted: the key pinned at enrolment")
+    capabilities: list[str] | None = Field(
+        default=None,
+        max_length=64,
+        description="what the organisation attests the robot can do (omitted: not attested)",
+        examples=[["fly", "camera"]],
+    )
+
+
+class AttestRequest(Strict):
+    capabilities: list[str] = Field(max_length=64, examples=[["fly", "camera"]])
 
 
 class ShareRequest(Strict):
@@ -309,7 +320,13 @@ def controller_router() -> APIRouter:
         members = []
         for item in body.members:
             if isinstance(item, MemberIn):
-                members.append(Member(item.name, item.key, KIND_ROBOT))
+                member = (
+                    Member(item.name, item.key, KIND_ROBOT)
+                    if item.key is not None
+                    else await resolve_member(node, item.name)
+                )
+                caps = tuple(item.capabilities) if item.capabilities is not None else None
+                members.append(replace(member, capabilities=caps))
                 continue
             known = rep.state.members.get(item)
             if known is not None and node.enrolments.pinned(item) is None:
@@ -359,6 +376,20 @@ def controller_router() -> APIRouter:
             "chain_id": chain_id,
             "key": member.key,
             "tx_ids": node.rekey_member(chain_id, member),
+        }
+
+    @r.put(
+        "/chains/{chain_id}/members/{name}/capabilities",
+        status_code=202,
+        dependencies=Auth,
+        summary="Attest what a robot can do: it bids and is allocated only within that",
+    )
+    async def attest_member(
+        chain_id: str, name: str, body: AttestRequest, node: NodeDep
+    ) -> dict[str, Any]:
+        return {
+            "chain_id": chain_id,
+            "tx_ids": node.attest_member(chain_id, name, body.capabilities),
         }
 
     @r.post("/chains/{chain_id}/join", dependencies=Auth, summary="joinBlockchain")

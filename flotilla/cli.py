@@ -1,7 +1,7 @@
 """``flotilla``: the command-line client.
 
     flotilla demo                          the paper's case study on four daemons
-    flotilla chains [create|show|share|remove|rekey|delete|join]
+    flotilla chains [create|show|share|remove|rekey|attest|delete|join]
     flotilla enrol [code|pin|join]
     flotilla tx CHAIN TERM...              insertTransaction (the paper's terms or --payload)
     flotilla mission post CHAIN FILE       a mission as JSON, TOML or terms
@@ -68,13 +68,13 @@ def build_parser() -> argparse.ArgumentParser:
         "chains", help="list, create, show, share, remove, rekey, join or delete chains"
     )
     chains.add_argument("action", nargs="?", default="list",
-                        choices=["list", "create", "show", "share", "remove", "rekey", "join",
-                                 "delete"])  # fmt: skip
+                        choices=["list", "create", "show", "share", "remove", "rekey", "attest",
+                                 "join", "delete"])  # fmt: skip
     chains.add_argument(
         "args",
         nargs="*",
         help="create NAME | show CHAIN | share CHAIN ROBOT... | remove CHAIN ROBOT | "
-        "rekey CHAIN ROBOT | join CHAIN | delete CHAIN",
+        "rekey CHAIN ROBOT | attest CHAIN ROBOT CAP,CAP... | join CHAIN | delete CHAIN",
     )
     chains.add_argument(
         "--key", help="rekey: the robot's new public key (default: ask the robot over Zenoh)"
@@ -340,6 +340,8 @@ def run_chains(client: Client, args: argparse.Namespace) -> int:
         raise CliError("chains share CHAIN ROBOT [ROBOT...]", 2)
     if args.action in ("remove", "rekey") and len(args.args) != 2:
         raise CliError(f"chains {args.action} CHAIN ROBOT", 2)
+    if args.action == "attest" and len(args.args) != 3:
+        raise CliError("chains attest CHAIN ROBOT CAPABILITY[,CAPABILITY...]", 2)
     if args.action == "list":
         cmd_chains_list(client, print)
     elif args.action == "create":
@@ -373,6 +375,15 @@ def run_chains(client: Client, args: argparse.Namespace) -> int:
             ),
         )
         print(f"re-keying {robot} on {chain_id} to {result['key']}")
+    elif args.action == "attest":
+        chain_id, robot = client.resolve(args.args[0]), args.args[1]
+        caps = [c.strip() for c in args.args[2].split(",") if c.strip()]
+        client.request(
+            "PUT",
+            f"/chains/{chain_id}/members/{quote(robot, safe='')}/capabilities",
+            json={"capabilities": caps},
+        )
+        print(f"attesting {robot} on {chain_id}: {', '.join(caps) or 'nothing'}")
     elif args.action == "join":
         print(client.request("POST", f"/chains/{args.args[0]}/join")["chain_id"])
     elif args.action == "delete":

@@ -16,7 +16,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from flotilla.cluster import Cluster, eventually, flooding_cluster, json_of
+from flotilla.cluster import EXAMPLES, Cluster, eventually, flooding_cluster, json_of
 from flotilla.demo import run_case_study, wait_final
 
 TIMEOUT = 60
@@ -119,3 +119,68 @@ def test_a_robot_that_never_agrees_is_removed_and_final_comes_without_it(
         assert member_key(fleet, chain_id, "USV1") is None
     finally:
         os.kill(usv1.proc.pid, signal.SIGCONT)
+
+
+def test_a_robot_claiming_capabilities_it_lacks_wins_nothing_outside_the_attested(
+    tmp_path: Path,
+) -> None:
+    """USV1 is configured to claim it flies and films too, and may hold three tasks; the
+    organisation shares it attested for sailing and collecting water only: it takes t1,
+    never the aerial t2 and t3, and a bid it posts by hand for an aerial task is refused by
+    the chain."""
+    cluster = flooding_cluster(tmp_path, secrets.token_urlsafe(16))
+    liar = tmp_path / "USV1.toml"  # and it says the aerial tasks are worth much to it
+    liar.write_text(
+        (EXAMPLES / "USV1.toml").read_text().replace("t1 = 5", "t1 = 5\nt2 = 50\nt3 = 50")
+    )
+    cluster.daemons["USV1"].config = liar
+    cluster.daemons["USV1"].extra_args = [
+        "--capabilities", "sail,waterCollector,fly,camera", "--max-tasks", "3",
+    ]  # fmt: skip
+    with cluster.running():
+        org = cluster.client("org")
+        chain_id = json_of(org.post("/chains", json={"name": "c", "strategy": "market"}))[
+            "chain_id"
+        ]
+        members = [{"name": "USV1", "capabilities": ["sail", "waterCollector"]}, "UAV1", "UAV2"]
+        json_of(org.post(f"/chains/{chain_id}/share", json={"members": members}))
+        eventually(lambda: all(httpx.get(f"{d.url}/chains/{chain_id}").status_code == 200
+                               for d in cluster.daemons.values()),
+                   timeout=TIMEOUT, what="every robot to join")  # fmt: skip
+        terms = [line for line in (EXAMPLES / "mission.terms").read_text().splitlines()
+                 if line and not line.startswith("#")]  # fmt: skip
+        json_of(org.post(f"/chains/{chain_id}/mission", json={"terms": terms}))
+        views = wait_final(cluster, chain_id, TIMEOUT)
+        for view in views.values():
+            assert view["assignments"] == {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}
+        usv1 = cluster.client("USV1")
+        assert usv1.get("/robot").json()["capabilities"] == [
+            "camera",
+            "fly",
+            "sail",
+            "waterCollector",
+        ]
+        json_of(org.post(f"/chains/{chain_id}/transactions",
+                         json={"term": "task(t4, takeImage, regionB, mapper)"}))  # fmt: skip
+        eventually(lambda: "t4" in str(json_of(usv1.get(f"/chains/{chain_id}"))["tasks"]),
+                   timeout=TIMEOUT, what="t4 on USV1")  # fmt: skip
+        lie = usv1.post(f"/chains/{chain_id}/transactions", json={"term": "bid(t4, 99, USV1)"})
+        assert lie.status_code == 422
+        assert lie.json()["detail"] == "USV1 is not attested for t4: role mapper needs camera, fly"
+        detail = json_of(org.get(f"/chains/{chain_id}"))
+        usv1_member = next(m for m in detail["members"] if m["name"] == "USV1")
+        assert usv1_member["capabilities"] == ["sail", "waterCollector"]
+        # attested later for flying too (but not filming): still not a mapper
+        attest = subprocess.run(
+            [*FLOTILLA, "chains", "attest", chain_id, "USV1", "sail,waterCollector,fly"],
+            env={**os.environ, "FLOTILLA_URL": cluster.daemons["org"].url,
+                 "FLOTILLA_API_TOKEN": cluster.token},
+            capture_output=True, text=True, timeout=60, check=False,
+        )  # fmt: skip
+        assert attest.returncode == 0, attest.stderr
+        assert attest.stdout.strip() == f"attesting USV1 on {chain_id}: sail, waterCollector, fly"
+        eventually(lambda: "fly" in next(m for m in json_of(org.get(f"/chains/{chain_id}"))["members"]
+                                         if m["name"] == "USV1")["capabilities"],
+                   timeout=TIMEOUT, what="the attestation")  # fmt: skip
+        again = usv1.post(f"/chains/{chain_id}/transactions", json={"term": "bid(t4, 99, USV1)"})
+        assert again.json()["detail"] == "USV1 is not attested for t4: role mapper needs camera"

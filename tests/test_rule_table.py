@@ -151,10 +151,23 @@ def with_two_suspicions() -> Scenario:
     return sc
 
 
+def _attested_propose() -> Scenario:
+    sc = case_study(strategy="propose")
+    sc.commit([sc.tx(ORG, {"kind": "attest", "member": "UAV1", "capabilities": ["camera"]})])
+    return sc
+
+
 def with_uav3_lost() -> Scenario:
     sc = with_two_suspicions()
     sc.commit([sc.tx(UAV2, {"kind": "liveness", "robot": "UAV3", "alive": False})])
     assert sc.state.lost == {"UAV3"}
+    return sc
+
+
+def uav1_attested_camera_only() -> Scenario:
+    """The case study's market with UAV1 attested for a camera only (mapper needs fly too)."""
+    sc = case_study()
+    sc.commit([sc.tx(ORG, {"kind": "attest", "member": "UAV1", "capabilities": ["camera"]})])
     return sc
 
 
@@ -247,7 +260,7 @@ CASES = [
          one(USV1, {"kind": "liveness", "robot": "UAV1", "alive": False}),
          "only validators may post liveness"),
     Case("envelope: an unknown kind", market, one(USV1, {"kind": "mint", "amount": 1}),
-         "unknown payload kind 'mint'; known: ['agree', 'bid', 'declare', 'done', 'evidence', 'failed', 'liveness', 'note', 'propose', 'region', 'rekey', 'remove', 'role', 'share', 'task', 'validators', 'withdraw']"),
+         "unknown payload kind 'mint'; known: ['agree', 'attest', 'bid', 'declare', 'done', 'evidence', 'failed', 'liveness', 'note', 'propose', 'region', 'rekey', 'remove', 'role', 'share', 'task', 'validators', 'withdraw']"),
     Case("envelope: a missing field", market, one(USV1, {"kind": "bid", "task": "t1", "robot": "USV1"}),
          "bid payload fields wrong (missing ['value_milli'], unexpected [])"),
     Case("envelope: an extra field", market, one(USV1, {**NOTE, "x": 1}), "note payload fields wrong (missing [], unexpected ['x'])"),
@@ -459,6 +472,39 @@ CASES = [
          "rekey key must be a public key (64 hex digits)"),
     Case("rekey: from a robot", market, one(USV1, {"kind": "rekey", "member": "USV1", "key": UAV3.public_key}),
          "only the organisation org may post rekey"),
+    # attest
+    Case("attest: what a robot may play roles with", market,
+         one(ORG, {"kind": "attest", "member": "UAV1", "capabilities": ["fly", "camera"]}),
+         check=lambda s: s.members["UAV1"].capabilities == ("fly", "camera")),
+    Case("attest: shared with its capabilities", market,
+         one(ORG, {"kind": "share", "members": [{**member(UAV3), "capabilities": ["sail"]}]}),
+         check=lambda s: s.members["UAV3"].capabilities == ("sail",)),
+    Case("attest: a bid within them", uav1_attested_camera_only, one(USV1, bid(USV1, "t1")),
+         check=lambda s: s.bids["t1"] == {"USV1": 5000}),
+    Case("attest: a bid outside them", uav1_attested_camera_only, one(UAV1, bid(UAV1, "t2")),
+         "UAV1 is not attested for t2: role mapper needs fly"),
+    Case("attest: a declaration outside them", lambda: _attested_propose(),
+         one(UAV1, {"kind": "declare", "max_tasks": 1, "utilities": {"t2": 5000}}),
+         "UAV1 is not attested for t2: role mapper needs fly"),
+    Case("attest: a declaration of nothing it may not play", lambda: _attested_propose(),
+         one(UAV1, {"kind": "declare", "max_tasks": 1, "utilities": {"t2": 0}}),
+         check=lambda s: s.declarations["UAV1"].utilities == {"t2": 0}),
+    Case("attest: its bids outside them go", with_bids,
+         one(ORG, {"kind": "attest", "member": "UAV1", "capabilities": []}),
+         check=lambda s: "t2" not in s.bids and s.bids["t1"] == {"USV1": 5000}),
+    Case("attest: its assigned work outside them goes back", settled,
+         one(ORG, {"kind": "attest", "member": "UAV2", "capabilities": ["sail"]}),
+         check=lambda s: s.assigned == {"t1": "USV1", "t2": "UAV1"} and "t3" not in s.bids),
+    Case("attest: a stranger", market, one(ORG, {"kind": "attest", "member": "UAV9", "capabilities": []}),
+         "UAV9 is not a robot of this chain"),
+    Case("attest: a capability twice", market,
+         one(ORG, {"kind": "attest", "member": "UAV1", "capabilities": ["fly", "fly"]}),
+         "attest capabilities must be a list of at most 64 distinct ids"),
+    Case("attest: from a robot", market, one(UAV1, {"kind": "attest", "member": "UAV1", "capabilities": ["fly"]}),
+         "only the organisation org may post attest"),
+    Case("attest: a bad capability in a share", market,
+         one(ORG, {"kind": "share", "members": [{**member(UAV3), "capabilities": ["a b"]}]}),
+         "shared member 'UAV3' capabilities must be a list of at most 64 distinct ids"),
     # evidence
     Case("evidence: a validator's double vote", validators_four,
          lambda sc: [sc.tx(USV1, {"kind": "evidence", "votes": double_vote(UAV2, sc.state.chain_id)})],
@@ -743,9 +789,9 @@ SHAPES: list[tuple[str, dict[str, Any], str | None]] = [
     ("bid: a malformed task", {**bid(USV1, "t1"), "task": "a b"}, "task or robot malformed"),
     ("withdraw: a malformed robot", {"kind": "withdraw", "task": "t1", "robot": "a b"}, "task or robot malformed"),
     ("share: a member without its kind", {"kind": "share", "members": [{"name": "X", "key": _KEY}]},
-     "each shared member is {name, key, kind}"),
+     "each shared member is {name, key, kind[, capabilities]}"),
     ("share: a member that is not an object", {"kind": "share", "members": ["X"]},
-     "each shared member is {name, key, kind}"),
+     "each shared member is {name, key, kind[, capabilities]}"),
     ("role: a bad name", {"kind": "role", "name": "a b", "capabilities": ["fly"]}, "role name 'a b' is not a valid id"),
     ("declare: the largest capacity", {"kind": "declare", "max_tasks": 10_000, "utilities": {}}, None),
     ("declare: one more", {"kind": "declare", "max_tasks": 10_001, "utilities": {}},
