@@ -343,3 +343,42 @@ def test_a_failed_leaf_leaves_the_rest_of_the_standing_proposal() -> None:
     sc.commit([sc.tx(UAV1, leaf("failed", UAV1, "t2"))])
     best = sc.state.best
     assert best is not None and best.assignments == {"t1": "USV1"} and best.value_milli == 5000
+
+
+def test_an_attestation_trims_declarations_and_the_standing_proposal() -> None:
+    """Under the propose strategy: what the robot declared outside its attested
+    capabilities goes (the rest stays), and so does its place in the proposal there, done
+    work excepted; the problem has changed, so every robot re-plans."""
+    sc = case_study(strategy="propose")
+    sc.commit([sc.tx(USV1, {"kind": "declare", "max_tasks": 1, "utilities": {"t1": 5000}}),
+               sc.tx(UAV1, {"kind": "declare", "max_tasks": 2, "utilities": {"t2": 4000, "t3": 1000}})])  # fmt: skip
+    sc.commit(
+        [
+            sc.tx(
+                UAV1, {"kind": "propose", "assignments": {"t1": "USV1", "t2": "UAV1", "t3": "UAV1"}}
+            )
+        ]
+    )
+    sc.commit([sc.tx(UAV1, leaf("done", UAV1, "t3"))])
+    sc.commit(
+        [
+            sc.tx(
+                ORG,
+                {"kind": "attest", "member": "USV1", "capabilities": ["sail", "waterCollector"]},
+            )
+        ]
+    )
+    assert sc.state.declarations["USV1"].utilities == {"t1": 5000}  # within: kept
+    assert sc.state.best is not None and sc.state.best.assignments == {
+        "t1": "USV1",
+        "t2": "UAV1",
+        "t3": "UAV1",
+    }
+    sc.commit([sc.tx(ORG, {"kind": "attest", "member": "UAV1", "capabilities": []})])
+    state = sc.state
+    assert state.declarations["UAV1"].utilities == {}
+    assert state.declarations["UAV1"].max_tasks == 2
+    best = state.best
+    assert best is not None and best.assignments == {"t1": "USV1", "t3": "UAV1"}  # done stays
+    assert best.value_milli == 5000 and best.proposer == "UAV1"
+    assert state.problem_height == state.height

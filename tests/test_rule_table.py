@@ -151,10 +151,13 @@ def with_two_suspicions() -> Scenario:
     return sc
 
 
-def _attested_propose() -> Scenario:
-    sc = case_study(strategy="propose")
-    sc.commit([sc.tx(ORG, {"kind": "attest", "member": "UAV1", "capabilities": ["camera"]})])
+def _attested(sc: Scenario, robot: str, capabilities: list[str]) -> Scenario:
+    sc.commit([sc.tx(ORG, {"kind": "attest", "member": robot, "capabilities": capabilities})])
     return sc
+
+
+def _attested_propose() -> Scenario:
+    return _attested(case_study(strategy="propose"), "UAV1", ["camera"])
 
 
 def with_uav3_lost() -> Scenario:
@@ -483,6 +486,15 @@ CASES = [
          check=lambda s: s.bids["t1"] == {"USV1": 5000}),
     Case("attest: a bid outside them", uav1_attested_camera_only, one(UAV1, bid(UAV1, "t2")),
          "UAV1 is not attested for t2: role mapper needs fly"),
+    Case("attest: nothing, and a bid", lambda: _attested(case_study(), "UAV1", []), one(UAV1, bid(UAV1, "t2")),
+         "UAV1 is not attested for t2: role mapper needs camera, fly"),
+    Case("attest: the least utility declared outside them", lambda: _attested_propose(),
+         one(UAV1, {"kind": "declare", "max_tasks": 1, "utilities": {"t2": 1}}),
+         "UAV1 is not attested for t2: role mapper needs fly"),
+    Case("attest: its bids within them stay", with_bids,
+         one(ORG, {"kind": "attest", "member": "USV1", "capabilities": ["sail", "waterCollector"]}),
+         check=lambda s: s.bids == {"t1": {"USV1": 5000}, "t2": {"UAV1": 5000}}
+         and s.problem_height == s.height),
     Case("attest: a declaration outside them", lambda: _attested_propose(),
          one(UAV1, {"kind": "declare", "max_tasks": 1, "utilities": {"t2": 5000}}),
          "UAV1 is not attested for t2: role mapper needs fly"),
@@ -792,6 +804,12 @@ SHAPES: list[tuple[str, dict[str, Any], str | None]] = [
      "each shared member is {name, key, kind[, capabilities]}"),
     ("share: a member that is not an object", {"kind": "share", "members": ["X"]},
      "each shared member is {name, key, kind[, capabilities]}"),
+    ("attest: the most capabilities", {"kind": "attest", "member": "X", "capabilities": [f"c{i}" for i in range(64)]}, None),
+    ("attest: one capability too many", {"kind": "attest", "member": "X", "capabilities": [f"c{i}" for i in range(65)]},
+     "attest capabilities must be a list of at most 64 distinct ids"),
+    ("attest: capabilities not a list", {"kind": "attest", "member": "X", "capabilities": "fly"},
+     "attest capabilities must be a list of at most 64 distinct ids"),
+    ("attest: nothing at all", {"kind": "attest", "member": "X", "capabilities": []}, None),
     ("role: a bad name", {"kind": "role", "name": "a b", "capabilities": ["fly"]}, "role name 'a b' is not a valid id"),
     ("declare: the largest capacity", {"kind": "declare", "max_tasks": 10_000, "utilities": {}}, None),
     ("declare: one more", {"kind": "declare", "max_tasks": 10_001, "utilities": {}},
