@@ -1,9 +1,11 @@
 """Log lines for refused messages, rate-limited: a flood of forged or garbage messages must
 not become a flood of log (every refusal is still counted in the node's metrics).
 
-Per kind of refusal, the first ``burst`` lines of each ``window_ms`` are written as they
-come; the rest are counted and summarised in one line when the window ends (``flush``,
-called from the node's tick, or the next refusal of that kind).
+Per kind of refusal and source (the sender a reason starts with, ``USV1#7: ...``, or its
+first word, ``undecodable: ...``), the first ``burst`` lines of each ``window_ms`` are
+written as they come; the rest are counted and summarised in one line when the window
+ends (``flush``, called from the node's tick, or the next such refusal). So one peer's
+flood does not hide another's refusals.
 """
 
 from __future__ import annotations
@@ -21,6 +23,9 @@ class _Window:
     last: str = ""
 
 
+MAX_SOURCES = 1000
+
+
 class ThrottledLog:
     def __init__(
         self,
@@ -35,11 +40,16 @@ class ThrottledLog:
         self._windows: dict[str, _Window] = {}
 
     def rejected(self, what: str, reason: str, now_ms: int) -> None:
-        window = self._windows.get(what)
+        source = reason.split(":", 1)[0].split("#", 1)[0][:64].strip()
+        key = f"{what} ({source})"
+        window = self._windows.get(key)
         if window is None or now_ms - window.start_ms >= self.window_ms:
             if window is not None:
-                self._summarise(what, window)
-            window = self._windows[what] = _Window(now_ms)
+                self._summarise(key, window)
+            window = self._windows[key] = _Window(now_ms)
+            while len(self._windows) > MAX_SOURCES:  # the oldest windows go first
+                old = next(iter(self._windows))
+                self._summarise(old, self._windows.pop(old))
         if window.logged < self.burst:
             window.logged += 1
             self.log.warning("rejected %s: %s", what, reason)

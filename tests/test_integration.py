@@ -383,3 +383,34 @@ def test_structured_mission_under_the_default_strategy_adapts_to_capacity(
     assert views["USV1"]["assignments"] == optimum_for(mission, {"USV1": 1, "UAV1": 1, "UAV2": 1})
     bad = usv1.patch("/robot", json={"max_tasks": -1})
     assert bad.status_code == 422
+
+
+def test_what_orgd_acknowledged_survives_kill_9_at_once(flooding: Cluster) -> None:
+    """orgd killed -9 the moment it answered 202 to a mission, five times: every
+    acknowledged transaction is committed after it restarts (its outbox is on disk before
+    the answer)."""
+    result = run_case_study(flooding, lambda line: None, timeout=TIMEOUT)
+    chain_id = result["chain_id"]
+    org = flooding.daemons["org"]
+    acknowledged: list[str] = []
+    for i in range(5):
+        tasks = {"tasks": [{"id": f"k{i}.{j}", "name": "takeImage", "region": "regionB",
+                            "role": "mapper"} for j in range(3)]}  # fmt: skip
+        with httpx.Client(base_url=org.url, timeout=10,
+                          headers={"Authorization": f"Bearer {flooding.token}"}) as client:  # fmt: skip
+            r = client.post(f"/chains/{chain_id}/tasks", json=tasks)
+        org.kill()  # no time to do anything after the 202
+        assert r.status_code == 202, r.text
+        acknowledged += r.json()["tx_ids"]
+        flooding.start("org")
+    client = flooding.client("org")
+
+    def committed() -> bool:
+        return all(
+            client.get(f"/chains/{chain_id}/transactions/{t}").json().get("status") == "committed"
+            for t in acknowledged
+        )
+
+    eventually(committed, timeout=TIMEOUT, what="every acknowledged transaction to commit")
+    tasks = {t["id"] for t in json_of(client.get(f"/chains/{chain_id}"))["tasks"]}
+    assert {f"k{i}.{j}" for i in range(5) for j in range(3)} <= tasks

@@ -82,12 +82,15 @@ def test_refusals_are_logged_a_few_at_a_time_then_summarised(
                          "rejected tx: forged #2", "rejected block: undecodable"]  # fmt: skip
         throttled.flush(now_ms=10_000)
         assert caplog.records[-1].getMessage() == (
-            "rejected tx: 997 more in 10 s, not logged one by one (the last: forged #999)"
+            "rejected tx (forged): 997 more in 10 s, not logged one by one (the last: forged #999)"
         )
         throttled.rejected("tx", "again", now_ms=10_001)  # a new window logs at once
         assert caplog.records[-1].getMessage() == "rejected tx: again"
         throttled.flush(now_ms=11_000)  # block's window ended with nothing held back
         assert len(caplog.records) == 6
+        # another source's refusals have a window of their own
+        throttled.rejected("tx", "USV1#3: seq 3 from USV1, expected 2", now_ms=10_002)
+        assert caplog.records[-1].getMessage() == "rejected tx: USV1#3: seq 3 from USV1, expected 2"
 
 
 def test_a_sender_gets_its_byte_rate_and_no_more() -> None:

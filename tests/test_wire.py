@@ -203,7 +203,10 @@ def test_a_member_spamming_notes_gets_its_byte_rate_and_the_others_go_on(
     mine = json_of(uav1.post(f"/chains/{chain_id}/transactions",
                              json={"payload": {"kind": "note", "data": "UAV1 here"}}))  # fmt: skip
     eventually(
-        lambda: uav1.get(f"/chains/{chain_id}/transactions/{mine['tx_ids'][0]}").status_code == 200,
+        lambda: (
+            uav1.get(f"/chains/{chain_id}/transactions/{mine['tx_ids'][0]}").json().get("status")
+            == "committed"
+        ),
         timeout=TIMEOUT,
         what="UAV1's note to commit during the spam",
     )
