@@ -312,9 +312,9 @@ def run_enrol(client: Client, args: argparse.Namespace) -> int:
         result = client.request("POST", "/enrolments", json=body)
         print(result["code"])
         print(
-            f"give it to {result['robot']} within {args.ttl:g} s: flotilla --url <robot> "
-            f"enrol join {result['organisation']} {result['code']}  (this organisation's key: "
-            f"{result['key']})",
+            f"give it to {result['robot']} within {args.ttl:g} s: flotilla enrol join "
+            f"{result['organisation']} {result['code']} --url <robot>  (this organisation's "
+            f"key: {result['key']})",
             file=sys.stderr,
         )
     elif args.action == "pin":
