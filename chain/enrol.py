@@ -110,6 +110,11 @@ class Enrolments:
         raw = self.node.store.get(f"enrol-code/{robot}")
         return dict(json.loads(raw)) if raw else None
 
+    def code_pending(self, robot: str) -> bool:
+        """Whether a code issued for ``robot`` waits to be used, not yet expired."""
+        record = self.pending(robot)
+        return record is not None and record["expires_ms"] >= self.wall_ms()
+
     def _serve(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
         node = self.node
         robot = key.rsplit("/", 1)[-1]

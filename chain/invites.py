@@ -11,6 +11,7 @@ its ``organisations``, or one it enrolled with (``chain.enrol``).
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -112,10 +113,14 @@ def enrolled_orgs(store: BlockStore) -> set[str]:
     return keys
 
 
-def trusts(org: Member, trusted: set[str], store: BlockStore) -> bool:
-    """Whether a robot accepts invitations from ``org``: a key in its ``organisations`` or
-    one it enrolled with. Nobody else: no trust on first use."""
-    return org.key in trusted or org.key in enrolled_orgs(store)
+def trusted_keys(configured: Iterable[str], store: BlockStore) -> set[str]:
+    """The organisation keys a robot takes invitations from: those in its
+    ``organisations`` and those it enrolled with. Nobody else: no trust on first use."""
+    return set(configured) | enrolled_orgs(store)
+
+
+def trusts(org: Member, configured: Iterable[str], store: BlockStore) -> bool:
+    return org.key in trusted_keys(configured, store)
 
 
 class Invitations:

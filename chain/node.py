@@ -373,9 +373,7 @@ class Node:
     def share(self, local_id: str, members: list[Member]) -> list[str]:
         """shareBlockchain: add robots as members (one transaction); invitations follow the
         commit."""
-        rep = self.writable(local_id)
-        if rep.state.creator != self.name:
-            raise Conflict("only the chain's creator shares it")
+        rep = self._creator_only(local_id, "shares it")
         for m in members:
             known = rep.state.members.get(m.name)
             if known is not None and known.key != m.key:
@@ -405,9 +403,11 @@ class Node:
         payload = {"kind": "attest", "member": name, "capabilities": capabilities}
         return self.submit(local_id, [payload])
 
-    def _creator_only(self, local_id: str, what: str) -> None:
-        if self.writable(local_id).state.creator != self.name:
+    def _creator_only(self, local_id: str, what: str) -> Replica:
+        rep = self.writable(local_id)
+        if rep.state.creator != self.name:
             raise Conflict(f"only the chain's creator {what}")
+        return rep
 
     def join(self, chain_id: str, done: Done | None = None) -> Replica:
         """joinBlockchain: take an invitation, fetch the chain from the peers (``done``

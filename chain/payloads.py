@@ -202,7 +202,7 @@ def _evidence(p: dict[str, Any]) -> None:
         raise InvalidTransaction(f"evidence: {exc}") from exc
 
 
-def _remove(p: dict[str, Any]) -> None:
+def _member_name(p: dict[str, Any]) -> None:
     if not is_name(p["member"]):
         raise InvalidTransaction(f"{p['kind']} member {p['member']!r} is not a valid name")
 
@@ -220,12 +220,12 @@ def _capabilities(caps: object, what: str) -> None:
 
 
 def _attest(p: dict[str, Any]) -> None:
-    _remove(p)
+    _member_name(p)
     _capabilities(p["capabilities"], "attest capabilities")
 
 
 def _rekey(p: dict[str, Any]) -> None:
-    _remove(p)
+    _member_name(p)
     if not is_public_key(p["key"]):
         raise InvalidTransaction("rekey key must be a public key (64 hex digits)")
 
@@ -246,7 +246,7 @@ _CHECKS = {
     "evidence": _evidence,
     "liveness": _liveness,
     "failed": _task_robot,
-    "remove": _remove,
+    "remove": _member_name,
     "rekey": _rekey,
     "attest": _attest,
 }

@@ -437,7 +437,7 @@ def _apply_share(d: _Draft, sender: str, p: dict[str, Any]) -> None:
 def _attested(d: _Draft, robot: str, leaf: str) -> None:
     """``robot`` may play ``leaf``'s role by what the organisation attests of it."""
     role = d.leaves[leaf].role
-    needs = d.roles.get(role, ())
+    needs = d.roles[role]  # a task names only defined roles, and roles stay
     if not d.members[robot].attested_for(needs):
         caps = d.members[robot].capabilities or ()
         missing = ", ".join(sorted(set(needs) - set(caps)))
@@ -581,9 +581,7 @@ def _apply_liveness(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     back, or is lost already) changes nothing: reports are sent without waiting for one
     another, so a stale one is no fault of the sender's."""
     robot = p["robot"]
-    member = d.members.get(robot)
-    if member is None or member.kind != KIND_ROBOT:
-        raise InvalidTransaction(f"{robot} is not a robot of this chain")
+    _robot(d, robot)
     if robot == sender:
         raise InvalidTransaction("a validator does not report on itself")
     seen = d.suspicions.get(robot, frozenset())
@@ -730,10 +728,16 @@ def _apply_validators(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     d.pending_validators = (d.height + VALIDATOR_CHANGE_DELAY, names)
 
 
-def _robot_not_validator(d: _Draft, name: str, kind: str) -> None:
+def _robot(d: _Draft, name: str) -> Member:
+    """The robot member ``name``, or the reason there is none."""
     member = d.members.get(name)
     if member is None or member.kind != KIND_ROBOT:
         raise InvalidTransaction(f"{name} is not a robot of this chain")
+    return member
+
+
+def _robot_not_validator(d: _Draft, name: str, kind: str) -> None:
+    _robot(d, name)
     pending = d.pending_validators[1] if d.pending_validators is not None else ()
     if name in d.base.validators or name in pending:
         raise InvalidTransaction(f"{name} is a validator: change the validators before {kind}")
@@ -771,11 +775,8 @@ def _apply_attest(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     """The organisation states what a robot can do: from this block on it bids, declares
     and is proposed only for roles within that; what it held or bid outside it goes back."""
     robot = p["member"]
-    member = d.members.get(robot)
-    if member is None or member.kind != KIND_ROBOT:
-        raise InvalidTransaction(f"{robot} is not a robot of this chain")
-    member = d.members[robot] = replace(member, capabilities=tuple(p["capabilities"]))
-    out = {x for x, leaf in d.leaves.items() if not member.attested_for(d.roles.get(leaf.role, ()))}
+    member = d.members[robot] = replace(_robot(d, robot), capabilities=tuple(p["capabilities"]))
+    out = {x for x, leaf in d.leaves.items() if not member.attested_for(d.roles[leaf.role])}
     for unit_id, book in d.bids.items():
         if robot in book and set(d.units[unit_id].leaves) & out:
             del book[robot]

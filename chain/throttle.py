@@ -59,10 +59,10 @@ class ThrottledLog:
 
     def flush(self, now_ms: int) -> None:
         """Summarise and close every window that has ended."""
-        for what, window in list(self._windows.items()):
+        for key, window in list(self._windows.items()):
             if now_ms - window.start_ms >= self.window_ms:
-                self._summarise(what, window)
-                del self._windows[what]
+                self._summarise(key, window)
+                del self._windows[key]
 
     def _summarise(self, what: str, window: _Window) -> None:
         if window.suppressed:

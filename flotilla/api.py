@@ -151,7 +151,7 @@ class ShareRequest(Strict):
 class RekeyRequest(Strict):
     key: str | None = Field(
         default=None,
-        description="the robot's new public key; omitted: asked of the robot over Zenoh",
+        description="the robot's new public key; omitted: the key pinned when it last enrolled",
         pattern="^[0-9a-f]{64}$",
     )
 
@@ -355,7 +355,7 @@ def controller_router() -> APIRouter:
         "/chains/{chain_id}/members/{name}",
         status_code=202,
         dependencies=Auth,
-        summary="Give a robot a new key (given, or asked of the robot over Zenoh)",
+        summary="Give a robot a new key (given, or the one pinned when it last enrolled)",
     )
     async def rekey_member(
         chain_id: str, name: str, body: RekeyRequest, node: NodeDep

@@ -199,14 +199,17 @@ class Cluster:
         """Enrol the cluster's robots (``names``, default all) with its running
         organisations by their keys (``flotilla enrol pin``, as an operator who read them
         with ``flotilla keys show`` would)."""
-        robots = [n for n in names or list(self.daemons) if self.daemons[n].kind == "robotd"]
+        keys = {
+            name: json_of(httpx.get(f"{self.daemons[name].url}/health", timeout=5))["public_key"]
+            for name in names or list(self.daemons)
+            if self.daemons[name].kind == "robotd"
+        }
         for org in self.daemons.values():
             if org.kind != "orgd" or not org.alive():
                 continue
-            for robot in robots:
-                key = httpx.get(f"{self.daemons[robot].url}/health", timeout=5).json()
+            for robot, key in keys.items():
                 json_of(httpx.post(f"{org.url}/enrolments", timeout=5,
-                                   json={"robot": robot, "key": key["public_key"]},
+                                   json={"robot": robot, "key": key},
                                    headers={"Authorization": f"Bearer {self.token}"}))  # fmt: skip
 
     def wait_healthy(self, name: str, timeout: float = 30.0) -> None:

@@ -106,12 +106,10 @@ def enrolment_router() -> APIRouter:
 
     @r.get("/enrolments/{robot}", summary="The key pinned to a robot's name, if any")
     async def enrolment(robot: str, node: NodeDep) -> dict[str, Any]:
-        pending = node.enrolments.pending(robot)
         return {
             "robot": robot,
             "key": node.enrolments.pinned(robot),
-            "code_pending": pending is not None
-            and pending["expires_ms"] >= node.enrolments.wall_ms(),
+            "code_pending": node.enrolments.code_pending(robot),
         }
 
     return r

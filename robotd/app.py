@@ -15,7 +15,7 @@ from alloc.allocation import get_provisional
 from alloc.utility import RobotProfile
 from chain.enrol import Enrolled, enrol
 from chain.exceptions import NotFound
-from chain.invites import enrolled_orgs
+from chain.invites import trusted_keys
 from chain.model import KIND_ROBOT
 from chain.node import Node
 from flotilla.aio import TaskSet, until_done
@@ -40,10 +40,6 @@ class RobotPatch(Strict):
 class EnrolIn(Strict):
     organisation: str = Field(pattern=r"^[A-Za-z0-9_-]{1,64}$", examples=["org"])
     code: str = Field(min_length=8, max_length=100, examples=["ABCD-EFGH-..."])
-
-
-def trusted(node: Node) -> set[str]:
-    return set(node.trusted_orgs) | enrolled_orgs(node.store)
 
 
 def get_agent(request: Request) -> RobotAgent:
@@ -88,7 +84,11 @@ def robot_router() -> APIRouter:
         if isinstance(result, Exception):
             raise result
         org = result.organisation
-        return {"organisation": org.name, "key": org.key, "trusted": sorted(trusted(node))}
+        return {
+            "organisation": org.name,
+            "key": org.key,
+            "trusted": sorted(trusted_keys(node.trusted_orgs, node.store)),
+        }
 
     @r.post("/robot/tasks/{leaf}/done", status_code=202, dependencies=Auth)
     async def task_done(leaf: str, node: NodeDep) -> dict[str, Any]:

@@ -210,7 +210,7 @@ def test_a_member_spamming_notes_gets_its_byte_rate_and_the_others_go_on(
         timeout=TIMEOUT,
         what="UAV1's note to commit during the spam",
     )
-    time.sleep(3)
+    time.sleep(3)  # the flood goes on: the bound below is one over time, not an event
     elapsed = time.monotonic() - started
     committed = json_of(org.get(f"/chains/{chain_id}"))["transactions"] - before
     # each note is over 15,000 bytes: the burst and the rate bound how many went in
