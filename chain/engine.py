@@ -54,7 +54,6 @@ from chain.rules import assemble_block
 from chain.transport import Transport
 from chain.votes import Evidence, Message, Proposal, verify_proposal, verify_vote
 from chain.wal import VoteLog
-from chain.wire import key_chain
 
 if TYPE_CHECKING:
     from chain.node import Node
@@ -181,7 +180,7 @@ class Engine:
         rows = self.node.store.blocks(rep.local_id, height, 1)
         if rows:
             rep.announced[height] = now
-            self.transport.publish(key_chain(rep.chain_id, "block"), rows[0])
+            self.node.sealing.publish(rep, "block", rows[0])
         for old in [h for h in rep.announced if h < rep.state.height - MAX_FUTURE_HEIGHTS]:
             del rep.announced[old]
 
@@ -243,7 +242,7 @@ class Engine:
         node = self.node
         if isinstance(effect, Broadcast):
             data = encode(effect.message.to_json())
-            self.transport.publish(key_chain(rep.chain_id, "consensus"), data)
+            self.node.sealing.publish(rep, "consensus", data)
         elif isinstance(effect, ScheduleTimeout):
             timeout = TimeoutFired(effect.step, effect.height, effect.round, 0)
 

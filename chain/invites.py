@@ -3,7 +3,9 @@
 A peer card is a daemon's signed claim of its name, public key and kind (a robot shows
 it when it enrols, ``chain.enrol``; the organisation shows its own in answer). An
 invitation is signed by the organisation, names one robot and carries the chain's genesis
-block, so the robot can verify the chain it joins from the first block on. The robot
+block, so the robot can verify the chain it joins from the first block on, and the chain's
+newest key (``chain.privacy``); the whole invitation is sealed to the robot's key, so
+nobody else learns of the chain or its key from it. The robot
 accepts an invitation only from an organisation it trusts (``trusts``): one of the keys in
 its ``organisations``, or one it enrolled with (``chain.enrol``).
 """
@@ -11,6 +13,7 @@ its ``organisations``, or one it enrolled with (``chain.enrol``).
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -46,7 +49,8 @@ class Invite:
     chain_id: str
     org: Member
     genesis: CommittedBlock
-    raw: bytes
+    raw: bytes  # the signed invitation, unsealed
+    key: tuple[int, bytes] | None = None  # the chain key it carries: (epoch, key)
 
 
 def card_bytes(signer: Signer, kind: str) -> bytes:
@@ -66,14 +70,32 @@ def parse_card(data: bytes) -> Member:
     return Member(body["name"], body["key"], body["kind"])
 
 
-def invite_bytes(signer: Signer, chain_id: str, robot: str, genesis: bytes) -> bytes:
+def invite_bytes(
+    signer: Signer, chain_id: str, robot: str, genesis: bytes, key: tuple[int, bytes]
+) -> bytes:
+    """The signed invitation (seal it to the robot before it leaves: ``chain.privacy``)."""
     body = {
         "chain": chain_id,
         "robot": robot,
         "org": {"name": signer.name, "key": signer.public_key},
         "genesis": decode(genesis, max_size=MAX_BLOCK_BYTES),
+        "chain_key": {"epoch": key[0], "key": key[1].hex()},
     }
     return encode({"invite": body, "signature": signer.sign(sign_input(TAG_INVITE, body))})
+
+
+def _chain_key(obj: object) -> tuple[int, bytes]:
+    if (
+        not isinstance(obj, dict)
+        or set(obj) != {"epoch", "key"}
+        or not isinstance(obj["epoch"], int)
+        or isinstance(obj["epoch"], bool)
+        or obj["epoch"] < 0
+        or not isinstance(obj["key"], str)
+        or not _KEY_HEX.match(obj["key"])
+    ):
+        raise EncodingError("invitation chain key malformed")
+    return obj["epoch"], bytes.fromhex(obj["key"])
 
 
 def parse_invite(data: bytes, me: str) -> Invite:
@@ -81,8 +103,10 @@ def parse_invite(data: bytes, me: str) -> Invite:
     the chain's creator."""
     obj = decode_message(Kind.INVITE, data)
     body = obj["invite"]
-    if set(body) != {"chain", "robot", "org", "genesis"}:
+    # (invitations kept from before chains were sealed carry no chain key)
+    if set(body) - {"chain_key"} != {"chain", "robot", "org", "genesis"}:
         raise EncodingError("invitation body malformed")
+    key = _chain_key(body["chain_key"]) if "chain_key" in body else None
     org = body["org"]
     if not isinstance(org, dict) or set(org) != {"name", "key"}:
         raise EncodingError("invitation org malformed")
@@ -96,9 +120,11 @@ def parse_invite(data: bytes, me: str) -> Invite:
         raise InvalidBlock("invitation comes from someone other than the chain's creator")
     if info.chain_id != body["chain"]:
         raise InvalidBlock("invitation chain id does not match its genesis")
-    return Invite(body["chain"], Member(org["name"], org["key"], KIND_ORGANISATION), genesis, data)
+    org_member = Member(org["name"], org["key"], KIND_ORGANISATION)
+    return Invite(body["chain"], org_member, genesis, data, key)
 
 
+_KEY_HEX = re.compile(r"^[0-9a-f]{64}$")
 LEGACY_TRUSTED = "trusted_org"  # trusted on first use before enrolment: still honoured
 ENROLLED = "enrolled_orgs"
 
@@ -155,13 +181,22 @@ class Invitations:
     def _serve_card(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
         return [(key_peer(self.node.name), card_bytes(self.node.signer, self.node.kind))]
 
-    def invitation(self, rep: Replica, robot: str) -> bytes:
-        genesis = self.node.store.blocks(rep.local_id, 0, 1)[0]
-        return invite_bytes(self.node.signer, rep.chain_id, robot, genesis)
+    def invitation(self, rep: Replica, robot: str) -> bytes | None:
+        """The invitation of ``robot``, sealed to it (None: not a member, or no key)."""
+        node = self.node
+        newest = node.sealing.newest(rep)
+        if newest is None:
+            return None
+        genesis = node.store.blocks(rep.local_id, 0, 1)[0]
+        return node.sealing.seal_for(
+            rep, robot, invite_bytes(node.signer, rep.chain_id, robot, genesis, newest)
+        )
 
     def push(self, rep: Replica, robots: list[str]) -> None:
         for robot in robots:
-            self.node.transport.publish(key_invite(robot), self.invitation(rep, robot))
+            data = self.invitation(rep, robot)
+            if data is not None:
+                self.node.transport.publish(key_invite(robot), data)
 
     def on_block(self, rep: Replica, cblock: CommittedBlock) -> None:
         """The organisation invites the robots a committed ``share`` names, and a robot it
@@ -185,16 +220,18 @@ class Invitations:
             if rep.private or rep.state.creator != node.name:
                 continue
             member = rep.state.members.get(robot)
-            if member is not None and member.kind == KIND_ROBOT:
-                out.append((key_invites(robot, node.name), self.invitation(rep, robot)))
+            data = self.invitation(rep, robot) if member and member.kind == KIND_ROBOT else None
+            if data is not None:
+                out.append((key_invites(robot, node.name), data))
         return out
 
     def _on_invite(self, key: str, data: bytes) -> None:
         self.take(data)
 
-    def take(self, data: bytes) -> None:
+    def take(self, sealed: bytes) -> None:
         node = self.node
         try:
+            data = node.sealing.boxes.open(sealed)
             invite = parse_invite(data, node.name)
         except (ChainError, InvalidSignature) as exc:
             node.reject("invite", str(exc))
@@ -206,8 +243,11 @@ class Invitations:
                 "enrol this robot with it (flotilla enrol join) or list its key in organisations",
             )
             return
-        if invite.chain_id in node.replicas:
-            node.sync(node.replicas[invite.chain_id])
+        rep = node.replicas.get(invite.chain_id)
+        if rep is not None:
+            if invite.key is not None and invite.key[0] not in rep.keys:
+                node.sealing.keep(rep, *invite.key)  # e.g. a chain sealed since we joined
+            node.sync(rep)
             return
         if invite.chain_id not in node.invites:
             node.invites[invite.chain_id] = invite

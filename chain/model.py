@@ -489,6 +489,8 @@ class ChainState:
     suspicions: Mapping[str, frozenset[str]] = field(default_factory=dict)
     assigned: Mapping[str, str] = field(default_factory=dict)
     failed: Mapping[str, frozenset[str]] = field(default_factory=dict)
+    key_epoch: int = 0
+    rekey_due: bool = False
 
     @property
     def creator(self) -> str:
@@ -543,6 +545,9 @@ class ChainState:
             "suspicions": {r: sorted(v) for r, v in sorted(self.suspicions.items()) if v},
             "assigned": dict(sorted(self.assigned.items())),
             "failed": {leaf: sorted(v) for leaf, v in sorted(self.failed.items())},
+            # Only once a chain has used them, so chains from before keep their roots.
+            **({"key_epoch": self.key_epoch} if self.key_epoch else {}),
+            **({"rekey_due": True} if self.rekey_due else {}),
         }
 
     @property

@@ -52,6 +52,7 @@ from chain.liveness import LOST_AFTER_MS, Watch
 from chain.model import KIND_ORGANISATION, KIND_ROBOT, ChainState, CommittedBlock, Member, Tx
 from chain.model import is_name as is_valid_name
 from chain.outbox import Outbox
+from chain.privacy import Sealing
 from chain.replica import Replica
 from chain.rules import (
     Admission,
@@ -130,8 +131,10 @@ class Node:
         self.left: set[str] = set()  # chains deleted here: never re-joined automatically
         self.log = PeerLog(_log, {"peer": self.name})
         self.rejections = ThrottledLog(self.log)
+        self.sealing = Sealing(self)
         self.syncer = Syncer(
             self.name,
+            self.sealing.boxes,
             store,
             transport,
             lookup=self.replicas.get,
@@ -169,6 +172,7 @@ class Node:
                 state = genesis_state(genesis)
                 name = state.genesis.name
                 rep = Replica(local_id, state, [state.head_hash], signers=[(state.creator,)])
+                self.sealing.load(rep)
                 for row in rows[1:]:
                     height += 1
                     cblock = decode_message(Kind.BLOCK, row)
@@ -201,6 +205,10 @@ class Node:
         self._last_catch_up = self.clock.now_ms()
         self.later(TICK_MS, self._tick)
         for rep in list(self.replicas.values()):
+            if not rep.keys and not rep.private and rep.state.creator == self.name:
+                # created before chains were sealed: a key, delivered by invitation
+                self.sealing.first_key(rep)
+                self.invitations.push(rep, rep.state.robots())
             self.engine.start_height(rep)
             self.sync(rep)
         self.invitations.start()
@@ -252,6 +260,7 @@ class Node:
                 continue
             for tx in self.outbox.due(rep, now, RESEND_AFTER_MS):
                 self._send_tx(rep, tx)
+            self.sealing.rotate_if_due(rep)
             self.engine.tick(rep)
         self.watch.check()
         self.rejections.flush(now)
@@ -363,6 +372,7 @@ class Node:
         rep = Replica(state.chain_id, state, [state.head_hash], signers=[(state.creator,)])
         self.store.put_chain(rep.local_id, rep.meta())
         self.store.put_block(rep.local_id, 0, state.head_hash, encode(cblock.to_json()))
+        self.sealing.first_key(rep)
         self.replicas[rep.local_id] = rep
         self.log.info("createBlockchain %s, validators %s", rep.local_id, ", ".join(chosen))
         genesis = cblock.block.genesis
@@ -389,13 +399,19 @@ class Node:
 
     def remove_member(self, local_id: str, name: str) -> list[str]:
         """Take a robot off the chain (its work goes back to the others)."""
-        self._creator_only(local_id, "removes members")
-        return self.submit(local_id, [{"kind": "remove", "member": name}])
+        rep = self._creator_only(local_id, "removes members")
+        tx_ids = self.submit(local_id, [{"kind": "remove", "member": name}])
+        self.sealing.rotate_if_due(rep)  # in the same block, mostly: it reads no more
+        return tx_ids
 
     def rekey_member(self, local_id: str, member: Member) -> list[str]:
         """Give a robot a new key: from the block on, only that key signs for its name."""
-        self._creator_only(local_id, "re-keys members")
-        return self.submit(local_id, [{"kind": "rekey", "member": member.name, "key": member.key}])
+        rep = self._creator_only(local_id, "re-keys members")
+        tx_ids = self.submit(
+            local_id, [{"kind": "rekey", "member": member.name, "key": member.key}]
+        )
+        self.sealing.rotate_if_due(rep)
+        return tx_ids
 
     def attest_member(self, local_id: str, name: str, capabilities: list[str]) -> list[str]:
         """State what a robot can do: it bids and is allocated only for roles within it."""
@@ -422,6 +438,9 @@ class Node:
             rep = Replica(chain_id, state, [state.head_hash], signers=[(state.creator,)])
             self.store.put_chain(chain_id, rep.meta())
             self.store.put_block(chain_id, 0, state.head_hash, encode(invite.genesis.to_json()))
+            self.sealing.load(rep)  # a chain joined again after a delete
+            if invite.key is not None:
+                self.sealing.keep(rep, *invite.key)
             self.replicas[chain_id] = rep
             self.log.info("joinBlockchain %s (invited by %s)", chain_id, invite.org.name)
             self.engine.start_height(rep)
@@ -501,7 +520,7 @@ class Node:
             rep.mempool.add(tx)
             self.engine.wake(rep)
         if len(rep.state.validators) > 1 or not self.is_validator(rep):
-            self.transport.publish(key_chain(rep.chain_id, "tx"), encode(tx.to_json()))
+            self.sealing.publish(rep, "tx", encode(tx.to_json()))
 
     def _report_evidence(self, rep: Replica, evidence: Evidence) -> None:
         """Record a double vote on the chain (once per validator and height from here)."""
@@ -533,6 +552,7 @@ class Node:
         rep.state = state
         rep.hashes.append(state.head_hash)
         rep.signers.append(state.last_validators)
+        self.sealing.on_block(rep, cblock)
         for tx in cblock.block.txs:
             rep.txs[tx.tx_id] = cblock.block.height
             if tx.payload.get("kind") in ("rekey", "remove"):
@@ -558,9 +578,9 @@ class Node:
         data = encode(cblock.to_json())
         self.store.put_block(rep.local_id, cblock.block.height, cblock.block.block_hash, data)
         self.metrics["blocks-committed"] += 1
+        if announce:  # sealed with the key the block was made under: before adopting it
+            self.sealing.publish(rep, "block", data)
         self._adopt(rep, cblock, state, live=rep.perceiving)
-        if announce:
-            self.transport.publish(key_chain(rep.chain_id, "block"), data)
         self.invitations.on_block(rep, cblock)
         self.engine.start_height(rep)
 
@@ -652,8 +672,11 @@ class Node:
         rep = self._chain_of(key)
         if rep is None or not self.is_validator(rep):
             return
+        plain = self.sealing.open(rep, key, data, Kind.TX)
+        if plain is None:
+            return
         try:
-            tx = decode_message(Kind.TX, data)
+            tx = decode_message(Kind.TX, plain)
         except EncodingError as exc:
             self.reject("tx", f"undecodable: {exc}")
             return
@@ -666,7 +689,7 @@ class Node:
             return
         # A FUTURE transaction (a sequence gap) waits in the mempool for its predecessors;
         # the producer takes each sender's transactions only in sequence.
-        refused = rep.mempool.add(tx, len(data), self.clock.now_ms())
+        refused = rep.mempool.add(tx, len(plain), self.clock.now_ms())
         if refused is not None:
             self.reject("tx", f"{tx.sender}#{tx.seq}: {refused}")
             return
@@ -676,8 +699,11 @@ class Node:
         rep = self._chain_of(key)
         if rep is None or not (rep.perceiving or self.is_validator(rep)):
             return
+        plain = self.sealing.open(rep, key, data, Kind.BLOCK)
+        if plain is None:
+            return
         try:
-            cblock = decode_message(Kind.BLOCK, data)
+            cblock = decode_message(Kind.BLOCK, plain)
         except EncodingError as exc:
             self.reject("block", f"undecodable: {exc}")
             return
@@ -690,8 +716,11 @@ class Node:
         rep = self._chain_of(key)
         if rep is None:
             return
+        plain = self.sealing.open(rep, key, data, Kind.CONSENSUS)
+        if plain is None:
+            return
         try:
-            message = decode_message(Kind.CONSENSUS, data)
+            message = decode_message(Kind.CONSENSUS, plain)
         except EncodingError as exc:
             self.reject("consensus", f"undecodable: {exc}")
             return

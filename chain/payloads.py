@@ -23,10 +23,12 @@ refers to) are in ``chain.rules``. Amounts are integers in thousandths (``*_mill
     remove    organisation  member: a robot (not a validator) taken off the chain
     rekey     organisation  member, key: the robot's new public key (the old one signs no more)
     attest    organisation  member, capabilities: [id], what the robot may play roles with
+    chainkey  organisation  epoch, keys: {member: the new chain key sealed to it} (chain.privacy)
 """
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 from chain.crypto import is_public_key
@@ -36,7 +38,7 @@ from chain.model import KIND_ROBOT, TaskNode, is_id, is_name
 from chain.votes import Evidence
 
 ORG_KINDS = frozenset(
-    {"share", "region", "role", "task", "validators", "remove", "rekey", "attest"}
+    {"share", "region", "role", "task", "validators", "remove", "rekey", "attest", "chainkey"}
 )
 ROBOT_KINDS = frozenset({"bid", "withdraw", "declare", "agree", "done", "failed"})
 VALIDATOR_KINDS = frozenset({"liveness"})
@@ -72,8 +74,11 @@ _FIELDS: dict[str, set[str]] = {
     "remove": {"member"},
     "rekey": {"member", "key"},
     "attest": {"member", "capabilities"},
+    "chainkey": {"epoch", "keys"},
 }
 MAX_CAPABILITIES = 64
+SEALED_KEY_HEX = 160  # a 32-byte chain key in a sealed box (48 bytes more), as hex
+_SEALED_KEY = re.compile(rf"^[0-9a-f]{{{SEALED_KEY_HEX}}}$")
 
 
 def _is_int(value: object) -> bool:
@@ -230,6 +235,20 @@ def _rekey(p: dict[str, Any]) -> None:
         raise InvalidTransaction("rekey key must be a public key (64 hex digits)")
 
 
+def _chainkey(p: dict[str, Any]) -> None:
+    if not _is_int(p["epoch"]) or p["epoch"] < 1:
+        raise InvalidTransaction("chainkey epoch must be a positive integer")
+    keys = p["keys"]
+    if not isinstance(keys, dict) or not keys:
+        raise InvalidTransaction("chainkey keys must map member names to sealed keys")
+    for name, sealed in keys.items():
+        if not is_name(name) or not isinstance(sealed, str) or not _SEALED_KEY.match(sealed):
+            raise InvalidTransaction(
+                f"chainkey entry {name!r} must be a member name and a sealed key "
+                f"({SEALED_KEY_HEX} hex digits)"
+            )
+
+
 _CHECKS = {
     "share": _share,
     "region": _region,
@@ -249,6 +268,7 @@ _CHECKS = {
     "remove": _member_name,
     "rekey": _rekey,
     "attest": _attest,
+    "chainkey": _chainkey,
 }
 
 

@@ -41,6 +41,7 @@ class Replica:
     announced: dict[int, int] = field(default_factory=dict)
     waking: bool = False
     reported: set[tuple[str, int]] = field(default_factory=set)  # equivocations reported
+    keys: dict[int, bytes] = field(default_factory=dict)  # chain key by epoch (chain.privacy)
 
     @property
     def chain_id(self) -> str:

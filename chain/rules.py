@@ -275,6 +275,8 @@ class _Draft:
     suspicions: dict[str, frozenset[str]] = field(default_factory=dict)
     assigned: dict[str, str] = field(default_factory=dict)
     failed: dict[str, frozenset[str]] = field(default_factory=dict)
+    key_epoch: int = 0
+    rekey_due: bool = False
 
     @classmethod
     def of(cls, s: ChainState, height: int) -> _Draft:
@@ -302,6 +304,8 @@ class _Draft:
             dict(s.suspicions),
             dict(s.assigned),
             dict(s.failed),
+            s.key_epoch,
+            s.rekey_due,
         )
 
     def node_ids(self) -> set[str]:
@@ -358,6 +362,8 @@ class _Draft:
             suspicions={r: v for r, v in self.suspicions.items() if v},
             assigned=self.assigned,
             failed=self.failed,
+            key_epoch=self.key_epoch,
+            rekey_due=self.rekey_due,
         )
 
     def fixed(self) -> Fixed:
@@ -754,6 +760,7 @@ def _apply_remove(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     del d.members[robot]
     d.suspicions.pop(robot, None)
     d.lost.discard(robot)  # (and no agreement stands: _give_back voided them all)
+    d.rekey_due = True  # it holds the chain key: the organisation gives the chain a new one
 
 
 def _apply_rekey(d: _Draft, sender: str, p: dict[str, Any]) -> None:
@@ -769,6 +776,7 @@ def _apply_rekey(d: _Draft, sender: str, p: dict[str, Any]) -> None:
         raise InvalidTransaction(f"that key is {owner}'s")
     d.members[robot] = replace(d.members[robot], key=key)
     d.suspicions.pop(robot, None)
+    d.rekey_due = True  # the old key could open the chain key
 
 
 def _apply_attest(d: _Draft, sender: str, p: dict[str, Any]) -> None:
@@ -789,6 +797,24 @@ def _apply_attest(d: _Draft, sender: str, p: dict[str, Any]) -> None:
         held = {x for x, r in d.best.assignments.items() if r == robot and x in out}
         d.best = _reduced(d, d.best, held - set(d.done))
     d.changed(problem=True)
+
+
+def _apply_chainkey(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    """The organisation starts the chain's next key epoch (``chain.privacy``): the new key
+    sealed to every member, and to nobody else, so a removed member or a replaced key reads
+    nothing sealed from here on. The rules cannot open the entries: who they are for is
+    what they check."""
+    if p["epoch"] != d.key_epoch + 1:
+        raise InvalidTransaction(f"chainkey epoch must be {d.key_epoch + 1}, not {p['epoch']}")
+    missing = sorted(set(d.members) - set(p["keys"]))
+    strangers = sorted(set(p["keys"]) - set(d.members))
+    if missing or strangers:
+        raise InvalidTransaction(
+            f"a chain key is sealed to every member and only to them (missing {missing}, "
+            f"not members {strangers})"
+        )
+    d.key_epoch += 1
+    d.rekey_due = False
 
 
 def _apply_evidence(d: _Draft, sender: str, p: dict[str, Any]) -> None:
@@ -826,6 +852,7 @@ _APPLY = {
     "remove": _apply_remove,
     "rekey": _apply_rekey,
     "attest": _apply_attest,
+    "chainkey": _apply_chainkey,
 }
 
 

@@ -1,12 +1,13 @@
 """Catch-up: a peer that missed blocks fetches them by height from the others.
 
 Every daemon serves the blocks it holds on ``flotilla/v1/chain/<id>/blocks/<name>``
-(``?from=<h>;limit=<n>``, at most ``CATCH_UP_BATCH`` a reply). A daemon behind asks all of
-them at once for the blocks after its head, adopts what extends its chain (each block is
-verified with its commit certificate before it is stored, by ``adopt``), and asks again
-while it makes progress. It does so when it joins, when a message shows it is behind,
-when a peer appears, and every few seconds; one round runs at a time per chain, and
-whoever asked while it ran is told when it ends.
+(``?from=<h>;limit=<n>;for=<member>``, at most ``CATCH_UP_BATCH`` a reply), each block
+sealed to the member who asks (``chain.privacy``): to anyone else, nothing. A daemon
+behind asks all of them at once for the blocks after its head, adopts what extends its
+chain (each block is verified with its commit certificate before it is stored, by
+``adopt``), and asks again while it makes progress. It does so when it joins, when a
+message shows it is behind, when a peer appears, and every few seconds; one round runs at
+a time per chain, and whoever asked while it ran is told when it ends.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from typing import TYPE_CHECKING
 
 from chain.exceptions import EncodingError
 from chain.model import CommittedBlock
+from chain.privacy import Boxes
 from chain.store import BlockStore
 from chain.transport import Transport
 from chain.wire import CATCH_UP_BATCH, Kind, blocks_selector, decode_message, key_chain
@@ -34,6 +36,7 @@ class Syncer:
     def __init__(
         self,
         name: str,
+        boxes: Boxes,
         store: BlockStore,
         transport: Transport,
         *,
@@ -43,6 +46,7 @@ class Syncer:
         on_round: Callable[[Replica, int], None] | None = None,
     ) -> None:
         self.name = name
+        self.boxes = boxes
         self.store = store
         self.transport = transport
         self.lookup = lookup
@@ -51,10 +55,15 @@ class Syncer:
         self.on_round = on_round
 
     def serve(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
-        """Answer a catch-up query with the stored blocks it asks for."""
+        """Answer a catch-up query with the stored blocks it asks for, sealed to the member
+        it names (a query for nobody, or for someone not a member, gets none)."""
         parts = key.split("/")
         rep = self.lookup(parts[3]) if len(parts) > 3 else None
         if rep is None or rep.private:
+            return []
+        member = rep.state.members.get(params.get("for", ""))
+        if member is None:
+            self.reject("query", f"catch-up of {rep.local_id} for a non-member")
             return []
         try:
             start = max(int(params.get("from", "0")), 0)
@@ -63,7 +72,8 @@ class Syncer:
             self.reject("query", f"bad catch-up parameters {params}")
             return []
         reply_key = key_chain(rep.chain_id, f"blocks/{self.name}")
-        return [(reply_key, row) for row in self.store.blocks(rep.local_id, start, limit)]
+        rows = self.store.blocks(rep.local_id, start, limit)
+        return [(reply_key, self.boxes.seal_to(member.key, row)) for row in rows]
 
     def sync(self, rep: Replica, done: Done | None = None) -> None:
         """Fetch and adopt the blocks ``rep`` is missing; ``done(adopted)`` at the end."""
@@ -79,7 +89,7 @@ class Syncer:
         self._ask(rep)
 
     def _ask(self, rep: Replica) -> None:
-        selector = blocks_selector(rep.chain_id, rep.state.height + 1)
+        selector = f"{blocks_selector(rep.chain_id, rep.state.height + 1)};for={self.name}"
         self.transport.query(
             selector, lambda replies: self._on_replies(rep, replies), timeout_ms=QUERY_TIMEOUT_MS
         )
@@ -91,7 +101,7 @@ class Syncer:
         by_height: dict[int, list[CommittedBlock]] = {}
         for _key, data in replies:
             try:
-                cblock = decode_message(Kind.BLOCK, data)
+                cblock = decode_message(Kind.BLOCK, self.boxes.open(data))
             except EncodingError as exc:
                 self.reject("block", f"catch-up reply undecodable: {exc}")
                 continue

@@ -15,7 +15,10 @@ Key expressions (``<id>`` a chain id, ``<name>`` a daemon name):
     flotilla/v1/chain/<id>/consensus       proposals and votes among the validators
     flotilla/v1/chain/<id>/block           committed blocks (with their certificate)
     flotilla/v1/chain/<id>/blocks/<name>   catch-up by height: ?from=<h>;limit=<n>
-    flotilla/v1/status/<name>              a robot's signed status for the operators' page
+    flotilla/v1/chain/<id>/status/<name>   a robot's signed status for the operators' page
+
+Everything on ``flotilla/v1/chain/<id>/...`` and every invitation travels sealed
+(``chain.privacy``): it is opened before it is decoded here.
 """
 
 from __future__ import annotations
@@ -53,12 +56,9 @@ def key_invites(robot: str, org: str) -> str:
     return f"{PREFIX}/invites/{robot}/{org}"
 
 
-def key_status(name: str) -> str:
-    return f"{PREFIX}/status/{name}"
-
-
 def key_chain(chain_id: str, channel: str) -> str:
-    """``channel`` is ``tx``, ``consensus``, ``block`` or ``blocks/<name>``."""
+    """``channel`` is ``tx``, ``consensus``, ``block``, ``blocks/<name>`` or
+    ``status/<name>``."""
     return f"{PREFIX}/chain/{chain_id}/{channel}"
 
 

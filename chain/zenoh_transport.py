@@ -28,6 +28,55 @@ from chain.wire import parse_parameters
 log = logging.getLogger("flotilla.transport")
 
 
+_ANY = ("declare_subscriber", "declare_liveliness_subscriber", "query", "liveliness_query")
+_ALL = (*_ANY, "put", "delete", "reply", "declare_queryable", "liveliness_token")
+
+
+def access_control(peers: list[str]) -> dict[str, Any]:
+    """Zenoh access control for a mesh of named daemons (certificate common name = daemon
+    name, mutual TLS): only ``peers`` are let in, each may subscribe and ask anywhere
+    under ``flotilla/``, publish on the chains' shared channels (whatever it publishes there
+    is sealed and signed: ``chain.privacy``), and publish, serve, answer and declare its
+    liveliness only on the keys that carry its own name. Everything else coming in is
+    dropped by Zenoh before Flotilla sees it; nothing going out is filtered."""
+    p = "flotilla/v1"
+    shared = [f"{p}/chain/*/tx", f"{p}/chain/*/consensus", f"{p}/chain/*/block", f"{p}/invite/*"]
+    rules: list[dict[str, Any]] = [
+        {"id": "out", "messages": list(_ALL), "flows": ["egress"], "permission": "allow",
+         "key_exprs": ["**"]},
+        {"id": "look", "messages": list(_ANY), "flows": ["ingress"], "permission": "allow",
+         "key_exprs": [f"{p}/**"]},
+        {"id": "shared", "messages": ["put"], "flows": ["ingress"], "permission": "allow",
+         "key_exprs": shared},
+    ]  # fmt: skip
+    subjects: list[dict[str, Any]] = [{"id": "anyone"}]
+    policies = [{"id": "out", "rules": ["out"], "subjects": ["anyone"]}]
+    for name in sorted(set(peers)):
+        own = [f"{p}/chain/*/status/{name}"]
+        served = [f"{p}/peer/{name}", f"{p}/chain/*/blocks/{name}", *own,
+                  f"{p}/invites/*/{name}", f"{p}/enrol/{name}/*"]  # fmt: skip
+        rules += [
+            {"id": f"put {name}", "messages": ["put"], "flows": ["ingress"],
+             "permission": "allow", "key_exprs": own},
+            {"id": f"serve {name}", "messages": ["declare_queryable", "reply"],
+             "flows": ["ingress"], "permission": "allow", "key_exprs": served},
+            {"id": f"alive {name}", "messages": ["liveliness_token"], "flows": ["ingress"],
+             "permission": "allow", "key_exprs": [f"{p}/alive/{name}"]},
+        ]  # fmt: skip
+        subjects.append({"id": name, "cert_common_names": [name]})
+        policies.append(
+            {"id": name, "rules": ["look", "shared", f"put {name}", f"serve {name}",
+                                   f"alive {name}"], "subjects": [name]}
+        )  # fmt: skip
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
 def make_config(
     listen: list[str],
     connect: list[str],
@@ -35,6 +84,7 @@ def make_config(
     multicast: bool = False,
     tls: dict[str, Any] | None = None,
     tls_only: bool = False,
+    peers: list[str] | None = None,
 ) -> Any:
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps("peer"))
@@ -52,6 +102,8 @@ def make_config(
         conf.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
     if tls_only:  # Zenoh then opens, accepts and dials no link but TLS
         conf.insert_json5("transport/link/protocols", json.dumps(["tls"]))
+    if peers:
+        conf.insert_json5("access_control", json.dumps(access_control(peers)))
     return conf
 
 
@@ -64,8 +116,11 @@ class ZenohTransport:
         multicast: bool = False,
         tls: dict[str, Any] | None = None,
         tls_only: bool = False,
+        peers: list[str] | None = None,
     ) -> None:
-        self._config = make_config(listen, connect, multicast=multicast, tls=tls, tls_only=tls_only)
+        self._config = make_config(
+            listen, connect, multicast=multicast, tls=tls, tls_only=tls_only, peers=peers
+        )
         self._session: Any = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._declared: list[Any] = []

@@ -203,6 +203,8 @@ def chain_detail(node: Node, rep: Replica) -> dict[str, Any]:
             "strategy": s.strategy,
             "members": [m.to_json() for m in sorted(s.members.values(), key=lambda m: m.name)],
             "validators": list(s.validators),
+            "key_epoch": s.key_epoch,  # the chain key epoch (chain.privacy) and the newest held
+            "key_held": max(rep.keys) if rep.keys else None,
             "pending_validators": None
             if s.pending_validators is None
             else {"height": s.pending_validators[0], "validators": list(s.pending_validators[1])},

@@ -55,6 +55,7 @@ from chain.memory import MemoryNetwork, MemoryStore, MemoryTransport, actor
 from chain.mission import mission_payloads
 from chain.model import KIND_ORGANISATION, KIND_ROBOT, CommittedBlock, Member
 from chain.node import Node
+from chain.privacy import NONCE_BYTES, open_sealed, seal
 from chain.replica import Replica
 from chain.validators import quorum
 from chain.votes import (
@@ -315,6 +316,8 @@ def make_config(
             work.append((at, "capacity", {"peer": who, "max_tasks": rng.randint(0, 2)}))
         elif who != "org" and roll < 0.35:
             work.append((at, rng.choice(["done", "failed"]), {"peer": who}))
+        elif who == "org" and roll < 0.1:  # a new chain key, while faults strike
+            work.append((at, "rotate", {"peer": who}))
         else:
             work.append((at, "note", {"peer": who, "n": at}))
     if dead is not None:
@@ -400,6 +403,8 @@ class World:
             timeouts=self.timeouts,
             trusted_orgs=(actor("org").public_key,),  # the robots' `organisations`
         )
+        if isinstance(node.transport, _Liar):
+            node.transport.keys = lambda chain_id: node.replicas[chain_id].keys
         node.observers.append(partial(self._observe, peer))
         node.load()
         for rep in node.replicas.values():
@@ -438,8 +443,11 @@ class World:
         that shows a polka for that one no older than its lock."""
         if not key.endswith("/consensus"):
             return
-        try:
-            message = decode_consensus(decode(data, max_size=MAX_CONSENSUS_BYTES))
+        node = self.peers[sender].node
+        rep = node.replicas.get(chain_of_key(key) or "") if node is not None else None
+        try:  # the world reads what the sender sealed with the sender's keys
+            plain = open_sealed(rep.keys if rep is not None else {}, key, data)
+            message = decode_consensus(decode(plain, max_size=MAX_CONSENSUS_BYTES))
         except ChainError:
             return  # the peers refuse it too
         if isinstance(message, Proposal):
@@ -629,6 +637,10 @@ class World:
                 self.violate(f"state: {peer.name}'s state is not the one its head claims")
         if len({str(compute_allocation(s)) for s in views}) != 1:
             self.violate("allocation: peers at the same head compute different allocations")
+        for peer in self._live():  # every member holds the chain key of the head's epoch
+            keys = peer.node.replicas[state.chain_id].keys if peer.node else {}
+            if max(keys, default=-1) != state.key_epoch:
+                self.violate(f"keys: {peer.name} lacks the chain key of epoch {state.key_epoch}")
         return True
 
     def _describe(self) -> str:
@@ -692,6 +704,10 @@ class World:
                 peer.node.submit(self.chain_id, [{"kind": "note", "data": d["n"]}])
         elif kind == "capacity" and peer.bidder is not None:
             peer.bidder.update(max_tasks=d["max_tasks"])
+        elif kind == "rotate":
+            with contextlib.suppress(ChainError):
+                peer.node.sealing.rotate(peer.node.replicas[self.chain_id])
+                self.outcomes["key rotations"] += 1
         elif kind in ("done", "failed"):
             rep = peer.node.replicas[self.chain_id]
             mine = sorted(
@@ -777,6 +793,7 @@ class _Liar:
         self.signer = signer
         self.plot = plot
         self.lying = False
+        self.keys: Callable[[str], dict[int, bytes]] = lambda chain_id: {}  # a member's
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.inner, name)
@@ -785,7 +802,10 @@ class _Liar:
         if not self.lying or not key.endswith("/consensus") or chain_of_key(key) is None:
             self.inner.publish(key, data)
             return
-        message = decode_consensus(decode(data, max_size=MAX_CONSENSUS_BYTES))
+        keys = self.keys(str(chain_of_key(key)))  # an insider: it holds the chain key
+        message = decode_consensus(
+            decode(open_sealed(keys, key, data), max_size=MAX_CONSENSUS_BYTES)
+        )
         if isinstance(message, Proposal):
             twin_block = replace(
                 message.block,
@@ -808,7 +828,10 @@ class _Liar:
             )
         first, second = self.plot.face(message.height, sorted(self.inner.network.transports))
         self.inner.publish_to(key, data, first.__contains__)
-        self.inner.publish_to(key, encode(twin.to_json()), second.__contains__)
+        twin_bytes = encode(twin.to_json())
+        nonce = hashlib.sha256(twin_bytes).digest()[:NONCE_BYTES]
+        sealed = seal(keys, key, twin_bytes, nonce)
+        self.inner.publish_to(key, sealed, second.__contains__)
 
 
 # --- the command ---------------------------------------------------------------------

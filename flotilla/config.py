@@ -23,6 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from chain.crypto import is_public_key
 from chain.keys import read_secret, write_secret
+from chain.model import is_name
 
 NAME_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 TOKEN_FILE = "api_token"
@@ -58,6 +59,9 @@ class ZenohConfig(BaseModel):
     multicast: bool = False
     tls: TlsConfig | None = None
     require_tls: bool = False  # refuse every link that is not TLS (Zenoh enforces it too)
+    # The daemons (certificate common names) let onto the mesh, each publishing only on its
+    # own keys (Zenoh access control, chain.zenoh_transport.access_control); needs mutual TLS.
+    peers: list[str] = Field(default_factory=list)
 
     @model_validator(mode="after")
     def _tls_only(self) -> ZenohConfig:
@@ -67,6 +71,15 @@ class ZenohConfig(BaseModel):
                 raise ValueError(f"require_tls: endpoint {plain[0]!r} is not tls/host:port")
             if self.tls is None:
                 raise ValueError("require_tls needs [zenoh.tls] (make it with flotilla certs)")
+        if self.peers:
+            bad = [n for n in self.peers if not is_name(n)]
+            if bad:
+                raise ValueError(f"peers: {bad[0]!r} is not a daemon name")
+            if not self.require_tls or self.tls is None or not self.tls.enable_mtls:
+                raise ValueError(
+                    "peers needs require_tls and [zenoh.tls] enable_mtls = true: a peer is "
+                    "known by the common name of its certificate"
+                )
         return self
 
     @field_validator("listen", "connect")
@@ -193,7 +206,7 @@ def _from_env(env: Mapping[str, str], cls: type[DaemonConfig]) -> dict[str, Any]
         else:
             out[key] = value
     zenoh: dict[str, Any] = {}
-    for key in ("listen", "connect"):
+    for key in ("listen", "connect", "peers"):
         value = env.get(f"FLOTILLA_ZENOH_{key.upper()}")
         if value is not None:
             zenoh[key] = [v.strip() for v in value.split(",") if v.strip()]

@@ -154,6 +154,7 @@ def create_app(
             multicast=config.zenoh.multicast,
             tls=tls,
             tls_only=config.zenoh.require_tls,
+            peers=config.zenoh.peers,
         )
         await transport.open()
         tasks: TaskSet | None = None

@@ -1,9 +1,11 @@
 """The fleet as the operators' page shows it: each robot's signed status.
 
-A robot publishes its capabilities, capacity and position on ``flotilla/v1/status/<name>``
-every few seconds and whenever they change (unless ``publish_status = false``), and
-answers queries for it. Every daemon keeps the latest verified status of each robot; a
-status signed by a key other than the one a chain knows for that name is rejected. The
+A robot publishes its capabilities, capacity and position on
+``flotilla/v1/chain/<id>/status/<name>`` of each chain it is a member of, sealed with that
+chain's key (``chain.privacy``: only the chain's members read it), every few seconds and
+whenever they change (unless ``publish_status = false``), and answers queries for it.
+Every daemon keeps the latest verified status of each robot; a status not signed by the
+key the chain knows for a robot of that name is rejected. The
 statuses are for display only: no chain rule reads them.
 """
 
@@ -17,7 +19,7 @@ from chain.encoding import TAG_STATUS, encode, sign_input
 from chain.exceptions import ChainError, EncodingError, InvalidSignature
 from chain.model import KIND_ROBOT, is_name
 from chain.node import Node
-from chain.wire import PREFIX, Kind, decode_message, key_status
+from chain.wire import Kind, chain_of_key, decode_message, key_chain, key_intersects
 
 STATUS_EVERY_MS = 5000
 
@@ -32,9 +34,9 @@ class Fleet:
 
     def start(self) -> None:
         t = self.node.transport
-        t.subscribe(f"{PREFIX}/status/*", self._on_status)
+        t.subscribe(key_chain("*", "status/*"), self._on_status)
         if self.node.kind == KIND_ROBOT:
-            t.serve(key_status(self.node.name), self._serve)
+            t.serve(key_chain("*", f"status/{self.node.name}"), self._serve)
         self.node.peer_watchers.append(lambda peer, alive: self.pull() if alive else None)
         self.pull()
         self._every()
@@ -50,30 +52,52 @@ class Fleet:
         body = {"name": signer.name, "key": signer.public_key, **self.provider()}
         return encode({"status": body, "signature": signer.sign(sign_input(TAG_STATUS, body))})
 
-    def publish(self) -> None:
+    def _sealed(self, chain_expr: str = "*") -> list[tuple[str, bytes]]:
+        """This robot's status sealed for each chain it is a member of (and ``chain_expr``
+        names)."""
         data = self.status_bytes()
-        if data is not None:
-            self.node.transport.publish(key_status(self.node.name), data)
+        node = self.node
+        if data is None:
+            return []
+        out = []
+        for rep in node.replicas.values():
+            if rep.private or not node.is_member(rep):
+                continue
+            if not key_intersects(chain_expr, rep.chain_id):
+                continue
+            sealed = node.sealing.seal(rep, f"status/{node.name}", data)
+            if sealed is not None:
+                out.append(sealed)
+        return out
+
+    def publish(self) -> None:
+        for key, data in self._sealed():
+            self.node.transport.publish(key, data)
 
     def _serve(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
-        data = self.status_bytes()
-        return [] if data is None else [(key_status(self.node.name), data)]
+        parts = key.split("/")
+        return self._sealed(parts[3] if len(parts) > 3 else "*")
 
     def _on_status(self, key: str, data: bytes) -> None:
+        node = self.node
+        rep = node.replicas.get(chain_of_key(key) or "")
+        if rep is None or rep.private:
+            return
+        plain = node.sealing.open(rep, key, data, Kind.STATUS)
+        if plain is None:
+            return
         try:
-            obj = decode_message(Kind.STATUS, data)
+            obj = decode_message(Kind.STATUS, plain)
             body = obj["status"]
             if not is_name(body.get("name")):
                 raise EncodingError("status body malformed")
             verify(str(body.get("key")), obj["signature"], sign_input(TAG_STATUS, body))
         except (ChainError, InvalidSignature) as exc:
-            self.node.metrics["rejected-status"] += 1
-            self.node.log.warning("rejected status: %s", exc)
+            node.reject("status", str(exc))
             return
-        known = self.node.known_key(body["name"])
-        if known is not None and known != body["key"]:
-            self.node.metrics["rejected-status"] += 1
-            self.node.log.warning("rejected status for %s: not its key", body["name"])
+        member = rep.state.members.get(body["name"])
+        if member is None or member.key != body["key"] or member.kind != KIND_ROBOT:
+            node.reject("status", f"status for {body['name']}: not a robot of {rep.local_id}")
             return
         self.statuses[body["name"]] = dict(body)
 
@@ -82,4 +106,4 @@ class Fleet:
             for key, data in replies:
                 self._on_status(key, data)
 
-        self.node.transport.query(f"{PREFIX}/status/*", take, timeout_ms=2000)
+        self.node.transport.query(key_chain("*", "status/*"), take, timeout_ms=2000)

@@ -38,6 +38,7 @@ def test_every_invariant_holds_under_faults() -> None:
     outcomes = sum((r.outcomes for r in results), start=type(results[0].outcomes)())
     assert outcomes["robots lost"] > 0 and outcomes["robots back"] > 0
     assert outcomes["tasks done"] > 0 and outcomes["tasks failed"] > 0
+    assert outcomes["key rotations"] > 0  # and every member held the newest key at the end
     assert sum(r.blocks for r in results) > 10 * SEEDS
 
 

@@ -67,7 +67,11 @@ def robot_chains(cluster: Cluster) -> list[str]:
 
 
 def rejected_invites(cluster: Cluster) -> int:
-    health = json_of(httpx.get(f"{cluster.daemons['USV1'].url}/health"))
+    return refused_invites(cluster.daemons["USV1"].url)
+
+
+def refused_invites(url: str) -> int:
+    health = json_of(httpx.get(f"{url}/health"))
     return int(health["metrics"].get("rejected-invite", 0))
 
 
@@ -159,10 +163,10 @@ def test_an_enrolled_robot_is_shared_under_its_pinned_key_whoever_claims_its_nam
         assert shared["members"] == ["USV1"]
         eventually(lambda: member_key(org, chain_id) is not None, timeout=TIMEOUT, what="share")
         assert member_key(org, chain_id) == real_key
-        # the impostor joins what it is invited to, but is no member under its key
-        eventually(lambda: httpx.get(f"{fake.url}/chains/{chain_id}").status_code == 200,
-                   timeout=TIMEOUT, what="the impostor to fetch the chain")  # fmt: skip
-        assert json_of(httpx.get(f"{fake.url}/chains/{chain_id}"))["member"] is False
+        # the invitation is sealed to the pinned key: the impostor cannot open it
+        eventually(lambda: refused_invites(fake.url) >= 1, timeout=TIMEOUT,
+                   what="the impostor to be unable to open the invitation")  # fmt: skip
+        assert httpx.get(f"{fake.url}/chains/{chain_id}").status_code == 404
     finally:
         impostor.stop()
 

@@ -66,15 +66,12 @@ def test_a_robot_that_lost_its_disk_is_rekeyed_and_goes_on_as_the_new_key(
     assert again.json()["detail"].startswith(
         f"UAV2 is a member of this chain with key {old_key[:16]}"
     )
-    # it joins (the organisation still invites the name) but may not write as UAV2
+    # the organisation still invites the name, sealed to the old key: the new one reads nothing
     robot = httpx.Client(base_url=uav2.url, headers={"Authorization": f"Bearer {fleet.token}"})
     with robot:
-        eventually(lambda: robot.get(f"/chains/{chain_id}").status_code == 200,
-                   timeout=TIMEOUT, what="UAV2 to join again")  # fmt: skip
-        assert robot.get(f"/chains/{chain_id}").json()["member"] is False
-        refused = robot.post("/robot/tasks/t3/done")
-        assert refused.status_code == 422, refused.text
-        assert "names UAV2 with another key" in refused.json()["detail"]
+        eventually(lambda: robot.get("/health").json()["metrics"].get("rejected-invite", 0) >= 1,
+                   timeout=TIMEOUT, what="UAV2 to fail to open its invitation")  # fmt: skip
+        assert robot.get(f"/chains/{chain_id}").status_code == 404
         # the organisation re-keys it (asking the robot for its key over Zenoh)
         done = cli(fleet, "chains", "rekey", "bcTaskAlloc1", "UAV2")
         assert done.returncode == 0, done.stderr

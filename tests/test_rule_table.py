@@ -188,6 +188,23 @@ def rekeyed() -> Scenario:
     return sc
 
 
+SEALED = "ab" * 80  # the shape of a chain key sealed to a member (the rules cannot open it)
+MARKET_MEMBERS = ("org", "USV1", "UAV1", "UAV2")
+
+
+def chainkey(
+    names: tuple[str, ...] = MARKET_MEMBERS, epoch: int = 1, **keys: Any
+) -> dict[str, Any]:
+    return {"kind": "chainkey", "epoch": epoch, "keys": {n: SEALED for n in names} | keys}
+
+
+def removed_uav2() -> Scenario:
+    """The settled market with UAV2 taken off: a new chain key is due."""
+    sc = settled()
+    sc.commit([sc.tx(ORG, {"kind": "remove", "member": "UAV2"})])
+    return sc
+
+
 def double_vote(signer: Signer, chain_id: str, height: int = 1) -> list[Any]:
     a = sign_vote(signer, PREVOTE, chain_id, height, 0, "aa" * 32)
     b = sign_vote(signer, PREVOTE, chain_id, height, 0, "bb" * 32)
@@ -263,7 +280,7 @@ CASES = [
          one(USV1, {"kind": "liveness", "robot": "UAV1", "alive": False}),
          "only validators may post liveness"),
     Case("envelope: an unknown kind", market, one(USV1, {"kind": "mint", "amount": 1}),
-         "unknown payload kind 'mint'; known: ['agree', 'attest', 'bid', 'declare', 'done', 'evidence', 'failed', 'liveness', 'note', 'propose', 'region', 'rekey', 'remove', 'role', 'share', 'task', 'validators', 'withdraw']"),
+         "unknown payload kind 'mint'; known: ['agree', 'attest', 'bid', 'chainkey', 'declare', 'done', 'evidence', 'failed', 'liveness', 'note', 'propose', 'region', 'rekey', 'remove', 'role', 'share', 'task', 'validators', 'withdraw']"),
     Case("envelope: a missing field", market, one(USV1, {"kind": "bid", "task": "t1", "robot": "USV1"}),
          "bid payload fields wrong (missing ['value_milli'], unexpected [])"),
     Case("envelope: an extra field", market, one(USV1, {**NOTE, "x": 1}), "note payload fields wrong (missing [], unexpected ['x'])"),
@@ -430,7 +447,7 @@ CASES = [
          check=lambda s: "UAV2" not in s.members and s.seqs["UAV2"] == 2
          and s.assigned == {"t1": "USV1", "t2": "UAV1"}
          and all("UAV2" not in book for book in s.bids.values())
-         and s.active_robots() == ["UAV1", "USV1"] and not s.agreed),
+         and s.active_robots() == ["UAV1", "USV1"] and not s.agreed and s.rekey_due),
     Case("remove: its declaration and place in the proposal go", lambda: case_study(strategy="propose"),
          some(one(UAV1, {"kind": "declare", "max_tasks": 1, "utilities": {"t2": 5000}}),
               one(ORG, {"kind": "remove", "member": "UAV1"})),
@@ -455,7 +472,7 @@ CASES = [
     Case("rekey: a new key; what the robot holds stays its own", settled,
          one(ORG, {"kind": "rekey", "member": "UAV2", "key": UAV3.public_key}),
          check=lambda s: s.members["UAV2"] == Member("UAV2", UAV3.public_key, KIND_ROBOT)
-         and s.seqs["UAV2"] == 2 and s.assigned["t3"] == "UAV2"),
+         and s.seqs["UAV2"] == 2 and s.assigned["t3"] == "UAV2" and s.rekey_due),
     Case("rekey: suspicions of the old key lapse", with_one_suspicion,
          one(ORG, {"kind": "rekey", "member": "UAV3", "key": actor("UAV3-new").public_key}),
          check=lambda s: s.suspicions == {} and s.members["UAV3"].key == actor("UAV3-new").public_key),
@@ -475,6 +492,40 @@ CASES = [
          "rekey key must be a public key (64 hex digits)"),
     Case("rekey: from a robot", market, one(USV1, {"kind": "rekey", "member": "USV1", "key": UAV3.public_key}),
          "only the organisation org may post rekey"),
+    # chainkey
+    Case("chainkey: the next epoch, sealed to every member", market, one(ORG, chainkey()),
+         check=lambda s: s.key_epoch == 1 and not s.rekey_due
+         and s.to_json()["key_epoch"] == 1 and "rekey_due" not in s.to_json()),
+    Case("chainkey: after a removal, to those left; nothing more is due", removed_uav2,
+         one(ORG, chainkey(("org", "USV1", "UAV1"))),
+         check=lambda s: s.key_epoch == 1 and not s.rekey_due and "rekey_due" not in s.to_json()),
+    Case("chainkey: after a removal, one to the removed", removed_uav2, one(ORG, chainkey()),
+         "a chain key is sealed to every member and only to them (missing [], not members ['UAV2'])"),
+    Case("chainkey: the epoch after the next", market, one(ORG, chainkey(epoch=2)),
+         "chainkey epoch must be 1, not 2"),
+    Case("chainkey: two epochs in one block", market, some(one(ORG, chainkey()), one(ORG, chainkey(epoch=2))),
+         check=lambda s: s.key_epoch == 2),
+    Case("chainkey: the same epoch twice", market, some(one(ORG, chainkey()), one(ORG, chainkey())),
+         "chainkey epoch must be 2, not 1"),
+    Case("chainkey: a member left out", market, one(ORG, chainkey(("org", "USV1", "UAV1"))),
+         "a chain key is sealed to every member and only to them (missing ['UAV2'], not members [])"),
+    Case("chainkey: from a robot", market, one(USV1, chainkey()), "only the organisation org may post chainkey"),
+    Case("chainkey: epoch 0", market, one(ORG, chainkey(epoch=0)), "chainkey epoch must be a positive integer"),
+    Case("chainkey: an epoch that is no integer", market, one(ORG, chainkey(epoch=True)),  # type: ignore[arg-type]
+         "chainkey epoch must be a positive integer"),
+    Case("chainkey: no entries", market, one(ORG, {"kind": "chainkey", "epoch": 1, "keys": {}}),
+         "chainkey keys must map member names to sealed keys"),
+    Case("chainkey: entries in a list", market, one(ORG, {"kind": "chainkey", "epoch": 1, "keys": [SEALED]}),
+         "chainkey keys must map member names to sealed keys"),
+    Case("chainkey: an entry too short", market, one(ORG, chainkey(UAV2="ab" * 79)),
+         "chainkey entry 'UAV2' must be a member name and a sealed key (160 hex digits)"),
+    Case("chainkey: an entry in capitals", market, one(ORG, chainkey(UAV2="AB" * 80)),
+         "chainkey entry 'UAV2' must be a member name and a sealed key (160 hex digits)"),
+    Case("chainkey: an entry that is no string", market, one(ORG, chainkey(UAV2=7)),
+         "chainkey entry 'UAV2' must be a member name and a sealed key (160 hex digits)"),
+    Case("chainkey: an entry for a malformed name", market,
+         one(ORG, {"kind": "chainkey", "epoch": 1, "keys": {"a b": SEALED}}),
+         "chainkey entry 'a b' must be a member name and a sealed key (160 hex digits)"),
     # attest
     Case("attest: what a robot may play roles with", market,
          one(ORG, {"kind": "attest", "member": "UAV1", "capabilities": ["fly", "camera"]}),

@@ -1,9 +1,14 @@
 """Never trust the transport: garbage, forged, replayed and oversized messages sent to real
-daemons over Zenoh are rejected, counted, and change nothing; the daemons keep running."""
+daemons over Zenoh are rejected, counted, and change nothing; the daemons keep running.
+
+Two kinds of attacker: an outsider, who holds no chain key (everything it sends on a chain
+is refused before it is parsed: it is not sealed with the chain's key), and an insider who
+got hold of the chain key (a captured robot's disk) but not the members' signing keys."""
 
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Iterator
 from dataclasses import replace
@@ -15,7 +20,9 @@ import zenoh
 
 from chain.encoding import encode
 from chain.model import Block, Commit, CommittedBlock, Tx
+from chain.privacy import NONCE_BYTES, seal
 from chain.rules import sign_tx
+from chain.store import SqliteStore
 from chain.votes import PRECOMMIT, PREVOTE, sign_vote
 from chain.zenoh_transport import make_config
 from flotilla.cluster import Cluster, eventually, json_of
@@ -34,6 +41,17 @@ def attacker(flooding: Cluster) -> Iterator[Any]:
         yield session
     finally:
         session.close()
+
+
+def captured_keys(cluster: Cluster, name: str, chain_id: str) -> dict[int, bytes]:
+    """The chain keys on ``name``'s disk, as whoever captured it reads them."""
+    store = SqliteStore(cluster.daemons[name].data_dir / "chains.sqlite3")
+    try:
+        raw = json.loads(store.get(f"chainkeys:{chain_id}") or "{}")
+    finally:
+        store.close()
+    assert raw, f"{name} holds no key of {chain_id}"
+    return {int(epoch): bytes.fromhex(key) for epoch, key in raw.items()}
 
 
 def metrics(cluster: Cluster, name: str) -> dict[str, int]:
@@ -101,16 +119,24 @@ def test_bad_messages_are_rejected_counted_and_harmless(flooding: Cluster, attac
         (consensus_key, encode(stranger_vote.to_json())),
         (consensus_key, encode(stale_forged.to_json())),  # would make org re-announce block 1
     ]
+    keys = captured_keys(flooding, "UAV2", chain_id)
     for key, data in attacks:
-        attacker.put(key, data)
+        attacker.put(key, data)  # the outsider's
+        if "/chain/" in key:  # the insider's, sealed with the captured chain key
+            attacker.put(key, seal(keys, key, data, os.urandom(NONCE_BYTES)))
+    # sealed, but not with the chain's key; and a sealed transaction moved to another channel
+    attacker.put(
+        tx_key, seal({0: os.urandom(32)}, tx_key, encode(forged.to_json()), os.urandom(24))
+    )
+    attacker.put(block_key, seal(keys, tx_key, encode(forged.to_json()), os.urandom(24)))
 
     def all_counted() -> bool:
         org, usv1 = metrics(flooding, "org"), metrics(flooding, "USV1")
         return (
-            org.get("rejected-tx", 0) >= 5
+            org.get("rejected-tx", 0) >= 6 + 5 + 1
             and org.get("ignored-tx", 0) >= 1
-            and org.get("rejected-consensus", 0) >= 4
-            and usv1.get("rejected-block", 0) >= 2
+            and org.get("rejected-consensus", 0) >= 4 + 4
+            and usv1.get("rejected-block", 0) >= 2 + 2 + 1
             and usv1.get("rejected-invite", 0) >= 1
         )
 
@@ -118,6 +144,8 @@ def test_bad_messages_are_rejected_counted_and_harmless(flooding: Cluster, attac
     assert heads(flooding, chain_id) == before  # nothing entered any chain
     org_log, usv1_log = flooding.daemons["org"].logs(), flooding.daemons["USV1"].logs()
     for reason in (
+        "not a sealed chain message",
+        "sealed message does not open under epoch 0",
         "exceeds",
         "not in canonical form",
         "signature",
@@ -127,6 +155,7 @@ def test_bad_messages_are_rejected_counted_and_harmless(flooding: Cluster, attac
     ):
         assert reason in org_log, reason
     assert "bad vote signature from org" in usv1_log
+    assert "sealed message does not open" in usv1_log  # the transaction moved to /block
     for daemon in flooding.daemons.values():
         assert daemon.alive()
     # and the chain still works for its members
