@@ -6,6 +6,10 @@
 2. The case study end to end: tasks posted to ``final`` on all four real daemons (Zenoh,
    SQLite, HTTP), against the baseline of the same mechanism and chain rules run in memory
    with no network or disk.
+3. Sealing (``chain.privacy``): what keeping chains private costs per message (seal and
+   open a transaction, a large block; a sealed box, as catch-up replies and chain keys
+   use), against the baseline of one Ed25519 signature check, which every message costs
+   anyway.
 """
 
 from __future__ import annotations
@@ -19,11 +23,15 @@ from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+
 from alloc.case_study import CASE_STUDY_MISSION, CASE_STUDY_PROFILES, case_study_log
 from alloc.simulation import Simulation
 from chain.crypto import verify
+from chain.encoding import encode
 from chain.memory import actor
 from chain.model import Tx
+from chain.privacy import Boxes, open_sealed, seal
 from chain.rules import apply_block, build_block, sign_tx
 from flotilla.cluster import flooding_cluster
 from flotilla.demo import run_case_study
@@ -96,12 +104,44 @@ def bench_case_study(runs: int) -> None:
     )
 
 
+def bench_sealing(repeat: int) -> None:
+    print(f"\n3. sealing on the wire, per message (median of {repeat} runs of 1,000)")
+    print(f"{'operation':<44} {'µs':>9} {'vs verify':>10}")
+    signer = actor("USV1")
+    tx = sign_tx(signer, "c-1", 1, {"kind": "note", "data": "x" * 300})
+    data = encode(tx.to_json())
+    keys, aad = {0: bytes(32)}, "flotilla/v1/chain/c-1/tx"
+    boxes = Boxes(signer, secrets.token_bytes)
+    block = b"x" * 1_000_000
+    sealed, sealed_block = seal(keys, aad, data, bytes(24)), seal(keys, aad, block, bytes(24))
+    box = boxes.seal_to(signer.public_key, data)
+
+    def per(fn: Callable[[], object]) -> float:
+        return timed(lambda: [fn() for _ in range(1000)], repeat) / 1000 * 1e6
+
+    public = Ed25519PublicKey.from_public_bytes(bytes.fromhex(signer.public_key))
+    signature, message = bytes.fromhex(tx.signature), tx.sign_input()
+    base = per(lambda: public.verify(signature, message))  # not chain.crypto's: it caches
+    rows = [
+        ("Ed25519 verify of a transaction (baseline)", base),
+        (f"seal a transaction ({len(data)} B)", per(lambda: seal(keys, aad, data, bytes(24)))),
+        ("open it", per(lambda: open_sealed(keys, aad, sealed))),
+        ("seal a 1 MB block", per(lambda: seal(keys, aad, block, bytes(24)))),
+        ("open it", per(lambda: open_sealed(keys, aad, sealed_block))),
+        ("sealed box to a member's key (catch-up reply)", per(lambda: boxes.seal_to(signer.public_key, data))),
+        ("open a sealed box", per(lambda: boxes.open(box, max_size=len(data)))),
+    ]  # fmt: skip
+    for name, us in rows:
+        print(f"{name:<44} {us:>9.1f} {us / base:>9.2f}x")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer sizes and runs")
     args = parser.parse_args()
     bench_blocks([10, 100] if args.quick else [10, 100, 1000], 3 if args.quick else 7)
     bench_case_study(2 if args.quick else 5)
+    bench_sealing(3 if args.quick else 7)
 
 
 if __name__ == "__main__":

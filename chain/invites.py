@@ -90,7 +90,7 @@ def _chain_key(obj: object) -> tuple[int, bytes]:
         or set(obj) != {"epoch", "key"}
         or not isinstance(obj["epoch"], int)
         or isinstance(obj["epoch"], bool)
-        or obj["epoch"] < 0
+        or not 0 <= obj["epoch"] < 2**32
         or not isinstance(obj["key"], str)
         or not _KEY_HEX.match(obj["key"])
     ):
@@ -231,7 +231,7 @@ class Invitations:
     def take(self, sealed: bytes) -> None:
         node = self.node
         try:
-            data = node.sealing.boxes.open(sealed)
+            data = node.sealing.boxes.open(sealed, max_size=MAX_BLOCK_BYTES)
             invite = parse_invite(data, node.name)
         except (ChainError, InvalidSignature) as exc:
             node.reject("invite", str(exc))

@@ -458,7 +458,11 @@ class ChainState:
     ``pending_validators`` is a change of the set and the height it takes effect at.
     ``head_commit`` is the certificate this peer holds for the head: any quorum of
     precommits will do, so peers may hold different ones, and it is not part of the state
-    root (the next block carries the one its proposer held)."""
+    root (the next block carries the one its proposer held).
+
+    ``key_epoch`` is the chain key's epoch (``chain.privacy``: each ``chainkey`` starts the
+    next); ``rekey_due`` says a member was removed or re-keyed since (derived like the rest,
+    but no rule reads it and it is not in the state root)."""
 
     chain_id: str
     genesis: Genesis
@@ -545,9 +549,10 @@ class ChainState:
             "suspicions": {r: sorted(v) for r, v in sorted(self.suspicions.items()) if v},
             "assigned": dict(sorted(self.assigned.items())),
             "failed": {leaf: sorted(v) for leaf, v in sorted(self.failed.items())},
-            # Only once a chain has used them, so chains from before keep their roots.
+            # Only once a chain has one, so chains stored before keep their roots; and not
+            # rekey_due (no rule reads it: the organisation's reminder, derived like the rest,
+            # but chains stored before with a remove in them would not verify).
             **({"key_epoch": self.key_epoch} if self.key_epoch else {}),
-            **({"rekey_due": True} if self.rekey_due else {}),
         }
 
     @property

@@ -52,7 +52,7 @@ from chain.liveness import LOST_AFTER_MS, Watch
 from chain.model import KIND_ORGANISATION, KIND_ROBOT, ChainState, CommittedBlock, Member, Tx
 from chain.model import is_name as is_valid_name
 from chain.outbox import Outbox
-from chain.privacy import Sealing
+from chain.privacy import Sealing, usable_key
 from chain.replica import Replica
 from chain.rules import (
     Admission,
@@ -96,6 +96,14 @@ class PeerLog(logging.LoggerAdapter):  # type: ignore[type-arg]
         return msg, kwargs
 
 
+def _usable(member: Member) -> None:
+    if not usable_key(member.key):
+        raise InvalidTransaction(
+            f"the key given for {member.name} ({member.key[:16]}...) is no Ed25519 public "
+            "key (not a point of the curve): check it"
+        )
+
+
 class Node:
     def __init__(
         self,
@@ -128,6 +136,7 @@ class Node:
         self.observers: list[Observer] = []
         self.peers_alive: set[str] = set()
         self.peer_watchers: list[Callable[[str, bool], None]] = []  # (peer, alive) on change
+        self.caught_up_watchers: list[Callable[[Replica], None]] = []  # first catch-up ended
         self.left: set[str] = set()  # chains deleted here: never re-joined automatically
         self.log = PeerLog(_log, {"peer": self.name})
         self.rejections = ThrottledLog(self.log)
@@ -206,6 +215,7 @@ class Node:
         self.later(TICK_MS, self._tick)
         for rep in list(self.replicas.values()):
             if not rep.keys and not rep.private and rep.state.creator == self.name:
+                # (only a chain at epoch 0 can lack every key: the later ones are in it)
                 # created before chains were sealed: a key, delivered by invitation
                 self.sealing.first_key(rep)
                 self.invitations.push(rep, rep.state.robots())
@@ -254,13 +264,20 @@ class Node:
         return run
 
     def _tick(self) -> None:
+        try:
+            self._every_tick()
+        finally:  # whatever failed is logged by guard; the periodic work goes on
+            self.later(TICK_MS, self._tick)
+
+    def _every_tick(self) -> None:
         now = self.clock.now_ms()
         for rep in list(self.replicas.values()):
             if rep.private:
                 continue
             for tx in self.outbox.due(rep, now, RESEND_AFTER_MS):
                 self._send_tx(rep, tx)
-            self.sealing.rotate_if_due(rep)
+            if rep.state.rekey_due:
+                self.sealing.rotate_if_due(rep)
             self.engine.tick(rep)
         self.watch.check()
         self.rejections.flush(now)
@@ -271,7 +288,6 @@ class Node:
             self._last_catch_up = now
             for rep in list(self.replicas.values()):
                 self.sync(rep)
-        self.later(TICK_MS, self._tick)
 
     # --- lookups -----------------------------------------------------------------------
 
@@ -355,6 +371,8 @@ class Node:
         if not is_valid_name(name):
             raise InvalidTransaction(f"chain name {name!r} must match [A-Za-z0-9_-]{{1,64}}")
         robots = {m.name: m for m in members or []}
+        for m in robots.values():
+            _usable(m)
         chosen = list(dict.fromkeys(validators or [self.name]))
         missing = [v for v in chosen if v != self.name and v not in robots]
         if missing:
@@ -370,6 +388,7 @@ class Node:
         )
         state = genesis_state(cblock)
         rep = Replica(state.chain_id, state, [state.head_hash], signers=[(state.creator,)])
+        rep.caught_up = True  # new: nothing to catch up on
         self.store.put_chain(rep.local_id, rep.meta())
         self.store.put_block(rep.local_id, 0, state.head_hash, encode(cblock.to_json()))
         self.sealing.first_key(rep)
@@ -385,6 +404,7 @@ class Node:
         commit."""
         rep = self._creator_only(local_id, "shares it")
         for m in members:
+            _usable(m)
             known = rep.state.members.get(m.name)
             if known is not None and known.key != m.key:
                 raise Conflict(
@@ -400,18 +420,19 @@ class Node:
     def remove_member(self, local_id: str, name: str) -> list[str]:
         """Take a robot off the chain (its work goes back to the others)."""
         rep = self._creator_only(local_id, "removes members")
-        tx_ids = self.submit(local_id, [{"kind": "remove", "member": name}])
-        self.sealing.rotate_if_due(rep)  # in the same block, mostly: it reads no more
-        return tx_ids
+        members = {n: m.key for n, m in self.projected(rep).members.items() if n != name}
+        chain_key = self.sealing.next_key(rep, members)  # in the same step: it reads no more
+        return self.submit(local_id, [{"kind": "remove", "member": name, "chain_key": chain_key}])
 
     def rekey_member(self, local_id: str, member: Member) -> list[str]:
         """Give a robot a new key: from the block on, only that key signs for its name."""
         rep = self._creator_only(local_id, "re-keys members")
-        tx_ids = self.submit(
-            local_id, [{"kind": "rekey", "member": member.name, "key": member.key}]
-        )
-        self.sealing.rotate_if_due(rep)
-        return tx_ids
+        _usable(member)
+        members = {n: m.key for n, m in self.projected(rep).members.items()}
+        members[member.name] = member.key  # the old key reads no more
+        chain_key = self.sealing.next_key(rep, members)
+        payload = {"kind": "rekey", "member": member.name, "key": member.key}
+        return self.submit(local_id, [{**payload, "chain_key": chain_key}])
 
     def attest_member(self, local_id: str, name: str, capabilities: list[str]) -> list[str]:
         """State what a robot can do: it bids and is allocated only for roles within it."""
@@ -464,9 +485,10 @@ class Node:
 
         An invitation to the chain is kept, so the chain is listed as not joined and can
         be joined again on purpose, but it is never joined again automatically."""
-        self.replica(local_id)
+        rep = self.replica(local_id)
         del self.replicas[local_id]
         self.store.delete_chain(local_id)
+        self.sealing.forget(rep)
         invite = self.invites.get(local_id)
         if invite is not None:
             self.left.add(local_id)
@@ -538,10 +560,16 @@ class Node:
         """Catch up ``rep`` from the peers."""
         self.syncer.sync(rep, done)
 
-    def _synced(self, rep: Replica, adopted: int) -> None:
-        self.log.info(
-            "caught up %d block(s) on %s, height %d", adopted, rep.local_id, rep.state.height
-        )
+    def _synced(self, rep: Replica, adopted: int, first: bool) -> None:
+        """A catch-up round ended (``first``: the first since this daemon started or
+        joined the chain, so what it held back till now may go: ``chain.privacy``)."""
+        if adopted:
+            self.log.info(
+                "caught up %d block(s) on %s, height %d", adopted, rep.local_id, rep.state.height
+            )
+        if first:
+            for watch in list(self.caught_up_watchers):
+                watch(rep)
 
     # --- committing --------------------------------------------------------------------
 

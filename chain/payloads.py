@@ -20,8 +20,9 @@ refers to) are in ``chain.rules``. Amounts are integers in thousandths (``*_mill
     evidence  any member    votes: [vote, vote], one validator's two votes for one slot
     liveness  validator     robot, alive: lost sight of a robot (false) or seen it again
     failed    robot         task (a leaf it holds), robot (= sender): it cannot do it
-    remove    organisation  member: a robot (not a validator) taken off the chain
-    rekey     organisation  member, key: the robot's new public key (the old one signs no more)
+    remove    organisation  member: a robot (not a validator) taken off the chain; chain_key?
+    rekey     organisation  member, key: the robot's new public key (the old one signs no more);
+                            chain_key?: {epoch, keys}, the next chain key in the same step
     attest    organisation  member, capabilities: [id], what the robot may play roles with
     chainkey  organisation  epoch, keys: {member: the new chain key sealed to it} (chain.privacy)
 """
@@ -76,6 +77,7 @@ _FIELDS: dict[str, set[str]] = {
     "attest": {"member", "capabilities"},
     "chainkey": {"epoch", "keys"},
 }
+_OPTIONAL: dict[str, set[str]] = {"remove": {"chain_key"}, "rekey": {"chain_key"}}
 MAX_CAPABILITIES = 64
 SEALED_KEY_HEX = 160  # a 32-byte chain key in a sealed box (48 bytes more), as hex
 _SEALED_KEY = re.compile(rf"^[0-9a-f]{{{SEALED_KEY_HEX}}}$")
@@ -91,8 +93,9 @@ def validate_payload_shape(payload: dict[str, Any]) -> None:
     if kind not in KINDS:
         raise InvalidTransaction(f"unknown payload kind {kind!r}; known: {sorted(KINDS)}")
     want = _FIELDS[str(kind)] | {"kind"}
-    if set(payload) != want:
-        extra, missing = set(payload) - want, want - set(payload)
+    if not want <= set(payload) <= want | _OPTIONAL.get(str(kind), set()):
+        extra = set(payload) - want - _OPTIONAL.get(str(kind), set())
+        missing = want - set(payload)
         raise InvalidTransaction(
             f"{kind} payload fields wrong (missing {sorted(missing)}, unexpected {sorted(extra)})"
         )
@@ -224,13 +227,25 @@ def _capabilities(caps: object, what: str) -> None:
         )
 
 
+def _remove(p: dict[str, Any]) -> None:
+    _member_name(p)
+    if "chain_key" in p:
+        _nested_chainkey(p["chain_key"])
+
+
+def _nested_chainkey(obj: object) -> None:
+    if not isinstance(obj, dict) or set(obj) != {"epoch", "keys"}:
+        raise InvalidTransaction("chain_key must be {epoch, keys}")
+    _chainkey(obj)
+
+
 def _attest(p: dict[str, Any]) -> None:
     _member_name(p)
     _capabilities(p["capabilities"], "attest capabilities")
 
 
 def _rekey(p: dict[str, Any]) -> None:
-    _member_name(p)
+    _remove(p)
     if not is_public_key(p["key"]):
         raise InvalidTransaction("rekey key must be a public key (64 hex digits)")
 
@@ -265,7 +280,7 @@ _CHECKS = {
     "evidence": _evidence,
     "liveness": _liveness,
     "failed": _task_robot,
-    "remove": _member_name,
+    "remove": _remove,
     "rekey": _rekey,
     "attest": _attest,
     "chainkey": _chainkey,

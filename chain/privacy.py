@@ -32,15 +32,15 @@ from __future__ import annotations
 import json
 import struct
 from collections.abc import Callable, Mapping
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import nacl.bindings as sodium
 import nacl.exceptions
 import nacl.public
 
 from chain.crypto import Signer
-from chain.exceptions import EncodingError
-from chain.model import CommittedBlock
+from chain.exceptions import ChainError, CorruptStore, EncodingError
+from chain.model import KIND_ROBOT, CommittedBlock
 from chain.wire import LIMITS, Kind, key_chain
 
 if TYPE_CHECKING:
@@ -52,10 +52,21 @@ NONCE_BYTES = 24
 MAGIC = b"FLS1"  # Flotilla sealed, version 1
 _HEADER = struct.Struct(">4sI")  # magic, epoch
 OVERHEAD = _HEADER.size + NONCE_BYTES + 16  # and the tag: what sealing adds to a message
+BOX_OVERHEAD = sodium.crypto_box_SEALBYTES  # what a sealed box adds (ephemeral key, tag)
 
 
 class UnknownEpoch(EncodingError):
     """Sealed under a chain key this daemon does not hold (yet, or any more)."""
+
+    def __init__(self, epoch: int) -> None:
+        super().__init__(f"sealed under chain key epoch {epoch}, which this daemon lacks")
+        self.epoch = epoch
+
+
+def sealed_epoch(data: bytes) -> int:
+    """The epoch a message ``seal`` made is sealed under (its header is checked by
+    ``open_sealed``)."""
+    return int(_HEADER.unpack_from(data)[1])
 
 
 def seal(keys: Mapping[int, bytes], aad: str, data: bytes, nonce: bytes) -> bytes:
@@ -78,7 +89,7 @@ def open_sealed(keys: Mapping[int, bytes], aad: str, data: bytes) -> bytes:
         raise EncodingError("not a sealed chain message")
     key = keys.get(epoch)
     if key is None:
-        raise UnknownEpoch(f"sealed under chain key epoch {epoch}, which this daemon lacks")
+        raise UnknownEpoch(epoch)
     nonce = data[_HEADER.size : _HEADER.size + NONCE_BYTES]
     try:
         return sodium.crypto_aead_xchacha20poly1305_ietf_decrypt(
@@ -118,9 +129,15 @@ class Boxes:
         self.random_bytes = random_bytes
 
     def seal_to(self, public_key: str, data: bytes) -> bytes:
-        return seal_to(public_key, data, self.random_bytes(KEY_BYTES))
+        """``seal_to``; ``EncodingError`` when the key has no X25519 form (no valid point)."""
+        try:
+            return seal_to(public_key, data, self.random_bytes(KEY_BYTES))
+        except (nacl.exceptions.CryptoError, ValueError) as exc:
+            raise EncodingError(f"key {public_key[:16]}... cannot be sealed to") from exc
 
-    def open(self, data: bytes) -> bytes:
+    def open(self, data: bytes, *, max_size: int) -> bytes:
+        if len(data) > max_size + BOX_OVERHEAD:
+            raise EncodingError(f"sealed box of {len(data)} bytes exceeds the limit")
         try:
             return self._box.decrypt(data)
         except (nacl.exceptions.CryptoError, nacl.exceptions.TypeError, ValueError) as exc:
@@ -128,43 +145,79 @@ class Boxes:
 
     def key_entries(self, members: Mapping[str, str], key: bytes) -> dict[str, str]:
         """A ``chainkey`` transaction's entries: ``key`` sealed to each member (name ->
-        public key)."""
-        return {name: self.seal_to(public, key).hex() for name, public in sorted(members.items())}
+        public key). A key with no X25519 form gets random bytes: it cannot sign either."""
+        out = {}
+        for name, public in sorted(members.items()):
+            try:
+                out[name] = self.seal_to(public, key).hex()
+            except EncodingError:
+                out[name] = self.random_bytes(KEY_BYTES + BOX_OVERHEAD).hex()
+        return out
+
+
+def usable_key(public_key: str) -> bool:
+    """Whether a member's key can be sealed to (a valid Ed25519 point)."""
+    try:
+        _box_public(public_key)
+    except (nacl.exceptions.CryptoError, ValueError):
+        return False
+    return True
 
 
 def _store_key(local_id: str) -> str:
     return f"chainkeys:{local_id}"
 
 
+PULL_EVERY_MS = 2000
+HELD_UNTIL_CAUGHT_UP = ("tx", "status/")  # what a daemon behind might seal under a retired key
+
+
 class Sealing:
-    """One daemon's side of it: the chain keys it holds (``Replica.keys``, kept on disk as
-    they come), sealing what it publishes on a chain and opening what it receives, and, on
-    the organisation, the next epoch whenever one is due."""
+    """One daemon's side of it: the chain keys it holds (``Replica.keys``), sealing what it
+    publishes on a chain and opening what it receives, and, on the organisation, the next
+    epoch whenever one is due.
+
+    The keys that came from outside the chain (drawn at creation, carried by an invitation)
+    are kept on disk; those from ``chainkey`` entries are read from the blocks again when
+    the chain is reloaded. A daemon seals nothing under an epoch older than its chain's
+    (it waits for the key), and no transaction or status before its first catch-up after a
+    start (it may be behind a rotation); it drops what is sealed under an epoch its chain
+    has left behind, so a removed member can neither read nor inject."""
 
     def __init__(self, node: Node) -> None:
         self.node = node
         self.boxes = Boxes(node.signer, node.random_bytes)
+        self._asked_at = -PULL_EVERY_MS
 
     # --- the keys --------------------------------------------------------------------
 
     def load(self, rep: Replica) -> None:
-        raw = json.loads(self.node.store.get(_store_key(rep.local_id)) or "{}")
-        rep.keys = {int(epoch): bytes.fromhex(key) for epoch, key in raw.items()}
+        raw = self.node.store.get(_store_key(rep.local_id)) or "{}"
+        try:
+            rep.keys = {int(epoch): bytes.fromhex(key) for epoch, key in json.loads(raw).items()}
+        except (ValueError, AttributeError) as exc:
+            raise CorruptStore(f"the chain keys of {rep.local_id} are damaged: {exc}") from exc
 
-    def keep(self, rep: Replica, epoch: int, key: bytes) -> None:
-        """Hold ``key`` for ``epoch`` of ``rep`` from now on (on disk first)."""
+    def keep(self, rep: Replica, epoch: int, key: bytes, *, durable: bool = True) -> None:
+        """Hold ``key`` for ``epoch`` of ``rep`` from now on (``durable``: on disk first,
+        for a key the chain itself does not hold)."""
         if rep.keys.get(epoch) == key:
             return
         keys = {**rep.keys, epoch: key}
-        self.node.store.set(
-            _store_key(rep.local_id), json.dumps({str(e): k.hex() for e, k in keys.items()})
-        )
+        if durable:
+            stored = json.loads(self.node.store.get(_store_key(rep.local_id)) or "{}")
+            stored[str(epoch)] = key.hex()
+            self.node.store.set(_store_key(rep.local_id), json.dumps(stored))
         rep.keys = keys
+
+    def forget(self, rep: Replica) -> None:
+        self.node.store.set(_store_key(rep.local_id), "{}")
 
     def first_key(self, rep: Replica) -> None:
         """A chain the organisation creates (or created before chains were sealed): a
-        fresh key for its current epoch."""
-        self.keep(rep, rep.state.key_epoch, self.node.random_bytes(KEY_BYTES))
+        fresh key for its first epoch."""
+        if rep.state.key_epoch == 0:
+            self.keep(rep, 0, self.node.random_bytes(KEY_BYTES))
 
     def newest(self, rep: Replica) -> tuple[int, bytes] | None:
         if not rep.keys:
@@ -173,35 +226,47 @@ class Sealing:
         return epoch, rep.keys[epoch]
 
     def on_block(self, rep: Replica, cblock: CommittedBlock) -> None:
-        """A ``chainkey`` transaction with an entry for this daemon: the next epoch's key."""
+        """A new key epoch with an entry for this daemon (a ``chainkey``, or a ``remove`` or
+        ``rekey`` that carries one): its key."""
         node = self.node
         for tx in cblock.block.txs:
-            if tx.payload.get("kind") != "chainkey":
+            p = tx.payload
+            new = p if p.get("kind") == "chainkey" else p.get("chain_key")
+            if not isinstance(new, dict) or new.get("keys") is None:
                 continue
-            entry = tx.payload["keys"].get(node.name)
+            entry = new["keys"].get(node.name)
             if entry is None or not node.is_member(rep):
                 continue
             try:
-                key = self.boxes.open(bytes.fromhex(entry))
+                key = self.boxes.open(bytes.fromhex(entry), max_size=KEY_BYTES + BOX_OVERHEAD)
             except EncodingError:
+                key = b""
+            if len(key) != KEY_BYTES:
                 node.metrics["chain-key-unreadable"] += 1
                 node.log.error(
                     "%s: the chain key of epoch %d does not open with this daemon's key",
                     rep.local_id,
-                    tx.payload["epoch"],
+                    new["epoch"],
                 )
                 continue
-            if len(key) == KEY_BYTES:
-                self.keep(rep, int(tx.payload["epoch"]), key)
+            self.keep(rep, int(new["epoch"]), key, durable=False)
 
     # --- on the wire -----------------------------------------------------------------
 
     def seal(self, rep: Replica, channel: str, data: bytes) -> tuple[str, bytes] | None:
-        """``data`` sealed for ``rep``'s ``channel`` with its key expression; None while
-        this daemon holds no key of the chain (what it sends is sent again later)."""
+        """``data`` sealed for ``rep``'s ``channel`` with its key expression; None while it
+        must wait (it is sent again later: the outbox resends, status is periodic)."""
         node = self.node
-        if not rep.keys:
-            node.metrics["unsealed-held"] += 1
+        newest = max(rep.keys, default=-1)
+        if newest < rep.state.key_epoch:  # not (yet) given the chain's key: never an old one
+            node.metrics["sealed-held"] += 1
+            now = node.clock.now_ms()
+            if node.kind == KIND_ROBOT and now - self._asked_at >= PULL_EVERY_MS:
+                self._asked_at = now  # its invitation carries the newest key
+                node.invitations.pull()
+            return None
+        if not rep.caught_up and channel.startswith(HELD_UNTIL_CAUGHT_UP):
+            node.metrics["sealed-held"] += 1
             return None
         key = key_chain(rep.chain_id, channel)
         return key, seal(rep.keys, key, data, node.random_bytes(NONCE_BYTES))
@@ -213,48 +278,71 @@ class Sealing:
 
     def open(self, rep: Replica, key: str, data: bytes, kind: Kind) -> bytes | None:
         """The plaintext of a message of ``kind`` received on ``key`` of ``rep``, or None
-        (counted: under a key this daemon lacks, it is probably behind, so it catches up)."""
+        (counted; under a newer key than this daemon holds, it is behind: it catches up)."""
         node = self.node
         what = kind.value
         if len(data) > LIMITS[kind] + OVERHEAD:
             node.reject(what, f"sealed message of {len(data)} bytes exceeds the limit")
             return None
         try:
-            return open_sealed(rep.keys, key, data)
-        except UnknownEpoch:
-            node.metrics["sealed-unknown-epoch"] += 1
-            node.sync(rep)
+            plain = open_sealed(rep.keys, key, data)
+        except UnknownEpoch as exc:
+            if exc.epoch > max(rep.keys, default=-1) and node.is_member(rep):
+                node.metrics["sealed-unknown-epoch"] += 1
+                node.sync(rep)
+            else:
+                node.reject(what, str(exc))
+            return None
         except EncodingError as exc:
             node.reject(what, str(exc))
-        return None
+            return None
+        if sealed_epoch(data) < rep.state.key_epoch:
+            node.metrics["sealed-retired-epoch"] += 1  # from before the last rotation
+            return None
+        return plain
 
     def seal_for(self, rep: Replica, name: str, data: bytes) -> bytes | None:
         """``data`` sealed to the member ``name`` of ``rep`` (None: not a member)."""
         member = rep.state.members.get(name)
-        return None if member is None else self.boxes.seal_to(member.key, data)
+        if member is None:
+            return None
+        try:
+            return self.boxes.seal_to(member.key, data)
+        except EncodingError as exc:
+            self.node.log.warning("%s: cannot seal to %s: %s", rep.local_id, name, exc)
+            return None
 
     # --- the organisation's rotation -------------------------------------------------
 
+    def next_key(self, rep: Replica, members: Mapping[str, str]) -> dict[str, Any]:
+        """The chain's next key epoch after this daemon's pending transactions, sealed to
+        ``members`` (name -> public key): a ``chainkey`` payload's fields."""
+        key = self.node.random_bytes(KEY_BYTES)
+        epoch = self.node.projected(rep).key_epoch + 1
+        return {"epoch": epoch, "keys": self.boxes.key_entries(members, key)}
+
     def rotate_if_due(self, rep: Replica) -> None:
-        """After a member was removed or re-keyed: a new chain key for those who remain
-        (once: not while one is pending)."""
+        """After a member was removed or re-keyed without a new key: one for those who
+        remain (once: not while one is pending)."""
         node = self.node
         if rep.private or rep.state.creator != node.name or not node.is_member(rep):
             return
         if any(tx.payload.get("kind") == "chainkey" for tx, _ in rep.outbox.values()):
             return
-        if node.projected(rep).rekey_due:
+        if not node.projected(rep).rekey_due:
+            return
+        try:
             self.rotate(rep)
+        except ChainError as exc:  # e.g. the disk is full: the next tick tries again
+            node.log.warning("%s: could not post the next chain key: %s", rep.local_id, exc)
 
     def rotate(self, rep: Replica) -> list[str]:
-        """Post the chain's next key epoch, sealed to every member (after this daemon's
-        pending transactions)."""
+        """Post the chain's next key epoch, sealed to every member."""
         node = self.node
-        projected = node.projected(rep)
-        members = {name: m.key for name, m in projected.members.items()}
-        epoch = projected.key_epoch + 1
-        key = node.random_bytes(KEY_BYTES)
-        payload = {"kind": "chainkey", "epoch": epoch, "keys": self.boxes.key_entries(members, key)}
+        members = {name: m.key for name, m in node.projected(rep).members.items()}
+        payload = {"kind": "chainkey", **self.next_key(rep, members)}
         tx_ids = node.submit(rep.local_id, [payload])
-        node.log.info("%s: chain key epoch %d for %d member(s)", rep.local_id, epoch, len(members))
+        node.log.info(
+            "%s: chain key epoch %d for %d member(s)", rep.local_id, payload["epoch"], len(members)
+        )
         return tx_ids

@@ -42,6 +42,7 @@ class Replica:
     waking: bool = False
     reported: set[tuple[str, int]] = field(default_factory=set)  # equivocations reported
     keys: dict[int, bytes] = field(default_factory=dict)  # chain key by epoch (chain.privacy)
+    caught_up: bool = False  # a catch-up round ended since this daemon started or joined
 
     @property
     def chain_id(self) -> str:

@@ -760,7 +760,7 @@ def _apply_remove(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     del d.members[robot]
     d.suspicions.pop(robot, None)
     d.lost.discard(robot)  # (and no agreement stands: _give_back voided them all)
-    d.rekey_due = True  # it holds the chain key: the organisation gives the chain a new one
+    _next_key(d, p)  # it holds the chain key: the chain needs a new one
 
 
 def _apply_rekey(d: _Draft, sender: str, p: dict[str, Any]) -> None:
@@ -776,7 +776,7 @@ def _apply_rekey(d: _Draft, sender: str, p: dict[str, Any]) -> None:
         raise InvalidTransaction(f"that key is {owner}'s")
     d.members[robot] = replace(d.members[robot], key=key)
     d.suspicions.pop(robot, None)
-    d.rekey_due = True  # the old key could open the chain key
+    _next_key(d, p)  # the old key could open the chain key
 
 
 def _apply_attest(d: _Draft, sender: str, p: dict[str, Any]) -> None:
@@ -799,11 +799,22 @@ def _apply_attest(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     d.changed(problem=True)
 
 
+def _next_key(d: _Draft, p: dict[str, Any]) -> None:
+    """After a remove or rekey: the next chain key, in the same transaction (so not one
+    block passes under the old key), or else one is due."""
+    d.rekey_due = True
+    if "chain_key" in p:
+        _new_epoch(d, p["chain_key"])
+
+
 def _apply_chainkey(d: _Draft, sender: str, p: dict[str, Any]) -> None:
-    """The organisation starts the chain's next key epoch (``chain.privacy``): the new key
-    sealed to every member, and to nobody else, so a removed member or a replaced key reads
-    nothing sealed from here on. The rules cannot open the entries: who they are for is
-    what they check."""
+    _new_epoch(d, p)
+
+
+def _new_epoch(d: _Draft, p: dict[str, Any]) -> None:
+    """The chain's next key epoch (``chain.privacy``): the new key sealed to every member,
+    and to nobody else, so a removed member or a replaced key reads nothing sealed from
+    here on. The rules cannot open the entries: who they are for is what they check."""
     if p["epoch"] != d.key_epoch + 1:
         raise InvalidTransaction(f"chainkey epoch must be {d.key_epoch + 1}, not {p['epoch']}")
     missing = sorted(set(d.members) - set(p["keys"]))

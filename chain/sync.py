@@ -20,7 +20,14 @@ from chain.model import CommittedBlock
 from chain.privacy import Boxes
 from chain.store import BlockStore
 from chain.transport import Transport
-from chain.wire import CATCH_UP_BATCH, Kind, blocks_selector, decode_message, key_chain
+from chain.wire import (
+    CATCH_UP_BATCH,
+    MAX_BLOCK_BYTES,
+    Kind,
+    blocks_selector,
+    decode_message,
+    key_chain,
+)
 
 if TYPE_CHECKING:
     from chain.replica import Replica
@@ -43,7 +50,7 @@ class Syncer:
         lookup: Callable[[str], Replica | None],
         adopt: Adopt,
         reject: Reject,
-        on_round: Callable[[Replica, int], None] | None = None,
+        on_round: Callable[[Replica, int, bool], None] | None = None,
     ) -> None:
         self.name = name
         self.boxes = boxes
@@ -101,7 +108,8 @@ class Syncer:
         by_height: dict[int, list[CommittedBlock]] = {}
         for _key, data in replies:
             try:
-                cblock = decode_message(Kind.BLOCK, self.boxes.open(data))
+                plain = self.boxes.open(data, max_size=MAX_BLOCK_BYTES)
+                cblock = decode_message(Kind.BLOCK, plain)
             except EncodingError as exc:
                 self.reject("block", f"catch-up reply undecodable: {exc}")
                 continue
@@ -120,9 +128,10 @@ class Syncer:
 
     def _finish(self, rep: Replica) -> None:
         rep.syncing = False
+        first, rep.caught_up = not rep.caught_up, True
         adopted, rep.sync_adopted = rep.sync_adopted, 0
         waiters, rep.sync_waiters = rep.sync_waiters, []
-        if self.on_round is not None and adopted:
-            self.on_round(rep, adopted)
+        if self.on_round is not None and (adopted or first):
+            self.on_round(rep, adopted, first)
         for done in waiters:
             done(adopted)

@@ -63,10 +63,10 @@ def access_control(peers: list[str]) -> dict[str, Any]:
             {"id": f"alive {name}", "messages": ["liveliness_token"], "flows": ["ingress"],
              "permission": "allow", "key_exprs": [f"{p}/alive/{name}"]},
         ]  # fmt: skip
-        subjects.append({"id": name, "cert_common_names": [name]})
+        subjects.append({"id": f"peer {name}", "cert_common_names": [name]})
         policies.append(
-            {"id": name, "rules": ["look", "shared", f"put {name}", f"serve {name}",
-                                   f"alive {name}"], "subjects": [name]}
+            {"id": f"peer {name}", "rules": ["look", "shared", f"put {name}", f"serve {name}",
+                                            f"alive {name}"], "subjects": [f"peer {name}"]}
         )  # fmt: skip
     return {
         "enabled": True,

@@ -9,6 +9,7 @@ Processes are stopped by pid: SIGTERM, then SIGKILL after a deadline.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import random
 import signal
@@ -24,6 +25,7 @@ from typing import IO, Any, TypeVar
 import httpx
 
 from chain.keys import load_or_create_signer
+from chain.store import SqliteStore
 
 T = TypeVar("T")
 
@@ -221,6 +223,16 @@ class Cluster:
             return httpx.get(f"{daemon.url}/health", timeout=2).status_code == 200
 
         eventually(probe, timeout=timeout, what=f"{name} to be healthy")
+
+    def chain_keys(self, name: str, chain_id: str) -> dict[int, bytes]:
+        """The chain keys on ``name``'s disk, as whoever captured it reads them (those
+        drawn or received by invitation; the later ones are in the chain, sealed to it)."""
+        store = SqliteStore(self.daemons[name].data_dir / "chains.sqlite3")
+        try:
+            raw = json.loads(store.get(f"chainkeys:{chain_id}") or "{}")
+        finally:
+            store.close()
+        return {int(epoch): bytes.fromhex(key) for epoch, key in raw.items()}
 
     def client(self, name: str) -> httpx.Client:
         """An authenticated client for one daemon (closed by ``stop``)."""

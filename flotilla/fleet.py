@@ -17,9 +17,10 @@ from typing import Any
 from chain.crypto import verify
 from chain.encoding import TAG_STATUS, encode, sign_input
 from chain.exceptions import ChainError, EncodingError, InvalidSignature
-from chain.model import KIND_ROBOT, is_name
+from chain.model import KIND_ROBOT, CommittedBlock, is_name
 from chain.node import Node
-from chain.wire import Kind, chain_of_key, decode_message, key_chain, key_intersects
+from chain.replica import Replica
+from chain.wire import Kind, chain_of_key, decode_message, key_chain, key_intersects, last_part
 
 STATUS_EVERY_MS = 5000
 
@@ -31,13 +32,17 @@ class Fleet:
         self.node = node
         self.provider = provider
         self.statuses: dict[str, dict[str, Any]] = {}  # robot name -> latest verified status
+        self._told: set[str] = set()  # the chains this robot told its status since it started
 
     def start(self) -> None:
-        t = self.node.transport
-        t.subscribe(key_chain("*", "status/*"), self._on_status)
-        if self.node.kind == KIND_ROBOT:
-            t.serve(key_chain("*", f"status/{self.node.name}"), self._serve)
-        self.node.peer_watchers.append(lambda peer, alive: self.pull() if alive else None)
+        node = self.node
+        t = node.transport
+        t.subscribe(key_chain("*", "status/*"), node.guard(self._on_status))
+        if node.kind == KIND_ROBOT:
+            t.serve(key_chain("*", f"status/{node.name}"), node.guard(self._serve))
+            node.observers.append(self._on_block)
+            node.caught_up_watchers.append(lambda rep: self.publish())
+        node.peer_watchers.append(lambda peer, alive: self.pull() if alive else None)
         self.pull()
         self._every()
 
@@ -74,6 +79,14 @@ class Fleet:
         for key, data in self._sealed():
             self.node.transport.publish(key, data)
 
+    def _on_block(self, rep: Replica, cblock: CommittedBlock, live: bool) -> None:
+        """A chain this robot just became a member of hears its status at once."""
+        if not (live and rep.caught_up):
+            return  # (it tells the chain once it has caught up)
+        if rep.local_id not in self._told and self.node.is_member(rep):
+            self._told.add(rep.local_id)
+            self.publish()
+
     def _serve(self, key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
         parts = key.split("/")
         return self._sealed(parts[3] if len(parts) > 3 else "*")
@@ -96,6 +109,9 @@ class Fleet:
             node.reject("status", str(exc))
             return
         member = rep.state.members.get(body["name"])
+        if body["name"] != last_part(key):
+            node.reject("status", f"status for {body['name']} on another robot's key {key}")
+            return
         if member is None or member.key != body["key"] or member.kind != KIND_ROBOT:
             node.reject("status", f"status for {body['name']}: not a robot of {rep.local_id}")
             return
@@ -106,4 +122,6 @@ class Fleet:
             for key, data in replies:
                 self._on_status(key, data)
 
-        self.node.transport.query(key_chain("*", "status/*"), take, timeout_ms=2000)
+        self.node.transport.query(
+            key_chain("*", "status/*"), self.node.guard(take), timeout_ms=2000
+        )

@@ -167,6 +167,7 @@ def test_an_enrolled_robot_is_shared_under_its_pinned_key_whoever_claims_its_nam
         eventually(lambda: refused_invites(fake.url) >= 1, timeout=TIMEOUT,
                    what="the impostor to be unable to open the invitation")  # fmt: skip
         assert httpx.get(f"{fake.url}/chains/{chain_id}").status_code == 404
+        assert "sealed box does not open with this daemon's key" in fake.logs()
     finally:
         impostor.stop()
 

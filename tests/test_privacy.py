@@ -15,7 +15,7 @@ import zenoh
 
 from chain.encoding import decode
 from chain.exceptions import EncodingError
-from chain.privacy import MAGIC
+from chain.privacy import MAGIC, open_sealed, sealed_epoch
 from chain.zenoh_transport import make_config
 from flotilla.cluster import Cluster, eventually, json_of
 from flotilla.demo import run_case_study
@@ -67,7 +67,14 @@ def readable(data: bytes) -> bool:
     return True
 
 
-def test_an_eavesdropper_on_the_mesh_reads_no_payload(flooding: Cluster, eve: Eavesdropper) -> None:
+def report(capsys: pytest.CaptureFixture[str], line: str) -> None:
+    with capsys.disabled():
+        print(f"\n  [measured] {line}")
+
+
+def test_an_eavesdropper_on_the_mesh_reads_no_payload(
+    flooding: Cluster, eve: Eavesdropper, capsys: pytest.CaptureFixture[str]
+) -> None:
     result = run_case_study(flooding, lambda line: None, timeout=TIMEOUT)
     chain_id = result["chain_id"]
     org = flooding.client("org")
@@ -93,37 +100,62 @@ def test_an_eavesdropper_on_the_mesh_reads_no_payload(flooding: Cluster, eve: Ea
     assert len(private) >= 50
     assert not [k for k, d in private if readable(d)]  # not one decodes
     assert not [(k, s) for k, d in private for s in SECRETS if s in d]
+    report(capsys, f"eavesdropper: {len(private)} messages heard or answered "
+           f"({len(on_chain)} on the chain's keys, {len(invites)} invitations, "
+           f"{len(for_member)} catch-up replies), 0 readable")  # fmt: skip
 
 
-def test_a_removed_member_reads_nothing_after_its_removal(flooding: Cluster) -> None:
+def test_a_removed_member_reads_nothing_after_its_removal(
+    flooding: Cluster, eve: Eavesdropper, capsys: pytest.CaptureFixture[str]
+) -> None:
     chain_id = run_case_study(flooding, lambda line: None, timeout=TIMEOUT)["chain_id"]
-    org = flooding.client("org")
-    uav2 = flooding.daemons["UAV2"]
+    org, usv1 = flooding.client("org"), flooding.client("USV1")
 
     def detail(name: str) -> dict[str, Any]:
         return dict(json_of(httpx.get(f"{flooding.daemons[name].url}/chains/{chain_id}")))
 
     assert detail("UAV2")["key_held"] == 0
-    json_of(org.delete(f"/chains/{chain_id}/members/UAV2"))
+    removed = json_of(org.delete(f"/chains/{chain_id}/members/UAV2"))
+    # the removal carries the next chain key, sealed to those who remain
     eventually(lambda: detail("org")["key_epoch"] == 1, timeout=TIMEOUT, what="a new chain key")
-    removed_at = detail("org")["height"]
-    for n in range(3):  # the chain goes on
+    rotated_at = detail("org")["height"]
+    tx = json_of(org.get(f"/chains/{chain_id}/transactions/{removed['tx_ids'][0]}"))
+    assert tx["tx"]["body"]["payload"]["chain_key"]["epoch"] == 1
+    assert set(tx["tx"]["body"]["payload"]["chain_key"]["keys"]) == {"org", "USV1", "UAV1"}
+    eventually(lambda: all(detail(n)["key_held"] == 1 for n in ("org", "USV1", "UAV1")),
+               timeout=TIMEOUT, what="the members to hold the new key")  # fmt: skip
+    # what the removed robot holds, as whoever has its disk: and what the mesh carries now
+    stolen = flooding.chain_keys("UAV2", chain_id)
+    assert set(stolen) == {0} and detail("UAV2")["key_held"] == 0
+    eve.samples.clear()
+    for n in range(3):  # the chain goes on: the organisation's notes and a robot's
         json_of(org.post(f"/chains/{chain_id}/transactions",
                          json={"payload": {"kind": "note", "data": n}}))  # fmt: skip
-    eventually(
-        lambda: all(detail(n)["height"] >= removed_at + 1 and detail(n)["key_held"] == 1
-                    for n in ("org", "USV1", "UAV1")),
-        timeout=TIMEOUT, what="the members to go on under the new key",
-    )  # fmt: skip
-    health = eventually(
-        lambda: (h := json_of(httpx.get(f"{uav2.url}/health")))["metrics"].get(
-            "sealed-unknown-epoch", 0) > 0 and h,
-        timeout=TIMEOUT, what="UAV2 to receive what it cannot open",
-    )  # fmt: skip
-    assert health["metrics"].get("sealed-unknown-epoch", 0) > 0
-    gone = detail("UAV2")
-    assert gone["key_held"] == 0 and gone["key_epoch"] <= 1
-    assert gone["height"] <= removed_at < detail("org")["height"]
-    # its catch-up queries are refused: it is no member any more
+    json_of(usv1.post(f"/chains/{chain_id}/transactions",
+                      json={"payload": {"kind": "note", "data": "USV1"}}))  # fmt: skip
+    eventually(lambda: all(detail(n)["height"] > rotated_at for n in ("org", "USV1", "UAV1")),
+               timeout=TIMEOUT, what="the members to go on under the new key")  # fmt: skip
+    eventually(lambda: {"tx", "block", "status"} <= channels(eve.seen(), chain_id),
+               timeout=TIMEOUT, what="the chain's traffic after the rotation")  # fmt: skip
+    after = [(k, d) for k, d in eve.seen() if k.startswith(f"flotilla/v1/chain/{chain_id}/")]
+    assert after and not [k for k, d in after if opens(stolen, k, d)]
+    assert all(sealed_epoch(d) == 1 for k, d in after if "/blocks/" not in k)
+    report(capsys, f"removed member: {len(after)} messages after the rotation, "
+           f"0 open with its key")  # fmt: skip
+    # nor can UAV2 itself: it stays where it was removed, and its catch-ups are refused
     eventually(lambda: json_of(httpx.get(f"{flooding.daemons['org'].url}/health"))["metrics"]
                .get("rejected-query", 0) > 0, timeout=TIMEOUT, what="a refused catch-up")  # fmt: skip
+    assert detail("UAV2")["height"] <= rotated_at < detail("org")["height"]
+
+
+def channels(seen: list[tuple[str, bytes]], chain_id: str) -> set[str]:
+    prefix = f"flotilla/v1/chain/{chain_id}/"
+    return {k.split("/")[4] for k, _ in seen if k.startswith(prefix)}
+
+
+def opens(keys: dict[int, bytes], key: str, data: bytes) -> bool:
+    try:
+        open_sealed(keys, key, data)
+    except EncodingError:
+        return False
+    return True

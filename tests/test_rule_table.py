@@ -198,6 +198,11 @@ def chainkey(
     return {"kind": "chainkey", "epoch": epoch, "keys": {n: SEALED for n in names} | keys}
 
 
+def next_key(*args: Any, **keys: Any) -> dict[str, Any]:
+    """The ``chain_key`` a remove or rekey carries."""
+    return {k: v for k, v in chainkey(*args, **keys).items() if k != "kind"}
+
+
 def removed_uav2() -> Scenario:
     """The settled market with UAV2 taken off: a new chain key is due."""
     sc = settled()
@@ -494,11 +499,12 @@ CASES = [
          "only the organisation org may post rekey"),
     # chainkey
     Case("chainkey: the next epoch, sealed to every member", market, one(ORG, chainkey()),
-         check=lambda s: s.key_epoch == 1 and not s.rekey_due
-         and s.to_json()["key_epoch"] == 1 and "rekey_due" not in s.to_json()),
+         check=lambda s: s.key_epoch == 1 and s.rekey_due is False and s.to_json()["key_epoch"] == 1),
     Case("chainkey: after a removal, to those left; nothing more is due", removed_uav2,
          one(ORG, chainkey(("org", "USV1", "UAV1"))),
-         check=lambda s: s.key_epoch == 1 and not s.rekey_due and "rekey_due" not in s.to_json()),
+         check=lambda s: s.key_epoch == 1 and s.rekey_due is False),
+    Case("chainkey: due until given, whatever else comes", removed_uav2, one(ORG, NOTE),
+         check=lambda s: s.rekey_due and s.key_epoch == 0),
     Case("chainkey: after a removal, one to the removed", removed_uav2, one(ORG, chainkey()),
          "a chain key is sealed to every member and only to them (missing [], not members ['UAV2'])"),
     Case("chainkey: the epoch after the next", market, one(ORG, chainkey(epoch=2)),
@@ -526,6 +532,37 @@ CASES = [
     Case("chainkey: an entry for a malformed name", market,
          one(ORG, {"kind": "chainkey", "epoch": 1, "keys": {"a b": SEALED}}),
          "chainkey entry 'a b' must be a member name and a sealed key (160 hex digits)"),
+    Case("chainkey: in the remove itself, to those left", settled,
+         one(ORG, {"kind": "remove", "member": "UAV2", "chain_key": next_key(("org", "USV1", "UAV1"))}),
+         check=lambda s: "UAV2" not in s.members and s.key_epoch == 1 and not s.rekey_due),
+    Case("chainkey: in the remove, one to the removed", settled,
+         one(ORG, {"kind": "remove", "member": "UAV2", "chain_key": next_key()}),
+         "a chain key is sealed to every member and only to them (missing [], not members ['UAV2'])"),
+    Case("chainkey: in the remove, an epoch skipped", settled,
+         one(ORG, {"kind": "remove", "member": "UAV2", "chain_key": next_key(("org", "USV1", "UAV1"), 2)}),
+         "chainkey epoch must be 1, not 2"),
+    Case("chainkey: in the rekey, to the new key's holder too", settled,
+         one(ORG, {"kind": "rekey", "member": "UAV2", "key": UAV3.public_key, "chain_key": next_key()}),
+         check=lambda s: s.members["UAV2"].key == UAV3.public_key and s.key_epoch == 1 and not s.rekey_due),
+    Case("chainkey: in the remove, malformed", settled,
+         one(ORG, {"kind": "remove", "member": "UAV2", "chain_key": {"epoch": 1}}),
+         "chain_key must be {epoch, keys}"),
+    Case("chainkey: in the remove, no object", settled,
+         one(ORG, {"kind": "remove", "member": "UAV2", "chain_key": [1]}),
+         "chain_key must be {epoch, keys}"),
+    Case("chainkey: in the rekey, a bad entry", settled,
+         one(ORG, {"kind": "rekey", "member": "UAV2", "key": UAV3.public_key,
+                   "chain_key": next_key(UAV2="00")}),
+         "chainkey entry 'UAV2' must be a member name and a sealed key (160 hex digits)"),
+    Case("chainkey: a remove with its chain key and another field", settled,
+         one(ORG, {"kind": "remove", "member": "UAV2", "chain_key": next_key(), "x": 1}),
+         "remove payload fields wrong (missing [], unexpected ['x'])"),
+    Case("chainkey: a remove with another field", settled,
+         one(ORG, {"kind": "remove", "member": "UAV2", "x": 1}),
+         "remove payload fields wrong (missing [], unexpected ['x'])"),
+    Case("chainkey: no chain_key on other kinds", market,
+         one(ORG, {**NOTE, "chain_key": next_key()}),
+         "note payload fields wrong (missing [], unexpected ['chain_key'])"),
     # attest
     Case("attest: what a robot may play roles with", market,
          one(ORG, {"kind": "attest", "member": "UAV1", "capabilities": ["fly", "camera"]}),

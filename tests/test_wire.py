@@ -22,7 +22,6 @@ from chain.encoding import encode
 from chain.model import Block, Commit, CommittedBlock, Tx
 from chain.privacy import NONCE_BYTES, seal
 from chain.rules import sign_tx
-from chain.store import SqliteStore
 from chain.votes import PRECOMMIT, PREVOTE, sign_vote
 from chain.zenoh_transport import make_config
 from flotilla.cluster import Cluster, eventually, json_of
@@ -41,17 +40,6 @@ def attacker(flooding: Cluster) -> Iterator[Any]:
         yield session
     finally:
         session.close()
-
-
-def captured_keys(cluster: Cluster, name: str, chain_id: str) -> dict[int, bytes]:
-    """The chain keys on ``name``'s disk, as whoever captured it reads them."""
-    store = SqliteStore(cluster.daemons[name].data_dir / "chains.sqlite3")
-    try:
-        raw = json.loads(store.get(f"chainkeys:{chain_id}") or "{}")
-    finally:
-        store.close()
-    assert raw, f"{name} holds no key of {chain_id}"
-    return {int(epoch): bytes.fromhex(key) for epoch, key in raw.items()}
 
 
 def metrics(cluster: Cluster, name: str) -> dict[str, int]:
@@ -119,7 +107,8 @@ def test_bad_messages_are_rejected_counted_and_harmless(flooding: Cluster, attac
         (consensus_key, encode(stranger_vote.to_json())),
         (consensus_key, encode(stale_forged.to_json())),  # would make org re-announce block 1
     ]
-    keys = captured_keys(flooding, "UAV2", chain_id)
+    keys = flooding.chain_keys("UAV2", chain_id)
+    assert keys
     for key, data in attacks:
         attacker.put(key, data)  # the outsider's
         if "/chain/" in key:  # the insider's, sealed with the captured chain key
