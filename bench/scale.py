@@ -1,0 +1,295 @@
+"""Convergence at scale: orgd and N robot daemons as separate processes (real Zenoh, SQLite,
+HTTP), a mixed 24-task mission (``bench.generators.reference``: AT, DS, CN, CM), posted to
+``final`` on every peer, for both strategies; beside the baseline of the same mission in
+``flotilla simulate`` (the same mechanism and chain rules in memory, no network or disk).
+
+For each run: seconds from the mission's 202 to the last daemon seen ``final`` at the
+common head (daemons are polled in turn, so this is an upper bound within ~50 ms; inf:
+not final within ``FLOTILLA_BENCH_TIMEOUT`` seconds, default 300), the blocks and
+transactions the mission took, CPU seconds (orgd, and the mean and worst robot), peak RSS
+in MB (orgd, worst robot), read from ``/proc``, and how many times orgd lost sight of a
+robot meanwhile.
+
+    python -m bench.scale                  # N = 5, 15, 25, 35; 2 runs each; both strategies
+    python -m bench.scale --robots 5 15 --runs 1 --plot bench/out/scale.png --profile bench/out
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import secrets
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from alloc.simulation import simulate
+from bench.generators import reference
+from flotilla.cluster import EXAMPLES, Cluster, eventually, json_of
+from flotilla.instances import parse_instance
+
+TASKS = 24
+TIMEOUT = float(os.environ.get("FLOTILLA_BENCH_TIMEOUT", "300"))
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+@dataclass
+class Run:
+    robots: int
+    strategy: str
+    seconds: float
+    blocks: int
+    txs: int
+    org_cpu: float
+    robot_cpu_mean: float
+    robot_cpu_max: float
+    org_rss_mb: float
+    robot_rss_max_mb: float
+    baseline_s: float
+    lost: int  # robots the organisation lost sight of meanwhile (a starved Zenoh lease)
+
+
+def robot_config(directory: Path, robot: dict[str, Any]) -> Path:
+    lines = [
+        f"name = {json.dumps(robot['name'])}",
+        'data_dir = "var"',
+        f"capabilities = {json.dumps(robot['capabilities'])}",
+        f"max_tasks = {robot['max_tasks']}",
+        f"position = {json.dumps(list(robot.get('position', [0.0, 0.0])))}",
+        f"cost_per_unit = {robot.get('cost_per_unit', 1.0)}",
+        "publish_status = true",
+    ]
+    utilities = robot.get("utilities") or {}
+    if utilities:
+        lines.append("[utilities]")
+        lines += [f"{json.dumps(leaf)} = {value}" for leaf, value in sorted(utilities.items())]
+    path = directory / f"{robot['name']}.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime, stime
+
+
+def peak_rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return 0.0
+
+
+def pids(cluster: Cluster) -> dict[str, int]:
+    return {n: d.proc.pid for n, d in cluster.daemons.items() if d.proc is not None}
+
+
+def wait_final(cluster: Cluster, chain_id: str, started: float) -> float:
+    """Seconds from ``started`` to the last daemon seen final at the common head."""
+    seen: dict[str, tuple[str, float]] = {}
+    deadline = time.monotonic() + TIMEOUT
+    with httpx.Client(timeout=60) as http:
+        while time.monotonic() < deadline:
+            for name, daemon in cluster.daemons.items():
+                view = http.get(f"{daemon.url}/chains/{chain_id}/allocation").json()
+                if view.get("status") == "final":
+                    if seen.get(name, ("",))[0] != view["head_hash"]:
+                        seen[name] = (view["head_hash"], time.monotonic())
+                else:
+                    seen.pop(name, None)
+            heads = {h for h, _ in seen.values()}
+            if len(seen) == len(cluster.daemons) and len(heads) == 1:
+                return max(t for _, t in seen.values()) - started
+            time.sleep(0.02)
+    waiting = sorted(set(cluster.daemons) - set(seen))
+    raise TimeoutError(f"not final everywhere within {TIMEOUT} s: not yet {waiting[:10]}")
+
+
+def profilers(
+    cluster: Cluster, names: list[str], out: Path | None
+) -> list[subprocess.Popen[bytes]]:
+    """py-spy recording ``names`` (a flame graph each, in ``out``) until stopped."""
+    if out is None:
+        return []
+    out.mkdir(parents=True, exist_ok=True)
+    spy = Path(sys.executable).parent / "py-spy"
+    return [
+        subprocess.Popen(
+            [str(spy), "record", "--nonblocking", "-r", "200", "-p", str(pid), "-o",
+             str(out / f"flame-{name}.svg")],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )
+        for name in names
+        if (pid := pids(cluster).get(name)) is not None
+    ]  # fmt: skip
+
+
+def stop_profilers(procs: list[subprocess.Popen[bytes]]) -> None:
+    for proc in procs:
+        proc.send_signal(signal.SIGINT)
+    for proc in procs:
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
+def measure(n: int, strategy: str, seed: int, base: Path, profile: Path | None = None) -> Run:
+    instance = reference(TASKS, n, seed)
+    mission = {k: instance[k] for k in ("regions", "roles", "tasks")}
+    _, profiles = parse_instance(instance)
+    started = time.perf_counter()
+    simulate(mission, profiles, strategy)
+    baseline = time.perf_counter() - started
+
+    configs = base / "configs"
+    configs.mkdir(parents=True, exist_ok=True)
+    cluster = Cluster(base / "run", secrets.token_urlsafe(12))
+    cluster.add("org", "orgd", EXAMPLES / "org.toml")
+    for robot in instance["robots"]:
+        cluster.add(robot["name"], "robotd", robot_config(configs, robot), connect_to="org")
+    with cluster.running(timeout=180):
+        org = cluster.client("org")
+        chain_id = json_of(org.post("/chains", json={"name": "scale", "strategy": strategy}))[
+            "chain_id"
+        ]
+        names = [r["name"] for r in instance["robots"]]
+        eventually(
+            lambda: org.post(f"/chains/{chain_id}/share", json={"members": names}).status_code
+            == 200,
+            timeout=60, interval=0.2, what="the robots to be reachable",
+        )  # fmt: skip
+
+        def joined() -> bool:
+            for name in names:
+                r = httpx.get(f"{cluster.daemons[name].url}/chains/{chain_id}", timeout=60)
+                if r.status_code != 200 or not r.json()["member"]:
+                    return False
+            return True
+
+        eventually(joined, timeout=120, interval=0.2, what="every robot to join")
+        before = json_of(org.get(f"/chains/{chain_id}"))
+        procs = pids(cluster)
+        cpu0 = {name: cpu_seconds(pid) for name, pid in procs.items()}
+        spies = profilers(cluster, ["org", names[0]], profile)
+        lost_before = cluster.daemons["org"].logs().count("lost from sight")
+        posted = time.monotonic()
+        json_of(org.post(f"/chains/{chain_id}/mission", json=mission))
+        try:
+            seconds = wait_final(cluster, chain_id, posted)
+        except TimeoutError as exc:
+            print(f"  {n} robots, {strategy}, seed {seed}: {exc}")
+            seconds = math.inf
+        finally:
+            stop_profilers(spies)
+        lost = cluster.daemons["org"].logs().count("lost from sight") - lost_before
+        after = json_of(org.get(f"/chains/{chain_id}"))
+        cpu = {name: cpu_seconds(pid) - cpu0[name] for name, pid in procs.items()}
+        rss = {name: peak_rss_mb(pid) for name, pid in procs.items()}
+    robot_cpu = [cpu[n] for n in names]
+    return Run(
+        n,
+        strategy,
+        seconds,
+        after["height"] - before["height"],
+        after["transactions"] - before["transactions"],
+        cpu["org"],
+        statistics.mean(robot_cpu),
+        max(robot_cpu),
+        rss["org"],
+        max(rss[n] for n in names),
+        baseline,
+        lost,
+    )
+
+
+def print_table(runs: list[Run]) -> None:
+    print(
+        f"{'robots':>6} {'strategy':>8} {'median s':>9} {'worst s':>8} {'blocks':>7} {'txs':>6}"
+        f" {'org cpu s':>9} {'robot cpu s':>15} {'org MB':>7} {'robot MB':>9} {'lost':>5}"
+        f" {'simulate s':>10}"
+    )
+    keys = sorted({(r.robots, r.strategy) for r in runs}, key=lambda k: (k[1], k[0]))
+    for n, strategy in keys:
+        group = [r for r in runs if (r.robots, r.strategy) == (n, strategy)]
+        secs = [r.seconds for r in group]
+        print(
+            f"{n:>6} {strategy:>8} {statistics.median(secs):>9.2f} {max(secs):>8.2f}"
+            f" {statistics.median(r.blocks for r in group):>7.0f}"
+            f" {statistics.median(r.txs for r in group):>6.0f}"
+            f" {statistics.median(r.org_cpu for r in group):>9.2f}"
+            f" {statistics.median(r.robot_cpu_mean for r in group):>5.2f}"
+            f" (max {max(r.robot_cpu_max for r in group):>4.1f})"
+            f" {max(r.org_rss_mb for r in group):>7.0f}"
+            f" {max(r.robot_rss_max_mb for r in group):>9.0f}"
+            f" {sum(r.lost for r in group):>5}"
+            f" {statistics.median(r.baseline_s for r in group):>10.3f}"
+        )
+
+
+def plot(runs: list[Run], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for strategy in sorted({r.strategy for r in runs}):
+        ns = sorted({r.robots for r in runs if r.strategy == strategy})
+        med = [
+            statistics.median(r.seconds for r in runs if (r.robots, r.strategy) == (n, strategy))
+            for n in ns
+        ]
+        base = [
+            statistics.median(r.baseline_s for r in runs if (r.robots, r.strategy) == (n, strategy))
+            for n in ns
+        ]
+        ax.plot(ns, med, "o-", label=f"{strategy}: daemons, post → final everywhere")
+        ax.plot(ns, base, "x--", label=f"{strategy}: flotilla simulate (baseline)")
+    ax.set_xlabel("robot daemons (plus orgd)")
+    ax.set_ylabel("seconds")
+    ax.set_yscale("log")
+    ax.set_title(f"Convergence, {TASKS}-task mixed missions")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    print(f"plot: {path}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--robots", type=int, nargs="+", default=[5, 15, 25, 35])
+    parser.add_argument("--strategies", nargs="+", default=["propose", "market"])
+    parser.add_argument("--runs", type=int, default=2)
+    parser.add_argument("--plot", type=Path, default=None)
+    parser.add_argument("--profile", type=Path, default=None, help="py-spy flame graphs here")
+    args = parser.parse_args(argv)
+    print(f"4. convergence: orgd + N robot daemons, {TASKS}-task mixed mission, post -> final")
+    runs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for strategy in args.strategies:
+            for n in args.robots:
+                for seed in range(args.runs):
+                    where = Path(tmp) / f"{strategy}-{n}-{seed}"
+                    spy = args.profile / f"{strategy}-{n}" if args.profile and seed == 0 else None
+                    runs.append(measure(n, strategy, seed, where, spy))
+    print_table(runs)
+    if args.plot is not None:
+        plot(runs, args.plot)
+
+
+if __name__ == "__main__":
+    main()
