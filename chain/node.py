@@ -215,8 +215,8 @@ class Node:
         self.later(TICK_MS, self._tick)
         for rep in list(self.replicas.values()):
             if not rep.keys and not rep.private and rep.state.creator == self.name:
-                # (only a chain at epoch 0 can lack every key: the later ones are in it)
-                # created before chains were sealed: a key, delivered by invitation
+                # a chain created before chains were sealed (at epoch 0, then: the later
+                # keys are in the chain): a key, delivered to its robots by invitation
                 self.sealing.first_key(rep)
                 self.invitations.push(rep, rep.state.robots())
             self.engine.start_height(rep)
