@@ -419,18 +419,18 @@ class Node:
 
     def remove_member(self, local_id: str, name: str) -> list[str]:
         """Take a robot off the chain (its work goes back to the others)."""
-        rep = self._creator_only(local_id, "removes members")
-        members = {n: m.key for n, m in self.projected(rep).members.items() if n != name}
-        chain_key = self.sealing.next_key(rep, members)  # in the same step: it reads no more
+        projected = self.projected(self._creator_only(local_id, "removes members"))
+        members = {n: m.key for n, m in projected.members.items() if n != name}
+        chain_key = self.sealing.next_key(projected, members)  # in the same step: it reads no more
         return self.submit(local_id, [{"kind": "remove", "member": name, "chain_key": chain_key}])
 
     def rekey_member(self, local_id: str, member: Member) -> list[str]:
         """Give a robot a new key: from the block on, only that key signs for its name."""
-        rep = self._creator_only(local_id, "re-keys members")
+        projected = self.projected(self._creator_only(local_id, "re-keys members"))
         _usable(member)
-        members = {n: m.key for n, m in self.projected(rep).members.items()}
+        members = {n: m.key for n, m in projected.members.items()}
         members[member.name] = member.key  # the old key reads no more
-        chain_key = self.sealing.next_key(rep, members)
+        chain_key = self.sealing.next_key(projected, members)
         payload = {"kind": "rekey", "member": member.name, "key": member.key}
         return self.submit(local_id, [{**payload, "chain_key": chain_key}])
 

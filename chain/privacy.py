@@ -40,7 +40,7 @@ import nacl.public
 
 from chain.crypto import Signer
 from chain.exceptions import ChainError, CorruptStore, EncodingError
-from chain.model import KIND_ROBOT, CommittedBlock
+from chain.model import KIND_ROBOT, ChainState, CommittedBlock
 from chain.wire import LIMITS, Kind, key_chain
 
 if TYPE_CHECKING:
@@ -314,33 +314,33 @@ class Sealing:
 
     # --- the organisation's rotation -------------------------------------------------
 
-    def next_key(self, rep: Replica, members: Mapping[str, str]) -> dict[str, Any]:
-        """The chain's next key epoch after this daemon's pending transactions, sealed to
-        ``members`` (name -> public key): a ``chainkey`` payload's fields."""
+    def next_key(self, projected: ChainState, members: Mapping[str, str]) -> dict[str, Any]:
+        """The next key epoch after ``projected`` (the chain with this daemon's pending
+        transactions), sealed to ``members`` (name -> public key): a ``chainkey``
+        payload's fields."""
         key = self.node.random_bytes(KEY_BYTES)
-        epoch = self.node.projected(rep).key_epoch + 1
-        return {"epoch": epoch, "keys": self.boxes.key_entries(members, key)}
+        return {"epoch": projected.key_epoch + 1, "keys": self.boxes.key_entries(members, key)}
 
     def rotate_if_due(self, rep: Replica) -> None:
         """After a member was removed or re-keyed without a new key: one for those who
-        remain (once: not while one is pending)."""
+        remain (once: a pending one leaves none due in the projection)."""
         node = self.node
         if rep.private or rep.state.creator != node.name or not node.is_member(rep):
             return
-        if any(tx.payload.get("kind") == "chainkey" for tx, _ in rep.outbox.values()):
-            return
-        if not node.projected(rep).rekey_due:
+        projected = node.projected(rep)
+        if not projected.rekey_due:
             return
         try:
-            self.rotate(rep)
+            self.rotate(rep, projected)
         except ChainError as exc:  # e.g. the disk is full: the next tick tries again
             node.log.warning("%s: could not post the next chain key: %s", rep.local_id, exc)
 
-    def rotate(self, rep: Replica) -> list[str]:
+    def rotate(self, rep: Replica, projected: ChainState | None = None) -> list[str]:
         """Post the chain's next key epoch, sealed to every member."""
         node = self.node
-        members = {name: m.key for name, m in node.projected(rep).members.items()}
-        payload = {"kind": "chainkey", **self.next_key(rep, members)}
+        projected = projected or node.projected(rep)
+        members = {name: m.key for name, m in projected.members.items()}
+        payload = {"kind": "chainkey", **self.next_key(projected, members)}
         tx_ids = node.submit(rep.local_id, [payload])
         node.log.info(
             "%s: chain key epoch %d for %d member(s)", rep.local_id, payload["epoch"], len(members)

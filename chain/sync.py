@@ -96,7 +96,7 @@ class Syncer:
         self._ask(rep)
 
     def _ask(self, rep: Replica) -> None:
-        selector = f"{blocks_selector(rep.chain_id, rep.state.height + 1)};for={self.name}"
+        selector = blocks_selector(rep.chain_id, rep.state.height + 1, self.name)
         self.transport.query(
             selector, lambda replies: self._on_replies(rep, replies), timeout_ms=QUERY_TIMEOUT_MS
         )

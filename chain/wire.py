@@ -14,7 +14,7 @@ Key expressions (``<id>`` a chain id, ``<name>`` a daemon name):
     flotilla/v1/chain/<id>/tx              transactions
     flotilla/v1/chain/<id>/consensus       proposals and votes among the validators
     flotilla/v1/chain/<id>/block           committed blocks (with their certificate)
-    flotilla/v1/chain/<id>/blocks/<name>   catch-up by height: ?from=<h>;limit=<n>
+    flotilla/v1/chain/<id>/blocks/<name>   catch-up by height: ?from=<h>;limit=<n>;for=<asker>
     flotilla/v1/chain/<id>/status/<name>   a robot's signed status for the operators' page
 
 Everything on ``flotilla/v1/chain/<id>/...`` and every invitation travels sealed
@@ -62,8 +62,9 @@ def key_chain(chain_id: str, channel: str) -> str:
     return f"{PREFIX}/chain/{chain_id}/{channel}"
 
 
-def blocks_selector(chain_id: str, start: int, limit: int = CATCH_UP_BATCH) -> str:
-    return f"{key_chain(chain_id, 'blocks/*')}?from={start};limit={limit}"
+def blocks_selector(chain_id: str, start: int, asker: str, limit: int = CATCH_UP_BATCH) -> str:
+    """The catch-up query for blocks from ``start``, the replies sealed to ``asker``."""
+    return f"{key_chain(chain_id, 'blocks/*')}?from={start};limit={limit};for={asker}"
 
 
 def chain_of_key(key: str) -> str | None:

@@ -108,10 +108,10 @@ class Fleet:
         except (ChainError, InvalidSignature) as exc:
             node.reject("status", str(exc))
             return
-        member = rep.state.members.get(body["name"])
         if body["name"] != last_part(key):
             node.reject("status", f"status for {body['name']} on another robot's key {key}")
             return
+        member = rep.state.members.get(body["name"])
         if member is None or member.key != body["key"] or member.kind != KIND_ROBOT:
             node.reject("status", f"status for {body['name']}: not a robot of {rep.local_id}")
             return

@@ -89,7 +89,8 @@ def test_each_peer_publishes_only_on_its_own_keys(mesh: tuple[Cluster, Path]) ->
     uav1 = session_as("UAV1", certs, cluster)  # a named peer, captured
     tokens = []
     try:
-        time.sleep(1)  # both links up
+        eventually(lambda: all(list(s.info.peers_zid()) for s in (mallory, uav1)),
+                   timeout=TIMEOUT, what="both links up")  # fmt: skip
         mallory.put(tx, b"mallory's")
         mallory.put(f"{status}/mallory", b"mallory's")
         tokens.append(mallory.liveliness().declare_token("flotilla/v1/alive/USV1"))

@@ -41,6 +41,10 @@ class Eavesdropper:
         with self._lock:
             return list(self.samples)
 
+    def forget(self) -> None:
+        with self._lock:
+            self.samples.clear()
+
     def ask(self, selector: str) -> list[tuple[str, bytes]]:
         replies = self.session.get(selector, timeout=5)
         return [(str(r.ok.key_expr), r.ok.payload.to_bytes()) for r in replies if r.ok]
@@ -127,7 +131,7 @@ def test_a_removed_member_reads_nothing_after_its_removal(
     # what the removed robot holds, as whoever has its disk: and what the mesh carries now
     stolen = flooding.chain_keys("UAV2", chain_id)
     assert set(stolen) == {0} and detail("UAV2")["key_held"] == 0
-    eve.samples.clear()
+    eve.forget()
     for n in range(3):  # the chain goes on: the organisation's notes and a robot's
         json_of(org.post(f"/chains/{chain_id}/transactions",
                          json={"payload": {"kind": "note", "data": n}}))  # fmt: skip

@@ -109,15 +109,17 @@ def test_bad_messages_are_rejected_counted_and_harmless(flooding: Cluster, attac
     ]
     keys = flooding.chain_keys("UAV2", chain_id)
     assert keys
+
+    def send(key: str, data: bytes) -> None:  # every one counted below: none may be dropped
+        attacker.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
+
     for key, data in attacks:
-        attacker.put(key, data)  # the outsider's
+        send(key, data)  # the outsider's
         if "/chain/" in key:  # the insider's, sealed with the captured chain key
-            attacker.put(key, seal(keys, key, data, os.urandom(NONCE_BYTES)))
+            send(key, seal(keys, key, data, os.urandom(NONCE_BYTES)))
     # sealed, but not with the chain's key; and a sealed transaction moved to another channel
-    attacker.put(
-        tx_key, seal({0: os.urandom(32)}, tx_key, encode(forged.to_json()), os.urandom(24))
-    )
-    attacker.put(block_key, seal(keys, tx_key, encode(forged.to_json()), os.urandom(24)))
+    send(tx_key, seal({0: os.urandom(32)}, tx_key, encode(forged.to_json()), os.urandom(24)))
+    send(block_key, seal(keys, tx_key, encode(forged.to_json()), os.urandom(24)))
 
     def all_counted() -> bool:
         org, usv1 = metrics(flooding, "org"), metrics(flooding, "USV1")
