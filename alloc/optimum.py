@@ -1,4 +1,4 @@
-"""The optimum of SPEC §4 as a mixed-integer linear programme, solved by HiGHS (scipy).
+"""The optimum of SPEC §4 as a mixed-integer linear programme, solved by HiGHS (highspy).
 
 Variables
     w[r, u] ∈ {0, 1}   robot r takes unit u whole (an AT leaf, or a DS subtree)
@@ -16,17 +16,16 @@ so roles and capabilities are respected by construction. Units done entirely are
 variables: they stay with who did them, whether or not their root is completed. The
 answer is checked with the chain's own rules before it is returned.
 
-HiGHS runs single-threaded with a time limit; if it stops early its best incumbent is
-used, and if it has none the sequential greedy answer is.
+HiGHS runs with a time limit; if it stops early its best incumbent is used, and if it has
+none the sequential greedy answer is. highspy (and numpy under it, some 20 MB) is imported
+at the first solve, not with this module: most daemons never solve (``alloc.propose``).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
-
-import numpy as np
-from scipy.optimize import Bounds, LinearConstraint, milp
-from scipy.sparse import coo_array
+from typing import Any
 
 from alloc.greedy import solve_greedy
 from alloc.problem import Problem
@@ -41,27 +40,65 @@ class Solution:
 
 
 class _Rows:
-    """Sparse constraint rows, built one at a time."""
+    """Sparse constraint rows (compressed by row), built one at a time."""
 
     def __init__(self) -> None:
-        self.rows: list[int] = []
+        self.starts: list[int] = []
         self.cols: list[int] = []
         self.vals: list[float] = []
         self.lo: list[float] = []
         self.hi: list[float] = []
 
     def add(self, terms: list[tuple[int, float]], lo: float, hi: float) -> None:
-        row = len(self.lo)
+        self.starts.append(len(self.cols))
         for col, val in terms:
-            self.rows.append(row)
             self.cols.append(col)
             self.vals.append(val)
         self.lo.append(lo)
         self.hi.append(hi)
 
-    def constraint(self, n: int) -> LinearConstraint:
-        matrix = coo_array((self.vals, (self.rows, self.cols)), shape=(len(self.lo), n))
-        return LinearConstraint(matrix.tocsr(), np.array(self.lo), np.array(self.hi))
+
+def _milp(
+    cost: list[float],
+    lower: list[float],
+    upper: list[float],
+    n_int: int,
+    rows: _Rows,
+    time_limit: float,
+) -> tuple[list[float] | None, bool]:
+    """Maximise ``cost · x`` (the first ``n_int`` variables integer): HiGHS's best solution,
+    if it has one, and whether it is proven optimal."""
+    import highspy
+
+    lp = highspy.HighsLp()
+    lp.num_col_ = len(cost)
+    lp.num_row_ = len(rows.lo)
+    lp.sense_ = highspy.ObjSense.kMaximize
+    lp.col_cost_ = cost
+    lp.col_lower_ = lower
+    lp.col_upper_ = upper
+    lp.row_lower_ = rows.lo  # math.inf is HiGHS's infinity
+    lp.row_upper_ = rows.hi
+    kinds = highspy.HighsVarType
+    lp.integrality_ = [kinds.kInteger] * n_int + [kinds.kContinuous] * (len(cost) - n_int)
+    lp.a_matrix_.format_ = highspy.MatrixFormat.kRowwise
+    lp.a_matrix_.num_col_ = len(cost)
+    lp.a_matrix_.num_row_ = len(rows.lo)
+    lp.a_matrix_.start_ = [*rows.starts, len(rows.cols)]
+    lp.a_matrix_.index_ = rows.cols
+    lp.a_matrix_.value_ = rows.vals
+    h = highspy.Highs()  # type: ignore[no-untyped-call]
+    options: dict[str, Any] = {
+        "output_flag": False, "time_limit": time_limit, "mip_rel_gap": 0.0, "threads": 1,
+    }  # fmt: skip
+    for key, value in options.items():
+        h.setOptionValue(key, value)
+    h.passModel(lp)
+    h.run()
+    status = h.getModelStatus()
+    if h.getInfo().primal_solution_status != highspy.SolutionStatus.kSolutionStatusFeasible:
+        return None, False  # not even a feasible point
+    return list(h.getSolution().col_value), status == highspy.HighsModelStatus.kOptimal
 
 
 def solve_optimum(problem: Problem, *, time_limit: float = 30.0) -> Solution:
@@ -102,40 +139,32 @@ def solve_optimum(problem: Problem, *, time_limit: float = 30.0) -> Solution:
     for robot, cols in by_robot.items():
         capacity = problem.declarations[robot].max_tasks
         rows.add([(c, float(problem.open_size(units[columns[c][1]]))) for c in cols], 0, capacity)
+    inf = math.inf
     per_cn: dict[tuple[str, str], list[int]] = {}
     for (robot, cn, _child), gcol in group_col.items():
         per_cn.setdefault((robot, cn), []).append(gcol)
     for col, (robot, ui) in enumerate(columns):
         for cn, child in units[ui].groups:
-            rows.add([(col, 1.0), (group_col[(robot, cn, child)], -1.0)], -np.inf, 0.0)
+            rows.add([(col, 1.0), (group_col[(robot, cn, child)], -1.0)], -inf, 0.0)
     for gcols in per_cn.values():
-        rows.add([(g, 1.0) for g in gcols], -np.inf, 1.0)
+        rows.add([(g, 1.0) for g in gcols], -inf, 1.0)
 
-    lower = np.zeros(n_total)
-    upper = np.ones(n_total)
+    lower = [0.0] * n_total
+    upper = [1.0] * n_total
     pinned = problem.fixed.pinned
     for col, (robot, ui) in enumerate(columns):
         if any(pinned.get(leaf) == robot for leaf in units[ui].leaves):
             lower[col] = 1.0  # assigned work stays
-    cost = np.zeros(n_total)
-    cost[: len(columns)] = -np.array(values, dtype=float)
-    integrality = np.zeros(n_total)
-    integrality[:n] = 1
-    result = milp(
-        cost,
-        constraints=rows.constraint(n_total),
-        integrality=integrality,
-        bounds=Bounds(lower, upper),
-        options={"time_limit": time_limit, "mip_rel_gap": 0.0, "disp": False},
-    )
-    if result.x is None:
+    cost = [float(v) for v in values] + [0.0] * (n_total - len(columns))
+    x, optimal = _milp(cost, lower, upper, n, rows, time_limit)
+    if x is None:
         return _checked(problem, solve_greedy(problem), False)
     assignments = dict(finished)
     for col, (robot, ui) in enumerate(columns):
-        if result.x[col] > 0.5:
+        if x[col] > 0.5:
             for leaf in units[ui].leaves:
                 assignments[leaf] = robot
-    return _checked(problem, assignments, bool(result.status == 0))
+    return _checked(problem, assignments, optimal)
 
 
 def _checked(problem: Problem, assignments: dict[str, str], optimal: bool) -> Solution:

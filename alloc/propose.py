@@ -6,14 +6,24 @@
    rules (structure, all or nothing, roles via the declarations, capacity) and computes
    its value; it enters the chain only when it is worth more than the standing one. So a
    faulty or malicious proposer can make the allocation no worse, only better.
-3. A robot that cannot beat the standing allocation posts ``agree``; the allocation is
-   final when every robot has agreed on the latest change.
+3. A robot posts ``agree`` once it accepts the standing allocation; the allocation is final
+   when every robot has agreed on the latest change.
 
-Each robot solves the problem itself (``Solve`` effect, answered by ``Solved``: the shell
-runs the solver off the event loop, the simulator inline). So that the robots do not all
-send the same proposal, they take turns: robots are ranked by a hash of their name and the
-height of the last change, and a robot proposes only once every robot ranked before it has
-agreed (or when it is first). A better solution is therefore never lost, only delayed.
+Solving is what costs (a MILP), checking a proposal is linear (the rules do it on every
+peer), so not every robot solves. Once every robot not lost has declared (the problem has
+settled: solving earlier is wasted work), the declared robots are ranked by a hash of their
+name and the height at which the problem last changed (``get_rank``), and the first
+``SOLVERS`` of them solve it (``Solve`` effect, answered by ``Solved``: the shell runs the
+solver off the event loop, the simulator inline): the first proposes, the others audit. A
+solver proposes only once every solver ranked before it has agreed (so they do not all
+send the same proposal; a better solution is never lost, only delayed) and agrees when it
+cannot beat the standing allocation. Every other robot agrees as soon as a proposal made
+for the current problem stands, or once all the solvers have agreed (the standing one is
+still the best they know). The rank changes with the problem, so no robot is the solver
+for good; an allocation is short of the optimum only when all ``SOLVERS`` robots of its
+problem are faulty (or their solver stopped early). A first solver that stays silent holds
+up the proposal, and so ``final``, as any robot that never agrees holds up ``final``: until
+it is lost (a crashed one: within seconds, and the problem, so the rank, changes) or removed.
 
 Events in: ``Committed(state, in_flight)``, ``ProfileChanged(profile)``,
 ``Solved(key, assignments)``. Effects out: ``SubmitTxs(payloads)``, ``Solve(problem)``.
@@ -45,21 +55,33 @@ class Solved:
 
 Effect = SubmitTxs | Solve
 
+SOLVERS = 3  # robots that solve each problem: one proposes, the others audit
+
 
 def get_rank(state: ChainState) -> list[str]:
-    """The order in which declared robots may propose at the current change."""
+    """The declared robots not lost, in the order they solve and propose for the current
+    problem (the same order through the proposals made for it)."""
 
     def priority(name: str) -> str:
-        return hashlib.sha256(f"{name}|{state.last_change}".encode()).hexdigest()
+        return hashlib.sha256(f"{name}|{state.problem_height}".encode()).hexdigest()
 
     return sorted((r for r in state.active_robots() if r in state.declarations), key=priority)
 
 
+def get_solvers(state: ChainState) -> list[str]:
+    return get_rank(state)[:SOLVERS]
+
+
+def is_settled(state: ChainState) -> bool:
+    """Every robot not lost has declared: the problem is worth solving."""
+    return all(r in state.declarations for r in state.active_robots())
+
+
 def may_propose(state: ChainState, me: str) -> bool:
-    rank = get_rank(state)
-    if me not in rank:
+    solvers = get_solvers(state)
+    if me not in solvers:
         return False
-    return all(r in state.agreed for r in rank[: rank.index(me)])
+    return all(r in state.agreed for r in solvers[: solvers.index(me)])
 
 
 @dataclass(slots=True)
@@ -103,6 +125,16 @@ class Proposer:
                     }
                 ]
             )
+        if me in state.agreed or not is_settled(state):
+            return []
+        solvers = get_solvers(state)
+        if me not in solvers:
+            best = state.best
+            if (best is not None and best.height >= state.problem_height) or all(
+                r in state.agreed for r in solvers
+            ):
+                return self._submit([{"kind": "agree", "basis": state.last_change}])
+            return []  # the solvers have not spoken yet
         problem = Problem.from_state(state)
         if self.solution is None or self.solution[0] != problem.key:
             if self.solving == problem.key:
@@ -118,7 +150,5 @@ class Proposer:
         if value > standing:
             if may_propose(state, me):
                 return self._submit([{"kind": "propose", "assignments": assignments}])
-            return []  # a robot ranked earlier may still propose
-        if me not in state.agreed:
-            return self._submit([{"kind": "agree", "basis": state.last_change}])
-        return []
+            return []  # a solver ranked earlier may still propose
+        return self._submit([{"kind": "agree", "basis": state.last_change}])

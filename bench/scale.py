@@ -3,12 +3,12 @@ HTTP), a mixed 24-task mission (``bench.generators.reference``: AT, DS, CN, CM),
 ``final`` on every peer, for both strategies; beside the baseline of the same mission in
 ``flotilla simulate`` (the same mechanism and chain rules in memory, no network or disk).
 
-For each run: seconds from the mission's 202 to the last daemon seen ``final`` at the
-common head (daemons are polled in turn, so this is an upper bound within ~50 ms; inf:
-not final within ``FLOTILLA_BENCH_TIMEOUT`` seconds, default 300), the blocks and
-transactions the mission took, CPU seconds (orgd, and the mean and worst robot), peak RSS
-in MB (orgd, worst robot), read from ``/proc``, and how many times orgd lost sight of a
-robot meanwhile.
+For each run: seconds from posting the mission to the last daemon ``final``, at the same
+height on all (from the line each daemon logs when the status changes, so that watching
+costs the daemons nothing; inf: not final within ``FLOTILLA_BENCH_TIMEOUT`` seconds,
+default 300), the blocks and transactions the mission took, CPU seconds (orgd, and the
+mean and worst robot), peak RSS in MB (orgd, worst robot), read from ``/proc``, and how
+many times orgd lost sight of a robot meanwhile.
 
     python -m bench.scale                  # N = 5, 15, 25, 35; 2 runs each; both strategies
     python -m bench.scale --robots 5 15 --runs 1 --plot bench/out/scale.png --profile bench/out
@@ -20,6 +20,7 @@ import argparse
 import json
 import math
 import os
+import re
 import secrets
 import signal
 import statistics
@@ -28,6 +29,7 @@ import sys
 import tempfile
 import time
 from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -94,24 +96,37 @@ def pids(cluster: Cluster) -> dict[str, int]:
     return {n: d.proc.pid for n, d in cluster.daemons.items() if d.proc is not None}
 
 
-def wait_final(cluster: Cluster, chain_id: str, started: float) -> float:
-    """Seconds from ``started`` to the last daemon seen final at the common head."""
-    seen: dict[str, tuple[str, float]] = {}
+# What every daemon logs when a chain's allocation changes status (flotilla.percepts).
+STATUS_LINE = re.compile(
+    r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) \w+ \[[^]]*\] [\w.]+: \S+: "
+    r"allocation (\w+) at height (\d+)",
+    re.MULTILINE,
+)
+
+
+def last_status(log: str) -> tuple[str, int, float] | None:
+    """The last allocation status a daemon logged: (status, height, when, epoch seconds)."""
+    found = STATUS_LINE.findall(log)
+    if not found:
+        return None
+    stamp, status, height = found[-1]
+    when = datetime.strptime(stamp, "%Y-%m-%d %H:%M:%S,%f").timestamp()
+    return status, int(height), when
+
+
+def wait_final(cluster: Cluster, started: float) -> float:
+    """Seconds from ``started`` (epoch seconds) to the last daemon's ``final``, at one
+    height on all: read from the daemons' logs (the line each writes when the status
+    changes, to the millisecond), so watching costs the daemons nothing."""
     deadline = time.monotonic() + TIMEOUT
-    with httpx.Client(timeout=60) as http:
-        while time.monotonic() < deadline:
-            for name, daemon in cluster.daemons.items():
-                view = http.get(f"{daemon.url}/chains/{chain_id}/allocation").json()
-                if view.get("status") == "final":
-                    if seen.get(name, ("",))[0] != view["head_hash"]:
-                        seen[name] = (view["head_hash"], time.monotonic())
-                else:
-                    seen.pop(name, None)
-            heads = {h for h, _ in seen.values()}
-            if len(seen) == len(cluster.daemons) and len(heads) == 1:
-                return max(t for _, t in seen.values()) - started
-            time.sleep(0.02)
-    waiting = sorted(set(cluster.daemons) - set(seen))
+    waiting: list[str] = []
+    while time.monotonic() < deadline:
+        seen = {name: last_status(d.logs()) for name, d in cluster.daemons.items()}
+        final = {n: v for n, v in seen.items() if v is not None and v[0] == "final"}
+        waiting = sorted(set(seen) - set(final))
+        if not waiting and len({h for _, h, _ in final.values()}) == 1:
+            return max(t for _, _, t in final.values()) - started
+        time.sleep(0.1)
     raise TimeoutError(f"not final everywhere within {TIMEOUT} s: not yet {waiting[:10]}")
 
 
@@ -184,10 +199,10 @@ def measure(n: int, strategy: str, seed: int, base: Path, profile: Path | None =
         cpu0 = {name: cpu_seconds(pid) for name, pid in procs.items()}
         spies = profilers(cluster, ["org", names[0]], profile)
         lost_before = cluster.daemons["org"].logs().count("lost from sight")
-        posted = time.monotonic()
+        posted = time.time()
         json_of(org.post(f"/chains/{chain_id}/mission", json=mission))
         try:
-            seconds = wait_final(cluster, chain_id, posted)
+            seconds = wait_final(cluster, posted)
         except TimeoutError as exc:
             print(f"  {n} robots, {strategy}, seed {seed}: {exc}")
             seconds = math.inf
@@ -276,8 +291,18 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--runs", type=int, default=2)
     parser.add_argument("--plot", type=Path, default=None)
     parser.add_argument("--profile", type=Path, default=None, help="py-spy flame graphs here")
+    parser.add_argument(
+        "--lease", type=float, default=None,
+        help="the daemons' Zenoh link lease in seconds (zenoh.lease; default: theirs, 1)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
-    print(f"4. convergence: orgd + N robot daemons, {TASKS}-task mixed mission, post -> final")
+    if args.lease is not None:
+        os.environ["FLOTILLA_ZENOH_LEASE"] = str(args.lease)
+    lease = os.environ.get("FLOTILLA_ZENOH_LEASE", "1")
+    print(
+        f"4. convergence: orgd + N robot daemons, {TASKS}-task mixed mission, post -> final "
+        f"(Zenoh lease {lease} s)"
+    )
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
         for strategy in args.strategies:

@@ -3,8 +3,8 @@ validates, feeding it events and carrying out its effects.
 
 For each chain where this daemon is a validator of the next height, ``Replica.machine``
 is a ``chain.consensus.Height``. The engine feeds it:
-- ``TxsAvailable`` when the mempool has something for the next block (a few milliseconds
-  after the first transaction, so a burst shares one block);
+- ``TxsAvailable`` when the mempool has something for the next block (once a burst of
+  transactions is over, or ``MAX_BATCH_MS`` after it began: it shares one block);
 - ``Received`` for every proposal and vote of the current height that arrives on
   ``flotilla/v1/chain/<id>/consensus``; messages for later heights wait (bounded) while
   the daemon catches up, and a message for a height already decided is answered by
@@ -59,7 +59,8 @@ if TYPE_CHECKING:
     from chain.node import Node
     from chain.replica import Replica
 
-BATCH_WINDOW_MS = 5
+QUIET_MS = 5
+MAX_BATCH_MS = 40
 MAX_FUTURE_HEIGHTS = 10
 MAX_FUTURE_MESSAGES = 1000
 REANNOUNCE_EVERY_MS = 1000
@@ -112,18 +113,29 @@ class Engine:
             self.wake(rep)
 
     def wake(self, rep: Replica) -> None:
-        """The mempool has something: start the height soon (once per burst)."""
+        """The mempool has something: start the height once the burst it belongs to is
+        over (``QUIET_MS`` without a new transaction), or ``MAX_BATCH_MS`` after it
+        began, so that a fleet's answers to one block share the next (every block costs
+        every peer a verification) while a lone transaction waits only ``QUIET_MS``."""
+        now = self.node.clock.now_ms()
+        rep.last_arrival_ms = now
         machine = rep.machine
         if machine is None or machine.step != Step.WAITING or rep.waking:
             return
         rep.waking = True
+        began = now
 
         def go() -> None:
+            now = self.node.clock.now_ms()
+            wait = min(rep.last_arrival_ms + QUIET_MS, began + MAX_BATCH_MS) - now
+            if wait > 0:
+                self.node.later(wait, go)
+                return
             rep.waking = False
             if rep.machine is not None and rep.mempool.candidates(rep.state):
-                self.feed(rep, TxsAvailable(self.node.clock.now_ms()))
+                self.feed(rep, TxsAvailable(now))
 
-        self.node.later(BATCH_WINDOW_MS, go)
+        self.node.later(QUIET_MS, go)
 
     def tick(self, rep: Replica) -> None:
         machine = rep.machine
@@ -135,6 +147,13 @@ class Engine:
     def on_message(self, rep: Replica, message: Message) -> None:
         signer = message.proposer if isinstance(message, Proposal) else message.validator
         if message.chain_id != rep.chain_id:
+            return
+        state = rep.state
+        pending = state.pending_validators
+        if self.signer.name not in (*state.validators, *(pending[1] if pending else ())):
+            # Not ours to vote on: a member that only follows learns blocks from their
+            # announcements (and catches up when one shows a gap), never from the votes.
+            self.node.metrics["ignored-consensus"] += 1
             return
         if signer == self.signer.name:
             # Our own, back from the network (the machine has it already), or a forgery.

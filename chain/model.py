@@ -10,12 +10,12 @@ bid book. Its mappings are never mutated once built; ``chain.rules`` builds new 
 from __future__ import annotations
 
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any, NewType
 
-from chain.encoding import TAG_TX, JsonValue, hash_value, sign_input
+from chain.encoding import TAG_TX, JsonValue, encode, hash_value, sha256_hex, sign_input
 from chain.exceptions import EncodingError
 
 ChainId = NewType("ChainId", str)
@@ -557,7 +557,36 @@ class ChainState:
 
     @property
     def state_root(self) -> str:
-        return hash_value(self.to_json())
+        """``hash_value(self.to_json())``, computed field by field: RFC 8785 is
+        compositional (an object is its members' encodings, keys sorted), so the large
+        fields that rarely change (members, tasks, declarations) are encoded once and
+        reused while they stay the same objects (``_FIELD_MEMO``)."""
+        fields = self.to_json()
+        parts = []
+        for key in sorted(fields):
+            memo = _MEMO_KEYS.get(key)
+            enc = encode(fields[key]) if memo is None else _memo_encode(key, memo(self), fields)
+            parts.append(b'"' + key.encode() + b'":' + enc)
+        return sha256_hex(b"{" + b",".join(parts) + b"}")
+
+
+# The last encoding of each large field, with what it was made from: states follow one
+# another, so nearly every block reuses it. A pure cache: the same value either way.
+_MEMO_KEYS: dict[str, Callable[[ChainState], tuple[object, ...]]] = {
+    "members": lambda s: tuple(s.members.values()),
+    "tasks": lambda s: tuple(s.tasks.values()),
+    "declarations": lambda s: tuple(sorted(s.declarations.items())),
+}
+_FIELD_MEMO: dict[str, tuple[tuple[object, ...], bytes]] = {}
+
+
+def _memo_encode(key: str, made_of: tuple[object, ...], fields: dict[str, JsonValue]) -> bytes:
+    cached = _FIELD_MEMO.get(key)
+    if cached is not None and cached[0] == made_of:  # `is` first: shared objects are cheap
+        return cached[1]
+    enc = encode(fields[key])
+    _FIELD_MEMO[key] = (made_of, enc)
+    return enc
 
 
 def _by_name(member: Member) -> str:

@@ -769,8 +769,11 @@ class Node:
         self.peers_alive.add(peer)
         for watch in list(self.peer_watchers):
             watch(peer, True)
-        # A peer came (back): it may hold blocks or invitations we missed.
+        # A peer came (back): a validator may hold blocks we missed (what a follower holds,
+        # it had from the validators too: the periodic catch-up covers the rest, and a
+        # fleet of robots coming up does not make every daemon ask every other).
         for rep in list(self.replicas.values()):
-            self.sync(rep)
+            if peer in rep.state.validators or peer in rep.state.last_validators:
+                self.sync(rep)
         if self.kind == KIND_ROBOT:
             self.invitations.pull()

@@ -40,6 +40,7 @@ class Replica:
     future: dict[int, list[Message]] = field(default_factory=dict)
     announced: dict[int, int] = field(default_factory=dict)
     waking: bool = False
+    last_arrival_ms: int = 0  # when the mempool last took a transaction
     reported: set[tuple[str, int]] = field(default_factory=set)  # equivocations reported
     keys: dict[int, bytes] = field(default_factory=dict)  # chain key by epoch (chain.privacy)
     caught_up: bool = False  # a catch-up round ended since this daemon started or joined

@@ -3,11 +3,14 @@
 Every daemon serves the blocks it holds on ``flotilla/v1/chain/<id>/blocks/<name>``
 (``?from=<h>;limit=<n>;for=<member>``, at most ``CATCH_UP_BATCH`` a reply), each block
 sealed to the member who asks (``chain.privacy``): to anyone else, nothing. A daemon
-behind asks all of them at once for the blocks after its head, adopts what extends its
-chain (each block is verified with its commit certificate before it is stored, by
-``adopt``), and asks again while it makes progress. It does so when it joins, when a
-message shows it is behind, when a peer appears, and every few seconds; one round runs at
-a time per chain, and whoever asked while it ran is told when it ends.
+behind asks the chain's validators (they hold every block; one honest answer is enough,
+since each block carries its certificate) for the blocks after its head, and everyone
+at once only when no validator answered, adopts what extends its chain (each block is
+verified with its commit certificate before it is stored, by ``adopt``), and asks again
+while it makes progress. It does so when it joins, when a message shows it is behind,
+when a validator appears, and every few seconds; one round runs at a time per chain, and
+whoever asked while it ran is told when it ends. Asking the validators first keeps a
+fleet's catch-up linear in its size: N followers asking N peers each would cost N².
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ if TYPE_CHECKING:
     from chain.replica import Replica
 
 QUERY_TIMEOUT_MS = 3000
+NOTHING_NEWER = b""  # the answer of a daemon that holds no block from the height asked
 
 Adopt = Callable[["Replica", CommittedBlock], bool]
 Reject = Callable[[str, str], None]
@@ -80,6 +84,8 @@ class Syncer:
             return []
         reply_key = key_chain(rep.chain_id, f"blocks/{self.name}")
         rows = self.store.blocks(rep.local_id, start, limit)
+        if not rows:  # "nothing after that here": an answer, unlike silence
+            return [(reply_key, NOTHING_NEWER)]
         return [(reply_key, self.boxes.seal_to(member.key, row)) for row in rows]
 
     def sync(self, rep: Replica, done: Done | None = None) -> None:
@@ -96,6 +102,28 @@ class Syncer:
         self._ask(rep)
 
     def _ask(self, rep: Replica) -> None:
+        state = rep.state
+        sources = sorted({*state.validators, *state.last_validators} - {self.name})
+        if not sources:
+            self._ask_everyone(rep)
+            return
+        got: list[tuple[str, bytes]] = []
+        waiting = [len(sources)]
+
+        def collect(replies: list[tuple[str, bytes]]) -> None:
+            got.extend(replies)
+            waiting[0] -= 1
+            if waiting[0] == 0:
+                if got:  # (an answer with nothing after our head included)
+                    self._on_replies(rep, got)
+                else:  # no validator answered: whoever holds the blocks may
+                    self._ask_everyone(rep)
+
+        for source in sources:
+            selector = blocks_selector(rep.chain_id, state.height + 1, self.name, source=source)
+            self.transport.query(selector, collect, timeout_ms=QUERY_TIMEOUT_MS)
+
+    def _ask_everyone(self, rep: Replica) -> None:
         selector = blocks_selector(rep.chain_id, rep.state.height + 1, self.name)
         self.transport.query(
             selector, lambda replies: self._on_replies(rep, replies), timeout_ms=QUERY_TIMEOUT_MS
@@ -107,6 +135,8 @@ class Syncer:
             return
         by_height: dict[int, list[CommittedBlock]] = {}
         for _key, data in replies:
+            if data == NOTHING_NEWER:
+                continue
             try:
                 plain = self.boxes.open(data, max_size=MAX_BLOCK_BYTES)
                 cblock = decode_message(Kind.BLOCK, plain)

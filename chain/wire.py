@@ -62,9 +62,12 @@ def key_chain(chain_id: str, channel: str) -> str:
     return f"{PREFIX}/chain/{chain_id}/{channel}"
 
 
-def blocks_selector(chain_id: str, start: int, asker: str, limit: int = CATCH_UP_BATCH) -> str:
-    """The catch-up query for blocks from ``start``, the replies sealed to ``asker``."""
-    return f"{key_chain(chain_id, 'blocks/*')}?from={start};limit={limit};for={asker}"
+def blocks_selector(
+    chain_id: str, start: int, asker: str, limit: int = CATCH_UP_BATCH, *, source: str = "*"
+) -> str:
+    """The catch-up query for blocks from ``start``, the replies sealed to ``asker``, to
+    the daemon named ``source`` (``*``: to every one)."""
+    return f"{key_chain(chain_id, f'blocks/{source}')}?from={start};limit={limit};for={asker}"
 
 
 def chain_of_key(key: str) -> str | None:

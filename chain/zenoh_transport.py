@@ -85,6 +85,7 @@ def make_config(
     tls: dict[str, Any] | None = None,
     tls_only: bool = False,
     peers: list[str] | None = None,
+    lease_ms: int = 1000,
 ) -> Any:
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps("peer"))
@@ -92,8 +93,8 @@ def make_config(
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
     conf.insert_json5("scouting/delay", json.dumps(0))
-    # Detect a frozen peer within about a second instead of ten.
-    conf.insert_json5("transport/link/tx/lease", json.dumps(1000))
+    # Detect a frozen peer within about 3/4 of the lease (Zenoh's default is ten seconds).
+    conf.insert_json5("transport/link/tx/lease", json.dumps(lease_ms))
     # Try a lost connect endpoint again at least every second (the default backs off to
     # four): a restarted organisation hears from its robots within a second or two.
     retry = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
@@ -117,10 +118,12 @@ class ZenohTransport:
         tls: dict[str, Any] | None = None,
         tls_only: bool = False,
         peers: list[str] | None = None,
+        lease_ms: int = 1000,
     ) -> None:
         self._config = make_config(
-            listen, connect, multicast=multicast, tls=tls, tls_only=tls_only, peers=peers
-        )
+            listen, connect, multicast=multicast, tls=tls, tls_only=tls_only, peers=peers,
+            lease_ms=lease_ms,
+        )  # fmt: skip
         self._session: Any = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._declared: list[Any] = []

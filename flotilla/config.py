@@ -3,7 +3,8 @@
 Every key can be set three ways; later ones win:
     file   ``--config PATH`` (TOML)
     env    ``FLOTILLA_<KEY>`` (``FLOTILLA_MAX_TASKS=2``; lists comma-separated;
-           ``FLOTILLA_ZENOH_LISTEN``, ``FLOTILLA_ZENOH_CONNECT``, ``FLOTILLA_ZENOH_REQUIRE_TLS``)
+           ``FLOTILLA_ZENOH_LISTEN``, ``FLOTILLA_ZENOH_CONNECT``, ``FLOTILLA_ZENOH_REQUIRE_TLS``,
+           ``FLOTILLA_ZENOH_PEERS``, ``FLOTILLA_ZENOH_LEASE``)
     flag   ``--max-tasks 2`` (see ``orgd --help``, ``robotd --help``)
 A bad value is a ``ConfigError`` naming the key and the reason; nothing starts.
 """
@@ -62,6 +63,11 @@ class ZenohConfig(BaseModel):
     # The daemons (certificate common names) let onto the mesh, each publishing only on its
     # own keys (Zenoh access control, chain.zenoh_transport.access_control); needs mutual TLS.
     peers: list[str] = Field(default_factory=list)
+    # Seconds a link may stay silent before Zenoh closes it (a frozen or cut-off peer is
+    # seen gone after about 3/4 of it). Keep-alives cost every pair of daemons on the mesh:
+    # at 36 daemons on two cores a one-second lease costs some 0.8 of a core, five seconds
+    # 0.2 (bench.scale); raise it for large fleets.
+    lease: float = Field(default=1.0, ge=0.5, le=600)
 
     @model_validator(mode="after")
     def _tls_only(self) -> ZenohConfig:
@@ -210,8 +216,9 @@ def _from_env(env: Mapping[str, str], cls: type[DaemonConfig]) -> dict[str, Any]
         value = env.get(f"FLOTILLA_ZENOH_{key.upper()}")
         if value is not None:
             zenoh[key] = [v.strip() for v in value.split(",") if v.strip()]
-    if env.get("FLOTILLA_ZENOH_REQUIRE_TLS") is not None:
-        zenoh["require_tls"] = env["FLOTILLA_ZENOH_REQUIRE_TLS"]
+    for key in ("require_tls", "lease"):
+        if env.get(f"FLOTILLA_ZENOH_{key.upper()}") is not None:
+            zenoh[key] = env[f"FLOTILLA_ZENOH_{key.upper()}"]
     if zenoh:
         out["zenoh"] = zenoh
     return out

@@ -155,6 +155,7 @@ def create_app(
             tls=tls,
             tls_only=config.zenoh.require_tls,
             peers=config.zenoh.peers,
+            lease_ms=round(config.zenoh.lease * 1000),
         )
         await transport.open()
         tasks: TaskSet | None = None

@@ -5,7 +5,9 @@ perceived chain to the listeners' queues (the SSE streams of ``GET /chains/{id}/
 A listener that falls 1000 events behind is told it lagged (and the height to resume
 from) and dropped, never waited for; what it was given before has no gap.
 ``past`` rebuilds the percepts of stored blocks, so a client that resumes from a height
-misses nothing. ``History`` keeps how each chain's allocation changed, block by block.
+misses nothing. ``History`` keeps how each chain's allocation changed, block by block, and
+logs each change of its status as it happens ("bcTaskAlloc1: allocation final at height
+12, value 13").
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from collections import Counter
 from typing import Any
 
 from alloc.allocation import compute_allocation
+from chain.encoding import from_milli
 from chain.model import CommittedBlock
 from chain.node import Node
 from chain.replica import Replica
@@ -104,12 +107,18 @@ class History:
 
     def __init__(self, node: Node) -> None:
         self.entries: dict[str, list[dict[str, Any]]] = {}
+        self.log = node.log
         node.observers.append(self.on_block)
 
     def on_block(self, rep: Replica, cblock: CommittedBlock, live: bool) -> None:
         a = compute_allocation(rep.state)
         entries = self.entries.setdefault(rep.local_id, [])
         last = entries[-1] if entries else None
+        if live and (last["status"] if last else "idle") != a.status:
+            self.log.info(
+                "%s: allocation %s at height %d, value %s",
+                rep.local_id, a.status, a.height, from_milli(a.value_milli),
+            )  # fmt: skip
         if last is None or (last["status"], last["assignments"]) != (a.status, a.assignments):
             entries.append(
                 {

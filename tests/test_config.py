@@ -35,6 +35,9 @@ def test_env_then_flags_override_the_file() -> None:
     assert config.port == 9999
     flagged = load_config(RobotConfig, EXAMPLES / "UAV1.toml", env=env, overrides={"max_tasks": 1})
     assert flagged.max_tasks == 1
+    assert flagged.zenoh.lease == 1.0  # Zenoh's link lease, in seconds
+    slow = load_config(RobotConfig, EXAMPLES / "UAV1.toml", env={"FLOTILLA_ZENOH_LEASE": "5"})
+    assert slow.zenoh.lease == 5.0
 
 
 @pytest.mark.parametrize(
@@ -45,6 +48,7 @@ def test_env_then_flags_override_the_file() -> None:
         ('name = "r"\ndata_dir = "d"\napi = "nohost"', "host:port"),
         ('name = "r"\ndata_dir = "d"\nunknown_key = 1', "unknown_key"),
         ('name = "r"\ndata_dir = "d"\n[zenoh]\nlisten = ["127.0.0.1:7447"]', "Zenoh endpoint"),
+        ('name = "r"\ndata_dir = "d"\n[zenoh]\nlease = 0.1', "lease"),
         ('name = "r"\ndata_dir = "d"\norganisations = ["xyz"]', "public key"),
         ('name = "r"\ndata_dir = "d"\nposition = [1, "a"]', "position"),
         ('name = "r"\nthis is not toml', "config file"),

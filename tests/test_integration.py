@@ -63,6 +63,9 @@ def test_case_study_is_final_and_identical_on_all_four_peers(flooding: Cluster) 
     for _, sender, payload in txs:
         if payload["kind"] in ("bid", "withdraw"):
             assert payload["robot"] == sender
+    height = views["org"]["height"]
+    for name, daemon in flooding.daemons.items():  # each says when it saw the change
+        assert f"allocation final at height {height}, value" in daemon.logs(), name
 
 
 def test_restart_after_kill_9_reloads_and_catches_up(flooding: Cluster) -> None:

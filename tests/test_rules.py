@@ -342,3 +342,35 @@ def test_a_genesis_with_robot_validators_makes_them_members() -> None:
     assert state.last_validators == ("org",)  # the creator alone signs the genesis
     with pytest.raises(InvalidTransaction, match="UAV2 is not a member"):
         make_genesis(ORG, "c", created_ms=5, nonce="ab", validators=("org", "UAV2"), members=robots)
+
+
+@pytest.mark.parametrize("strategy", ["propose", "market"])
+def test_the_state_root_is_the_hash_of_the_whole_state_at_every_step(strategy: str) -> None:
+    """The root is computed field by field, large fields reused while unchanged: at every
+    state of a run it is still the hash of the state's one canonical encoding, also when
+    a field changes to equal objects or back to a value seen before."""
+    from dataclasses import replace as copy_of
+
+    from alloc.simulation import Simulation
+    from bench.generators import reference
+    from chain.encoding import hash_value
+    from flotilla.instances import parse_instance
+
+    instance = reference(8, 5, 3)
+    _, profiles = parse_instance(instance)
+    sim = Simulation({k: instance[k] for k in ("regions", "roles", "tasks")}, profiles, strategy)
+    seen = []
+    while sim.step():
+        state = sim.log.state
+        assert state.state_root == hash_value(state.to_json())
+        seen.append(state)
+    assert len(seen) > 2
+    for state in (seen[0], seen[-1], seen[1]):  # back to earlier states: the cache moves on
+        assert state.state_root == hash_value(state.to_json())
+    state = seen[-1]
+    equal = {n: copy_of(m) for n, m in state.members.items()}  # equal, not the same objects
+    assert copy_of(state, members=equal).state_root == state.state_root
+    robot = state.robots()[0]
+    other = copy_of(state.members[robot], capabilities=("swim",))
+    changed = copy_of(state, members={**state.members, robot: other})
+    assert changed.state_root == hash_value(changed.to_json()) != state.state_root

@@ -1,0 +1,171 @@
+"""What keeps a large fleet's cost near linear, checked on the real nodes in the simulator:
+catch-up asks the validators (everyone only when none answers), a burst of transactions
+shares a block, followers ignore the votes, and of the robots only a few solve."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from alloc.market import Committed
+from alloc.propose import SOLVERS, Proposer, Solve, get_solvers
+from alloc.simulation import Simulation
+from bench.generators import reference
+from chain.engine import MAX_BATCH_MS, QUIET_MS
+from chain.memory import MemoryNetwork
+from chain.model import KIND_ROBOT, Member
+from chain.node import Node
+from flotilla.chaos import World, make_config
+from flotilla.instances import parse_instance
+
+ROBOTS = ("USV1", "UAV1", "UAV2")
+
+
+def started(validators: tuple[str, ...] = ("org",)) -> tuple[World, str]:
+    """The simulator's daemons, no faults, a chain of org and three robots."""
+    world = World(make_config(5, faults=False, validators=validators))
+    for peer in world.peers.values():
+        world.start(peer)
+    world.scheduler.run_until(200)
+    org = node_of(world, "org")
+    robots = [Member(n, world.peers[n].signer.public_key, KIND_ROBOT) for n in ROBOTS]
+    rep = org.create_chain(
+        "c", list(validators), "propose", [m for m in robots if m.name in validators]
+    )
+    org.share(rep.local_id, [m for m in robots if m.name not in validators])
+    world.scheduler.run_until(world.scheduler.now + 3000)
+    for name in ROBOTS:
+        assert rep.chain_id in node_of(world, name).replicas, name
+    return world, rep.chain_id
+
+
+def node_of(world: World, name: str) -> Node:
+    node = world.peers[name].node
+    assert node is not None
+    return node
+
+
+def queries(world: World) -> list[tuple[str, str]]:
+    """(asker, selector) of every query from here on."""
+    asked: list[tuple[str, str]] = []
+    query = MemoryNetwork.query
+    net = world.net
+
+    def spy(src: Any, selector: str, on_replies: Callable[..., None], timeout_ms: int) -> None:
+        asked.append((src.name, selector))
+        query(net, src, selector, on_replies, timeout_ms)
+
+    net.query = spy  # type: ignore[method-assign]
+    return asked
+
+
+def test_a_follower_catches_up_from_the_validators_and_from_anyone_when_none_answers() -> None:
+    world, chain_id = started()
+    usv1 = world.peers["USV1"]
+    world.crash(usv1)
+    org = node_of(world, "org")
+    for i in range(3):
+        org.submit(chain_id, [{"kind": "note", "data": f"while USV1 is down {i}"}])
+        world.scheduler.run_until(world.scheduler.now + 200)
+    head = org.replicas[chain_id].state.height
+    asked = queries(world)
+    world.start(usv1)
+    world.scheduler.run_until(world.scheduler.now + 2000)
+    assert node_of(world, "USV1").replicas[chain_id].state.height == head
+    catch_up = [s for who, s in asked if who == "USV1" and "/blocks/" in s]
+    assert catch_up and all(f"chain/{chain_id}/blocks/org?" in s for s in catch_up), catch_up
+
+    # Now the only validator is gone too: USV1 asks it, hears nothing, and asks everyone.
+    world.crash(usv1)
+    world.scheduler.run_until(world.scheduler.now + 100)
+    org.submit(chain_id, [{"kind": "note", "data": "the last one"}])
+    world.scheduler.run_until(world.scheduler.now + 500)
+    head = org.replicas[chain_id].state.height
+    assert node_of(world, "UAV1").replicas[chain_id].state.height == head
+    world.crash(world.peers["org"])
+    asked.clear()
+    world.start(usv1)
+    world.scheduler.run_until(world.scheduler.now + 8000)
+    assert node_of(world, "USV1").replicas[chain_id].state.height == head
+    mine = [s for who, s in asked if who == "USV1" and "/blocks/" in s]
+    assert any(f"chain/{chain_id}/blocks/org?" in s for s in mine)
+    assert any(f"chain/{chain_id}/blocks/*?" in s for s in mine)
+
+
+def test_a_burst_shares_a_block_and_a_lone_transaction_waits_only_the_quiet_time() -> None:
+    world, chain_id = started()
+    org = node_of(world, "org")
+    rep = org.replicas[chain_id]
+    world.scheduler.run_until(world.scheduler.now + 1000)
+    start = rep.state.height
+    for i in range(10):  # one every 3 ms for 30 ms: one burst
+        org.submit(chain_id, [{"kind": "note", "data": f"burst {i}"}])
+        world.scheduler.run_until(world.scheduler.now + 3)
+    world.scheduler.run_until(world.scheduler.now + 500)
+    assert rep.state.height == start + 1
+    assert rep.state.tx_count >= 10
+    for i in range(40):  # one every 3 ms for 120 ms: cut every MAX_BATCH_MS
+        org.submit(chain_id, [{"kind": "note", "data": f"stream {i}"}])
+        world.scheduler.run_until(world.scheduler.now + 3)
+    world.scheduler.run_until(world.scheduler.now + 500)
+    blocks = rep.state.height - start - 1
+    assert 120 // MAX_BATCH_MS <= blocks <= 120 // MAX_BATCH_MS + 2, blocks
+    sent = world.scheduler.now
+    org.submit(chain_id, [{"kind": "note", "data": "alone"}])
+    height = rep.state.height
+    while rep.state.height == height:
+        world.scheduler.run_until(world.scheduler.now + 1)
+    assert world.scheduler.now - sent <= QUIET_MS + 2
+
+
+def test_followers_ignore_the_votes_and_validators_do_not() -> None:
+    world, chain_id = started(validators=("org", "USV1", "UAV1", "UAV2"))
+    world.scheduler.run_until(world.scheduler.now + 500)
+    org = node_of(world, "org")
+    assert set(ROBOTS) <= set(org.replicas[chain_id].state.validators)  # every robot votes
+    before = {n: node_of(world, n).metrics["ignored-consensus"] for n in ROBOTS}
+    org.submit(chain_id, [{"kind": "note", "data": "voted on by all four"}])
+    world.scheduler.run_until(world.scheduler.now + 1000)
+    assert {n: node_of(world, n).metrics["ignored-consensus"] for n in ROBOTS} == before
+
+    world, chain_id = started()
+    world.scheduler.run_until(world.scheduler.now + 500)
+    org = node_of(world, "org")
+    before = {n: node_of(world, n).metrics["ignored-consensus"] for n in ROBOTS}
+    org.submit(chain_id, [{"kind": "note", "data": "org alone votes"}])
+    world.scheduler.run_until(world.scheduler.now + 1000)
+    for name in ROBOTS:
+        node = node_of(world, name)
+        assert node.metrics["ignored-consensus"] > before[name], name
+        assert node.replicas[chain_id].state.height == org.replicas[chain_id].state.height
+
+
+def test_only_the_solvers_solve_and_the_others_agree_to_their_proposal() -> None:
+    instance = reference(12, 10, 1)
+    mission = {k: instance[k] for k in ("regions", "roles", "tasks")}
+    _, profiles = parse_instance(instance)
+    sim = Simulation(mission, profiles, "propose")
+    assert sim.step()  # every robot declares
+    state = sim.log.state
+    solvers = get_solvers(state)
+    assert len(solvers) == SOLVERS
+    agents = {p.name: Proposer(p) for p in profiles}
+    solving = set()
+    for name, agent in agents.items():
+        effects = agent.on_event(Committed(state))
+        if any(isinstance(e, Solve) for e in effects):
+            solving.add(name)
+        else:
+            assert effects == [], name  # nothing to agree to yet
+    assert solving == set(solvers)
+    sim.run()
+    result = sim.result()
+    assert result.status == "final"
+    proposers = {
+        tx.sender for b in sim.log.blocks for tx in b.block.txs if tx.payload["kind"] == "propose"
+    }
+    assert proposers <= set(solvers)
+    agreements = [
+        tx.sender for b in sim.log.blocks for tx in b.block.txs if tx.payload["kind"] == "agree"
+    ]
+    assert sorted(agreements) == sorted(p.name for p in profiles)  # each once
