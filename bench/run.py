@@ -23,7 +23,7 @@ from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 
-from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+from nacl.signing import VerifyKey
 
 from alloc.case_study import CASE_STUDY_MISSION, CASE_STUDY_PROFILES, case_study_log
 from alloc.simulation import Simulation
@@ -119,9 +119,9 @@ def bench_sealing(repeat: int) -> None:
     def per(fn: Callable[[], object]) -> float:
         return timed(lambda: [fn() for _ in range(1000)], repeat) / 1000 * 1e6
 
-    public = Ed25519PublicKey.from_public_bytes(bytes.fromhex(signer.public_key))
+    public = VerifyKey(bytes.fromhex(signer.public_key))
     signature, message = bytes.fromhex(tx.signature), tx.sign_input()
-    base = per(lambda: public.verify(signature, message))  # not chain.crypto's: it caches
+    base = per(lambda: public.verify(message, signature))  # not chain.crypto's: it caches
     rows = [
         ("Ed25519 verify of a transaction (baseline)", base),
         (f"seal a transaction ({len(data)} B)", per(lambda: seal(keys, aad, data, bytes(24)))),

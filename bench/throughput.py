@@ -1,8 +1,8 @@
 """Chain throughput: committed transactions per second, against the limit of verifying
 their signatures.
 
-1. Baseline: raw Ed25519 verifications per second on this machine (``cryptography``, no
-   cache): no chain can commit signed transactions faster on one core.
+1. Baseline: raw Ed25519 verifications per second on this machine (libsodium, as
+   ``chain.crypto``, no cache): no chain can commit signed transactions faster on one core.
 2. The library: ``apply_block`` of blocks of notes from four senders (signatures, rules,
    state root), as every peer verifies each block.
 3. Through the API: notes posted in batches to orgd and to a robot of the case study's
@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 import httpx
-from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+from nacl.signing import VerifyKey
 
 from alloc.case_study import case_study_log
 from chain.crypto import _verifies
@@ -34,11 +34,11 @@ from flotilla.cluster import eventually, flooding_cluster, json_of
 def verifications_per_s(n: int = 3000) -> float:
     signer = actor("USV1")
     txs = [sign_tx(signer, "c-1", i + 1, {"kind": "note", "data": i}) for i in range(n)]
-    public = Ed25519PublicKey.from_public_bytes(bytes.fromhex(signer.public_key))
+    public = VerifyKey(bytes.fromhex(signer.public_key))
     items = [(bytes.fromhex(tx.signature), tx.sign_input()) for tx in txs]
     started = time.perf_counter()
     for signature, message in items:
-        public.verify(signature, message)
+        public.verify(message, signature)
     return n / (time.perf_counter() - started)
 
 

@@ -298,7 +298,8 @@ def _deliver(
     def run() -> None:
         if not dst.closed:
             for handler in handlers:
-                handler(key, data)
+                if any(h is handler for _, h in dst.subscriptions):  # (not undeclared since)
+                    handler(key, data)
 
     return run
 
@@ -311,6 +312,16 @@ def _live(
             handler(token, alive)
 
     return run
+
+
+@dataclass(eq=False)
+class _Subscribed:
+    subscriptions: list[tuple[str, SampleHandler]]
+    entry: tuple[str, SampleHandler]
+
+    def undeclare(self) -> None:
+        if self.entry in self.subscriptions:
+            self.subscriptions.remove(self.entry)
 
 
 class MemoryTransport:
@@ -333,8 +344,10 @@ class MemoryTransport:
         if not self.closed:
             self.network.publish(self, key, data, only)
 
-    def subscribe(self, key_expr: str, handler: SampleHandler) -> None:
-        self.subscriptions.append((key_expr, handler))
+    def subscribe(self, key_expr: str, handler: SampleHandler) -> _Subscribed:
+        entry = (key_expr, handler)
+        self.subscriptions.append(entry)
+        return _Subscribed(self.subscriptions, entry)
 
     def serve(self, key_expr: str, handler: QueryHandler) -> None:
         self.queryables.append((key_expr, handler))

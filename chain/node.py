@@ -65,7 +65,7 @@ from chain.rules import (
 from chain.store import BlockStore
 from chain.sync import Done, Syncer
 from chain.throttle import ThrottledLog
-from chain.transport import Transport
+from chain.transport import Subscription, Transport
 from chain.votes import Evidence
 from chain.wal import VoteLog
 from chain.wire import (
@@ -159,6 +159,7 @@ class Node:
         self.enrolments = Enrolments(self)
         self._timers: set[Timer] = set()
         self._running = False
+        self._voting: dict[str, list[Subscription]] = {}  # chain id -> its tx and votes
         self._last_catch_up = 0
 
     # --- lifecycle ---------------------------------------------------------------------
@@ -203,9 +204,7 @@ class Node:
     def start(self) -> None:
         """Declare the node on the network and start its periodic work."""
         t = self.transport
-        t.subscribe(key_chain("*", "tx"), self.guard(self._on_tx_message))
         t.subscribe(key_chain("*", "block"), self.guard(self._on_block_message))
-        t.subscribe(key_chain("*", "consensus"), self.guard(self._on_consensus_message))
         t.serve(key_chain("*", f"blocks/{self.name}"), self.guard(self.syncer.serve))
         self._running = True
         self.watch.start()
@@ -219,13 +218,43 @@ class Node:
                 # keys are in the chain): a key, delivered to its robots by invitation
                 self.sealing.first_key(rep)
                 self.invitations.push(rep, rep.state.robots())
-            self.engine.start_height(rep)
+            self._start_height(rep)
             self.sync(rep)
         self.invitations.start()
         self.enrolments.start()
 
+    def _start_height(self, rep: Replica) -> None:
+        """The head moved (or the chain was loaded, created or joined): listen for the
+        chain's transactions and votes while this node validates it, and only then (a
+        follower learns the blocks from their announcements: every transaction sent to
+        every daemon would cost a fleet N² deliveries), then start the next height."""
+        self._listen(rep)
+        self.engine.start_height(rep)
+
+    def _listen(self, rep: Replica) -> None:
+        state, chain_id = rep.state, rep.chain_id
+        pending = state.pending_validators
+        voting = self.name in (*state.validators, *(pending[1] if pending else ()))
+        listening = self._voting.get(chain_id)
+        if voting and self._running and not rep.private and listening is None:
+            t = self.transport
+            self._voting[chain_id] = [
+                t.subscribe(key_chain(chain_id, "tx"), self.guard(self._on_tx_message)),
+                t.subscribe(
+                    key_chain(chain_id, "consensus"), self.guard(self._on_consensus_message)
+                ),
+            ]
+        elif not voting and listening is not None and not rep.private:
+            self._unlisten(chain_id)
+
+    def _unlisten(self, chain_id: str) -> None:
+        for subscription in self._voting.pop(chain_id, []):
+            subscription.undeclare()
+
     def stop(self) -> None:
         self._running = False
+        for chain_id in list(self._voting):
+            self._unlisten(chain_id)
         for timer in list(self._timers):
             timer.cancel()
         self._timers.clear()
@@ -396,7 +425,7 @@ class Node:
         self.log.info("createBlockchain %s, validators %s", rep.local_id, ", ".join(chosen))
         genesis = cblock.block.genesis
         self.invitations.push(rep, [m.name for m in genesis.members] if genesis else [])
-        self.engine.start_height(rep)
+        self._start_height(rep)
         return rep
 
     def share(self, local_id: str, members: list[Member]) -> list[str]:
@@ -464,7 +493,7 @@ class Node:
                 self.sealing.keep(rep, *invite.key)
             self.replicas[chain_id] = rep
             self.log.info("joinBlockchain %s (invited by %s)", chain_id, invite.org.name)
-            self.engine.start_height(rep)
+            self._start_height(rep)
         self.sync(rep, done)
         return rep
 
@@ -487,6 +516,8 @@ class Node:
         be joined again on purpose, but it is never joined again automatically."""
         rep = self.replica(local_id)
         del self.replicas[local_id]
+        if not rep.private:
+            self._unlisten(rep.chain_id)
         self.store.delete_chain(local_id)
         self.sealing.forget(rep)
         invite = self.invites.get(local_id)
@@ -610,7 +641,7 @@ class Node:
             self.sealing.publish(rep, "block", data)
         self._adopt(rep, cblock, state, live=rep.perceiving)
         self.invitations.on_block(rep, cblock)
-        self.engine.start_height(rep)
+        self._start_height(rep)
 
     def decided(self, rep: Replica, cblock: CommittedBlock, state: ChainState) -> None:
         """The validators decided the next block (``chain.engine``)."""
@@ -621,7 +652,7 @@ class Node:
             self.log.error(
                 "could not store block %d of %s: %s", cblock.block.height, rep.local_id, exc
             )
-            self.engine.start_height(rep)
+            self._start_height(rep)
             return
         try:
             VoteLog(self.store, rep.local_id).decided(cblock.block.height)

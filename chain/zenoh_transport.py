@@ -108,6 +108,18 @@ def make_config(
     return conf
 
 
+class _Declared:
+    """A subscriber that can be undeclared before the session closes."""
+
+    def __init__(self, declared: list[Any], item: Any) -> None:
+        self._declared, self._item = declared, item
+
+    def undeclare(self) -> None:
+        if self._item in self._declared:
+            self._declared.remove(self._item)
+            self._item.undeclare()
+
+
 class ZenohTransport:
     def __init__(
         self,
@@ -155,11 +167,13 @@ class ZenohTransport:
         if self._session is not None:
             self._session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
 
-    def subscribe(self, key_expr: str, handler: SampleHandler) -> None:
+    def subscribe(self, key_expr: str, handler: SampleHandler) -> _Declared:
         def on_sample(sample: Any) -> None:
             self._post(handler, str(sample.key_expr), sample.payload.to_bytes())
 
-        self._declared.append(self._session.declare_subscriber(key_expr, on_sample))
+        subscriber = self._session.declare_subscriber(key_expr, on_sample)
+        self._declared.append(subscriber)
+        return _Declared(self._declared, subscriber)
 
     def serve(self, key_expr: str, handler: QueryHandler) -> None:
         def answer(query: Any) -> None:

@@ -1,6 +1,7 @@
 """What keeps a large fleet's cost near linear, checked on the real nodes in the simulator:
 catch-up asks the validators (everyone only when none answers), a burst of transactions
-shares a block, followers ignore the votes, and of the robots only a few solve."""
+shares a block, only validators hear transactions and votes, and of the robots only a few
+solve."""
 
 from __future__ import annotations
 
@@ -118,26 +119,47 @@ def test_a_burst_shares_a_block_and_a_lone_transaction_waits_only_the_quiet_time
     assert world.scheduler.now - sent <= QUIET_MS + 2
 
 
-def test_followers_ignore_the_votes_and_validators_do_not() -> None:
-    world, chain_id = started(validators=("org", "USV1", "UAV1", "UAV2"))
-    world.scheduler.run_until(world.scheduler.now + 500)
-    org = node_of(world, "org")
-    assert set(ROBOTS) <= set(org.replicas[chain_id].state.validators)  # every robot votes
-    before = {n: node_of(world, n).metrics["ignored-consensus"] for n in ROBOTS}
-    org.submit(chain_id, [{"kind": "note", "data": "voted on by all four"}])
-    world.scheduler.run_until(world.scheduler.now + 1000)
-    assert {n: node_of(world, n).metrics["ignored-consensus"] for n in ROBOTS} == before
+def listens(world: World, name: str, chain_id: str) -> set[str]:
+    """The channels of ``chain_id`` the daemon ``name`` hears transactions and votes on."""
+    transport = world.peers[name].transport
+    assert transport is not None
+    return {
+        expr.rsplit("/", 1)[1]
+        for expr, _ in transport.subscriptions
+        if expr in (f"flotilla/v1/chain/{chain_id}/tx", f"flotilla/v1/chain/{chain_id}/consensus")
+    }
 
+
+def test_only_validators_hear_transactions_and_votes_and_that_follows_the_set() -> None:
     world, chain_id = started()
-    world.scheduler.run_until(world.scheduler.now + 500)
     org = node_of(world, "org")
-    before = {n: node_of(world, n).metrics["ignored-consensus"] for n in ROBOTS}
-    org.submit(chain_id, [{"kind": "note", "data": "org alone votes"}])
-    world.scheduler.run_until(world.scheduler.now + 1000)
-    for name in ROBOTS:
-        node = node_of(world, name)
-        assert node.metrics["ignored-consensus"] > before[name], name
-        assert node.replicas[chain_id].state.height == org.replicas[chain_id].state.height
+    assert listens(world, "org", chain_id) == {"tx", "consensus"}
+    assert all(listens(world, n, chain_id) == set() for n in ROBOTS)
+    usv1 = node_of(world, "USV1")
+    usv1.submit(chain_id, [{"kind": "note", "data": "a follower's goes to the validator"}])
+    world.scheduler.run_until(world.scheduler.now + 500)
+    assert usv1.replicas[chain_id].state.tx_count == org.replicas[chain_id].state.tx_count
+
+    org.submit(chain_id, [{"kind": "validators", "validators": ["org", "USV1"]}])
+    world.scheduler.run_until(world.scheduler.now + 500)
+    assert listens(world, "USV1", chain_id) == {"tx", "consensus"}  # before it signs
+    for i in range(3):
+        org.submit(chain_id, [{"kind": "note", "data": f"two validators {i}"}])
+        world.scheduler.run_until(world.scheduler.now + 300)
+    state = org.replicas[chain_id].state
+    assert state.validators == ("org", "USV1")
+    assert state.last_validators == ("org", "USV1")  # USV1 signed the last block
+    assert usv1.replicas[chain_id].state.height == state.height
+    assert listens(world, "UAV1", chain_id) == set()
+
+    org.submit(chain_id, [{"kind": "validators", "validators": ["org"]}])
+    for i in range(3):
+        world.scheduler.run_until(world.scheduler.now + 300)
+        org.submit(chain_id, [{"kind": "note", "data": f"org alone again {i}"}])
+    world.scheduler.run_until(world.scheduler.now + 500)
+    assert org.replicas[chain_id].state.validators == ("org",)
+    assert listens(world, "USV1", chain_id) == set()
+    assert usv1.replicas[chain_id].state.height == org.replicas[chain_id].state.height
 
 
 def test_only_the_solvers_solve_and_the_others_agree_to_their_proposal() -> None:

@@ -90,6 +90,27 @@ async def test_publications_reach_matching_subscribers_and_the_sender(pair: Pair
     assert real(got_a) == real(got_b)
 
 
+async def test_an_undeclared_subscriber_hears_nothing_more(pair: Pair) -> None:
+    kept: list[bytes] = []
+    dropped: list[bytes] = []
+    pair.b.subscribe("u/*", lambda k, d: kept.append(d))
+    subscription = pair.b.subscribe("u/*", lambda k, d: dropped.append(d))
+
+    async def delivered() -> bool:
+        pair.a.publish("u/probe", b"probe")  # until the link is up
+        return bool(kept) and bool(dropped)
+
+    await eventually(delivered, timeout=10, interval=0.1)
+    subscription.undeclare()
+    subscription.undeclare()  # twice is harmless
+    await asyncio.sleep(0.2)  # what was on its way
+    heard = len(dropped)
+    pair.a.publish("u/after", b"after")
+    await eventually(lambda: _true(b"after" in kept), timeout=5)
+    await asyncio.sleep(0.1)
+    assert len(dropped) == heard and b"after" not in dropped
+
+
 async def test_a_query_hears_every_queryable_once(pair: Pair) -> None:
     pair.a.serve(
         "q/blocks/a", lambda key, params: [("q/blocks/a", params.get("from", "").encode())]

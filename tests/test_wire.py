@@ -181,8 +181,8 @@ def test_a_keyless_flood_is_counted_not_logged_line_by_line(
                  for tx in stranger]  # fmt: skip
     sent = 0
     for _ in range(100):
-        for data in messages:
-            attacker.put(tx_key, data)
+        for data in messages:  # blocking: what Zenoh drops on the way was never refused
+            attacker.put(tx_key, data, congestion_control=zenoh.CongestionControl.BLOCK)
             sent += 1
     # a member's transaction still commits, during the flood's aftermath
     json_of(flooding.client("org").post(
