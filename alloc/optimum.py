@@ -58,6 +58,12 @@ class _Rows:
         self.hi.append(hi)
 
 
+def load_solver() -> None:
+    """Import HiGHS ahead of the first solve (a robot that will solve, while the others
+    declare: tenths of a second on a loaded machine)."""
+    import highspy  # noqa: F401  (its import is the point)
+
+
 def _milp(
     cost: list[float],
     lower: list[float],

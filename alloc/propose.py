@@ -10,23 +10,26 @@
    when every robot has agreed on the latest change.
 
 Solving is what costs (a MILP), checking a proposal is linear (the rules do it on every
-peer), so not every robot solves. Once every robot not lost has declared (the problem has
-settled: solving earlier is wasted work), the declared robots are ranked by a hash of their
-name and the height at which the problem last changed (``get_rank``), and the first
-``SOLVERS`` of them solve it (``Solve`` effect, answered by ``Solved``: the shell runs the
-solver off the event loop, the simulator inline): the first proposes, the others audit. A
-solver proposes only once every solver ranked before it has agreed (so they do not all
-send the same proposal; a better solution is never lost, only delayed) and agrees when it
-cannot beat the standing allocation. Every other robot agrees as soon as a proposal made
-for the current problem stands, or once all the solvers have agreed (the standing one is
-still the best they know). The rank changes with the problem, so no robot is the solver
-for good; an allocation is short of the optimum only when all ``SOLVERS`` robots of its
-problem are faulty (or their solver stopped early). A first solver that stays silent holds
-up the proposal, and so ``final``, as any robot that never agrees holds up ``final``: until
-it is lost (a crashed one: within seconds, and the problem, so the rank, changes) or removed.
+peer), so not every robot solves. The robots are ranked by a hash of their name, the task
+ids and the robots lost (``get_rank``): the rank is known as soon as the tasks are, so the
+first ``SOLVERS`` load their solver (``Prepare``) while the others declare. Once every robot
+not lost has declared (the problem has settled: solving earlier is wasted work), those
+solve it (``Solve`` effect, answered by ``Solved``: the shell runs the solver off the
+event loop, the simulator inline): the first proposes, the others audit. A solver proposes
+only once every solver ranked before it has agreed (so they do not all send the same
+proposal; a better solution is never lost, only delayed) and agrees when it cannot beat
+the standing allocation. Every other robot agrees as soon as a proposal made for the
+current problem stands, or once all the solvers have agreed (the standing one is still the
+best they know). The rank changes with every mission and every robot lost, so no robot is
+the solver for good; an allocation is short of the optimum only when all ``SOLVERS``
+robots of its problem are faulty (or their solver stopped early). A first solver that
+stays silent holds up the proposal, and so ``final``, as any robot that never agrees holds
+up ``final``: until it is lost (a crashed one: within seconds, and the rank changes) or
+removed.
 
 Events in: ``Committed(state, in_flight)``, ``ProfileChanged(profile)``,
-``Solved(key, assignments)``. Effects out: ``SubmitTxs(payloads)``, ``Solve(problem)``.
+``Solved(key, assignments)``. Effects out: ``SubmitTxs(payloads)``, ``Solve(problem)``,
+``Prepare()``.
 """
 
 from __future__ import annotations
@@ -53,19 +56,27 @@ class Solved:
     assignments: dict[str, str]
 
 
-Effect = SubmitTxs | Solve
+@dataclass(frozen=True, slots=True)
+class Prepare:
+    """This robot will solve the problem once it has settled: load the solver now."""
+
+
+Effect = SubmitTxs | Solve | Prepare
 
 SOLVERS = 3  # robots that solve each problem: one proposes, the others audit
 
 
 def get_rank(state: ChainState) -> list[str]:
-    """The declared robots not lost, in the order they solve and propose for the current
-    problem (the same order through the proposals made for it)."""
+    """The robots not lost, in the order they solve and propose. The order is drawn from
+    what the mission and the fleet are (the task ids, the robots lost), not from the
+    declarations: it is known from the moment the tasks are, so the solvers can get ready
+    while the others declare, and it stays the same through the proposals."""
+    basis = f"{','.join(sorted(state.tasks))}|{','.join(sorted(state.lost))}"
 
     def priority(name: str) -> str:
-        return hashlib.sha256(f"{name}|{state.problem_height}".encode()).hexdigest()
+        return hashlib.sha256(f"{name}|{basis}".encode()).hexdigest()
 
-    return sorted((r for r in state.active_robots() if r in state.declarations), key=priority)
+    return sorted(state.active_robots(), key=priority)
 
 
 def get_solvers(state: ChainState) -> list[str]:
@@ -93,6 +104,7 @@ class Proposer:
     in_flight: bool = False
     solving: str | None = None
     solution: tuple[str, dict[str, str]] | None = None
+    prepared: bool = False
 
     def on_event(self, event: Committed | ProfileChanged | Solved | Any) -> list[Effect]:
         if isinstance(event, Committed):
@@ -125,9 +137,14 @@ class Proposer:
                     }
                 ]
             )
-        if me in state.agreed or not is_settled(state):
-            return []
         solvers = get_solvers(state)
+        if not is_settled(state):
+            if me in solvers and not self.prepared:
+                self.prepared = True
+                return [Prepare()]
+            return []
+        if me in state.agreed:
+            return []
         if me not in solvers:
             best = state.best
             if (best is not None and best.height >= state.problem_height) or all(

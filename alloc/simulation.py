@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from alloc.allocation import compute_allocation
-from alloc.market import Allocator, Committed, ProfileChanged
+from alloc.market import Allocator, Committed, ProfileChanged, SubmitTxs
 from alloc.optimum import solve_optimum
 from alloc.problem import Problem
 from alloc.propose import Proposer, Solve, Solved
@@ -182,6 +182,7 @@ def run_agent(agent: Allocator | Proposer, event: Any, solve: Solver) -> list[di
         for effect in agent.on_event(pending.pop()):
             if isinstance(effect, Solve):
                 pending.append(Solved(effect.problem.key, solve(effect.problem)))
-            else:
+            elif isinstance(effect, SubmitTxs):
                 payloads.extend(effect.payloads)
+            # (Prepare: a solver here is always ready)
     return payloads

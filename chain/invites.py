@@ -256,11 +256,13 @@ class Invitations:
         if node.auto_join and invite.chain_id not in node.left:
             node.join(invite.chain_id)
 
-    def pull(self) -> None:
+    def pull(self, org: str = "*") -> None:
+        """Ask ``org`` (``*``: every organisation) for this robot's invitations."""
         node = self.node
 
         def take(replies: list[tuple[str, bytes]]) -> None:
             for _key, data in replies:
                 self.take(data)
 
-        node.transport.query(f"{PREFIX}/invites/{node.name}/*", node.guard(take), timeout_ms=2000)
+        selector = f"{PREFIX}/invites/{node.name}/{org}"
+        node.transport.query(selector, node.guard(take), timeout_ms=2000)

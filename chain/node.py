@@ -806,5 +806,5 @@ class Node:
         for rep in list(self.replicas.values()):
             if peer in rep.state.validators or peer in rep.state.last_validators:
                 self.sync(rep)
-        if self.kind == KIND_ROBOT:
-            self.invitations.pull()
+        if self.kind == KIND_ROBOT:  # (only an organisation answers)
+            self.invitations.pull(peer)

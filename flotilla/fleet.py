@@ -42,7 +42,9 @@ class Fleet:
             t.serve(key_chain("*", f"status/{node.name}"), node.guard(self._serve))
             node.observers.append(self._on_block)
             node.caught_up_watchers.append(lambda rep: self.publish())
-        node.peer_watchers.append(lambda peer, alive: self.pull() if alive else None)
+        # A peer that appears is asked for its own status only: a fleet coming up would
+        # otherwise have every daemon ask every other at every arrival (N³ replies).
+        node.peer_watchers.append(lambda peer, alive: self.pull(peer) if alive else None)
         self.pull()
         self._every()
 
@@ -117,11 +119,15 @@ class Fleet:
             return
         self.statuses[body["name"]] = dict(body)
 
-    def pull(self) -> None:
+    def pull(self, robot: str = "*") -> None:
+        """Ask for ``robot``'s status on every chain (``*``: every robot's)."""
+
         def take(replies: list[tuple[str, bytes]]) -> None:
             for key, data in replies:
                 self._on_status(key, data)
 
+        if robot != "*" and (robot == self.node.name or not is_name(robot)):
+            return
         self.node.transport.query(
-            key_chain("*", "status/*"), self.node.guard(take), timeout_ms=2000
+            key_chain("*", f"status/{robot}"), self.node.guard(take), timeout_ms=2000
         )

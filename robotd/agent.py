@@ -17,11 +17,9 @@ import shlex
 from collections.abc import Callable
 from typing import Any
 
-import httpx
-
 from alloc.allocation import compute_allocation, get_provisional
 from alloc.greedy import solve_greedy
-from alloc.optimum import solve_optimum
+from alloc.optimum import load_solver, solve_optimum
 from alloc.problem import Problem
 from alloc.utility import RobotProfile
 from chain.encoding import to_milli
@@ -46,7 +44,7 @@ class RobotAgent(Bidder):
         hook: HookConfig | None = None,
         publish_status: bool = True,
     ) -> None:
-        super().__init__(node, profile, self._solve_in_thread)
+        super().__init__(node, profile, self._solve_in_thread, self._load_solver)
         self.tasks = tasks
         self.fleet = fleet
         self.hook = hook or HookConfig()
@@ -155,6 +153,8 @@ class RobotAgent(Bidder):
                     await proc.wait()
                     self.log.warning("hook command timed out after %ss", self.hook.timeout)
         if self.hook.url:
+            import httpx  # 5 MB: imported by the robots that have a webhook only
+
             try:
                 async with httpx.AsyncClient(timeout=self.hook.timeout) as client:
                     response = await client.post(
@@ -180,6 +180,9 @@ class RobotAgent(Bidder):
         profile = super().update(**changes)
         self.fleet.publish()
         return profile
+
+    def _load_solver(self) -> None:
+        self.tasks.spawn(asyncio.to_thread(load_solver))
 
     def _solve_in_thread(self, problem: Problem, done: Callable[[dict[str, str]], None]) -> None:
         self.tasks.spawn(self._solve(problem, done))

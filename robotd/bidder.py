@@ -23,7 +23,7 @@ from typing import Any
 from alloc.allocation import get_provisional
 from alloc.market import Allocator, Committed, ProfileChanged, SubmitTxs
 from alloc.problem import Problem
-from alloc.propose import Proposer, Solve, Solved
+from alloc.propose import Prepare, Proposer, Solve, Solved
 from alloc.utility import RobotProfile, get_playable_roles
 from chain.exceptions import ChainError
 from chain.model import CommittedBlock
@@ -36,10 +36,17 @@ Solver = Callable[[Problem, Callable[[dict[str, str]], None]], None]
 
 
 class Bidder:
-    def __init__(self, node: Node, profile: RobotProfile, solver: Solver) -> None:
+    def __init__(
+        self,
+        node: Node,
+        profile: RobotProfile,
+        solver: Solver,
+        prepare: Callable[[], None] | None = None,
+    ) -> None:
         self.node = node
         self.profile = profile
         self.solver = solver
+        self.prepare = prepare  # load the solver ahead of its first problem
         self.allocators: dict[str, Allocator | Proposer] = {}
         self.log = PeerLog(_log, {"peer": node.name})
         node.observers.append(self.on_block)
@@ -100,6 +107,8 @@ class Bidder:
                     self._solved(local_id, key, assignments)
 
                 self.solver(effect.problem, solved)
+            elif isinstance(effect, Prepare) and self.prepare is not None:
+                self.prepare()
 
     def _solved(self, local_id: str, key: str, assignments: dict[str, str]) -> None:
         rep = self.node.replicas.get(local_id)

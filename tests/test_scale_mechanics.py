@@ -8,8 +8,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from alloc.market import Committed
-from alloc.propose import SOLVERS, Proposer, Solve, get_solvers
+from alloc.market import Committed, SubmitTxs
+from alloc.propose import SOLVERS, Prepare, Proposer, Solve, get_solvers
 from alloc.simulation import Simulation
 from bench.generators import reference
 from chain.engine import MAX_BATCH_MS, QUIET_MS
@@ -167,10 +167,27 @@ def test_only_the_solvers_solve_and_the_others_agree_to_their_proposal() -> None
     mission = {k: instance[k] for k in ("regions", "roles", "tasks")}
     _, profiles = parse_instance(instance)
     sim = Simulation(mission, profiles, "propose")
-    assert sim.step()  # every robot declares
-    state = sim.log.state
-    solvers = get_solvers(state)
+    before = sim.log.state  # the mission, nothing declared yet
+    solvers = get_solvers(before)
     assert len(solvers) == SOLVERS
+    agents = {p.name: Proposer(p) for p in profiles}
+    declares = {}
+    for name, agent in agents.items():
+        (effect,) = agent.on_event(Committed(before))
+        assert isinstance(effect, SubmitTxs)
+        declares[name] = sim.log.tx(sim.signers[name], effect.payloads[0])
+    last = sorted(declares)[-1]  # all but one declared: not settled yet
+    sim.log.commit([tx for name, tx in declares.items() if name != last])
+    for name, agent in agents.items():  # the solvers get ready meanwhile, once
+        agent.in_flight = False
+        ready = agent.on_event(Committed(sim.log.state))
+        if name != last:
+            assert ready == ([Prepare()] if name in solvers else []), name
+            assert agent.on_event(Committed(sim.log.state)) == []
+    sim.log.commit([declares[last]])
+    assert sim.log.state.declarations.keys() == declares.keys()
+    state = sim.log.state
+    assert get_solvers(state) == solvers  # the declarations do not move the rank
     agents = {p.name: Proposer(p) for p in profiles}
     solving = set()
     for name, agent in agents.items():
