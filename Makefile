@@ -37,6 +37,7 @@ bench: $(STAMP)
 	$(BIN)/python -m bench.run
 	$(BIN)/python -m bench.throughput
 	$(BIN)/python -m bench.scale --robots 5 15 35 --runs 2 --plot bench/out/scale.png --profile bench/out
+	$(BIN)/python -m bench.scale --robots 35 --runs 2 --strategies propose --validators 4
 
 chaos: $(STAMP)
 	$(BIN)/python -m flotilla.chaos --seeds $(SEEDS) --processes 2

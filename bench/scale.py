@@ -12,6 +12,8 @@ many times orgd lost sight of a robot meanwhile.
 
     python -m bench.scale                  # N = 5, 15, 25, 35; 2 runs each; both strategies
     python -m bench.scale --robots 5 15 --runs 1 --plot bench/out/scale.png --profile bench/out
+    python -m bench.scale --robots 35 --strategies propose --validators 4  # orgd + 3 robots
+    python -m bench.scale --lease 5        # the daemons' Zenoh lease (zenoh.lease), seconds
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ CLK_TCK = os.sysconf("SC_CLK_TCK")
 @dataclass
 class Run:
     robots: int
-    strategy: str
+    strategy: str  # with the validators, when more than orgd: "propose/4v"
     seconds: float
     blocks: int
     txs: int
@@ -160,7 +162,14 @@ def stop_profilers(procs: list[subprocess.Popen[bytes]]) -> None:
             proc.wait(timeout=10)
 
 
-def measure(n: int, strategy: str, seed: int, base: Path, profile: Path | None = None) -> Run:
+def measure(
+    n: int,
+    strategy: str,
+    seed: int,
+    base: Path,
+    profile: Path | None = None,
+    validators: int = 1,
+) -> Run:
     instance = reference(TASKS, n, seed)
     mission = {k: instance[k] for k in ("regions", "roles", "tasks")}
     _, profiles = parse_instance(instance)
@@ -176,10 +185,12 @@ def measure(n: int, strategy: str, seed: int, base: Path, profile: Path | None =
         cluster.add(robot["name"], "robotd", robot_config(configs, robot), connect_to="org")
     with cluster.running(timeout=180):
         org = cluster.client("org")
-        chain_id = json_of(org.post("/chains", json={"name": "scale", "strategy": strategy}))[
-            "chain_id"
-        ]
         names = [r["name"] for r in instance["robots"]]
+        chosen = ["org", *names[: validators - 1]]  # orgd and the first robots
+        created = org.post(
+            "/chains", json={"name": "scale", "strategy": strategy, "validators": chosen}
+        )
+        chain_id = json_of(created)["chain_id"]
         eventually(
             lambda: org.post(f"/chains/{chain_id}/share", json={"members": names}).status_code
             == 200,
@@ -215,7 +226,7 @@ def measure(n: int, strategy: str, seed: int, base: Path, profile: Path | None =
     robot_cpu = [cpu[n] for n in names]
     return Run(
         n,
-        strategy,
+        strategy if validators == 1 else f"{strategy}/{validators}v",
         seconds,
         after["height"] - before["height"],
         after["transactions"] - before["transactions"],
@@ -231,7 +242,7 @@ def measure(n: int, strategy: str, seed: int, base: Path, profile: Path | None =
 
 def print_table(runs: list[Run]) -> None:
     print(
-        f"{'robots':>6} {'strategy':>8} {'median s':>9} {'worst s':>8} {'blocks':>7} {'txs':>6}"
+        f"{'robots':>6} {'strategy':>11} {'median s':>9} {'worst s':>8} {'blocks':>7} {'txs':>6}"
         f" {'org cpu s':>9} {'robot cpu s':>15} {'org MB':>7} {'robot MB':>9} {'lost':>5}"
         f" {'simulate s':>10}"
     )
@@ -240,7 +251,7 @@ def print_table(runs: list[Run]) -> None:
         group = [r for r in runs if (r.robots, r.strategy) == (n, strategy)]
         secs = [r.seconds for r in group]
         print(
-            f"{n:>6} {strategy:>8} {statistics.median(secs):>9.2f} {max(secs):>8.2f}"
+            f"{n:>6} {strategy:>11} {statistics.median(secs):>9.2f} {max(secs):>8.2f}"
             f" {statistics.median(r.blocks for r in group):>7.0f}"
             f" {statistics.median(r.txs for r in group):>6.0f}"
             f" {statistics.median(r.org_cpu for r in group):>9.2f}"
@@ -289,6 +300,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--robots", type=int, nargs="+", default=[5, 15, 25, 35])
     parser.add_argument("--strategies", nargs="+", default=["propose", "market"])
     parser.add_argument("--runs", type=int, default=2)
+    parser.add_argument(
+        "--validators", type=int, nargs="+", default=[1],
+        help="validator counts to measure: orgd, and then the first robots",
+    )  # fmt: skip
     parser.add_argument("--plot", type=Path, default=None)
     parser.add_argument("--profile", type=Path, default=None, help="py-spy flame graphs here")
     parser.add_argument(
@@ -306,11 +321,13 @@ def main(argv: list[str] | None = None) -> None:
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
         for strategy in args.strategies:
-            for n in args.robots:
-                for seed in range(args.runs):
-                    where = Path(tmp) / f"{strategy}-{n}-{seed}"
-                    spy = args.profile / f"{strategy}-{n}" if args.profile and seed == 0 else None
-                    runs.append(measure(n, strategy, seed, where, spy))
+            for v in args.validators:
+                for n in args.robots:
+                    for seed in range(args.runs):
+                        label = f"{strategy}-{n}" + (f"-{v}v" if v > 1 else "")
+                        where = Path(tmp) / f"{label}-{seed}"
+                        spy = args.profile / label if args.profile and seed == 0 else None
+                        runs.append(measure(n, strategy, seed, where, spy, v))
     print_table(runs)
     if args.plot is not None:
         plot(runs, args.plot)
