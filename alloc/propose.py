@@ -22,13 +22,17 @@ the standing allocation. Every other robot agrees as soon as a proposal made for
 current problem stands, or once all the solvers have agreed (the standing one is still the
 best they know). The rank changes with every mission and every robot lost, so no robot is
 the solver for good; an allocation is short of the optimum only when all ``SOLVERS``
-robots of its problem are faulty (or their solver stopped early). A first solver that
-stays silent holds up the proposal, and so ``final``, as any robot that never agrees holds
-up ``final``: until it is lost (a crashed one: within seconds, and the rank changes) or
-removed.
+robots of its problem are faulty (or their solver stopped early). Waiting never blocks for
+good (``Tick``, every second): a problem unchanged for ``SETTLE_TICKS`` is solved even if
+some robot never declared (one that has not joined, say), and a solver proposes after
+``TURN_TICKS`` more for each solver before it that has not agreed (a silent first solver
+delays the proposal by seconds; ``final`` waits for it as for any robot that never agrees,
+until it is lost or removed). Declarations outlive a mission, so on a chain's later
+missions "every robot has declared" is true at once, and the solvers may solve once for
+each re-declaration: three solvers' work, not the fleet's.
 
 Events in: ``Committed(state, in_flight)``, ``ProfileChanged(profile)``,
-``Solved(key, assignments)``. Effects out: ``SubmitTxs(payloads)``, ``Solve(problem)``,
+``Solved(key, assignments)``, ``Tick()``. Effects out: ``SubmitTxs(payloads)``, ``Solve(problem)``,
 ``Prepare()``.
 """
 
@@ -61,9 +65,16 @@ class Prepare:
     """This robot will solve the problem once it has settled: load the solver now."""
 
 
+@dataclass(frozen=True, slots=True)
+class Tick:
+    """A second went by (the shell's timer; the simulator's clock)."""
+
+
 Effect = SubmitTxs | Solve | Prepare
 
 SOLVERS = 3  # robots that solve each problem: one proposes, the others audit
+SETTLE_TICKS = 2  # a problem unchanged this long is solved, declared by all or not
+TURN_TICKS = 2  # and a solver waits this long more for each solver ranked before it
 
 
 def get_rank(state: ChainState) -> list[str]:
@@ -105,11 +116,19 @@ class Proposer:
     solving: str | None = None
     solution: tuple[str, dict[str, str]] | None = None
     prepared: bool = False
+    quiet: int = 0  # ticks since the problem last changed
+    quiet_at: int = -1  # the problem height they are counted from
 
     def on_event(self, event: Committed | ProfileChanged | Solved | Any) -> list[Effect]:
         if isinstance(event, Committed):
             self.state = event.state
             self.in_flight = event.in_flight
+            if event.state.problem_height != self.quiet_at:
+                self.quiet, self.quiet_at = 0, event.state.problem_height
+        elif isinstance(event, Tick):
+            if self.state is None or self.quiet > SETTLE_TICKS + TURN_TICKS * SOLVERS:
+                return []  # nothing left to wait for
+            self.quiet += 1
         elif isinstance(event, ProfileChanged):
             self.profile = event.profile
         elif isinstance(event, Solved):
@@ -138,7 +157,7 @@ class Proposer:
                 ]
             )
         solvers = get_solvers(state)
-        if not is_settled(state):
+        if not is_settled(state) and self.quiet < SETTLE_TICKS:
             if me in solvers and not self.prepared:
                 self.prepared = True
                 return [Prepare()]
@@ -165,7 +184,8 @@ class Proposer:
         except InvalidTransaction:
             value = standing  # a solver answer that fails the rules is never proposed
         if value > standing:
-            if may_propose(state, me):
+            waited = self.quiet >= SETTLE_TICKS + TURN_TICKS * solvers.index(me)
+            if may_propose(state, me) or waited:
                 return self._submit([{"kind": "propose", "assignments": assignments}])
             return []  # a solver ranked earlier may still propose
         return self._submit([{"kind": "agree", "basis": state.last_change}])

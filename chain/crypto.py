@@ -11,7 +11,11 @@ import re
 from dataclasses import dataclass
 from functools import lru_cache
 
-from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+from cryptography.exceptions import InvalidSignature as _OpenSslInvalidSignature
+from cryptography.hazmat.primitives.asymmetric.ed25519 import (
+    Ed25519PrivateKey,
+    Ed25519PublicKey,
+)
 from nacl.exceptions import BadSignatureError, CryptoError
 from nacl.signing import VerifyKey
 
@@ -59,11 +63,19 @@ def _verifies(public_key: str, signature: str, message: bytes) -> bool:
     # A pure function of its arguments, so its answers can be kept: a vote or a
     # transaction arrives several times (resent, in a proposal, in a block). libsodium
     # verifies in about 55 µs here, OpenSSL (cryptography) in 95: every peer checks
-    # every transaction of every block, so this is the chain's floor.
+    # every transaction of every block, so this is the chain's floor. What libsodium
+    # refuses, OpenSSL decides: libsodium is the stricter (small-order points), and the
+    # chain's rule stays what it was, OpenSSL's, for chains stored before and for peers
+    # of the version before.
     try:
         _verify_key(public_key).verify(message, bytes.fromhex(signature))
     except (BadSignatureError, CryptoError, ValueError):
-        return False
+        try:
+            Ed25519PublicKey.from_public_bytes(bytes.fromhex(public_key)).verify(
+                bytes.fromhex(signature), message
+            )
+        except (_OpenSslInvalidSignature, ValueError):
+            return False
     return True
 
 

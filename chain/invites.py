@@ -264,5 +264,7 @@ class Invitations:
             for _key, data in replies:
                 self.take(data)
 
+        if org != "*" and not is_name(org):
+            return
         selector = f"{PREFIX}/invites/{node.name}/{org}"
         node.transport.query(selector, node.guard(take), timeout_ms=2000)

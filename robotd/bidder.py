@@ -23,7 +23,7 @@ from typing import Any
 from alloc.allocation import get_provisional
 from alloc.market import Allocator, Committed, ProfileChanged, SubmitTxs
 from alloc.problem import Problem
-from alloc.propose import Prepare, Proposer, Solve, Solved
+from alloc.propose import Prepare, Proposer, Solve, Solved, Tick
 from alloc.utility import RobotProfile, get_playable_roles
 from chain.exceptions import ChainError
 from chain.model import CommittedBlock
@@ -31,6 +31,7 @@ from chain.node import Node, PeerLog
 from chain.replica import Replica
 
 _log = logging.getLogger("flotilla.robot")
+TICK_MS = 1000
 
 Solver = Callable[[Problem, Callable[[dict[str, str]], None]], None]
 
@@ -47,6 +48,7 @@ class Bidder:
         self.profile = profile
         self.solver = solver
         self.prepare = prepare  # load the solver ahead of its first problem
+        self._ticking = False
         self.allocators: dict[str, Allocator | Proposer] = {}
         self.log = PeerLog(_log, {"peer": node.name})
         node.observers.append(self.on_block)
@@ -73,9 +75,22 @@ class Bidder:
         """What else follows a block (robotd tells the robot's software of its tasks)."""
 
     def kick(self) -> None:
-        """Plan on every chain as it is now (at start-up, after a reload)."""
+        """Plan on every chain as it is now (at start-up, after a reload), and tell the
+        proposing allocators every second that time goes by."""
         for rep in list(self.node.replicas.values()):
             self.on_commit(rep)
+        if not self._ticking:
+            self._ticking = True
+            self.node.later(TICK_MS, self._tick)
+
+    def _tick(self) -> None:
+        try:
+            for local_id, alloc in list(self.allocators.items()):
+                rep = self.node.replicas.get(local_id)
+                if rep is not None and isinstance(alloc, Proposer):
+                    self._execute(rep, alloc.on_event(Tick()))
+        finally:
+            self.node.later(TICK_MS, self._tick)
 
     def update(self, **changes: Any) -> RobotProfile:
         self.profile = replace(self.profile, **changes)

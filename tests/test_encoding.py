@@ -265,3 +265,29 @@ def test_milli_messages_rounding_and_bounds() -> None:
     assert from_milli(2000) == 2 and isinstance(from_milli(2000), int)
     assert from_milli(-3000) == -3 and isinstance(from_milli(-3000), int)
     assert from_milli(2500) == 2.5 and from_milli(1) == 0.001
+
+
+def test_signatures_are_valid_by_the_same_rule_as_before_libsodium() -> None:
+    """libsodium checks first (it is faster) but refuses some signatures OpenSSL takes (R a
+    small-order point): those are still decided by OpenSSL, so no block stored before,
+    nor any peer of the version before, disagrees on what is signed."""
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+    from nacl.exceptions import BadSignatureError
+    from nacl.signing import VerifyKey
+
+    order = 2**252 + 27742317777372353535851937790883648493
+    seed = bytes(range(32))
+    public = Ed25519PrivateKey.from_private_bytes(seed).public_key().public_bytes_raw()
+    h = bytearray(hashlib.sha512(seed).digest()[:32])
+    h[0] &= 248
+    h[31] = (h[31] & 127) | 64
+    a = int.from_bytes(h, "little")
+    message = b"flotilla/v1/tx\x00{}"
+    r = (1).to_bytes(32, "little")  # the identity: a small-order R
+    k = int.from_bytes(hashlib.sha512(r + public + message).digest(), "little") % order
+    signature = r + ((k * a) % order).to_bytes(32, "little")
+    with pytest.raises(BadSignatureError):
+        VerifyKey(public).verify(message, signature)
+    verify(public.hex(), signature.hex(), message)  # as OpenSSL: valid
+    with pytest.raises(InvalidSignature):
+        verify(public.hex(), signature.hex(), message + b" ")

@@ -9,8 +9,17 @@ from collections.abc import Callable
 from typing import Any
 
 from alloc.market import Committed, SubmitTxs
-from alloc.propose import SOLVERS, Prepare, Proposer, Solve, get_solvers
-from alloc.simulation import Simulation
+from alloc.propose import (
+    SETTLE_TICKS,
+    SOLVERS,
+    TURN_TICKS,
+    Prepare,
+    Proposer,
+    Solve,
+    Tick,
+    get_solvers,
+)
+from alloc.simulation import Simulation, run_agent
 from bench.generators import reference
 from chain.engine import MAX_BATCH_MS, QUIET_MS
 from chain.memory import MemoryNetwork
@@ -208,3 +217,63 @@ def test_only_the_solvers_solve_and_the_others_agree_to_their_proposal() -> None
         tx.sender for b in sim.log.blocks for tx in b.block.txs if tx.payload["kind"] == "agree"
     ]
     assert sorted(agreements) == sorted(p.name for p in profiles)  # each once
+
+
+def play(sim: Simulation, agents: dict[str, Proposer], event: Callable[[], Any]) -> bool:
+    """Every agent hears ``event``; what they send goes into one block. False: nothing."""
+    txs = [
+        sim.log.tx(sim.signers[name], payload)
+        for name, agent in agents.items()
+        for payload in run_agent(agent, event(), sim.solve)
+    ]
+    if txs:
+        sim.log.commit(txs, strict=False)
+    return bool(txs)
+
+
+def settle(sim: Simulation, agents: dict[str, Proposer]) -> None:
+    for _ in range(20):
+        if not play(sim, agents, lambda: Committed(sim.log.state)):
+            return
+    raise AssertionError("no end")
+
+
+def fleet(tasks: int, robots: int, seed: int) -> tuple[Simulation, dict[str, Proposer]]:
+    instance = reference(tasks, robots, seed)
+    _, profiles = parse_instance(instance)
+    sim = Simulation({k: instance[k] for k in ("regions", "roles", "tasks")}, profiles)
+    return sim, {p.name: Proposer(p) for p in profiles}
+
+
+def test_a_member_that_never_declares_delays_the_proposal_only_for_a_few_seconds() -> None:
+    sim, agents = fleet(8, 6, 2)
+    absent = next(n for n in sorted(agents) if n not in get_solvers(sim.log.state))
+    del agents[absent]  # a member whose daemon has not joined: alive, never declares
+    settle(sim, agents)
+    assert sim.log.state.best is None  # not settled: nobody solved
+    for _ in range(SETTLE_TICKS):
+        play(sim, agents, Tick)
+    settle(sim, agents)
+    state = sim.log.state
+    assert state.best is not None and state.best.proposer == get_solvers(state)[0]
+    assert set(state.active_robots()) - state.agreed == {absent}  # final waits for it only
+
+
+def test_a_silent_first_solver_delays_the_proposal_by_its_turn_only() -> None:
+    sim, agents = fleet(8, 6, 4)
+    settle(sim, agents)  # everyone declared, the first solver proposed
+    assert sim.log.state.best is not None
+    sim, agents = fleet(8, 6, 4)
+    first, second = get_solvers(sim.log.state)[:2]
+    play(sim, agents, lambda: Committed(sim.log.state))  # every robot declares
+    del agents[first]  # then it falls silent (alive: never found lost)
+    settle(sim, agents)
+    assert sim.log.state.best is None  # the others wait for its turn
+    for _ in range(SETTLE_TICKS + TURN_TICKS - 1):
+        play(sim, agents, Tick)
+    assert sim.log.state.best is None
+    play(sim, agents, Tick)
+    settle(sim, agents)
+    state = sim.log.state
+    assert state.best is not None and state.best.proposer == second
+    assert set(state.active_robots()) - state.agreed == {first}
