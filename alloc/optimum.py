@@ -145,15 +145,14 @@ def solve_optimum(problem: Problem, *, time_limit: float = 30.0) -> Solution:
     for robot, cols in by_robot.items():
         capacity = problem.declarations[robot].max_tasks
         rows.add([(c, float(problem.open_size(units[columns[c][1]]))) for c in cols], 0, capacity)
-    inf = math.inf
     per_cn: dict[tuple[str, str], list[int]] = {}
     for (robot, cn, _child), gcol in group_col.items():
         per_cn.setdefault((robot, cn), []).append(gcol)
     for col, (robot, ui) in enumerate(columns):
         for cn, child in units[ui].groups:
-            rows.add([(col, 1.0), (group_col[(robot, cn, child)], -1.0)], -inf, 0.0)
+            rows.add([(col, 1.0), (group_col[(robot, cn, child)], -1.0)], -math.inf, 0.0)
     for gcols in per_cn.values():
-        rows.add([(g, 1.0) for g in gcols], -inf, 1.0)
+        rows.add([(g, 1.0) for g in gcols], -math.inf, 1.0)
 
     lower = [0.0] * n_total
     upper = [1.0] * n_total

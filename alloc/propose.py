@@ -99,10 +99,8 @@ def is_settled(state: ChainState) -> bool:
     return all(r in state.declarations for r in state.active_robots())
 
 
-def may_propose(state: ChainState, me: str) -> bool:
-    solvers = get_solvers(state)
-    if me not in solvers:
-        return False
+def may_propose(state: ChainState, me: str, solvers: list[str]) -> bool:
+    """Every solver ranked before ``me`` (one of ``get_solvers(state)``) has agreed."""
     return all(r in state.agreed for r in solvers[: solvers.index(me)])
 
 
@@ -185,7 +183,7 @@ class Proposer:
             value = standing  # a solver answer that fails the rules is never proposed
         if value > standing:
             waited = self.quiet >= SETTLE_TICKS + TURN_TICKS * solvers.index(me)
-            if may_propose(state, me) or waited:
+            if may_propose(state, me, solvers) or waited:
                 return self._submit([{"kind": "propose", "assignments": assignments}])
             return []  # a solver ranked earlier may still propose
         return self._submit([{"kind": "agree", "basis": state.last_change}])

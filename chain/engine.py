@@ -148,13 +148,6 @@ class Engine:
         signer = message.proposer if isinstance(message, Proposal) else message.validator
         if message.chain_id != rep.chain_id:
             return
-        state = rep.state
-        pending = state.pending_validators
-        if self.signer.name not in (*state.validators, *(pending[1] if pending else ())):
-            # Not ours to vote on: a member that only follows learns blocks from their
-            # announcements (and catches up when one shows a gap), never from the votes.
-            self.node.metrics["ignored-consensus"] += 1
-            return
         if signer == self.signer.name:
             # Our own, back from the network (the machine has it already), or a forgery.
             if not _signed_by(message, (signer,), rep.state):
@@ -169,8 +162,7 @@ class Engine:
         if message.height < height:
             signers = rep.signers[message.height] if message.height < len(rep.signers) else ()
         else:
-            pending = rep.state.pending_validators
-            signers = rep.state.validators + (pending[1] if pending else ())
+            signers = rep.state.voters
         if not _signed_by(message, signers, rep.state):
             self.node.reject("consensus", f"{rep.local_id}: message from {signer} not signed")
             return

@@ -507,6 +507,12 @@ class ChainState:
     def robots(self) -> list[str]:
         return sorted(n for n, m in self.members.items() if m.kind == KIND_ROBOT)
 
+    @property
+    def voters(self) -> tuple[str, ...]:
+        """The validators, and those of a pending change: who signs now or soon."""
+        pending = self.pending_validators
+        return self.validators + (pending[1] if pending else ())
+
     def active_robots(self) -> list[str]:
         """The robots the allocation waits for: members not lost."""
         return [r for r in self.robots() if r not in self.lost]

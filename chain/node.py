@@ -232,9 +232,8 @@ class Node:
         self.engine.start_height(rep)
 
     def _listen(self, rep: Replica) -> None:
-        state, chain_id = rep.state, rep.chain_id
-        pending = state.pending_validators
-        voting = self.name in (*state.validators, *(pending[1] if pending else ()))
+        chain_id = rep.chain_id
+        voting = self.name in rep.state.voters
         listening = self._voting.get(chain_id)
         if voting and self._running and not rep.private and listening is None:
             t = self.transport

@@ -8,9 +8,6 @@ daemons in one process.
 
 from __future__ import annotations
 
-import asyncio
-import ctypes
-import ctypes.util
 import json
 import logging
 import secrets
@@ -54,25 +51,6 @@ class _PeerDefault(logging.Filter):
         if not hasattr(record, "peer"):
             record.peer = self.peer
         return True
-
-
-TRIM_EVERY_S = 10
-
-
-async def _give_back_memory() -> None:
-    """Return freed heap to the system every few seconds (glibc's ``malloc_trim``).
-
-    A burst (a fleet joining, a mission's blocks) is handled on Zenoh's threads and the
-    loop at once; what it allocated is freed after, but glibc keeps it in its arenas, so a
-    daemon would stay at its peak for good. Trimming costs a millisecond or so."""
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        trim = libc.malloc_trim
-    except (OSError, AttributeError):  # not glibc: nothing to do
-        return
-    while True:
-        await asyncio.sleep(TRIM_EVERY_S)
-        trim(0)
 
 
 class JsonFormatter(logging.Formatter):
@@ -209,7 +187,6 @@ def create_app(
                 setup(app, node, tasks)
             node.start()
             app.state.fleet.start()
-            tasks.spawn(_give_back_memory())
             node.log.info(
                 "%s %s up, api %s, key %s", kind, config.name, config.api, signer.public_key
             )

@@ -103,7 +103,8 @@ async def test_an_undeclared_subscriber_hears_nothing_more(pair: Pair) -> None:
     await eventually(delivered, timeout=10, interval=0.1)
     subscription.undeclare()
     subscription.undeclare()  # twice is harmless
-    await asyncio.sleep(0.2)  # what was on its way
+    pair.a.publish("u/fence", b"fence")  # after every probe on its way
+    await eventually(lambda: _true(b"fence" in kept), timeout=5)
     heard = len(dropped)
     pair.a.publish("u/after", b"after")
     await eventually(lambda: _true(b"after" in kept), timeout=5)
