@@ -38,8 +38,32 @@ TAG_STATUS = b"flotilla/v1/status"
 
 
 def _check(value: JsonValue, depth: int = 0) -> None:
+    """Refuse what RFC 8785 JSON of signed data may not hold. Plain dicts and lists and
+    their string and small integer members are checked inline, by exact type; anything
+    else (subclasses included) by ``_check_any``: the same verdicts, in the same order."""
     if depth > 64:
         raise EncodingError("value nested deeper than 64 levels")
+    kind = type(value)
+    inline = depth < 64  # a member of a value at depth 64 is too deep, even a string
+    if kind is dict:
+        for key, item in value.items():
+            if type(key) is not str and not isinstance(key, str):
+                raise EncodingError("object keys must be strings")
+            kind = type(item)
+            if inline and (kind is str or (kind is int and -MAX_INT <= item <= MAX_INT)):
+                continue
+            _check(item, depth + 1)
+    elif kind is list or kind is tuple:
+        for item in value:
+            kind = type(item)
+            if inline and (kind is str or (kind is int and -MAX_INT <= item <= MAX_INT)):
+                continue
+            _check(item, depth + 1)
+    else:
+        _check_any(value, depth)
+
+
+def _check_any(value: JsonValue, depth: int) -> None:
     if value is None or isinstance(value, bool | str):
         return
     if isinstance(value, int):
@@ -83,22 +107,43 @@ def _ascii_form(value: JsonValue) -> bytes | None:
     return text.encode() if text.isascii() else None
 
 
-def decode(data: bytes, *, max_size: int) -> JsonValue:
-    """Parse canonical JSON; refuse oversized, malformed or non-canonical input."""
+def compose(members: dict[str, bytes]) -> bytes:
+    """RFC 8785 of an object from its members' canonical encodings (the scheme is
+    compositional: an object is its members, keys sorted), so that a large value whose
+    parts are already encoded is not encoded again. Keys are plain ASCII names, which
+    sort the same by code point as by UTF-16 unit."""
+    return b"{" + b",".join(b'"' + k.encode() + b'":' + members[k] for k in sorted(members)) + b"}"
+
+
+def compose_list(items: list[bytes]) -> bytes:
+    return b"[" + b",".join(items) + b"]"
+
+
+NOT_CANONICAL = "not in canonical form (RFC 8785)"
+
+
+def parse(data: bytes, *, max_size: int) -> JsonValue:
+    """Parse JSON without floats; refuse oversized or malformed input (``decode`` also
+    demands the canonical form)."""
     if len(data) > max_size:
         raise EncodingError(f"message of {len(data)} bytes exceeds {max_size}")
     try:
-        value = json.loads(data.decode("utf-8"), parse_float=_refuse_float)
+        return json.loads(data.decode("utf-8"), parse_float=_refuse_float)
     except EncodingError:
         raise
     except (UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise EncodingError(f"not JSON: {exc}") from exc
-    if not _is_canonical(value, data):
-        raise EncodingError("not in canonical form (RFC 8785)")
+
+
+def decode(data: bytes, *, max_size: int) -> JsonValue:
+    """Parse canonical JSON; refuse oversized, malformed or non-canonical input."""
+    value = parse(data, max_size=max_size)
+    if not is_canonical(value, data):
+        raise EncodingError(NOT_CANONICAL)
     return value
 
 
-def _is_canonical(value: JsonValue, data: bytes) -> bool:
+def is_canonical(value: JsonValue, data: bytes) -> bool:
     try:
         return encode(value) == data
     except EncodingError:

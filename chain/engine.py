@@ -47,7 +47,6 @@ from chain.consensus import (
 )
 from chain.consensus import step as consensus_step
 from chain.crypto import Signer
-from chain.encoding import encode
 from chain.exceptions import InvalidSignature, StorageError
 from chain.model import ChainState
 from chain.rules import assemble_block
@@ -149,7 +148,7 @@ class Engine:
         if message.chain_id != rep.chain_id:
             return
         if signer == self.signer.name:
-            # Our own, back from the network (the machine has it already), or a forgery.
+            # Ours go to the others only: a copy of one of ours, or a forgery.
             if not _signed_by(message, (signer,), rep.state):
                 self.node.reject("consensus", f"{rep.local_id}: message in our name, not ours")
             return
@@ -190,10 +189,15 @@ class Engine:
             return
         rows = self.node.store.blocks(rep.local_id, height, 1)
         if rows:
-            rep.announced[height] = now
+            self.announced(rep, height)
             self.node.sealing.publish(rep, "block", rows[0])
+
+    def announced(self, rep: Replica, height: int) -> None:
+        """The block at ``height`` was announced (or decided) now: not again for a while."""
+        rep.announced[height] = self.node.clock.now_ms()
         for old in [h for h in rep.announced if h < rep.state.height - MAX_FUTURE_HEIGHTS]:
             del rep.announced[old]
+            rep.copies.discard(old)
 
     # --- the machine's events and effects -------------------------------------------
 
@@ -252,7 +256,7 @@ class Engine:
     def _execute(self, rep: Replica, effect: Effect) -> Event | None:
         node = self.node
         if isinstance(effect, Broadcast):
-            data = encode(effect.message.to_json())
+            data = effect.message.encoded()
             self.node.sealing.publish(rep, "consensus", data)
         elif isinstance(effect, ScheduleTimeout):
             timeout = TimeoutFired(effect.step, effect.height, effect.round, 0)

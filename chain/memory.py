@@ -336,9 +336,11 @@ class MemoryTransport:
         self.watchers: list[tuple[str, LivelinessHandler, set[str]]] = []
         self.closed = False
 
-    def publish(self, key: str, data: bytes) -> None:
+    def publish(self, key: str, data: bytes, *, others_only: bool = False) -> None:
         if not self.closed:
-            self.network.publish(self, key, data)
+            self.network.publish(
+                self, key, data, (lambda n: n != self.name) if others_only else None
+            )
 
     def publish_to(self, key: str, data: bytes, only: Callable[[str], bool]) -> None:
         if not self.closed:

@@ -12,10 +12,18 @@ from __future__ import annotations
 import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import lru_cache, partial
 from typing import Any, NewType
 
-from chain.encoding import TAG_TX, JsonValue, encode, hash_value, sha256_hex, sign_input
+from chain.encoding import (
+    TAG_TX,
+    JsonValue,
+    compose,
+    compose_list,
+    encode,
+    hash_value,
+    sha256_hex,
+)
 from chain.exceptions import EncodingError
 
 ChainId = NewType("ChainId", str)
@@ -89,6 +97,9 @@ class Tx:
     seq: int
     payload: Mapping[str, JsonValue]
     signature: str
+    # The canonical encoding of the body, made once: the id, the sign input and the
+    # transaction's own encoding are all made of it (a pure cache, not compared).
+    _body: bytes | None = field(default=None, init=False, repr=False, compare=False)
 
     def body(self) -> dict[str, JsonValue]:
         return {
@@ -98,19 +109,36 @@ class Tx:
             "payload": dict(self.payload),
         }
 
+    def body_bytes(self) -> bytes:
+        enc = self._body
+        if enc is None:
+            enc = encode(self.body())
+            object.__setattr__(self, "_body", enc)
+        return enc
+
     @property
     def tx_id(self) -> str:
-        return hash_value(self.body())
+        return sha256_hex(self.body_bytes())
 
     @property
     def kind(self) -> str:
         return str(self.payload.get("kind"))
 
     def sign_input(self) -> bytes:
-        return sign_input(TAG_TX, self.body())
+        return TAG_TX + b"\x00" + self.body_bytes()
+
+    def signed(self, signature: str) -> Tx:
+        """This transaction with ``signature`` (its body already encoded)."""
+        tx = Tx(self.chain_id, self.sender, self.seq, self.payload, signature)
+        object.__setattr__(tx, "_body", self._body)
+        return tx
 
     def to_json(self) -> dict[str, JsonValue]:
         return {"body": self.body(), "signature": self.signature}
+
+    def encoded(self) -> bytes:
+        """``encode(self.to_json())``, from the body's encoding."""
+        return compose({"body": self.body_bytes(), "signature": _string(self.signature)})
 
     @classmethod
     def from_json(cls, obj: object) -> Tx:
@@ -236,6 +264,9 @@ class BlockHeader:
     def block_hash(self) -> str:
         return _header_hash(self)
 
+    def encoded(self) -> bytes:
+        return _header_bytes(self)
+
     @classmethod
     def from_json(cls, obj: object) -> BlockHeader:
         h = _want(obj, HEADER_FIELDS, "block header")
@@ -262,10 +293,22 @@ class BlockHeader:
         )
 
 
+def _string(text: str) -> bytes:
+    """RFC 8785 of a string; a hex signature needs no escape."""
+    if text.isascii() and text.isalnum():
+        return b'"' + text.encode() + b'"'
+    return encode(text)
+
+
+@lru_cache(maxsize=4096)
+def _header_bytes(header: BlockHeader) -> bytes:
+    # Headers are frozen values of strings and integers: their encoding never changes.
+    return encode(header.to_json())
+
+
 @lru_cache(maxsize=4096)
 def _header_hash(header: BlockHeader) -> str:
-    # Headers are frozen values of strings and integers: the hash of one never changes.
-    return hash_value(header.to_json())
+    return sha256_hex(_header_bytes(header))
 
 
 @dataclass(frozen=True, slots=True)
@@ -338,6 +381,18 @@ class Block:
             out["last_commit"] = self.last_commit.to_json()
         return out
 
+    def encoded(self) -> bytes:
+        """``encode(self.to_json())``, from the transactions' encodings."""
+        parts = {
+            "header": self.header.encoded(),
+            "txs": compose_list([tx.encoded() for tx in self.txs]),
+        }
+        if self.genesis is not None:
+            parts["genesis"] = encode(self.genesis.to_json())
+        if self.last_commit is not None:
+            parts["last_commit"] = encode(self.last_commit.to_json())
+        return compose(parts)
+
     @classmethod
     def from_json(cls, obj: object) -> Block:
         if not isinstance(obj, dict) or set(obj) not in (
@@ -362,6 +417,10 @@ class CommittedBlock:
 
     def to_json(self) -> dict[str, JsonValue]:
         return {"block": self.block.to_json(), "commit": self.commit.to_json()}
+
+    def encoded(self) -> bytes:
+        """``encode(self.to_json())``, from the block's encoding."""
+        return compose({"block": self.block.encoded(), "commit": encode(self.commit.to_json())})
 
     @classmethod
     def from_json(cls, obj: object) -> CommittedBlock:
@@ -520,10 +579,16 @@ class ChainState:
     def to_json(self) -> dict[str, JsonValue]:
         """Everything the state root commits to (the head hash excepted: it names the block
         whose header carries the root)."""
+        out = self._small_fields()
+        for key, (_, make) in _MEMO_FIELDS.items():
+            out[key] = make(self)
+        return out
+
+    def _small_fields(self) -> dict[str, JsonValue]:
+        """``to_json`` but for the large fields (``_MEMO_FIELDS``)."""
         return {
             "chain": self.chain_id,
             "height": self.height,
-            "members": [m.to_json() for m in sorted(self.members.values(), key=_by_name)],
             "seqs": dict(sorted(self.seqs.items())),
             "validators": list(self.validators),
             "last_validators": list(self.last_validators),
@@ -533,13 +598,8 @@ class ChainState:
             "evidence": [list(e) for e in sorted(self.evidence)],
             "regions": {k: list(v) for k, v in sorted(self.regions.items())},
             "roles": {k: list(v) for k, v in sorted(self.roles.items())},
-            "tasks": [t.to_json() for t in self.tasks.values()],
             "bids": {k: dict(sorted(v.items())) for k, v in sorted(self.bids.items()) if v},
             "done": dict(sorted(self.done.items())),
-            "declarations": {
-                r: {"max_tasks": d.max_tasks, "utilities": dict(sorted(d.utilities.items()))}
-                for r, d in sorted(self.declarations.items())
-            },
             "best": None
             if self.best is None
             else {
@@ -564,33 +624,45 @@ class ChainState:
     @property
     def state_root(self) -> str:
         """``hash_value(self.to_json())``, computed field by field: RFC 8785 is
-        compositional (an object is its members' encodings, keys sorted), so the large
-        fields that rarely change (members, tasks, declarations) are encoded once and
-        reused while they stay the same objects (``_FIELD_MEMO``)."""
-        fields = self.to_json()
-        parts = []
-        for key in sorted(fields):
-            memo = _MEMO_KEYS.get(key)
-            enc = encode(fields[key]) if memo is None else _memo_encode(key, memo(self), fields)
-            parts.append(b'"' + key.encode() + b'":' + enc)
-        return sha256_hex(b"{" + b",".join(parts) + b"}")
+        compositional (``compose``), so the large fields that rarely change (members,
+        tasks, declarations) are encoded once and reused while they stay the same objects
+        (``_FIELD_MEMO``), and not even put in JSON form again."""
+        parts = {key: encode(value) for key, value in self._small_fields().items()}
+        for key, (made_of, make) in _MEMO_FIELDS.items():
+            parts[key] = _memo_encode(key, made_of(self), partial(make, self))
+        return sha256_hex(compose(parts))
 
 
 # The last encoding of each large field, with what it was made from: states follow one
 # another, so nearly every block reuses it. A pure cache: the same value either way.
-_MEMO_KEYS: dict[str, Callable[[ChainState], tuple[object, ...]]] = {
-    "members": lambda s: tuple(s.members.values()),
-    "tasks": lambda s: tuple(s.tasks.values()),
-    "declarations": lambda s: tuple(sorted(s.declarations.items())),
+_MEMO_FIELDS: dict[
+    str,
+    tuple[Callable[[ChainState], tuple[object, ...]], Callable[[ChainState], JsonValue]],
+] = {
+    "members": (
+        lambda s: tuple(s.members.values()),
+        lambda s: [m.to_json() for m in sorted(s.members.values(), key=_by_name)],
+    ),
+    "tasks": (
+        lambda s: tuple(s.tasks.values()),
+        lambda s: [t.to_json() for t in s.tasks.values()],
+    ),
+    "declarations": (
+        lambda s: tuple(sorted(s.declarations.items())),
+        lambda s: {
+            r: {"max_tasks": d.max_tasks, "utilities": dict(sorted(d.utilities.items()))}
+            for r, d in sorted(s.declarations.items())
+        },
+    ),
 }
 _FIELD_MEMO: dict[str, tuple[tuple[object, ...], bytes]] = {}
 
 
-def _memo_encode(key: str, made_of: tuple[object, ...], fields: dict[str, JsonValue]) -> bytes:
+def _memo_encode(key: str, made_of: tuple[object, ...], make: Callable[[], JsonValue]) -> bytes:
     cached = _FIELD_MEMO.get(key)
     if cached is not None and cached[0] == made_of:  # `is` first: shared objects are cheap
         return cached[1]
-    enc = encode(fields[key])
+    enc = encode(make())
     _FIELD_MEMO[key] = (made_of, enc)
     return enc
 

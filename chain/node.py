@@ -28,12 +28,12 @@ import contextlib
 import logging
 from collections import Counter
 from collections.abc import Callable, Iterable
+from functools import partial
 from typing import Any
 
 from chain.clock import Clock, Timer
 from chain.consensus import Timeouts, describe
 from chain.crypto import Signer
-from chain.encoding import encode
 from chain.engine import Engine
 from chain.enrol import Enrolments
 from chain.exceptions import (
@@ -66,6 +66,7 @@ from chain.store import BlockStore
 from chain.sync import Done, Syncer
 from chain.throttle import ThrottledLog
 from chain.transport import Subscription, Transport
+from chain.validators import get_proposer
 from chain.votes import Evidence
 from chain.wal import VoteLog
 from chain.wire import (
@@ -75,11 +76,13 @@ from chain.wire import (
     key_alive,
     key_chain,
     last_part,
+    peek_header,
 )
 
 RESEND_AFTER_MS = 1000
 TICK_MS = 1000
 CATCH_UP_EVERY_MS = 3000
+BACKUP_ANNOUNCE_MS = 250
 MAX_FUTURE_DRIFT_MS = 30_000
 
 _log = logging.getLogger("flotilla.node")
@@ -418,7 +421,7 @@ class Node:
         rep = Replica(state.chain_id, state, [state.head_hash], signers=[(state.creator,)])
         rep.caught_up = True  # new: nothing to catch up on
         self.store.put_chain(rep.local_id, rep.meta())
-        self.store.put_block(rep.local_id, 0, state.head_hash, encode(cblock.to_json()))
+        self.store.put_block(rep.local_id, 0, state.head_hash, cblock.encoded())
         self.sealing.first_key(rep)
         self.replicas[rep.local_id] = rep
         self.log.info("createBlockchain %s, validators %s", rep.local_id, ", ".join(chosen))
@@ -486,7 +489,7 @@ class Node:
             self.left.discard(chain_id)
             rep = Replica(chain_id, state, [state.head_hash], signers=[(state.creator,)])
             self.store.put_chain(chain_id, rep.meta())
-            self.store.put_block(chain_id, 0, state.head_hash, encode(invite.genesis.to_json()))
+            self.store.put_block(chain_id, 0, state.head_hash, invite.genesis.encoded())
             self.sealing.load(rep)  # a chain joined again after a delete
             if invite.key is not None:
                 self.sealing.keep(rep, *invite.key)
@@ -564,7 +567,8 @@ class Node:
             )
         txs = self.outbox.sign(rep, payloads)
         for tx in txs:
-            self._send_tx(rep, tx)
+            if self.outbox.in_window(rep, tx.seq):
+                self._send_tx(rep, tx)
         return [tx.tx_id for tx in txs]
 
     def _send_tx(self, rep: Replica, tx: Tx) -> None:
@@ -572,7 +576,7 @@ class Node:
             rep.mempool.add(tx)
             self.engine.wake(rep)
         if len(rep.state.validators) > 1 or not self.is_validator(rep):
-            self.sealing.publish(rep, "tx", encode(tx.to_json()))
+            self.sealing.publish(rep, "tx", tx.encoded())
 
     def _report_evidence(self, rep: Replica, evidence: Evidence) -> None:
         """Record a double vote on the chain (once per validator and height from here)."""
@@ -627,13 +631,17 @@ class Node:
                 self.log.exception("observer failed on %s", rep.local_id)
         if displaced and self._running:
             self.outbox.resign(rep, displaced)
+        if rep.outbox and self._running and not rep.private:
+            # the window moved (``chain.outbox``): what entered it goes now
+            for tx in self.outbox.due(rep, self.clock.now_ms(), None):
+                self._send_tx(rep, tx)
 
     def _commit(
         self, rep: Replica, cblock: CommittedBlock, state: ChainState, *, announce: bool = False
     ) -> None:
         """Store, adopt and (``announce``) publish a verified block (the store first: never
         lose it), then start the next height."""
-        data = encode(cblock.to_json())
+        data = cblock.encoded()
         self.store.put_block(rep.local_id, cblock.block.height, cblock.block.block_hash, data)
         self.metrics["blocks-committed"] += 1
         if announce:  # sealed with the key the block was made under: before adopting it
@@ -643,9 +651,22 @@ class Node:
         self._start_height(rep)
 
     def decided(self, rep: Replica, cblock: CommittedBlock, state: ChainState) -> None:
-        """The validators decided the next block (``chain.engine``)."""
+        """The validators decided the next block (``chain.engine``). Its proposer and the
+        next height's first announce it at once; every other validator that decided it
+        does ``BACKUP_ANNOUNCE_MS`` later unless it heard a copy meanwhile (the two may
+        not have decided it, or may have failed): so a fleet receives each block about
+        twice, not once per validator, and never waits for it more than a moment. A
+        late vote for this height is no reason to announce it again for a second
+        (``Engine._reannounce``)."""
+        height = cblock.block.height
+        announcers = {cblock.block.header.proposer, get_proposer(state.validators, height + 1, 0)}
+        announce = self.name in announcers
+        self.engine.announced(rep, height)
+        decided_at = rep.announced[height]
+        if not announce:
+            self.later(BACKUP_ANNOUNCE_MS, partial(self._backup_announce, rep, height, decided_at))
         try:
-            self._commit(rep, cblock, state, announce=True)
+            self._commit(rep, cblock, state, announce=announce)
         except StorageError as exc:  # e.g. the disk is full: the block comes back by sync
             self.metrics["task-errors"] += 1
             self.log.error(
@@ -657,6 +678,17 @@ class Node:
             VoteLog(self.store, rep.local_id).decided(cblock.block.height)
         except StorageError as exc:
             self.log.warning("could not prune the vote log of %s: %s", rep.local_id, exc)
+
+    def _backup_announce(self, rep: Replica, height: int, decided_at: int) -> None:
+        if self.replicas.get(rep.local_id) is not rep or height in rep.copies:
+            return  # gone, or another's copy was heard
+        if rep.announced.get(height) != decided_at:
+            return  # announced again since (``Engine._reannounce``)
+        rows = self.store.blocks(rep.local_id, height, 1)
+        if rows:
+            self.metrics["blocks-backup-announced"] += 1
+            self.engine.announced(rep, height)
+            self.sealing.publish(rep, "block", rows[0])
 
     def on_block(self, rep: Replica, cblock: CommittedBlock, *, fresh: bool) -> bool:
         """Verify and adopt a block that extends the head; True when adopted. A ``fresh``
@@ -710,7 +742,7 @@ class Node:
         )
         self.store.set(
             f"evidence:{rep.local_id}:{cblock.block.height}:{cblock.block.block_hash}",
-            encode(cblock.to_json()).decode(),
+            cblock.encoded().decode(),
         )
 
     # --- wire handlers -----------------------------------------------------------------
@@ -759,6 +791,13 @@ class Node:
             return
         plain = self.sealing.open(rep, key, data, Kind.BLOCK)
         if plain is None:
+            return
+        header = peek_header(plain)
+        known = header is not None and header.height < len(rep.hashes)
+        if known and header is not None and rep.hashes[header.height] == header.block_hash:
+            self.metrics["blocks-known"] += 1
+            rep.copies.add(header.height)  # someone announced it: no backup from us
+            self.engine.announced(rep, header.height)
             return
         try:
             cblock = decode_message(Kind.BLOCK, plain)

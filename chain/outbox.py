@@ -4,7 +4,10 @@
 transactions (so a call the chain would refuse fails at once, with the reason), signs
 them with the next sequence numbers and keeps them on disk before anything is
 acknowledged or sent: a restarted daemon sends them again (``load``) and never signs a
-second transaction with a sequence number it used. ``settle`` runs after every block:
+second transaction with a sequence number it used. What is sent is a window: validators
+hold at most ``MAX_SEQ_AHEAD`` of a sender's transactions beyond its last committed one,
+so one further ahead waits here, unsent, and leaves as soon as a block moves the window
+(``due``), instead of being refused and resent a second later. ``settle`` runs after every block:
 what the block included leaves; if the first one left can no longer be committed, it and
 every later one are dropped (a sequence number that can never be filled blocks the rest);
 a transaction that lost its sequence number to another of ours (a store that forgot) is
@@ -15,11 +18,10 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from chain.encoding import encode
 from chain.exceptions import ChainError, EncodingError, InvalidTransaction, StorageError
 from chain.model import ChainState, Tx
 from chain.payloads import validate_payload_shape
-from chain.rules import apply_tx, sign_tx
+from chain.rules import MAX_SEQ_AHEAD, apply_tx, sign_tx
 from chain.wire import MAX_TX_BYTES, Kind, decode_message
 
 if TYPE_CHECKING:
@@ -27,7 +29,7 @@ if TYPE_CHECKING:
     from chain.replica import Replica
 
 
-RESEND_WINDOW = 256
+UNSENT = -1  # the send time of a transaction beyond the window
 
 
 class Outbox:
@@ -35,13 +37,20 @@ class Outbox:
         self.node = node
 
     def projected(self, rep: Replica) -> ChainState:
-        """The committed state with this daemon's pending transactions applied."""
+        """The committed state with this daemon's pending transactions applied (kept
+        from one call to the next while neither the head nor the outbox moved: a burst
+        of calls would otherwise apply the whole outbox again at each)."""
+        mark = (len(rep.outbox), max(rep.outbox, default=0))
+        kept = rep.projection
+        if kept is not None and kept[0] is rep.state and kept[1] == mark:
+            return kept[2]
         state = rep.state
         for tx, _ in sorted(rep.outbox.values(), key=lambda item: item[0].seq):
             try:
                 state = apply_tx(state, tx, state.height + 1)
             except InvalidTransaction:
                 continue
+        rep.projection = (rep.state, mark, state)
         return state
 
     def sign(self, rep: Replica, payloads: list[dict[str, Any]]) -> list[Tx]:
@@ -54,7 +63,7 @@ class Outbox:
         for i, payload in enumerate(payloads):
             validate_payload_shape(payload)
             tx = sign_tx(node.signer, rep.chain_id, seq + 1 + i, payload)
-            size = len(encode(tx.to_json()))
+            size = len(tx.encoded())
             if size > MAX_TX_BYTES:
                 raise InvalidTransaction(
                     f"transaction of {size} bytes exceeds the {MAX_TX_BYTES} peers accept"
@@ -65,11 +74,16 @@ class Outbox:
                 where = f" (item {i})" if len(payloads) > 1 else ""
                 raise InvalidTransaction(f"{exc}{where}") from exc
             txs.append(tx)
-        node.store.put_pending(rep.local_id, [(tx.seq, encode(tx.to_json())) for tx in txs])
+        node.store.put_pending(rep.local_id, [(tx.seq, tx.encoded()) for tx in txs])
         now = node.clock.now_ms()
         for tx in txs:
-            rep.outbox[tx.seq] = (tx, now)
+            rep.outbox[tx.seq] = (tx, now if self.in_window(rep, tx.seq) else UNSENT)
+        rep.projection = (rep.state, (len(rep.outbox), max(rep.outbox)), projected)
         return txs
+
+    def in_window(self, rep: Replica, seq: int) -> bool:
+        """Whether validators take our transaction ``seq`` now."""
+        return seq <= rep.state.seqs.get(self.node.name, 0) + MAX_SEQ_AHEAD
 
     def load(self, rep: Replica) -> None:
         """Own transactions signed before a restart and not yet committed: kept again."""
@@ -88,12 +102,14 @@ class Outbox:
                 "%s: %d transaction(s) pending from before", rep.local_id, len(rep.outbox)
             )
 
-    def due(self, rep: Replica, now: int, after_ms: int) -> list[Tx]:
-        """Pending transactions last sent ``after_ms`` ago or more (marked sent now): of the
-        first ``RESEND_WINDOW`` only, since none after them can commit before them."""
+    def due(self, rep: Replica, now: int, after_ms: int | None) -> list[Tx]:
+        """Pending transactions in the window to send now (marked sent): those never sent,
+        and (``after_ms`` given) those last sent ``after_ms`` ago or more."""
         out = []
-        for seq, (tx, sent) in sorted(rep.outbox.items())[:RESEND_WINDOW]:
-            if now - sent >= after_ms:
+        for seq, (tx, sent) in sorted(rep.outbox.items()):
+            if not self.in_window(rep, seq):
+                break
+            if sent == UNSENT or (after_ms is not None and now - sent >= after_ms):
                 rep.outbox[seq] = (tx, now)
                 out.append(tx)
         return out

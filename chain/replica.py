@@ -30,6 +30,8 @@ class Replica:
     private: bool = False
     source: str | None = None
     outbox: dict[int, tuple[Tx, int]] = field(default_factory=dict)  # seq -> (tx, sent at ms)
+    # (head, (len, last seq) of the outbox, the head with the outbox applied): ``Outbox``
+    projection: tuple[ChainState, tuple[int, int], ChainState] | None = None
     mempool: Mempool = field(default_factory=Mempool)
     txs: dict[str, int] = field(default_factory=dict)  # tx id -> height
     syncing: bool = False
@@ -39,6 +41,7 @@ class Replica:
     machine: Height | None = None
     future: dict[int, list[Message]] = field(default_factory=dict)
     announced: dict[int, int] = field(default_factory=dict)
+    copies: set[int] = field(default_factory=set)  # heights we heard another announce
     waking: bool = False
     last_arrival_ms: int = 0  # when the mempool last took a transaction
     reported: set[tuple[str, int]] = field(default_factory=set)  # equivocations reported

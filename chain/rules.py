@@ -38,7 +38,7 @@ from enum import Enum
 from typing import Any
 
 from chain.crypto import Signer, is_public_key, verify
-from chain.encoding import TAG_VOTE, encode, hash_value, merkle_root, sign_input
+from chain.encoding import TAG_VOTE, hash_value, merkle_root, sign_input
 from chain.exceptions import EncodingError, InvalidBlock, InvalidSignature, InvalidTransaction
 from chain.model import (
     KIND_ORGANISATION,
@@ -76,7 +76,9 @@ from chain.wire import MAX_BLOCK_BYTES
 
 MAX_TXS_PER_BLOCK = 1000
 BLOCK_TX_BYTES = MAX_BLOCK_BYTES - 256 * 1024  # room for the header and two certificates
-MAX_SEQ_AHEAD = 64
+# A validator holds at most this many of a sender's transactions beyond its last committed
+# one (a block's worth), and a sender sends no further ahead (``chain.outbox``).
+MAX_SEQ_AHEAD = MAX_TXS_PER_BLOCK
 
 
 VALIDATOR_CHANGE_DELAY = 2  # a set named in block h signs from block h + 2 on
@@ -207,7 +209,7 @@ def genesis_state(cblock: CommittedBlock) -> ChainState:
 
 def sign_tx(signer: Signer, chain_id: str, seq: int, payload: dict[str, Any]) -> Tx:
     unsigned = Tx(chain_id, signer.name, seq, payload, "")
-    return replace(unsigned, signature=signer.sign(unsigned.sign_input()))
+    return unsigned.signed(signer.sign(unsigned.sign_input()))
 
 
 class Admission(Enum):
@@ -918,7 +920,7 @@ def assemble_block(
     for tx in candidates:
         if len(included) >= MAX_TXS_PER_BLOCK:
             break
-        tx_bytes = len(encode(tx.to_json()))
+        tx_bytes = len(tx.encoded())
         if size + tx_bytes > BLOCK_TX_BYTES:
             break  # the rest waits for the next block: a block no peer accepts helps nobody
         try:

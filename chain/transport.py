@@ -4,7 +4,8 @@ Publish and subscribe, queryables and queries, liveliness tokens. Every handler 
 the node's own thread (the asyncio loop in the daemons, the simulator's scheduler in
 ``chain.memory``), one at a time, so the node needs no locks. A query's replies come back
 in one call of ``on_replies`` (all of them, or those that arrived before the timeout). A
-daemon receives its own publications and answers its own queries, as Zenoh does.
+daemon receives its own publications (unless published ``others_only``) and answers its
+own queries, as Zenoh does.
 
 Two implementations pass the same contract test (``tests/test_transport.py``):
 ``chain.zenoh_transport.ZenohTransport`` and ``chain.memory.MemoryTransport``.
@@ -26,7 +27,7 @@ class Subscription(Protocol):
 
 
 class Transport(Protocol):
-    def publish(self, key: str, data: bytes) -> None: ...
+    def publish(self, key: str, data: bytes, *, others_only: bool = False) -> None: ...
 
     def subscribe(self, key_expr: str, handler: SampleHandler) -> Subscription: ...
 

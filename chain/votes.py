@@ -23,7 +23,16 @@ from dataclasses import dataclass
 from typing import Any
 
 from chain.crypto import Signer, verify
-from chain.encoding import TAG_PREVOTE, TAG_PROPOSAL, TAG_VOTE, JsonValue, encode, sign_input
+from chain.encoding import (
+    TAG_PREVOTE,
+    TAG_PROPOSAL,
+    TAG_VOTE,
+    JsonValue,
+    compose,
+    compose_list,
+    encode,
+    sign_input,
+)
 from chain.exceptions import EncodingError, InvalidSignature
 from chain.model import Block, Commit, is_name, vote_body
 
@@ -74,6 +83,9 @@ class Vote:
             },
             "signature": self.signature,
         }
+
+    def encoded(self) -> bytes:
+        return encode(self.to_json())
 
     @classmethod
     def from_json(cls, obj: object) -> Vote:
@@ -164,6 +176,17 @@ class Proposal:
             "pol": [v.to_json() for v in self.pol],
             "signature": self.signature,
         }
+
+    def encoded(self) -> bytes:
+        """``encode(self.to_json())``, from the block's encoding."""
+        return compose(
+            {
+                "proposal": encode(self.body()),
+                "block": self.block.encoded(),
+                "pol": compose_list([v.encoded() for v in self.pol]),
+                "signature": encode(self.signature),
+            }
+        )
 
     @classmethod
     def from_json(cls, obj: object) -> Proposal:

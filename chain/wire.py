@@ -27,9 +27,9 @@ from collections.abc import Callable
 from enum import Enum
 from typing import Any
 
-from chain.encoding import decode
+from chain.encoding import NOT_CANONICAL, decode, is_canonical, parse
 from chain.exceptions import EncodingError
-from chain.model import CommittedBlock, Tx
+from chain.model import BlockHeader, CommittedBlock, Tx
 from chain.votes import decode_consensus
 
 PREFIX = "flotilla/v1"
@@ -134,9 +134,53 @@ _PARSERS: dict[Kind, Callable[[Any], Any]] = {
 }
 
 
+# Messages that encode themselves from their parts (``encoded``): their canonical form is
+# checked on the decoded message, so the transactions of a block are encoded once, not
+# twice (the whole, then each again for its id and signature).
+_SELF_ENCODING = (Kind.TX, Kind.BLOCK, Kind.CONSENSUS)
+
+
 def decode_message(kind: Kind, data: bytes) -> Any:
-    """Decode one message of ``kind``: its size first, then canonical JSON, then its shape."""
-    return _PARSERS[kind](decode(data, max_size=LIMITS[kind]))
+    """Decode one message of ``kind``: its size first, then JSON, then its shape, and it
+    must be the canonical encoding of what it decodes to (so exactly one byte form of
+    each message is accepted)."""
+    if kind not in _SELF_ENCODING:
+        return _PARSERS[kind](decode(data, max_size=LIMITS[kind]))
+    value = parse(data, max_size=LIMITS[kind])
+    try:
+        message = _PARSERS[kind](value)
+    except EncodingError:
+        if not is_canonical(value, data):
+            raise EncodingError(NOT_CANONICAL) from None
+        raise
+    try:
+        canonical = message.encoded() == data
+    except EncodingError:
+        canonical = False
+    if not canonical:
+        raise EncodingError(NOT_CANONICAL)
+    return message
+
+
+_HEADER_AT = b'{"block":{"header":'
+
+
+def peek_header(data: bytes) -> BlockHeader | None:
+    """The header of an encoded committed block (not the genesis), read without decoding
+    the rest, or None: a block announced again, or by a second validator, is known by its
+    header's hash for the price of the header. Canonical JSON puts the header first, and
+    a header holds no object, so its end is the first brace; a message that is not so is
+    None here, and decoded in full (what the header says is only trusted if its hash is
+    one the peer committed)."""
+    if not data.startswith(_HEADER_AT):
+        return None
+    end = data.find(b"}", len(_HEADER_AT))
+    if end < 0:
+        return None
+    try:
+        return BlockHeader.from_json(parse(data[len(_HEADER_AT) : end + 1], max_size=4096))
+    except EncodingError:
+        return None
 
 
 def key_intersects(a: str, b: str) -> bool:

@@ -163,9 +163,14 @@ class ZenohTransport:
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(fn, *args)
 
-    def publish(self, key: str, data: bytes) -> None:
+    def publish(self, key: str, data: bytes, *, others_only: bool = False) -> None:
         if self._session is not None:
-            self._session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
+            self._session.put(
+                key,
+                data,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                allowed_destination=zenoh.Locality.REMOTE if others_only else zenoh.Locality.ANY,
+            )
 
     def subscribe(self, key_expr: str, handler: SampleHandler) -> _Declared:
         def on_sample(sample: Any) -> None:

@@ -114,6 +114,7 @@ class Scheduler:
         self.incarnation: Counter[str] = Counter()
         self.frozen: dict[str, list[Callable[[], None]]] = {}
         self.steps = 0
+        self.before_event: Callable[[str | None], None] | None = None  # given the owner
 
     def call_later(self, delay_ms: int, fn: Callable[[], None], *, owner: str | None) -> None:
         self._seq += 1
@@ -135,6 +136,8 @@ class Scheduler:
             if owner in self.frozen:
                 self.frozen[owner].append(fn)
                 return True
+        if self.before_event is not None:
+            self.before_event(owner)
         fn()
         return True
 
@@ -798,9 +801,9 @@ class _Liar:
     def __getattr__(self, name: str) -> Any:
         return getattr(self.inner, name)
 
-    def publish(self, key: str, data: bytes) -> None:
+    def publish(self, key: str, data: bytes, *, others_only: bool = False) -> None:
         if not self.lying or not key.endswith("/consensus") or chain_of_key(key) is None:
-            self.inner.publish(key, data)
+            self.inner.publish(key, data, others_only=others_only)
             return
         keys = self.keys(str(chain_of_key(key)))  # an insider: it holds the chain key
         message = decode_consensus(

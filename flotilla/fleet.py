@@ -114,7 +114,12 @@ class Fleet:
             node.reject("status", f"status for {body['name']} on another robot's key {key}")
             return
         member = rep.state.members.get(body["name"])
-        if member is None or member.key != body["key"] or member.kind != KIND_ROBOT:
+        if member is None:
+            # Sealed with the chain's key, so from a member this copy does not know yet:
+            # it is behind (the robot tells its status again every few seconds).
+            node.metrics["ignored-status"] += 1
+            return
+        if member.key != body["key"] or member.kind != KIND_ROBOT:
             node.reject("status", f"status for {body['name']}: not a robot of {rep.local_id}")
             return
         self.statuses[body["name"]] = dict(body)

@@ -12,6 +12,8 @@ from collections.abc import Callable
 import pytest
 
 import chain.consensus
+import chain.engine
+import chain.node
 import chain.wal
 import flotilla.chaos
 from flotilla.chaos import FAULTS, Result, describe, run_seed, run_seeds
@@ -92,8 +94,17 @@ def test_it_finds_broken_agreement_without_the_lock(monkeypatch: pytest.MonkeyPa
     )
     assert found is not None, "consensus without its lock rule went unnoticed in 100 seeds"
     monkeypatch.setattr(flotilla.chaos.World, "_check_lock", lambda self, *args: None)
-    found = first_failure(range(300), lambda v: "agreement" in v, validators=FOUR, liars=("UAV2",))
-    assert found is not None, "two blocks at one height went unnoticed in 300 seeds"
+    # And the validators that decided tell no one (no announcement, no answer to a late
+    # vote), so that those that did not decide go on to later rounds, where without the
+    # lock they decide another block: the agreement check must see two at one height.
+    commit = chain.node.Node._commit
+    monkeypatch.setattr(
+        chain.node.Node, "_commit", lambda self, *a, announce=False: commit(self, *a)
+    )
+    monkeypatch.setattr(chain.node.Node, "_backup_announce", lambda self, *args: None)
+    monkeypatch.setattr(chain.engine.Engine, "_reannounce", lambda self, *args: None)
+    found = first_failure(range(100), lambda v: "agreement" in v, validators=FOUR, liars=("UAV2",))
+    assert found is not None, "two blocks at one height went unnoticed in 100 seeds"
 
 
 def test_it_finds_a_validator_that_forgets_what_it_signed(monkeypatch: pytest.MonkeyPatch) -> None:

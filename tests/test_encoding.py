@@ -291,3 +291,171 @@ def test_signatures_are_valid_by_the_same_rule_as_before_libsodium() -> None:
     verify(public.hex(), signature.hex(), message)  # as OpenSSL: valid
     with pytest.raises(InvalidSignature):
         verify(public.hex(), signature.hex(), message + b" ")
+
+
+def _check_by_definition(value: object, depth: int = 0) -> None:
+    """What ``encode`` refuses, spelled out (the checker as it was before it went fast)."""
+    if depth > 64:
+        raise EncodingError("value nested deeper than 64 levels")
+    if value is None or isinstance(value, bool | str):
+        return
+    if isinstance(value, int):
+        if abs(value) > MAX_INT:
+            raise EncodingError("integer outside ±2^53-1")
+        return
+    if isinstance(value, float):
+        raise EncodingError("floats are not allowed")
+    if isinstance(value, list | tuple):
+        for item in value:
+            _check_by_definition(item, depth + 1)
+        return
+    if isinstance(value, dict):
+        for key, item in value.items():
+            if not isinstance(key, str):
+                raise EncodingError("object keys must be strings")
+            _check_by_definition(item, depth + 1)
+        return
+    raise EncodingError("cannot be encoded")
+
+
+class _Text(str):
+    pass
+
+
+class _Count(int):
+    pass
+
+
+def _nested(depth: int, leaf: object) -> object:
+    value = leaf
+    for i in range(depth):
+        value = [value] if i % 2 else {"k": value}
+    return value
+
+
+anything = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.integers(min_value=-(2**60), max_value=2**60)
+    | st.floats(allow_nan=False)
+    | st.text(max_size=5)
+    | st.builds(_Text, st.text(max_size=3))
+    | st.builds(_Count, st.integers(min_value=-(2**60), max_value=2**60))
+    | st.just(b"bytes"),
+    lambda children: (
+        st.lists(children, max_size=4)
+        | st.tuples(children, children)
+        | st.dictionaries(st.text(max_size=3) | st.integers() | st.booleans(), children, max_size=4)
+    ),
+    max_leaves=20,
+)
+
+
+@settings(max_examples=1000)
+@given(anything)
+def test_the_checker_refuses_exactly_what_the_definition_refuses(value: object) -> None:
+    try:
+        _check_by_definition(value)
+    except EncodingError:
+        with pytest.raises(EncodingError):
+            encode(value)
+        return
+    encode(value)
+
+
+@pytest.mark.parametrize("depth", [63, 64, 65, 66])
+@pytest.mark.parametrize("leaf", ["s", 7, None, True, [], {}])
+def test_the_depth_limit_holds_for_every_kind_of_leaf(depth: int, leaf: object) -> None:
+    value = _nested(depth, leaf)
+    try:
+        _check_by_definition(value)
+    except EncodingError:
+        with pytest.raises(EncodingError, match="nested"):
+            encode(value)
+        return
+    encode(value)
+
+
+def test_messages_encode_themselves_as_their_json_form() -> None:
+    """Transactions, blocks, commits and proposals compose their encoding from their
+    parts' (``encoded``): byte for byte what encoding their JSON form gives."""
+    from chain.votes import PRECOMMIT, sign_proposal, sign_vote
+    from tests.scenario import case_study
+
+    sc = case_study()
+    sc.commit(
+        [
+            sc.tx(USV1, {"kind": "note", "data": "é \u2028 \U0001f600"}),
+            sc.tx(USV1, {"kind": "note", "data": {"b": [1], "a": None}}),
+        ]
+    )
+    blocks = sc.blocks
+    assert len(blocks) > 2
+    for cblock in blocks:
+        assert cblock.encoded() == encode(cblock.to_json())
+        assert cblock.block.encoded() == encode(cblock.block.to_json())
+        for tx in cblock.block.txs:
+            assert tx.encoded() == encode(tx.to_json())
+            assert tx.sign_input() == b"flotilla/v1/tx\x00" + encode(tx.body())
+            assert tx.tx_id == hash_value(tx.body())
+    block = blocks[-1].block
+    vote = sign_vote(sc.org, PRECOMMIT, sc.state.chain_id, block.height, 0, block.block_hash)
+    proposal = sign_proposal(sc.org, sc.state.chain_id, block.height, 1, 0, block, (vote,))
+    assert vote.encoded() == encode(vote.to_json())
+    assert proposal.encoded() == encode(proposal.to_json())
+    odd = Tx(sc.state.chain_id, "USV1", 3, {"kind": "note"}, 'not hex "quoted"')
+    assert odd.encoded() == encode(odd.to_json())
+
+
+def test_a_message_decodes_only_from_its_canonical_bytes() -> None:
+    from chain.wire import Kind, decode_message
+    from tests.scenario import case_study
+
+    sc = case_study()
+    cblock = sc.blocks[-1]
+    data = cblock.encoded()
+    assert decode_message(Kind.BLOCK, data) == cblock
+    loose = json.dumps(cblock.to_json()).encode()
+    with pytest.raises(EncodingError, match="canonical"):
+        decode_message(Kind.BLOCK, loose)
+    tx = cblock.block.txs[0]
+    assert decode_message(Kind.TX, tx.encoded()) == tx
+    spaced = tx.encoded().replace(b'":', b'": ', 1)
+    with pytest.raises(EncodingError, match="canonical"):
+        decode_message(Kind.TX, spaced)
+    # A malformed message that is not canonical either says so first, as before.
+    with pytest.raises(EncodingError, match="canonical"):
+        decode_message(Kind.TX, b'{"signature": "x", "body": 1}')
+    with pytest.raises(EncodingError, match="transaction body"):
+        decode_message(Kind.TX, b'{"body":1,"signature":"x"}')
+    huge = tx.encoded().replace(b'"seq":', b'"seq":9' + b"0" * 17 + b',"x":', 1)
+    with pytest.raises(EncodingError):
+        decode_message(Kind.TX, huge)
+
+
+def test_what_a_signer_signs_needs_no_verification_and_a_forgery_still_fails(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import chain.crypto
+
+    checked: list[bytes] = []
+    real = chain.crypto._verifies
+
+    def counting(public_key: str, signature: str, message: bytes) -> bool:
+        checked.append(message)
+        return real(public_key, signature, message)
+
+    monkeypatch.setattr(chain.crypto, "_verifies", counting)
+    tx = sign_tx(USV1, CHAIN, 7, {"kind": "note", "data": "mine"})
+    verify(USV1.public_key, tx.signature, tx.sign_input())
+    assert checked == []  # signed here: known to verify
+    forged = Tx(CHAIN, "USV1", 7, {"kind": "note", "data": "not mine"}, tx.signature)
+    with pytest.raises(InvalidSignature):
+        verify(USV1.public_key, forged.signature, forged.sign_input())
+    with pytest.raises(InvalidSignature):
+        verify(USV1.public_key, forged.signature, forged.sign_input())
+    assert len(checked) == 2  # a refusal is not remembered as a success
+    chain.crypto.forget_verified()
+    verify(USV1.public_key, tx.signature, tx.sign_input())
+    verify(USV1.public_key, tx.signature, tx.sign_input())
+    assert len(checked) == 3  # verified once, then remembered

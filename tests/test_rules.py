@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from chain.exceptions import InvalidBlock, InvalidTransaction
 from chain.model import Block, Commit, CommittedBlock, Tx
 from chain.rules import (
+    MAX_SEQ_AHEAD,
     Admission,
     admit_tx,
     apply_block,
@@ -56,7 +57,7 @@ def test_admission_accepts_ignores_holds_and_rejects() -> None:
     assert admit_tx(sc.state, good).admission is Admission.IGNORE  # replay
     later = sign_tx(USV1, state.chain_id, 3, {"kind": "agree", "basis": 0})
     assert admit_tx(sc.state, later).admission is Admission.FUTURE
-    far = sign_tx(USV1, state.chain_id, 500, {"kind": "agree", "basis": 0})
+    far = sign_tx(USV1, state.chain_id, 2 + MAX_SEQ_AHEAD, {"kind": "agree", "basis": 0})
     assert admit_tx(sc.state, far).admission is Admission.REJECT
     forged = Tx(state.chain_id, "USV1", 2, {**BID_T1, "value_milli": 1}, good.signature)
     verdict = admit_tx(sc.state, forged)

@@ -24,7 +24,12 @@ from bench.generators import reference
 from chain.engine import MAX_BATCH_MS, QUIET_MS
 from chain.memory import MemoryNetwork
 from chain.model import KIND_ROBOT, Member
-from chain.node import Node
+from chain.node import RESEND_AFTER_MS, Node
+from chain.outbox import UNSENT
+from chain.privacy import open_sealed
+from chain.rules import MAX_SEQ_AHEAD
+from chain.validators import get_proposer
+from chain.wire import peek_header
 from flotilla.chaos import World, make_config
 from flotilla.instances import parse_instance
 
@@ -277,3 +282,102 @@ def test_a_silent_first_solver_delays_the_proposal_by_its_turn_only() -> None:
     state = sim.log.state
     assert state.best is not None and state.best.proposer == second
     assert set(state.active_robots()) - state.agreed == {first}
+
+
+def test_a_sender_sends_a_window_ahead_and_the_rest_as_blocks_move_it() -> None:
+    """Validators hold at most MAX_SEQ_AHEAD of a sender's transactions beyond its last
+    committed one: a follower with more pending sends that many, and the next as soon
+    as a block moves the window, so none is refused and none waits for a resend."""
+    world, chain_id = started()
+    usv1 = node_of(world, "USV1")
+    rep = usv1.replicas[chain_id]
+    total = 2 * MAX_SEQ_AHEAD + MAX_SEQ_AHEAD // 2
+    before = rep.state.tx_count
+    for start in range(0, total, 250):
+        usv1.submit(chain_id, [{"kind": "note", "data": n} for n in range(start, start + 250)])
+    unsent = [seq for seq, (_, sent) in rep.outbox.items() if sent == UNSENT]
+    assert len(unsent) == total - MAX_SEQ_AHEAD  # beyond the window: kept, not yet sent
+    t0 = world.scheduler.now
+    org = node_of(world, "org")
+    while org.replicas[chain_id].state.tx_count < before + total:
+        assert world.scheduler.now - t0 < RESEND_AFTER_MS, "waited for a resend"
+        world.scheduler.run_until(world.scheduler.now + 5)
+    world.scheduler.run_until(world.scheduler.now + 200)
+    assert rep.state.tx_count == before + total
+    assert not rep.outbox
+    for name in ("org", *ROBOTS):
+        assert node_of(world, name).metrics["rejected-tx"] == 0, name
+
+
+def block_announcements(world: World) -> Callable[[], dict[int, list[str]]]:
+    """Who published each block (by height) from here on."""
+    seen: dict[int, list[str]] = {}
+
+    def tap(sender: str, key: str, data: bytes) -> None:
+        if key.endswith("/block"):
+            node = node_of(world, sender)
+            rep = node.replicas.get(key.split("/")[3])
+            if rep is not None:
+                plain = open_sealed(rep.keys, key, data)
+                header = peek_header(plain)
+                assert header is not None
+                seen.setdefault(header.height, []).append(sender)
+
+    world.net.taps.append(tap)
+    return lambda: seen
+
+
+def test_a_block_is_announced_by_two_validators_and_by_a_third_when_they_fail() -> None:
+    four = ("org", *ROBOTS)
+    world, chain_id = started(validators=four)
+    org = node_of(world, "org")
+    for i in range(2):  # (until every validator caught up once, it holds its messages back)
+        org.submit(chain_id, [{"kind": "note", "data": f"warm-up {i}"}])
+        world.scheduler.run_until(world.scheduler.now + 1000)
+    seen = block_announcements(world)
+    first = org.replicas[chain_id].state.height + 1
+    for i in range(8):
+        org.submit(chain_id, [{"kind": "note", "data": f"note {i}"}])
+        world.scheduler.run_until(world.scheduler.now + 400)
+    heights = sorted(seen())
+    assert heights == list(range(first, org.replicas[chain_id].state.height + 1))
+    assert len(heights) >= 8
+    for height in heights:
+        state = org.replicas[chain_id].state
+        cblock = org.stored_blocks(org.replicas[chain_id], height, 1)[0]
+        expected = {cblock.block.header.proposer, get_proposer(state.validators, height + 1, 0)}
+        assert set(seen()[height]) == expected, (height, seen()[height])
+    for name in four:  # each hears the other announcer's copy of a block it has: no decoding
+        assert node_of(world, name).metrics["blocks-known"] > 0, name
+        assert node_of(world, name).metrics["blocks-backup-announced"] == 0, name
+
+    # The announcers decide and crash before saying anything: the others, who decided
+    # too, announce it a moment later, and the follower-to-be hears it without asking.
+    height = org.replicas[chain_id].state.height + 1
+    state = org.replicas[chain_id].state
+    named = {
+        get_proposer(state.validators, height, 0),
+        get_proposer(state.validators, height + 1, 0),
+    }
+    silent = [world.peers[name] for name in named]
+    commit = Node._commit
+
+    def crash_before_announcing(self: Node, rep: Any, cblock: Any, st: Any, **kw: Any) -> None:
+        if self.name in named and kw.get("announce"):
+            world.crash(world.peers[self.name])
+            return
+        commit(self, rep, cblock, st, **kw)
+
+    Node._commit = crash_before_announcing  # type: ignore[method-assign]
+    try:
+        seen().clear()
+        proposer = node_of(world, get_proposer(state.validators, height, 0))
+        proposer.submit(chain_id, [{"kind": "note", "data": "the announcers fall silent"}])
+        world.scheduler.run_until(world.scheduler.now + 1000)
+    finally:
+        Node._commit = commit  # type: ignore[method-assign]
+    others = [n for n in four if n not in named]
+    assert seen().get(height), "nobody announced the block"
+    assert set(seen()[height]) <= set(others)
+    assert sum(node_of(world, n).metrics["blocks-backup-announced"] for n in others) >= 1
+    assert all(not peer.up for peer in silent)

@@ -1,7 +1,7 @@
 """The transport contract, run over both transports: real Zenoh sessions on loopback and
 the in-memory network. Publications reach every matching subscriber (the sender's own
-too), a query hears every queryable exactly once, and liveliness reports a peer's arrival
-and departure."""
+too, unless published for the others only), a query hears every queryable exactly once,
+and liveliness reports a peer's arrival and departure."""
 
 from __future__ import annotations
 
@@ -88,6 +88,24 @@ async def test_publications_reach_matching_subscribers_and_the_sender(pair: Pair
     await eventually(lambda: _true(len(real(got_b)) == 2 and len(real(got_a)) == 2), timeout=5)
     assert real(got_b) == [("t/c1/tx", b"one"), ("t/c1/tx", b"two")]
     assert real(got_a) == real(got_b)
+
+
+async def test_a_publication_for_the_others_only_skips_the_sender(pair: Pair) -> None:
+    got_a: list[bytes] = []
+    got_b: list[bytes] = []
+    pair.a.subscribe("o/*", lambda k, d: got_a.append(d))
+    pair.b.subscribe("o/*", lambda k, d: got_b.append(d))
+
+    async def delivered() -> bool:
+        pair.a.publish("o/probe", b"probe")  # until the link is up
+        return bool(got_b)
+
+    await eventually(delivered, timeout=10, interval=0.1)
+    pair.a.publish("o/x", b"others", others_only=True)
+    pair.a.publish("o/x", b"fence")  # after it on every path, the sender's own included
+    await eventually(lambda: _true(b"fence" in got_a and b"fence" in got_b), timeout=5)
+    assert b"others" in got_b
+    assert b"others" not in got_a
 
 
 async def test_an_undeclared_subscriber_hears_nothing_more(pair: Pair) -> None:

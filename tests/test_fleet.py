@@ -1,0 +1,39 @@
+"""What a daemon makes of the robots' signed statuses (``flotilla.fleet``), on the real
+nodes in the simulator."""
+
+from __future__ import annotations
+
+from chain.encoding import TAG_STATUS, encode, sign_input
+from chain.memory import actor
+from flotilla.fleet import Fleet
+from tests.test_scale_mechanics import node_of, started
+
+
+def status_from(name: str, signed_by: str | None = None) -> bytes:
+    signer = actor(signed_by or name)
+    body = {"name": name, "key": signer.public_key, "position": [1, 2]}
+    return encode({"status": body, "signature": signer.sign(sign_input(TAG_STATUS, body))})
+
+
+def test_a_status_from_a_robot_not_known_yet_is_ignored_and_a_wrong_one_refused() -> None:
+    world, chain_id = started()
+    org = node_of(world, "org")
+    rep = org.replicas[chain_id]
+    fleet = Fleet(org)
+
+    def deliver(name: str, data: bytes) -> None:
+        sealed = org.sealing.seal(rep, f"status/{name}", data)
+        assert sealed is not None
+        fleet._on_status(*sealed)
+
+    deliver("USV1", status_from("USV1"))
+    assert fleet.statuses["USV1"]["position"] == [1, 2]
+    # Sealed with the chain's key but not a member here (yet): this copy is behind.
+    deliver("UAV9", status_from("UAV9"))
+    assert "UAV9" not in fleet.statuses
+    assert org.metrics["ignored-status"] == 1
+    assert org.metrics["rejected-status"] == 0
+    # A member's name under another key (well signed by that key) is refused.
+    deliver("UAV1", status_from("UAV1", signed_by="UAV9"))
+    assert org.metrics["rejected-status"] == 1
+    assert "UAV1" not in fleet.statuses
