@@ -35,7 +35,7 @@ format: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m bench.run
-	$(BIN)/python -m bench.throughput
+	$(BIN)/python -m bench.throughput --plot bench/out/latency.png
 	$(BIN)/python -m bench.scale --robots 5 15 35 --runs 2 --plot bench/out/scale.png --profile bench/out
 	$(BIN)/python -m bench.scale --robots 35 --runs 2 --strategies propose --validators 4
 

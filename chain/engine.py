@@ -4,7 +4,7 @@ validates, feeding it events and carrying out its effects.
 For each chain where this daemon is a validator of the next height, ``Replica.machine``
 is a ``chain.consensus.Height``. The engine feeds it:
 - ``TxsAvailable`` when the mempool has something for the next block (once a burst of
-  transactions is over, or ``MAX_BATCH_MS`` after it began: it shares one block);
+  transactions is over, or ``batch_ms`` after it began: it shares one block);
 - ``Received`` for every proposal and vote of the current height that arrives on
   ``flotilla/v1/chain/<id>/consensus``; messages for later heights wait (bounded) while
   the daemon catches up, and a message for a height already decided is answered by
@@ -12,8 +12,10 @@ is a ``chain.consensus.Height``. The engine feeds it:
 - ``TimeoutFired`` when a timer it asked for rings, ``Tick`` every second (re-send).
 
 It carries out the effects in order, after writing every ``Persist`` of the batch to the
-vote log in one transaction: if the disk refuses, the machine keeps its previous state,
-nothing is sent, and the same event is fed again a second later. ``BuildBlock`` is
+vote log in one transaction (unless this daemon is the only one voting: then nothing it
+signs leaves before the block is stored, and its votes are neither kept nor sent): if
+the disk refuses, the machine keeps its previous state, nothing is sent, and the same
+event is fed again a second later. ``BuildBlock`` is
 answered from the mempool (``chain.rules.assemble_block``); ``Decide`` hands the block to
 the node, which stores and announces it and starts the next height.
 """
@@ -59,7 +61,7 @@ if TYPE_CHECKING:
     from chain.replica import Replica
 
 QUIET_MS = 5
-MAX_BATCH_MS = 40
+MIN_BATCH_MS, MAX_BATCH_MS = 10, 40
 MAX_FUTURE_HEIGHTS = 10
 MAX_FUTURE_MESSAGES = 1000
 REANNOUNCE_EVERY_MS = 1000
@@ -113,9 +115,9 @@ class Engine:
 
     def wake(self, rep: Replica) -> None:
         """The mempool has something: start the height once the burst it belongs to is
-        over (``QUIET_MS`` without a new transaction), or ``MAX_BATCH_MS`` after it
-        began, so that a fleet's answers to one block share the next (every block costs
-        every peer a verification) while a lone transaction waits only ``QUIET_MS``."""
+        over (``QUIET_MS`` without a new transaction), or ``batch_ms`` after it began, so
+        that a fleet's answers to one block share the next (every block costs every peer
+        a verification) while a lone transaction waits only ``QUIET_MS``."""
         now = self.node.clock.now_ms()
         rep.last_arrival_ms = now
         machine = rep.machine
@@ -123,10 +125,11 @@ class Engine:
             return
         rep.waking = True
         began = now
+        longest = batch_ms(rep.state)
 
         def go() -> None:
             now = self.node.clock.now_ms()
-            wait = min(rep.last_arrival_ms + QUIET_MS, began + MAX_BATCH_MS) - now
+            wait = min(rep.last_arrival_ms + QUIET_MS, began + longest) - now
             if wait > 0:
                 self.node.later(wait, go)
                 return
@@ -238,7 +241,8 @@ class Engine:
         the write: then the machine keeps its old state and nothing is sent."""
         persists = [e.record for e in effects if isinstance(e, Persist)]
         try:
-            VoteLog(self.node.store, rep.local_id).append(after.height, persists)
+            if not self._alone(rep):
+                VoteLog(self.node.store, rep.local_id).append(after.height, persists)
         except StorageError as exc:
             self.node.metrics["task-errors"] += 1
             self.node.log.error("vote log of %s refused a write: %s", rep.local_id, exc)
@@ -256,8 +260,8 @@ class Engine:
     def _execute(self, rep: Replica, effect: Effect) -> Event | None:
         node = self.node
         if isinstance(effect, Broadcast):
-            data = effect.message.encoded()
-            self.node.sealing.publish(rep, "consensus", data)
+            if not self._alone(rep):
+                self.node.sealing.publish(rep, "consensus", effect.message.encoded())
         elif isinstance(effect, ScheduleTimeout):
             timeout = TimeoutFired(effect.step, effect.height, effect.round, 0)
 
@@ -285,6 +289,13 @@ class Engine:
             node.reject("consensus", f"{rep.local_id}: {effect.reason}")
         return None
 
+    def _alone(self, rep: Replica) -> bool:
+        """Whether this daemon is the only one that votes (no change of validators is
+        pending): then no vote of its leaves before the block it decides is stored, so
+        there is no one to tell and nothing to remember across a crash (a restart begins
+        the height afresh, having signed nothing anyone saw)."""
+        return rep.state.voters == (self.signer.name,)
+
     def _build(self, rep: Replica, effect: BuildBlock) -> Event | None:
         state: ChainState = rep.state
         if state.height + 1 != effect.height:
@@ -302,6 +313,15 @@ class Engine:
             rep.mempool.drop_from(tx.sender, tx.seq)
             self.node.reject("tx", f"{tx.sender}#{tx.seq} left out of block: {reason}")
         return BlockBuilt(effect.round, made.block, self.node.clock.now_ms())
+
+
+def batch_ms(state: ChainState) -> int:
+    """How long a burst may hold the next block back: a millisecond per member, within
+    ``MIN_BATCH_MS`` and ``MAX_BATCH_MS``. A block costs each peer its verification and a
+    fleet answers a block together (declarations, agreements: one per member), so the
+    larger the fleet the more a longer wait saves; a small one gets its blocks sooner
+    (four daemons at 200 tx/s: 10 ms; 36 answering a proposal: 36 ms)."""
+    return min(MAX_BATCH_MS, max(MIN_BATCH_MS, len(state.members)))
 
 
 def _signed_by(message: Message, names: tuple[str, ...], state: ChainState) -> bool:

@@ -72,7 +72,9 @@ class MemoryStore:
         self.rows.pop(local_id, None)
         self.outbox.pop(local_id, None)  # the vote log stays (see SqliteStore)
 
-    def put_block(self, local_id: str, height: int, block_hash: str, data: bytes) -> None:
+    def put_block(
+        self, local_id: str, height: int, block_hash: str, data: bytes, *, durable: bool = True
+    ) -> None:
         self._write()
         rows = self.rows.setdefault(local_id, {})
         if height in rows:

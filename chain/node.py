@@ -642,7 +642,12 @@ class Node:
         """Store, adopt and (``announce``) publish a verified block (the store first: never
         lose it), then start the next height."""
         data = cblock.encoded()
-        self.store.put_block(rep.local_id, cblock.block.height, cblock.block.block_hash, data)
+        # A validator's copy waits for the disk (it decided the block; what a follower
+        # loses to a power cut, it fetches again).
+        durable = self.name in rep.state.voters
+        self.store.put_block(
+            rep.local_id, cblock.block.height, cblock.block.block_hash, data, durable=durable
+        )
         self.metrics["blocks-committed"] += 1
         if announce:  # sealed with the key the block was made under: before adopting it
             self.sealing.publish(rep, "block", data)

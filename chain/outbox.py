@@ -6,8 +6,9 @@ them with the next sequence numbers and keeps them on disk before anything is
 acknowledged or sent: a restarted daemon sends them again (``load``) and never signs a
 second transaction with a sequence number it used. What is sent is a window: validators
 hold at most ``MAX_SEQ_AHEAD`` of a sender's transactions beyond its last committed one,
-so one further ahead waits here, unsent, and leaves as soon as a block moves the window
-(``due``), instead of being refused and resent a second later. ``settle`` runs after every block:
+so the sender sends ``SEND_AHEAD`` (half that: room for a validator a block behind it)
+and keeps the rest here, unsent, until a block moves the window (``due``), instead of
+having them refused and resent a second later. ``settle`` runs after every block:
 what the block included leaves; if the first one left can no longer be committed, it and
 every later one are dropped (a sequence number that can never be filled blocks the rest);
 a transaction that lost its sequence number to another of ours (a store that forgot) is
@@ -30,6 +31,7 @@ if TYPE_CHECKING:
 
 
 UNSENT = -1  # the send time of a transaction beyond the window
+SEND_AHEAD = MAX_SEQ_AHEAD // 2
 
 
 class Outbox:
@@ -83,7 +85,7 @@ class Outbox:
 
     def in_window(self, rep: Replica, seq: int) -> bool:
         """Whether validators take our transaction ``seq`` now."""
-        return seq <= rep.state.seqs.get(self.node.name, 0) + MAX_SEQ_AHEAD
+        return seq <= rep.state.seqs.get(self.node.name, 0) + SEND_AHEAD
 
     def load(self, rep: Replica) -> None:
         """Own transactions signed before a restart and not yet committed: kept again."""

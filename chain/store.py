@@ -8,6 +8,9 @@ FULL``, so a call that returned is on disk. Its in-memory twin is
 What the node relies on:
 - a block is written once per (chain, height), before it is announced, so a restarted
   daemon never loses what it committed (a second write of a height is a ``StorageError``);
+  a follower's copy (``durable=False``) does not wait for the disk: it outlives a crash of
+  the daemon, and what a power cut takes is fetched again from the peers (the validators'
+  copies, the vote log and the outbox always wait);
 - the vote log (``append_wal``) is durable before the votes it holds are sent, so a
   restarted validator never signs two different things at one height and round;
 - the daemon's own transactions are kept (``put_pending``) before the API acknowledges
@@ -73,7 +76,9 @@ class BlockStore(Protocol):
 
     def delete_chain(self, local_id: str) -> None: ...
 
-    def put_block(self, local_id: str, height: int, block_hash: str, data: bytes) -> None: ...
+    def put_block(
+        self, local_id: str, height: int, block_hash: str, data: bytes, *, durable: bool = True
+    ) -> None: ...
 
     def blocks(self, local_id: str, start: int = 0, limit: int = -1) -> list[bytes]: ...
 
@@ -113,7 +118,13 @@ class SqliteStore:
                 os.chmod(f"{path}{suffix}", 0o600)
 
     @contextmanager
-    def _tx(self) -> Iterator[sqlite3.Connection]:
+    def _tx(self, durable: bool = True) -> Iterator[sqlite3.Connection]:
+        """A transaction; ``durable``: the call returns once it is on the disk (else once
+        SQLite has it: a later durable one, or a checkpoint, takes it to the disk)."""
+        if not durable:
+            with self._relaxed(), self._tx() as db:
+                yield db
+            return
         try:
             self._db.execute("BEGIN IMMEDIATE")
             yield self._db
@@ -125,6 +136,18 @@ class SqliteStore:
                 self.failing = str(exc)
             raise StorageError(str(exc)) from exc
         self.failing = None
+
+    @contextmanager
+    def _relaxed(self) -> Iterator[None]:
+        try:
+            self._db.execute("PRAGMA synchronous=NORMAL")
+            try:
+                yield
+            finally:
+                self._db.execute("PRAGMA synchronous=FULL")
+        except sqlite3.Error as exc:
+            self.failing = str(exc)
+            raise StorageError(str(exc)) from exc
 
     def _read(self, sql: str, args: tuple[Any, ...]) -> list[Any]:
         try:
@@ -155,8 +178,10 @@ class SqliteStore:
             db.execute("DELETE FROM pending WHERE local_id = ?", (local_id,))
             db.execute("DELETE FROM chains WHERE local_id = ?", (local_id,))
 
-    def put_block(self, local_id: str, height: int, block_hash: str, data: bytes) -> None:
-        with self._tx() as db:
+    def put_block(
+        self, local_id: str, height: int, block_hash: str, data: bytes, *, durable: bool = True
+    ) -> None:
+        with self._tx(durable) as db:
             db.execute(
                 "INSERT INTO blocks(local_id, height, hash, data) VALUES(?, ?, ?, ?)",
                 (local_id, height, block_hash, data),
@@ -214,7 +239,9 @@ class SqliteStore:
         return [bytes(row[0]) for row in rows]
 
     def drop_pending(self, local_id: str, seqs: list[int]) -> None:
-        with self._tx() as db:
+        # Not waiting for the disk: a drop a power cut forgets is done again at the start
+        # (the outbox settles what the chain has committed).
+        with self._tx(durable=False) as db:
             db.executemany(
                 "DELETE FROM pending WHERE local_id = ? AND seq = ?",
                 [(local_id, seq) for seq in seqs],

@@ -21,11 +21,11 @@ from alloc.propose import (
 )
 from alloc.simulation import Simulation, run_agent
 from bench.generators import reference
-from chain.engine import MAX_BATCH_MS, QUIET_MS
+from chain.engine import QUIET_MS, batch_ms
 from chain.memory import MemoryNetwork
 from chain.model import KIND_ROBOT, Member
 from chain.node import RESEND_AFTER_MS, Node
-from chain.outbox import UNSENT
+from chain.outbox import SEND_AHEAD, UNSENT
 from chain.privacy import open_sealed
 from chain.rules import MAX_SEQ_AHEAD
 from chain.validators import get_proposer
@@ -113,18 +113,22 @@ def test_a_burst_shares_a_block_and_a_lone_transaction_waits_only_the_quiet_time
     rep = org.replicas[chain_id]
     world.scheduler.run_until(world.scheduler.now + 1000)
     start = rep.state.height
-    for i in range(10):  # one every 3 ms for 30 ms: one burst
+    for i in range(9):  # one a millisecond, within batch_ms: one burst
         org.submit(chain_id, [{"kind": "note", "data": f"burst {i}"}])
-        world.scheduler.run_until(world.scheduler.now + 3)
+        world.scheduler.run_until(world.scheduler.now + 1)
     world.scheduler.run_until(world.scheduler.now + 500)
     assert rep.state.height == start + 1
-    assert rep.state.tx_count >= 10
-    for i in range(40):  # one every 3 ms for 120 ms: cut every MAX_BATCH_MS
+    assert rep.state.tx_count >= 9
+    longest = batch_ms(rep.state)
+    assert longest == 10  # four members: a millisecond each, ten at least
+    for i in range(40):  # one every 3 ms for 120 ms: cut every batch_ms
         org.submit(chain_id, [{"kind": "note", "data": f"stream {i}"}])
         world.scheduler.run_until(world.scheduler.now + 3)
     world.scheduler.run_until(world.scheduler.now + 500)
     blocks = rep.state.height - start - 1
-    assert 120 // MAX_BATCH_MS <= blocks <= 120 // MAX_BATCH_MS + 2, blocks
+    assert 120 // (longest + QUIET_MS) <= blocks <= 120 // longest + 2, blocks
+    for cblock in org.stored_blocks(rep, start + 2, blocks):  # none waited much longer
+        assert len(cblock.block.txs) <= longest // 3 + 2
     sent = world.scheduler.now
     org.submit(chain_id, [{"kind": "note", "data": "alone"}])
     height = rep.state.height
@@ -286,7 +290,7 @@ def test_a_silent_first_solver_delays_the_proposal_by_its_turn_only() -> None:
 
 def test_a_sender_sends_a_window_ahead_and_the_rest_as_blocks_move_it() -> None:
     """Validators hold at most MAX_SEQ_AHEAD of a sender's transactions beyond its last
-    committed one: a follower with more pending sends that many, and the next as soon
+    committed one: a follower with more pending sends half that, and the next as soon
     as a block moves the window, so none is refused and none waits for a resend."""
     world, chain_id = started()
     usv1 = node_of(world, "USV1")
@@ -296,7 +300,7 @@ def test_a_sender_sends_a_window_ahead_and_the_rest_as_blocks_move_it() -> None:
     for start in range(0, total, 250):
         usv1.submit(chain_id, [{"kind": "note", "data": n} for n in range(start, start + 250)])
     unsent = [seq for seq, (_, sent) in rep.outbox.items() if sent == UNSENT]
-    assert len(unsent) == total - MAX_SEQ_AHEAD  # beyond the window: kept, not yet sent
+    assert len(unsent) == total - SEND_AHEAD  # beyond the window: kept, not yet sent
     t0 = world.scheduler.now
     org = node_of(world, "org")
     while org.replicas[chain_id].state.tx_count < before + total:
@@ -381,3 +385,28 @@ def test_a_block_is_announced_by_two_validators_and_by_a_third_when_they_fail() 
     assert set(seen()[height]) <= set(others)
     assert sum(node_of(world, n).metrics["blocks-backup-announced"] for n in others) >= 1
     assert all(not peer.up for peer in silent)
+
+
+def test_a_sole_validator_keeps_no_vote_log_and_sends_no_votes_until_it_has_company() -> None:
+    world, chain_id = started()
+    org = node_of(world, "org")
+    rep = org.replicas[chain_id]
+    votes: list[str] = []
+    world.net.taps.append(
+        lambda sender, key, data: votes.append(sender) if key.endswith("/consensus") else None
+    )
+    for i in range(3):
+        org.submit(chain_id, [{"kind": "note", "data": f"alone {i}"}])
+        world.scheduler.run_until(world.scheduler.now + 300)
+    assert rep.state.tx_count > 3
+    assert votes == []
+    assert all(not org.store.wal(chain_id, h) for h in range(rep.state.height + 2))
+
+    org.submit(chain_id, [{"kind": "validators", "validators": ["org", "USV1"]}])
+    world.scheduler.run_until(world.scheduler.now + 500)
+    for i in range(3):
+        org.submit(chain_id, [{"kind": "note", "data": f"in company {i}"}])
+        world.scheduler.run_until(world.scheduler.now + 300)
+    assert set(votes) == {"org", "USV1"}
+    assert rep.state.validators == ("org", "USV1")
+    assert node_of(world, "USV1").replicas[chain_id].state.height == rep.state.height
