@@ -112,9 +112,8 @@ def use_verified(cache: VerifiedSignatures) -> VerifiedSignatures:
 
 
 def _verifies(public_key: str, signature: str, message: bytes) -> bool:
-    # libsodium
-    # verifies in about 55 µs here, OpenSSL (cryptography) in 95: every peer checks
-    # every transaction of every block, so this is the chain's floor. What libsodium
+    # libsodium verifies in about 55 µs here, OpenSSL (cryptography) in 95: every peer
+    # checks every transaction of every block, so this is the chain's floor. What libsodium
     # refuses, OpenSSL decides: libsodium is the stricter (small-order points), and the
     # chain's rule stays what it was, OpenSSL's, for chains stored before and for peers
     # of the version before.

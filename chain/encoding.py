@@ -164,7 +164,12 @@ def hash_value(value: JsonValue) -> str:
 
 
 def sign_input(tag: bytes, value: JsonValue) -> bytes:
-    return tag + b"\x00" + encode(value)
+    return tagged(tag, encode(value))
+
+
+def tagged(tag: bytes, encoded: bytes) -> bytes:
+    """The sign input of a value already encoded."""
+    return tag + b"\x00" + encoded
 
 
 def merkle_root(leaves: list[str]) -> str:

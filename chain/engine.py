@@ -15,9 +15,9 @@ It carries out the effects in order, after writing every ``Persist`` of the batc
 vote log in one transaction (unless this daemon is the only one voting: then nothing it
 signs leaves before the block is stored, and its votes are neither kept nor sent): if
 the disk refuses, the machine keeps its previous state, nothing is sent, and the same
-event is fed again a second later. ``BuildBlock`` is
-answered from the mempool (``chain.rules.assemble_block``); ``Decide`` hands the block to
-the node, which stores and announces it and starts the next height.
+event is fed again a second later. ``BuildBlock`` is answered from the mempool
+(``chain.rules.assemble_block``); ``Decide`` hands the block to the node, which stores
+and announces it and starts the next height.
 """
 
 from __future__ import annotations

@@ -23,6 +23,7 @@ from chain.encoding import (
     encode,
     hash_value,
     sha256_hex,
+    tagged,
 )
 from chain.exceptions import EncodingError
 
@@ -125,7 +126,7 @@ class Tx:
         return str(self.payload.get("kind"))
 
     def sign_input(self) -> bytes:
-        return TAG_TX + b"\x00" + self.body_bytes()
+        return tagged(TAG_TX, self.body_bytes())
 
     def signed(self, signature: str) -> Tx:
         """This transaction with ``signature`` (its body already encoded)."""

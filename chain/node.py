@@ -566,10 +566,13 @@ class Node:
                 f"({self.signer.public_key[:16]}...)"
             )
         txs = self.outbox.sign(rep, payloads)
-        for tx in txs:
-            if self.outbox.in_window(rep, tx.seq):
-                self._send_tx(rep, tx)
+        self._send_due(rep)
         return [tx.tx_id for tx in txs]
+
+    def _send_due(self, rep: Replica) -> None:
+        """Send what of the outbox is in the window and not sent yet."""
+        for tx in self.outbox.due(rep, self.clock.now_ms(), None):
+            self._send_tx(rep, tx)
 
     def _send_tx(self, rep: Replica, tx: Tx) -> None:
         if self.is_validator(rep):
@@ -632,9 +635,7 @@ class Node:
         if displaced and self._running:
             self.outbox.resign(rep, displaced)
         if rep.outbox and self._running and not rep.private:
-            # the window moved (``chain.outbox``): what entered it goes now
-            for tx in self.outbox.due(rep, self.clock.now_ms(), None):
-                self._send_tx(rep, tx)
+            self._send_due(rep)  # the window moved (``chain.outbox``)
 
     def _commit(
         self, rep: Replica, cblock: CommittedBlock, state: ChainState, *, announce: bool = False
@@ -666,10 +667,9 @@ class Node:
         height = cblock.block.height
         announcers = {cblock.block.header.proposer, get_proposer(state.validators, height + 1, 0)}
         announce = self.name in announcers
-        self.engine.announced(rep, height)
-        decided_at = rep.announced[height]
+        self.engine.announced(rep, height)  # (so no late vote has it announced again soon)
         if not announce:
-            self.later(BACKUP_ANNOUNCE_MS, partial(self._backup_announce, rep, height, decided_at))
+            self.later(BACKUP_ANNOUNCE_MS, partial(self._backup_announce, rep, height))
         try:
             self._commit(rep, cblock, state, announce=announce)
         except StorageError as exc:  # e.g. the disk is full: the block comes back by sync
@@ -684,11 +684,9 @@ class Node:
         except StorageError as exc:
             self.log.warning("could not prune the vote log of %s: %s", rep.local_id, exc)
 
-    def _backup_announce(self, rep: Replica, height: int, decided_at: int) -> None:
+    def _backup_announce(self, rep: Replica, height: int) -> None:
         if self.replicas.get(rep.local_id) is not rep or height in rep.copies:
             return  # gone, or another's copy was heard
-        if rep.announced.get(height) != decided_at:
-            return  # announced again since (``Engine._reannounce``)
         rows = self.store.blocks(rep.local_id, height, 1)
         if rows:
             self.metrics["blocks-backup-announced"] += 1
@@ -798,8 +796,7 @@ class Node:
         if plain is None:
             return
         header = peek_header(plain)
-        known = header is not None and header.height < len(rep.hashes)
-        if known and header is not None and rep.hashes[header.height] == header.block_hash:
+        if header is not None and rep.holds(header.height, header.block_hash):
             self.metrics["blocks-known"] += 1
             rep.copies.add(header.height)  # someone announced it: no backup from us
             self.engine.announced(rep, header.height)

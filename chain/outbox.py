@@ -30,7 +30,7 @@ if TYPE_CHECKING:
     from chain.replica import Replica
 
 
-UNSENT = -1  # the send time of a transaction beyond the window
+UNSENT = -1  # the send time of a transaction not sent yet
 SEND_AHEAD = MAX_SEQ_AHEAD // 2
 
 
@@ -77,9 +77,8 @@ class Outbox:
                 raise InvalidTransaction(f"{exc}{where}") from exc
             txs.append(tx)
         node.store.put_pending(rep.local_id, [(tx.seq, tx.encoded()) for tx in txs])
-        now = node.clock.now_ms()
         for tx in txs:
-            rep.outbox[tx.seq] = (tx, now if self.in_window(rep, tx.seq) else UNSENT)
+            rep.outbox[tx.seq] = (tx, UNSENT)  # sent by ``due``, within the window
         rep.projection = (rep.state, (len(rep.outbox), max(rep.outbox)), projected)
         return txs
 

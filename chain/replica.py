@@ -52,5 +52,9 @@ class Replica:
     def chain_id(self) -> str:
         return self.state.chain_id
 
+    def holds(self, height: int, block_hash: str) -> bool:
+        """Whether the block committed here at ``height`` is the one named."""
+        return height < len(self.hashes) and self.hashes[height] == block_hash
+
     def meta(self) -> dict[str, Any]:
         return {"perceiving": self.perceiving, "private": self.private, "source": self.source}

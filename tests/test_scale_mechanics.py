@@ -8,6 +8,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+import pytest
+
 from alloc.market import Committed, SubmitTxs
 from alloc.propose import (
     SETTLE_TICKS,
@@ -313,8 +315,8 @@ def test_a_sender_sends_a_window_ahead_and_the_rest_as_blocks_move_it() -> None:
         assert node_of(world, name).metrics["rejected-tx"] == 0, name
 
 
-def block_announcements(world: World) -> Callable[[], dict[int, list[str]]]:
-    """Who published each block (by height) from here on."""
+def block_announcements(world: World) -> dict[int, list[str]]:
+    """Who publishes each block (by height) from here on."""
     seen: dict[int, list[str]] = {}
 
     def tap(sender: str, key: str, data: bytes) -> None:
@@ -328,10 +330,12 @@ def block_announcements(world: World) -> Callable[[], dict[int, list[str]]]:
                 seen.setdefault(header.height, []).append(sender)
 
     world.net.taps.append(tap)
-    return lambda: seen
+    return seen
 
 
-def test_a_block_is_announced_by_two_validators_and_by_a_third_when_they_fail() -> None:
+def test_a_block_is_announced_by_two_validators_and_by_a_third_when_they_fail(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     four = ("org", *ROBOTS)
     world, chain_id = started(validators=four)
     org = node_of(world, "org")
@@ -343,20 +347,20 @@ def test_a_block_is_announced_by_two_validators_and_by_a_third_when_they_fail() 
     for i in range(8):
         org.submit(chain_id, [{"kind": "note", "data": f"note {i}"}])
         world.scheduler.run_until(world.scheduler.now + 400)
-    heights = sorted(seen())
+    heights = sorted(seen)
     assert heights == list(range(first, org.replicas[chain_id].state.height + 1))
     assert len(heights) >= 8
     for height in heights:
         state = org.replicas[chain_id].state
         cblock = org.stored_blocks(org.replicas[chain_id], height, 1)[0]
         expected = {cblock.block.header.proposer, get_proposer(state.validators, height + 1, 0)}
-        assert set(seen()[height]) == expected, (height, seen()[height])
+        assert set(seen[height]) == expected, (height, seen[height])
     for name in four:  # each hears the other announcer's copy of a block it has: no decoding
         assert node_of(world, name).metrics["blocks-known"] > 0, name
         assert node_of(world, name).metrics["blocks-backup-announced"] == 0, name
 
     # The announcers decide and crash before saying anything: the others, who decided
-    # too, announce it a moment later, and the follower-to-be hears it without asking.
+    # too, announce it a moment later.
     height = org.replicas[chain_id].state.height + 1
     state = org.replicas[chain_id].state
     named = {
@@ -372,17 +376,14 @@ def test_a_block_is_announced_by_two_validators_and_by_a_third_when_they_fail() 
             return
         commit(self, rep, cblock, st, **kw)
 
-    Node._commit = crash_before_announcing  # type: ignore[method-assign]
-    try:
-        seen().clear()
-        proposer = node_of(world, get_proposer(state.validators, height, 0))
-        proposer.submit(chain_id, [{"kind": "note", "data": "the announcers fall silent"}])
-        world.scheduler.run_until(world.scheduler.now + 1000)
-    finally:
-        Node._commit = commit  # type: ignore[method-assign]
+    monkeypatch.setattr(Node, "_commit", crash_before_announcing)
+    seen.clear()
+    proposer = node_of(world, get_proposer(state.validators, height, 0))
+    proposer.submit(chain_id, [{"kind": "note", "data": "the announcers fall silent"}])
+    world.scheduler.run_until(world.scheduler.now + 1000)
     others = [n for n in four if n not in named]
-    assert seen().get(height), "nobody announced the block"
-    assert set(seen()[height]) <= set(others)
+    assert seen.get(height), "nobody announced the block"
+    assert set(seen[height]) <= set(others)
     assert sum(node_of(world, n).metrics["blocks-backup-announced"] for n in others) >= 1
     assert all(not peer.up for peer in silent)
 
