@@ -36,8 +36,8 @@ format: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m bench.run
 	$(BIN)/python -m bench.throughput --plot bench/out/latency.png
-	$(BIN)/python -m bench.scale --robots 5 15 35 --runs 2 --plot bench/out/scale.png --profile bench/out
-	$(BIN)/python -m bench.scale --robots 35 --runs 2 --strategies propose --validators 4
+	$(BIN)/python -m bench.scale --robots 5 15 35 --runs 2 --topology routers --plot bench/out/scale.png --profile bench/out
+	$(BIN)/python -m bench.scale --robots 35 --runs 2 --strategies propose --topology mesh routers --validators 1 4
 
 chaos: $(STAMP)
 	$(BIN)/python -m flotilla.chaos --seeds $(SEEDS) --processes 2

@@ -14,6 +14,7 @@ many times orgd lost sight of a robot meanwhile.
     python -m bench.scale --robots 5 15 --runs 1 --plot bench/out/scale.png --profile bench/out
     python -m bench.scale --robots 35 --strategies propose --validators 4  # orgd + 3 robots
     python -m bench.scale --lease 5        # the daemons' Zenoh lease (zenoh.lease), seconds
+    python -m bench.scale --topology mesh routers   # strategy "/r": robots as Zenoh clients
 """
 
 from __future__ import annotations
@@ -162,6 +163,24 @@ def stop_profilers(procs: list[subprocess.Popen[bytes]]) -> None:
             proc.wait(timeout=10)
 
 
+def add_fleet(cluster: Cluster, robots: list[dict[str, Any]], configs: Path, topology: str) -> None:
+    """orgd and the robots: ``mesh``, every daemon a peer linked to every other; or
+    ``routers``, orgd and the first robot routers linked to each other and every other robot
+    a client of one of them (half start on each; each moves to the other if its own goes)."""
+    routers = topology == "routers"
+    cluster.add("org", "orgd", EXAMPLES / "org.toml", mode="router" if routers else "peer")
+    for i, robot in enumerate(robots):
+        config = robot_config(configs, robot)
+        if not routers:
+            cluster.add(robot["name"], "robotd", config, connect_to="org")
+        elif i == 0:
+            cluster.add(robot["name"], "robotd", config, connect_to="org", mode="router")
+        else:
+            both = ["org", robots[0]["name"]]
+            order = both if i % 2 else both[::-1]
+            cluster.add(robot["name"], "robotd", config, connect_to=order, mode="client")
+
+
 def measure(
     n: int,
     strategy: str,
@@ -169,6 +188,8 @@ def measure(
     base: Path,
     profile: Path | None = None,
     validators: int = 1,
+    topology: str = "mesh",
+    timeline: bool = False,
 ) -> Run:
     instance = reference(TASKS, n, seed)
     mission = {k: instance[k] for k in ("regions", "roles", "tasks")}
@@ -180,9 +201,7 @@ def measure(
     configs = base / "configs"
     configs.mkdir(parents=True, exist_ok=True)
     cluster = Cluster(base / "run", secrets.token_urlsafe(12))
-    cluster.add("org", "orgd", EXAMPLES / "org.toml")
-    for robot in instance["robots"]:
-        cluster.add(robot["name"], "robotd", robot_config(configs, robot), connect_to="org")
+    add_fleet(cluster, instance["robots"], configs, topology)
     with cluster.running(timeout=180):
         org = cluster.client("org")
         names = [r["name"] for r in instance["robots"]]
@@ -221,12 +240,15 @@ def measure(
             stop_profilers(spies)
         lost = cluster.daemons["org"].logs().count("lost from sight") - lost_before
         after = json_of(org.get(f"/chains/{chain_id}"))
+        if timeline:
+            print_timeline(org, chain_id, before["height"] + 1, posted)
         cpu = {name: cpu_seconds(pid) - cpu0[name] for name, pid in procs.items()}
         rss = {name: peak_rss_mb(pid) for name, pid in procs.items()}
     robot_cpu = [cpu[n] for n in names]
     return Run(
         n,
-        strategy if validators == 1 else f"{strategy}/{validators}v",
+        (strategy if validators == 1 else f"{strategy}/{validators}v")
+        + ("/r" if topology == "routers" else ""),
         seconds,
         after["height"] - before["height"],
         after["transactions"] - before["transactions"],
@@ -238,6 +260,21 @@ def measure(
         baseline,
         lost,
     )
+
+
+def print_timeline(org: httpx.Client, chain_id: str, start: int, posted: float) -> None:
+    """Each block of the mission: ms after posting (its timestamp), and its transactions
+    by kind."""
+    blocks = json_of(org.get(f"/chains/{chain_id}/blocks", params={"from": start, "limit": 500}))
+    for b in blocks:
+        header = b["block"]["header"]
+        kinds: dict[str, int] = {}
+        for tx in b["block"]["txs"]:
+            kind = tx["body"]["payload"]["kind"]
+            kinds[kind] = kinds.get(kind, 0) + 1
+        ms = header["timestamp_ms"] - posted * 1000
+        print(f"  height {header['height']:>4} +{ms:>7.0f} ms  "
+              + " ".join(f"{k}×{v}" for k, v in sorted(kinds.items())))  # fmt: skip
 
 
 def print_table(runs: list[Run]) -> None:
@@ -310,6 +347,14 @@ def main(argv: list[str] | None = None) -> None:
         "--lease", type=float, default=None,
         help="the daemons' Zenoh link lease in seconds (zenoh.lease; default: theirs, 1)",
     )  # fmt: skip
+    parser.add_argument(
+        "--topology", choices=["mesh", "routers"], nargs="+", default=["mesh"],
+        help="mesh: every daemon a Zenoh peer; routers: orgd and one robot route, the rest "
+        "are their clients",
+    )  # fmt: skip
+    parser.add_argument(
+        "--timeline", action="store_true", help="print each run's blocks: when, and what"
+    )
     args = parser.parse_args(argv)
     if args.lease is not None:
         os.environ["FLOTILLA_ZENOH_LEASE"] = str(args.lease)
@@ -321,13 +366,17 @@ def main(argv: list[str] | None = None) -> None:
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
         for strategy in args.strategies:
-            for v in args.validators:
-                for n in args.robots:
-                    for seed in range(args.runs):
-                        label = f"{strategy}-{n}" + (f"-{v}v" if v > 1 else "")
-                        where = Path(tmp) / f"{label}-{seed}"
-                        spy = args.profile / label if args.profile and seed == 0 else None
-                        runs.append(measure(n, strategy, seed, where, spy, v))
+            for topology in args.topology:
+                for v in args.validators:
+                    for n in args.robots:
+                        for seed in range(args.runs):
+                            label = f"{strategy}-{n}" + (f"-{v}v" if v > 1 else "")
+                            label += "-routers" if topology == "routers" else ""
+                            where = Path(tmp) / f"{label}-{seed}"
+                            spy = args.profile / label if args.profile and seed == 0 else None
+                            runs.append(
+                                measure(n, strategy, seed, where, spy, v, topology, args.timeline)
+                            )
     print_table(runs)
     if args.plot is not None:
         plot(runs, args.plot)

@@ -3,8 +3,10 @@
 Zenoh's Python API is synchronous and runs callbacks on its own threads, so every callback
 here only hands its sample, query or replies to the asyncio loop (``call_soon_threadsafe``);
 all handling happens on the loop. Opening and closing run in worker threads. Multicast
-scouting is off: peers are reached through explicit endpoints, and gossip completes the
-mesh (every peer listens on an address the others can reach).
+scouting is off: peers are reached through explicit endpoints. In ``peer`` mode gossip
+completes the mesh (every peer listens on an address the others can reach); in ``client``
+mode a daemon keeps one link, to the first router of its ``connect`` list it reaches, and
+moves to another when that link is lost; a ``router`` is a peer that relays for clients.
 
 The session is always closed (``close``), else a declared callback keeps the interpreter
 from exiting.
@@ -17,7 +19,7 @@ import contextlib
 import json
 import logging
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import zenoh
@@ -28,17 +30,21 @@ from chain.wire import parse_parameters
 log = logging.getLogger("flotilla.transport")
 
 
+RETRY_S = 1.0  # a client's wait between attempts to reach a router at start-up
+
 _ANY = ("declare_subscriber", "declare_liveliness_subscriber", "query", "liveliness_query")
 _ALL = (*_ANY, "put", "delete", "reply", "declare_queryable", "liveliness_token")
 
 
-def access_control(peers: list[str]) -> dict[str, Any]:
+def access_control(peers: list[str], routers: Sequence[str] = ()) -> dict[str, Any]:
     """Zenoh access control for a mesh of named daemons (certificate common name = daemon
     name, mutual TLS): only ``peers`` are let in, each may subscribe and ask anywhere
     under ``flotilla/``, publish on the chains' shared channels (whatever it publishes there
     is sealed and signed: ``chain.privacy``), and publish, serve, answer and declare its
     liveliness only on the keys that carry its own name. Everything else coming in is
-    dropped by Zenoh before Flotilla sees it; nothing going out is filtered."""
+    dropped by Zenoh before Flotilla sees it; nothing going out is filtered. The
+    ``routers`` among them relay the others' messages, so anything under ``flotilla/`` may
+    come in on their links: each router holds its own clients to these rules."""
     p = "flotilla/v1"
     shared = [f"{p}/chain/*/tx", f"{p}/chain/*/consensus", f"{p}/chain/*/block", f"{p}/invite/*"]
     rules: list[dict[str, Any]] = [
@@ -48,6 +54,8 @@ def access_control(peers: list[str]) -> dict[str, Any]:
          "key_exprs": [f"{p}/**"]},
         {"id": "shared", "messages": ["put"], "flows": ["ingress"], "permission": "allow",
          "key_exprs": shared},
+        {"id": "relay", "messages": list(_ALL), "flows": ["ingress"], "permission": "allow",
+         "key_exprs": [f"{p}/**"]},
     ]  # fmt: skip
     subjects: list[dict[str, Any]] = [{"id": "anyone"}]
     policies = [{"id": "out", "rules": ["out"], "subjects": ["anyone"]}]
@@ -64,9 +72,10 @@ def access_control(peers: list[str]) -> dict[str, Any]:
              "permission": "allow", "key_exprs": [f"{p}/alive/{name}"]},
         ]  # fmt: skip
         subjects.append({"id": f"peer {name}", "cert_common_names": [name]})
+        allowed = ["look", "shared", f"put {name}", f"serve {name}", f"alive {name}"]
         policies.append(
-            {"id": f"peer {name}", "rules": ["look", "shared", f"put {name}", f"serve {name}",
-                                            f"alive {name}"], "subjects": [f"peer {name}"]}
+            {"id": f"peer {name}", "rules": ["relay"] if name in routers else allowed,
+             "subjects": [f"peer {name}"]}
         )  # fmt: skip
     return {
         "enabled": True,
@@ -81,6 +90,8 @@ def make_config(
     listen: list[str],
     connect: list[str],
     *,
+    mode: str = "peer",
+    routers: list[str] | None = None,
     multicast: bool = False,
     tls: dict[str, Any] | None = None,
     tls_only: bool = False,
@@ -88,13 +99,17 @@ def make_config(
     lease_ms: int = 1000,
 ) -> Any:
     conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("peer"))
+    conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
     conf.insert_json5("scouting/delay", json.dumps(0))
     # Detect a frozen peer within about 3/4 of the lease (Zenoh's default is ten seconds).
     conf.insert_json5("transport/link/tx/lease", json.dumps(lease_ms))
+    # No shared-memory transport: it maps a 16 MiB pool into every daemon (and each other
+    # daemon's pool it reads from) once a message passes 3 KiB, some 17 MB of RSS each,
+    # and it only ever helps daemons on one host.
+    conf.insert_json5("transport/shared_memory/enabled", json.dumps(False))
     # Try a lost connect endpoint again at least every second (the default backs off to
     # four): a restarted organisation hears from its robots within a second or two.
     retry = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
@@ -104,7 +119,7 @@ def make_config(
     if tls_only:  # Zenoh then opens, accepts and dials no link but TLS
         conf.insert_json5("transport/link/protocols", json.dumps(["tls"]))
     if peers:
-        conf.insert_json5("access_control", json.dumps(access_control(peers)))
+        conf.insert_json5("access_control", json.dumps(access_control(peers, routers or [])))
     return conf
 
 
@@ -126,6 +141,8 @@ class ZenohTransport:
         listen: list[str],
         connect: list[str],
         *,
+        mode: str = "peer",
+        routers: list[str] | None = None,
         multicast: bool = False,
         tls: dict[str, Any] | None = None,
         tls_only: bool = False,
@@ -133,16 +150,36 @@ class ZenohTransport:
         lease_ms: int = 1000,
     ) -> None:
         self._config = make_config(
-            listen, connect, multicast=multicast, tls=tls, tls_only=tls_only, peers=peers,
-            lease_ms=lease_ms,
+            listen, connect, mode=mode, routers=routers, multicast=multicast, tls=tls,
+            tls_only=tls_only, peers=peers, lease_ms=lease_ms,
         )  # fmt: skip
+        self._mode, self._connect = mode, connect
         self._session: Any = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._declared: list[Any] = []
 
-    async def open(self) -> None:
+    async def open(self, stopping: Callable[[], bool] | None = None) -> bool:
+        """Open the session. A client cannot open one before it reaches a router: it tries
+        again every second, saying so once, until one answers (True) or ``stopping()``
+        says the daemon is being stopped (False)."""
         self._loop = asyncio.get_running_loop()
-        self._session = await asyncio.to_thread(zenoh.open, self._config)
+        waiting = False
+        while True:
+            try:
+                self._session = await asyncio.to_thread(zenoh.open, self._config)
+            except zenoh.ZError as exc:
+                if self._mode != "client" or "Unable to connect" not in str(exc):
+                    raise
+                if not waiting:
+                    log.warning("no router answers at %s yet: trying every second", self._connect)
+                waiting = True
+            else:
+                if waiting:
+                    log.info("a router answered: Zenoh session open")
+                return True
+            if stopping is not None and stopping():
+                return False
+            await asyncio.sleep(RETRY_S)
 
     async def close(self) -> None:
         session, self._session = self._session, None

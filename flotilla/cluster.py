@@ -2,7 +2,8 @@
 
 Each daemon runs its own console script (``orgd``, ``robotd``) with its example config and
 flags that move it to free ports and a fresh data directory. Robots connect to the
-organisation's Zenoh endpoint and listen on their own, so gossip completes the mesh.
+organisation's Zenoh endpoint and listen on their own, so gossip completes the mesh; or,
+in Zenoh ``client`` mode, connect to routers and listen on none.
 Processes are stopped by pid: SIGTERM, then SIGKILL after a deadline.
 """
 
@@ -17,7 +18,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, TypeVar
@@ -99,6 +100,7 @@ class Daemon:
     log: IO[bytes] | None = None
     extra_args: list[str] = field(default_factory=list)
     scheme: str = "tcp"  # "tls" for Zenoh over TLS (then the host is localhost)
+    mode: str = "peer"  # zenoh.mode: "peer", "router" or "client" (which listens on none)
 
     @property
     def url(self) -> str:
@@ -115,8 +117,11 @@ class Daemon:
             "--config", str(self.config),
             "--data-dir", str(self.data_dir),
             "--api", f"127.0.0.1:{self.api_port}",
-            "--zenoh-listen", self.endpoint,
         ]  # fmt: skip
+        if self.mode != "client":
+            cmd += ["--zenoh-listen", self.endpoint]
+        if self.mode != "peer":
+            cmd += ["--zenoh-mode", self.mode]
         for endpoint in self.connect:
             cmd += ["--zenoh-connect", endpoint]
         return cmd + self.extra_args
@@ -166,10 +171,20 @@ class Cluster:
         self._clients: list[httpx.Client] = []
 
     def add(
-        self, name: str, kind: str, config: Path, connect_to: str | None = None, scheme: str = "tcp"
+        self,
+        name: str,
+        kind: str,
+        config: Path,
+        connect_to: str | Sequence[str] | None = None,
+        scheme: str = "tcp",
+        mode: str = "peer",
     ) -> Daemon:
-        connect = [self.daemons[connect_to].endpoint] if connect_to else []
-        daemon = Daemon(name, kind, config, self.base / name, connect=connect, scheme=scheme)
+        """A daemon linked to the ones named in ``connect_to`` (a name or several)."""
+        targets = [connect_to] if isinstance(connect_to, str) else list(connect_to or [])
+        connect = [self.daemons[target].endpoint for target in targets]
+        daemon = Daemon(
+            name, kind, config, self.base / name, connect=connect, scheme=scheme, mode=mode
+        )
         self.daemons[name] = daemon
         return daemon
 

@@ -4,7 +4,8 @@ Every key can be set three ways; later ones win:
     file   ``--config PATH`` (TOML)
     env    ``FLOTILLA_<KEY>`` (``FLOTILLA_MAX_TASKS=2``; lists comma-separated;
            ``FLOTILLA_ZENOH_LISTEN``, ``FLOTILLA_ZENOH_CONNECT``, ``FLOTILLA_ZENOH_REQUIRE_TLS``,
-           ``FLOTILLA_ZENOH_PEERS``, ``FLOTILLA_ZENOH_LEASE``)
+           ``FLOTILLA_ZENOH_PEERS``, ``FLOTILLA_ZENOH_LEASE``, ``FLOTILLA_ZENOH_MODE``,
+           ``FLOTILLA_ZENOH_ROUTERS``)
     flag   ``--max-tasks 2`` (see ``orgd --help``, ``robotd --help``)
 A bad value is a ``ConfigError`` naming the key and the reason; nothing starts.
 """
@@ -18,7 +19,7 @@ import secrets
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -55,6 +56,10 @@ class TlsConfig(BaseModel):
 
 class ZenohConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
+    # peer: on the mesh, linked to every other peer (gossip completes it); router: a peer
+    # that also relays for clients; client: linked to one router of ``connect`` at a time,
+    # moving to the next when it is lost (chain.zenoh_transport, README "Topology").
+    mode: Literal["peer", "client", "router"] = "peer"
     listen: list[str] = Field(default_factory=list)
     connect: list[str] = Field(default_factory=list)
     multicast: bool = False
@@ -63,6 +68,9 @@ class ZenohConfig(BaseModel):
     # The daemons (certificate common names) let onto the mesh, each publishing only on its
     # own keys (Zenoh access control, chain.zenoh_transport.access_control); needs mutual TLS.
     peers: list[str] = Field(default_factory=list)
+    # With ``peers``: the routers among them, whose links carry everyone's messages (each
+    # router holds its own clients to the rules above); needed by a client.
+    routers: list[str] = Field(default_factory=list)
     # Seconds a link may stay silent before Zenoh closes it (a frozen or cut-off peer is
     # seen gone after about 3/4 of it). Keep-alives cost every pair of daemons on the mesh:
     # at 36 daemons on two cores a one-second lease costs some 0.8 of a core, five seconds
@@ -77,10 +85,22 @@ class ZenohConfig(BaseModel):
                 raise ValueError(f"require_tls: endpoint {plain[0]!r} is not tls/host:port")
             if self.tls is None:
                 raise ValueError("require_tls needs [zenoh.tls] (make it with flotilla certs)")
+        if self.mode == "client" and not self.connect:
+            raise ValueError("mode client needs zenoh.connect: the endpoints of its routers")
+        if self.routers and not self.peers:
+            raise ValueError("routers names relays for the access control of zenoh.peers")
         if self.peers:
             bad = [n for n in self.peers if not is_name(n)]
             if bad:
                 raise ValueError(f"peers: {bad[0]!r} is not a daemon name")
+            stray = [n for n in self.routers if n not in self.peers]
+            if stray:
+                raise ValueError(f"routers: {stray[0]!r} is not one of zenoh.peers")
+            if self.mode == "client" and not self.routers:
+                raise ValueError(
+                    "a client under zenoh.peers needs zenoh.routers: everything reaches it "
+                    "through a router, whose links access control must let through"
+                )
             if not self.require_tls or self.tls is None or not self.tls.enable_mtls:
                 raise ValueError(
                     "peers needs require_tls and [zenoh.tls] enable_mtls = true: a peer is "
@@ -212,11 +232,11 @@ def _from_env(env: Mapping[str, str], cls: type[DaemonConfig]) -> dict[str, Any]
         else:
             out[key] = value
     zenoh: dict[str, Any] = {}
-    for key in ("listen", "connect", "peers"):
+    for key in ("listen", "connect", "peers", "routers"):
         value = env.get(f"FLOTILLA_ZENOH_{key.upper()}")
         if value is not None:
             zenoh[key] = [v.strip() for v in value.split(",") if v.strip()]
-    for key in ("require_tls", "lease"):
+    for key in ("require_tls", "lease", "mode"):
         if env.get(f"FLOTILLA_ZENOH_{key.upper()}") is not None:
             zenoh[key] = env[f"FLOTILLA_ZENOH_{key.upper()}"]
     if zenoh:

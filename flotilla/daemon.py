@@ -151,13 +151,18 @@ def create_app(
         transport = ZenohTransport(
             config.zenoh.listen,
             config.zenoh.connect,
+            mode=config.zenoh.mode,
+            routers=config.zenoh.routers,
             multicast=config.zenoh.multicast,
             tls=tls,
             tls_only=config.zenoh.require_tls,
             peers=config.zenoh.peers,
             lease_ms=round(config.zenoh.lease * 1000),
         )
-        await transport.open()
+        if not await transport.open(stopping=getattr(app.state, "stopping", None)):
+            store.close()  # stopped while it waited for a router: nothing was started
+            yield
+            return
         tasks: TaskSet | None = None
         node: Node | None = None
         try:

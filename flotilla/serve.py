@@ -26,6 +26,12 @@ def common_parser(prog: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--zenoh-listen", action="append", help="Zenoh endpoint to listen on")
     p.add_argument("--zenoh-connect", action="append", help="Zenoh endpoint to connect to")
     p.add_argument(
+        "--zenoh-mode",
+        choices=["peer", "client", "router"],
+        help="peer: on the mesh; router: a peer relaying for clients; client: linked to one "
+        "router of --zenoh-connect at a time (peer)",
+    )
+    p.add_argument(
         "--api-token",
         help="bearer token (shows in the process list: prefer FLOTILLA_API_TOKEN or "
         "--api-token-file; else one is generated into <data-dir>/api_token)",
@@ -60,6 +66,8 @@ def overrides_of(args: argparse.Namespace, extra: Sequence[str] = ()) -> dict[st
         zenoh["listen"] = args.zenoh_listen
     if args.zenoh_connect:
         zenoh["connect"] = args.zenoh_connect
+    if args.zenoh_mode:
+        zenoh["mode"] = args.zenoh_mode
     if zenoh:
         out["zenoh"] = zenoh
     return out
@@ -95,6 +103,7 @@ def serve(
         )
     )
     app.state.stop_server = lambda: setattr(server, "should_exit", True)
+    app.state.stopping = lambda: server.should_exit  # a signal came during start-up
     server.run()
     fatal = getattr(app.state, "fatal", None)
     if fatal is not None:

@@ -4,11 +4,13 @@ and declares only on its own keys (not on another robot's status, not another's
 liveliness); a daemon with a certificate from the same authority but not named gets
 nothing in at all. What access control drops never reaches Flotilla: the daemons' own
 counters show it (a message on a key a peer may use is counted as refused, one on a key
-it may not use is not seen)."""
+it may not use is not seen). The same holds with orgd a router and the others its clients
+(``zenoh.routers``): the router holds each client to its own keys."""
 
 from __future__ import annotations
 
 import json
+import re
 import secrets
 import time
 from collections.abc import Iterator
@@ -38,25 +40,40 @@ def tls_settings(certs: Path, name: str) -> dict[str, Any]:
     }
 
 
-@pytest.fixture
-def mesh(tmp_path: Path) -> Iterator[tuple[Cluster, Path]]:
+@pytest.fixture(params=["mesh", "routers"])
+def mesh(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[tuple[Cluster, Path]]:
+    """orgd and USV1 over mutual TLS: two peers, or orgd a router and USV1 its client."""
     certs = tmp_path / "certs"
     make_certs(certs, [*PEERS, "mallory"])
     cluster = Cluster(tmp_path / "run", secrets.token_urlsafe(8))
+    routed = request.param == "routers"
     for name, kind in (("org", "orgd"), ("USV1", "robotd")):
         text = (EXAMPLES / f"{name}.toml").read_text()
-        text = text.replace("[zenoh]", f"[zenoh]\nrequire_tls = true\npeers = {json.dumps(PEERS)}")
+        extra = f"require_tls = true\npeers = {json.dumps(PEERS)}"
+        if routed and name != "org":  # a client: it listens on nothing, trusts its router
+            extra += '\nrouters = ["org"]'
+            text = re.sub(r"(?m)^listen = .*$\n", "", text)
+        text = text.replace("[zenoh]", f"[zenoh]\n{extra}")
         tls = "\n".join(f"{k} = {json.dumps(v)}" for k, v in tls_settings(certs, name).items())
         config = tmp_path / f"{name}.toml"
         config.write_text(f"{text}\n[zenoh.tls]\n{tls}\n")
-        cluster.add(name, kind, config, connect_to="org" if name != "org" else None, scheme="tls")
+        mode = ("router" if name == "org" else "client") if routed else "peer"
+        cluster.add(name, kind, config, connect_to="org" if name != "org" else None, scheme="tls",
+                    mode=mode)  # fmt: skip
     with cluster.running():
         yield cluster, certs
 
 
 def session_as(name: str, certs: Path, cluster: Cluster) -> Any:
-    endpoint = cluster.daemons["org"].endpoint
-    return zenoh.open(make_config([], [endpoint], tls=tls_settings(certs, name), tls_only=True))
+    org = cluster.daemons["org"]
+    mode = "client" if org.mode == "router" else "peer"
+    return zenoh.open(
+        make_config([], [org.endpoint], mode=mode, tls=tls_settings(certs, name), tls_only=True)
+    )
+
+
+def linked(session: Any) -> bool:
+    return bool(list(session.info.peers_zid()) or list(session.info.routers_zid()))
 
 
 def org_metric(cluster: Cluster, key: str) -> int:
@@ -89,7 +106,7 @@ def test_each_peer_publishes_only_on_its_own_keys(mesh: tuple[Cluster, Path]) ->
     uav1 = session_as("UAV1", certs, cluster)  # a named peer, captured
     tokens = []
     try:
-        eventually(lambda: all(list(s.info.peers_zid()) for s in (mallory, uav1)),
+        eventually(lambda: all(linked(s) for s in (mallory, uav1)),
                    timeout=TIMEOUT, what="both links up")  # fmt: skip
         mallory.put(tx, b"mallory's")
         mallory.put(f"{status}/mallory", b"mallory's")

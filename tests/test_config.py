@@ -38,6 +38,12 @@ def test_env_then_flags_override_the_file() -> None:
     assert flagged.zenoh.lease == 1.0  # Zenoh's link lease, in seconds
     slow = load_config(RobotConfig, EXAMPLES / "UAV1.toml", env={"FLOTILLA_ZENOH_LEASE": "5"})
     assert slow.zenoh.lease == 5.0
+    assert flagged.zenoh.mode == "peer"
+    client = load_config(RobotConfig, EXAMPLES / "UAV1.toml", env={"FLOTILLA_ZENOH_MODE": "client"})
+    assert client.zenoh.mode == "client"
+    router = load_config(RobotConfig, EXAMPLES / "UAV1.toml", env={},
+                         overrides={"zenoh": {"mode": "router"}})  # fmt: skip
+    assert router.zenoh.mode == "router"
 
 
 @pytest.mark.parametrize(
@@ -49,6 +55,18 @@ def test_env_then_flags_override_the_file() -> None:
         ('name = "r"\ndata_dir = "d"\nunknown_key = 1', "unknown_key"),
         ('name = "r"\ndata_dir = "d"\n[zenoh]\nlisten = ["127.0.0.1:7447"]', "Zenoh endpoint"),
         ('name = "r"\ndata_dir = "d"\n[zenoh]\nlease = 0.1', "lease"),
+        ('name = "r"\ndata_dir = "d"\n[zenoh]\nmode = "hub"', "mode"),
+        ('name = "r"\ndata_dir = "d"\n[zenoh]\nmode = "client"', "routers"),
+        ('name = "r"\ndata_dir = "d"\n[zenoh]\nrouters = ["org"]', "access control"),
+        (
+            'name = "r"\ndata_dir = "d"\n[zenoh]\nmode = "client"\nconnect = ["tcp/h:7447"]\n'
+            'peers = ["r", "org"]',
+            "needs zenoh.routers",
+        ),
+        (
+            'name = "r"\ndata_dir = "d"\n[zenoh]\npeers = ["r"]\nrouters = ["org"]',
+            "'org' is not one of zenoh.peers",
+        ),
         ('name = "r"\ndata_dir = "d"\norganisations = ["xyz"]', "public key"),
         ('name = "r"\ndata_dir = "d"\nposition = [1, "a"]', "position"),
         ('name = "r"\nthis is not toml', "config file"),
