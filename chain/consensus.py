@@ -118,11 +118,14 @@ class TimeoutFired:
 
 @dataclass(frozen=True, slots=True)
 class BlockBuilt:
-    """The shell's answer to ``BuildBlock``."""
+    """The shell's answer to ``BuildBlock``: the block, and the state after it as the rules
+    derived it while building (``chain.rules.assemble_block``), so that this validator does
+    not check its own block again."""
 
     round: int
     block: Block
     now_ms: int
+    state: ChainState | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -482,6 +485,8 @@ def _on_block_built(w: Height, event: BlockBuilt, effects: list[Effect]) -> None
         return
     if w.vset.proposer(w.height, w.round) != w.me:
         return
+    if event.state is not None:
+        w.checked.setdefault(event.block.block_hash, event.state)
     _propose(w, event.block, -1, effects)
 
 

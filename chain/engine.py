@@ -312,7 +312,7 @@ class Engine:
             # number on, so those still waiting here are obsolete.
             rep.mempool.drop_from(tx.sender, tx.seq)
             self.node.reject("tx", f"{tx.sender}#{tx.seq} left out of block: {reason}")
-        return BlockBuilt(effect.round, made.block, self.node.clock.now_ms())
+        return BlockBuilt(effect.round, made.block, self.node.clock.now_ms(), made.state)
 
 
 def batch_ms(state: ChainState) -> int:

@@ -106,7 +106,9 @@ class MemoryStore:
         for key in [k for k in self.log if k[0] == local_id and k[1] < below]:
             del self.log[key]
 
-    def put_pending(self, local_id: str, txs: list[tuple[int, bytes]]) -> None:
+    def put_pending(
+        self, local_id: str, txs: list[tuple[int, bytes]], *, durable: bool = True
+    ) -> None:
         self._write()
         self.outbox.setdefault(local_id, {}).update((seq, bytes(data)) for seq, data in txs)
 

@@ -483,6 +483,13 @@ class TaskNode:
     role: str | None = None
     reward_milli: int = 0
     subtasks: tuple[TaskNode, ...] = ()
+    # Its leaves, gathered once (the rules and the allocation ask for them at every block).
+    _leaves: tuple[TaskNode, ...] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        own = (self,) if self.type == "AT" else ()
+        leaves = own + tuple(leaf for sub in self.subtasks for leaf in sub._leaves)
+        object.__setattr__(self, "_leaves", leaves)
 
     def to_json(self) -> dict[str, JsonValue]:
         out: dict[str, JsonValue] = {"id": self.id, "name": self.name, "type": self.type}
@@ -501,7 +508,7 @@ class TaskNode:
         return nodes
 
     def leaves(self) -> list[TaskNode]:
-        return [n for n in self.walk() if n.type == "AT"]
+        return list(self._leaves)
 
 
 @dataclass(frozen=True, slots=True)

@@ -549,12 +549,16 @@ class Node:
         """The committed state with this node's own pending transactions applied."""
         return self.outbox.projected(rep)
 
-    def submit(self, local_id: str, payloads: list[dict[str, Any]]) -> list[str]:
+    def submit(
+        self, local_id: str, payloads: list[dict[str, Any]], *, durable: bool = True
+    ) -> list[str]:
         """insertTransaction: sign and send payloads, in order, all or none.
 
         Each is checked against the committed state plus this node's pending transactions,
         so a call that would be rejected by the chain fails here with the reason; what is
-        accepted is on disk before this returns (``chain.outbox``)."""
+        accepted is on disk before this returns (``chain.outbox``), or with ``durable``
+        false (an allocator's moves, which it makes again from the chain) kept where a
+        crash of the daemon does not lose it, without waiting for the disk."""
         rep = self.writable(local_id)
         if not self.is_member(rep):
             member = rep.state.members.get(self.name)
@@ -565,7 +569,7 @@ class Node:
                 "the organisation must re-key it to this daemon's key "
                 f"({self.signer.public_key[:16]}...)"
             )
-        txs = self.outbox.sign(rep, payloads)
+        txs = self.outbox.sign(rep, payloads, durable)
         self._send_due(rep)
         return [tx.tx_id for tx in txs]
 

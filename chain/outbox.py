@@ -55,9 +55,10 @@ class Outbox:
         rep.projection = (rep.state, mark, state)
         return state
 
-    def sign(self, rep: Replica, payloads: list[dict[str, Any]]) -> list[Tx]:
-        """Sign ``payloads`` in order, all or none, and keep them (durably) until they are
-        committed."""
+    def sign(self, rep: Replica, payloads: list[dict[str, Any]], durable: bool = True) -> list[Tx]:
+        """Sign ``payloads`` in order, all or none, and keep them until they are committed
+        (``durable``: on the disk before this returns; else they outlive a crash of the
+        daemon, not a power cut, ``chain.store``)."""
         node = self.node
         projected = self.projected(rep)
         seq = rep.state.seqs.get(node.name, 0) + len(rep.outbox)
@@ -76,7 +77,9 @@ class Outbox:
                 where = f" (item {i})" if len(payloads) > 1 else ""
                 raise InvalidTransaction(f"{exc}{where}") from exc
             txs.append(tx)
-        node.store.put_pending(rep.local_id, [(tx.seq, tx.encoded()) for tx in txs])
+        node.store.put_pending(
+            rep.local_id, [(tx.seq, tx.encoded()) for tx in txs], durable=durable
+        )
         for tx in txs:
             rep.outbox[tx.seq] = (tx, UNSENT)  # sent by ``due``, within the window
         rep.projection = (rep.state, (len(rep.outbox), max(rep.outbox)), projected)

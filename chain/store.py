@@ -15,7 +15,10 @@ What the node relies on:
   restarted validator never signs two different things at one height and round;
 - the daemon's own transactions are kept (``put_pending``) before the API acknowledges
   them, until a block includes them: a restarted daemon resends them, and never signs a
-  second transaction with a sequence number it already used;
+  second transaction with a sequence number it already used. Those its allocator makes
+  (``durable=False``) outlive a crash of the daemon but not a power cut: the allocator
+  makes them again from the chain, and the outbox signs again one whose sequence number
+  another took;
 - every failure of the medium is a ``StorageError`` (sqlite3 errors are translated here).
 """
 
@@ -90,7 +93,9 @@ class BlockStore(Protocol):
 
     def prune_wal(self, local_id: str, below: int) -> None: ...
 
-    def put_pending(self, local_id: str, txs: list[tuple[int, bytes]]) -> None: ...
+    def put_pending(
+        self, local_id: str, txs: list[tuple[int, bytes]], *, durable: bool = True
+    ) -> None: ...
 
     def pending(self, local_id: str) -> list[bytes]: ...
 
@@ -225,8 +230,10 @@ class SqliteStore:
         with self._tx() as db:
             db.execute("DELETE FROM wal WHERE local_id = ? AND height < ?", (local_id, below))
 
-    def put_pending(self, local_id: str, txs: list[tuple[int, bytes]]) -> None:
-        with self._tx() as db:
+    def put_pending(
+        self, local_id: str, txs: list[tuple[int, bytes]], *, durable: bool = True
+    ) -> None:
+        with self._tx(durable) as db:
             db.executemany(
                 # A row already there at that number was dropped without being forgotten
                 # (the disk refused): the new transaction replaces it.

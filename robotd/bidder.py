@@ -108,7 +108,8 @@ class Bidder:
         for effect in effects:
             if isinstance(effect, SubmitTxs):
                 try:
-                    self.node.submit(rep.local_id, list(effect.payloads))
+                    # Made again from the chain after a restart: no wait for the disk.
+                    self.node.submit(rep.local_id, list(effect.payloads), durable=False)
                 except ChainError as exc:
                     # The state moved under the plan; the next commit re-plans.
                     self.log.warning("allocator move refused on %s: %s", rep.local_id, exc)

@@ -36,7 +36,15 @@ from chain.consensus import (
 from chain.exceptions import EncodingError, InvalidTransaction
 from chain.memory import actor
 from chain.model import ChainState, Member
-from chain.rules import apply_block, apply_tx, assemble_block, genesis_state, make_genesis, sign_tx
+from chain.rules import (
+    apply_block,
+    apply_tx,
+    assemble_block,
+    genesis_state,
+    make_genesis,
+    sign_tx,
+    validate_block,
+)
 from chain.votes import (
     PRECOMMIT,
     PREVOTE,
@@ -109,7 +117,7 @@ class Net:
                 made = assemble_block(
                     self.chain, self.txs, name, timestamp_ms=NOW, round_=effect.round
                 )
-                self.feed(name, BlockBuilt(effect.round, made.block, NOW))
+                self.feed(name, BlockBuilt(effect.round, made.block, NOW, made.state))
             elif isinstance(effect, Decide):
                 self.decided[name] = effect
             elif isinstance(effect, ScheduleTimeout):
@@ -378,6 +386,19 @@ def test_bad_votes_are_rejected_and_change_nothing(reason: str) -> None:
     }[reason]
     assert [e for e in effects if isinstance(e, Rejected)] == [Rejected(exact)], effects
     assert after.votes == h.votes and after.step == Step.WAITING
+
+
+def test_the_state_a_proposer_builds_is_the_one_its_block_validates_to() -> None:
+    """The proposer takes the state it built as its block's validity (``BlockBuilt``),
+    so that state must be what every other validator derives from the block."""
+    net = Net.of(NAMES)
+    made = assemble_block(net.chain, net.txs, net.machines["org"].vset.proposer(1, 0),
+                          timestamp_ms=NOW)  # fmt: skip
+    assert made.block.txs
+    derived = validate_block(net.chain, made.block)
+    assert made.state.head_hash == derived.head_hash == made.block.block_hash
+    assert made.state.state_root == derived.state_root == made.block.header.state_root
+    assert made.state.seqs == derived.seqs and made.state.height == derived.height
 
 
 def test_a_proposal_from_whoever_is_not_the_proposer_is_rejected() -> None:

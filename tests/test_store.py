@@ -83,9 +83,9 @@ def test_sqlite_survives_reopening_and_is_private(tmp_path: Path) -> None:
 def test_a_write_that_does_not_wait_for_the_disk_still_outlives_the_process(
     tmp_path: Path,
 ) -> None:
-    """A follower's block (``durable=False``) and a dropped pending transaction are in
-    SQLite's log when the call returns: a daemon killed then finds them; the writes
-    after them wait for the disk again."""
+    """A follower's block and an allocator's transaction (``durable=False``), and a
+    dropped pending transaction, are in SQLite's log when the call returns: a daemon
+    killed then finds them; the writes after them wait for the disk again."""
     import subprocess
     import sys
 
@@ -96,13 +96,14 @@ def test_a_write_that_does_not_wait_for_the_disk_still_outlives_the_process(
         "s.put_block('c1', 0, 'h0', b'b0', durable=False)\n"
         "s.put_pending('c1', [(1, b'tx1'), (2, b'tx2')])\n"
         "s.drop_pending('c1', [1])\n"
+        "s.put_pending('c1', [(3, b'tx3')], durable=False)\n"
         "assert s._db.execute('PRAGMA synchronous').fetchone()[0] == 2  # FULL again\n"
         "os._exit(0)  # no close: as a killed daemon\n"
     )
     subprocess.run([sys.executable, "-c", script], check=True, timeout=60)
     again = SqliteStore(path)
     assert again.blocks("c1") == [b"b0"]
-    assert again.pending("c1") == [b"tx2"]
+    assert again.pending("c1") == [b"tx2", b"tx3"]
     again.close()
 
 
