@@ -62,6 +62,8 @@ class Run:
     robot_rss_max_mb: float
     baseline_s: float
     lost: int  # robots the organisation lost sight of meanwhile (a starved Zenoh lease)
+    tasks: int = TASKS
+    wire_mb: float = 0.0  # payload MB all daemons received meanwhile (each delivery once)
 
 
 def robot_config(directory: Path, robot: dict[str, Any]) -> Path:
@@ -93,6 +95,16 @@ def peak_rss_mb(pid: int) -> float:
         if line.startswith("VmHWM:"):
             return int(line.split()[1]) / 1024
     return 0.0
+
+
+def wire_bytes(cluster: Cluster) -> int:
+    """Payload bytes every daemon has received so far (``GET /health``: samples and
+    replies, each counted where it arrives)."""
+    total = 0
+    for daemon in cluster.daemons.values():
+        health = json_of(httpx.get(f"{daemon.url}/health", timeout=30))
+        total += int(health["metrics"].get("bytes-received", 0))
+    return total
 
 
 def pids(cluster: Cluster) -> dict[str, int]:
@@ -190,8 +202,9 @@ def measure(
     validators: int = 1,
     topology: str = "mesh",
     timeline: bool = False,
+    tasks: int = TASKS,
 ) -> Run:
-    instance = reference(TASKS, n, seed)
+    instance = reference(tasks, n, seed)
     mission = {k: instance[k] for k in ("regions", "roles", "tasks")}
     _, profiles = parse_instance(instance)
     started = time.perf_counter()
@@ -229,6 +242,7 @@ def measure(
         cpu0 = {name: cpu_seconds(pid) for name, pid in procs.items()}
         spies = profilers(cluster, ["org", names[0]], profile)
         lost_before = cluster.daemons["org"].logs().count("lost from sight")
+        received = wire_bytes(cluster)
         posted = time.time()
         json_of(org.post(f"/chains/{chain_id}/mission", json=mission))
         try:
@@ -238,6 +252,7 @@ def measure(
             seconds = math.inf
         finally:
             stop_profilers(spies)
+        received = wire_bytes(cluster) - received
         lost = cluster.daemons["org"].logs().count("lost from sight") - lost_before
         after = json_of(org.get(f"/chains/{chain_id}"))
         if timeline:
@@ -259,6 +274,8 @@ def measure(
         max(rss[n] for n in names),
         baseline,
         lost,
+        tasks,
+        received / 1e6,
     )
 
 
@@ -281,7 +298,7 @@ def print_table(runs: list[Run]) -> None:
     print(
         f"{'robots':>6} {'strategy':>11} {'median s':>9} {'worst s':>8} {'blocks':>7} {'txs':>6}"
         f" {'org cpu s':>9} {'robot cpu s':>15} {'org MB':>7} {'robot MB':>9} {'lost':>5}"
-        f" {'simulate s':>10}"
+        f" {'wire MB':>8} {'simulate s':>10}"
     )
     keys = sorted({(r.robots, r.strategy) for r in runs}, key=lambda k: (k[1], k[0]))
     for n, strategy in keys:
@@ -297,6 +314,7 @@ def print_table(runs: list[Run]) -> None:
             f" {max(r.org_rss_mb for r in group):>7.0f}"
             f" {max(r.robot_rss_max_mb for r in group):>9.0f}"
             f" {sum(r.lost for r in group):>5}"
+            f" {statistics.median(r.wire_mb for r in group):>8.2f}"
             f" {statistics.median(r.baseline_s for r in group):>10.3f}"
         )
 

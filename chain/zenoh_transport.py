@@ -157,6 +157,17 @@ class ZenohTransport:
         self._session: Any = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._declared: list[Any] = []
+        # Payload bytes and messages this daemon sent and received (samples, replies):
+        # ``GET /health`` shows them beside the node's metrics.
+        self.stats: dict[str, int] = dict.fromkeys(
+            ("bytes-sent", "messages-sent", "bytes-received", "messages-received"), 0
+        )
+        self._stats_lock = threading.Lock()
+
+    def _count(self, way: str, size: int) -> None:
+        with self._stats_lock:
+            self.stats[f"bytes-{way}"] += size
+            self.stats[f"messages-{way}"] += 1
 
     async def open(self, stopping: Callable[[], bool] | None = None) -> bool:
         """Open the session. A client cannot open one before it reaches a router: it tries
@@ -202,6 +213,7 @@ class ZenohTransport:
 
     def publish(self, key: str, data: bytes, *, others_only: bool = False) -> None:
         if self._session is not None:
+            self._count("sent", len(data))
             self._session.put(
                 key,
                 data,
@@ -211,7 +223,9 @@ class ZenohTransport:
 
     def subscribe(self, key_expr: str, handler: SampleHandler) -> _Declared:
         def on_sample(sample: Any) -> None:
-            self._post(handler, str(sample.key_expr), sample.payload.to_bytes())
+            data = sample.payload.to_bytes()
+            self._count("received", len(data))
+            self._post(handler, str(sample.key_expr), data)
 
         subscriber = self._session.declare_subscriber(key_expr, on_sample)
         self._declared.append(subscriber)
@@ -222,6 +236,7 @@ class ZenohTransport:
             try:
                 params = parse_parameters(str(query.parameters))
                 for key, data in handler(str(query.key_expr), params):
+                    self._count("sent", len(data))
                     query.reply(key, data)
             except Exception as exc:  # a bad query must not kill the queryable
                 log.warning("query %s failed: %s", query.key_expr, exc)
@@ -243,8 +258,10 @@ class ZenohTransport:
 
         def on_reply(reply: Any) -> None:
             if reply.ok is not None:
+                data = reply.ok.payload.to_bytes()
+                self._count("received", len(data))
                 with lock:
-                    replies.append((str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
+                    replies.append((str(reply.ok.key_expr), data))
 
         def on_done() -> None:
             with lock:

@@ -9,6 +9,7 @@ shareBlockchain, ...), so ``/docs`` reads like Fig. 4. Mutating calls need
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 from collections.abc import AsyncIterator, Callable
 from dataclasses import replace
@@ -42,6 +43,7 @@ from flotilla.guard import UNAUTHORIZED, token_matches
 from flotilla.percepts import History, Percepts
 
 MAX_BATCH = 1000
+FLEET_WAIT_S = 2.5  # the longest a first read of /fleet waits for the robots' answers
 
 
 # --- errors and auth -------------------------------------------------------------------
@@ -286,7 +288,7 @@ def controller_router() -> APIRouter:
             "public_key": node.signer.public_key,
             "chains": len(node.replicas),
             "peers": sorted(node.peers_alive),
-            "metrics": dict(node.metrics),
+            "metrics": {**dict(node.metrics), **getattr(node.transport, "stats", {})},
         }
 
     @r.post("/chains", status_code=201, dependencies=Auth, summary="createBlockchain")
@@ -494,6 +496,12 @@ def controller_router() -> APIRouter:
 
     @r.get("/fleet", summary="Robots this daemon knows: online, capabilities, capacity, position")
     async def fleet(node: NodeDep, fleet: FleetDep) -> list[dict[str, Any]]:
+        # A robot follows the others' statuses only while its fleet is read: the first
+        # read asks them (a few milliseconds), later ones find them kept.
+        ready = asyncio.get_running_loop().create_future()
+        fleet.watch(lambda: None if ready.done() else ready.set_result(None))
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(ready, FLEET_WAIT_S)
         return fleet_json(node, fleet)
 
     @r.get("/chains/{chain_id}/allocation", summary="The allocation computed from this copy")

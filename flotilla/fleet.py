@@ -4,9 +4,14 @@ A robot publishes its capabilities, capacity and position on
 ``flotilla/v1/chain/<id>/status/<name>`` of each chain it is a member of, sealed with that
 chain's key (``chain.privacy``: only the chain's members read it), every few seconds and
 whenever they change (unless ``publish_status = false``), and answers queries for it.
-Every daemon keeps the latest verified status of each robot; a status not signed by the
-key the chain knows for a robot of that name is rejected. The
+A daemon that follows the fleet keeps the latest verified status of each robot; a status
+not signed by the key the chain knows for a robot of that name is rejected. The
 statuses are for display only: no chain rule reads them.
+
+The organisation follows the fleet all the time. A robot follows it only while its own
+``/fleet`` is read (``watch``: the operator's page on that robot), and for ``WATCH_MS``
+after: N robots each opening and verifying N statuses every few seconds would cost a
+fleet of 100 a core of its processors at rest.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from chain.replica import Replica
 from chain.wire import Kind, chain_of_key, decode_message, key_chain, key_intersects, last_part
 
 STATUS_EVERY_MS = 5000
+WATCH_MS = 30_000  # a robot follows the fleet this long after its /fleet was last read
 
 StatusProvider = Callable[[], dict[str, Any]]
 
@@ -33,20 +39,59 @@ class Fleet:
         self.provider = provider
         self.statuses: dict[str, dict[str, Any]] = {}  # robot name -> latest verified status
         self._told: set[str] = set()  # the chains this robot told its status since it started
+        self._subscribed: Any = None  # the subscription to every robot's status, if any
+        self._read_ms = 0  # when this robot's fleet was last read
+
+    @property
+    def following(self) -> bool:
+        return self._subscribed is not None
 
     def start(self) -> None:
         node = self.node
         t = node.transport
-        t.subscribe(key_chain("*", "status/*"), node.guard(self._on_status))
         if node.kind == KIND_ROBOT:
             t.serve(key_chain("*", f"status/{node.name}"), node.guard(self._serve))
             node.observers.append(self._on_block)
             node.caught_up_watchers.append(lambda rep: self.publish())
+        else:
+            self._follow()
         # A peer that appears is asked for its own status only: a fleet coming up would
         # otherwise have every daemon ask every other at every arrival (N³ replies).
-        node.peer_watchers.append(lambda peer, alive: self.pull(peer) if alive else None)
-        self.pull()
+        node.peer_watchers.append(
+            lambda peer, alive: self.pull(peer) if alive and self.following else None
+        )
         self._every()
+
+    def _follow(self, then: Callable[[], None] | None = None) -> None:
+        node = self.node
+        self._subscribed = node.transport.subscribe(
+            key_chain("*", "status/*"), node.guard(self._on_status)
+        )
+        self.pull(then=then)
+
+    def watch(self, then: Callable[[], None]) -> None:
+        """The fleet is being read: follow it (a robot, for ``WATCH_MS`` from now), and
+        call ``then`` once the statuses are in (at once if they already were)."""
+        node = self.node
+        self._read_ms = node.clock.now_ms()
+        if self.following:
+            then()
+            return
+        self._follow(then)
+        node.later(WATCH_MS, self._unwatch)
+
+    def _unwatch(self) -> None:
+        node = self.node
+        if self._subscribed is None:
+            return
+        idle = node.clock.now_ms() - self._read_ms
+        if idle < WATCH_MS:
+            node.later(WATCH_MS - idle, self._unwatch)
+            return
+        self._subscribed.undeclare()
+        self._subscribed = None
+        mine = self.statuses.get(node.name)
+        self.statuses = {node.name: mine} if mine is not None else {}
 
     def _every(self) -> None:
         self.publish()
@@ -57,6 +102,7 @@ class Fleet:
             return None
         signer = self.node.signer
         body = {"name": signer.name, "key": signer.public_key, **self.provider()}
+        self.statuses[signer.name] = body  # its own, whether it follows the fleet or not
         return encode({"status": body, "signature": signer.sign(sign_input(TAG_STATUS, body))})
 
     def _sealed(self, chain_expr: str = "*") -> list[tuple[str, bytes]]:
@@ -124,14 +170,19 @@ class Fleet:
             return
         self.statuses[body["name"]] = dict(body)
 
-    def pull(self, robot: str = "*") -> None:
-        """Ask for ``robot``'s status on every chain (``*``: every robot's)."""
+    def pull(self, robot: str = "*", then: Callable[[], None] | None = None) -> None:
+        """Ask for ``robot``'s status on every chain (``*``: every robot's); ``then``
+        once the answers are in."""
 
         def take(replies: list[tuple[str, bytes]]) -> None:
             for key, data in replies:
                 self._on_status(key, data)
+            if then is not None:
+                then()
 
         if robot != "*" and (robot == self.node.name or not is_name(robot)):
+            if then is not None:
+                then()
             return
         self.node.transport.query(
             key_chain("*", f"status/{robot}"), self.node.guard(take), timeout_ms=2000

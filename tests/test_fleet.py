@@ -5,7 +5,9 @@ from __future__ import annotations
 
 from chain.encoding import TAG_STATUS, encode, sign_input
 from chain.memory import actor
-from flotilla.fleet import Fleet
+from chain.node import Node
+from chain.wire import key_chain
+from flotilla.fleet import WATCH_MS, Fleet
 from tests.test_scale_mechanics import node_of, started
 
 
@@ -37,3 +39,36 @@ def test_a_status_from_a_robot_not_known_yet_is_ignored_and_a_wrong_one_refused(
     deliver("UAV1", status_from("UAV1", signed_by="UAV9"))
     assert org.metrics["rejected-status"] == 1
     assert "UAV1" not in fleet.statuses
+
+
+def test_a_robot_follows_the_fleet_only_while_its_fleet_is_read() -> None:
+    """orgd follows every robot's status; a robot hears them only from a read of its fleet
+    (answered once the others have replied) until ``WATCH_MS`` without one."""
+    world, _ = started()
+    robot = node_of(world, "USV1")
+    org = node_of(world, "org")
+    status_key = key_chain("*", "status/*")
+    fleets = {}
+    for node in (org, robot):
+        fleets[node.name] = fleet = Fleet(node, provider=lambda: {"position": [1, 2]})
+        fleet.start()
+
+    def subscribed(node: Node) -> bool:
+        return any(k == status_key for k, _ in node.transport.subscriptions)  # type: ignore[attr-defined]
+
+    world.scheduler.run_until(world.scheduler.now + 100)
+    assert subscribed(org) and fleets["org"].following
+    assert not subscribed(robot) and not fleets["USV1"].following
+    assert set(fleets["USV1"].statuses) == {"USV1"}  # its own only
+    answered = []
+    fleets["USV1"].watch(lambda: answered.append(world.scheduler.now))
+    world.scheduler.run_until(world.scheduler.now + 100)
+    assert answered and subscribed(robot)
+    assert "USV1" in fleets["org"].statuses
+    world.scheduler.run_until(world.scheduler.now + WATCH_MS // 2)
+    fleets["USV1"].watch(lambda: answered.append(world.scheduler.now))  # read again
+    assert len(answered) == 2  # at once: it follows already
+    world.scheduler.run_until(world.scheduler.now + WATCH_MS // 2 + 1000)
+    assert subscribed(robot)  # 30 s from the last read, not the first
+    world.scheduler.run_until(world.scheduler.now + WATCH_MS)
+    assert not subscribed(robot) and set(fleets["USV1"].statuses) == {"USV1"}

@@ -100,6 +100,9 @@ def test_clients_of_two_routers_keep_the_chain_going_with_the_organisation_kille
             timeout=TIMEOUT,
             what=f"every other daemon alive at {name}",
         )
+    # a robot's fleet, read for the first time, has the others' statuses in it
+    positions = {r["name"]: r["position"] for r in json_of(routed.client("UAV3").get("/fleet"))}
+    assert all(positions.get(r) for r in robots), positions
     json_of(org.post(f"/chains/{chain_id}/mission", json=CASE_STUDY_MISSION))
     views = wait_final(routed, chain_id, TIMEOUT)  # the same head on all five
     assert views["org"]["assignments"] == {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}

@@ -1,0 +1,124 @@
+"""Cost growth: how post → ``final`` time, transactions and bytes on the wire grow with the
+tasks (24 → 240 at 15 robots) and with the robots (5 → 100 at 24 tasks): orgd and the
+robots as separate processes (``bench.scale``: mixed missions, robots as clients of two
+routers), each cost beside the same mission in ``flotilla simulate`` (the baseline, in the
+same run), and for each the exponent k of the power law ``cost ∝ size^k`` fitted to it by
+least squares on logarithms (k = 1: linear).
+
+    python -m bench.growth                 # tasks 24 48 96 240; robots 5 15 35 70 100
+    python -m bench.growth --tasks 24 96 --robots 5 35 --strategies propose market
+    python -m bench.growth --plot bench/out/growth.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import tempfile
+from pathlib import Path
+
+from bench.scale import TASKS, Run, measure
+
+ROBOTS_AT = 15  # the fleet while the tasks grow
+
+
+def exponent(sizes: list[float], costs: list[float]) -> float:
+    """The k of ``cost = c · size^k`` that fits best (least squares on the logarithms)."""
+    pairs = [(math.log(s), math.log(c)) for s, c in zip(sizes, costs, strict=True) if c > 0]
+    if len(pairs) < 2:
+        return math.nan
+    mx = statistics.fmean(x for x, _ in pairs)
+    my = statistics.fmean(y for _, y in pairs)
+    sxx = sum((x - mx) ** 2 for x, _ in pairs)
+    return sum((x - mx) * (y - my) for x, y in pairs) / sxx if sxx else math.nan
+
+
+COSTS = {  # name: what of a run it is
+    "s": lambda r: r.seconds,
+    "txs": lambda r: float(r.txs),
+    "wire MB": lambda r: r.wire_mb,
+    "simulate s": lambda r: r.baseline_s,
+}
+
+
+def print_growth(title: str, size_name: str, runs: list[Run], size_of: str) -> dict[str, float]:
+    sizes = [float(getattr(r, size_of)) for r in runs]
+    print(f"\n{title}")
+    print(f"{size_name:>7} {'s':>7} {'blocks':>7} {'txs':>6} {'wire MB':>8} {'simulate s':>10}")
+    for r in runs:
+        print(
+            f"{getattr(r, size_of):>7} {r.seconds:>7.2f} {r.blocks:>7} {r.txs:>6}"
+            f" {r.wire_mb:>8.2f} {r.baseline_s:>10.3f}"
+        )
+    fitted = {name: exponent(sizes, [cost(r) for r in runs]) for name, cost in COSTS.items()}
+    print("fitted k: " + ", ".join(f"{name} {k:.2f}" for name, k in fitted.items()))
+    return fitted
+
+
+def plot(panels: list[tuple[str, str, list[Run], dict[str, float]]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4.5), squeeze=False)
+    for ax, (title, size_of, runs, fitted) in zip(axes[0], panels, strict=True):
+        sizes = [getattr(r, size_of) for r in runs]
+        for name, cost in COSTS.items():
+            values = [cost(r) for r in runs]
+            if not values or values[0] <= 0:
+                continue
+            ax.plot(sizes, [v / values[0] for v in values], marker="o",
+                    label=f"{name} (k = {fitted[name]:.2f})")  # fmt: skip
+        ax.plot(sizes, [s / sizes[0] for s in sizes], "k:", label="linear (k = 1)")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel(size_of)
+        ax.set_ylabel("cost / cost at the smallest size")
+        ax.set_title(title, fontsize=10)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    print(f"plot: {path}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tasks", type=int, nargs="+", default=[24, 48, 96, 240])
+    parser.add_argument("--robots", type=int, nargs="+", default=[5, 15, 35, 70, 100])
+    parser.add_argument("--strategies", nargs="+", default=["propose"])
+    parser.add_argument("--plot", type=Path, default=None)
+    args = parser.parse_args(argv)
+    print(
+        "5. cost growth: orgd + robot daemons (clients of two routers), mixed missions, "
+        "post -> final; baseline: flotilla simulate"
+    )
+    panels = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for strategy in args.strategies:
+            where = Path(tmp) / strategy
+            by_tasks = [
+                measure(ROBOTS_AT, strategy, 0, where / f"t{t}", topology="routers", tasks=t)
+                for t in args.tasks
+            ]
+            title = f"{strategy}: tasks grow, {ROBOTS_AT} robots"
+            panels.append(
+                (title, "tasks", by_tasks, print_growth(title, "tasks", by_tasks, "tasks"))
+            )
+            by_robots = [
+                measure(n, strategy, 0, where / f"r{n}", topology="routers", tasks=TASKS)
+                for n in args.robots
+            ]
+            title = f"{strategy}: robots grow, {TASKS} tasks"
+            panels.append(
+                (title, "robots", by_robots, print_growth(title, "robots", by_robots, "robots"))
+            )
+    if args.plot is not None:
+        plot(panels, args.plot)
+
+
+if __name__ == "__main__":
+    main()
