@@ -36,8 +36,9 @@ format: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m bench.run
 	$(BIN)/python -m bench.throughput --plot bench/out/latency.png
-	$(BIN)/python -m bench.scale --robots 5 15 35 --runs 2 --topology routers --plot bench/out/scale.png --profile bench/out
+	$(BIN)/python -m bench.scale --robots 5 15 35 100 --runs 2 --topology routers --plot bench/out/scale.png --profile bench/out
 	$(BIN)/python -m bench.scale --robots 35 --runs 2 --strategies propose --topology mesh routers --validators 1 4
+	$(BIN)/python -m bench.growth --plot bench/out/growth.png
 
 chaos: $(STAMP)
 	$(BIN)/python -m flotilla.chaos --seeds $(SEEDS) --processes 2

@@ -18,6 +18,7 @@ import statistics
 import tempfile
 from pathlib import Path
 
+from alloc.optimum import load_solver
 from bench.scale import TASKS, Run, measure
 
 ROBOTS_AT = 15  # the fleet while the tasks grow
@@ -45,11 +46,15 @@ COSTS = {  # name: what of a run it is
 def print_growth(title: str, size_name: str, runs: list[Run], size_of: str) -> dict[str, float]:
     sizes = [float(getattr(r, size_of)) for r in runs]
     print(f"\n{title}")
-    print(f"{size_name:>7} {'s':>7} {'blocks':>7} {'txs':>6} {'wire MB':>8} {'simulate s':>10}")
+    print(
+        f"{size_name:>7} {'s':>7} {'blocks':>7} {'txs':>6} {'wire MB':>8} {'KB/daemon':>10}"
+        f" {'simulate s':>10}"
+    )
     for r in runs:
         print(
             f"{getattr(r, size_of):>7} {r.seconds:>7.2f} {r.blocks:>7} {r.txs:>6}"
-            f" {r.wire_mb:>8.2f} {r.baseline_s:>10.3f}"
+            f" {r.wire_mb:>8.2f} {r.wire_mb * 1000 / (r.robots + 1):>10.1f}"
+            f" {r.baseline_s:>10.3f}"
         )
     fitted = {name: exponent(sizes, [cost(r) for r in runs]) for name, cost in COSTS.items()}
     print("fitted k: " + ", ".join(f"{name} {k:.2f}" for name, k in fitted.items()))
@@ -92,6 +97,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--strategies", nargs="+", default=["propose"])
     parser.add_argument("--plot", type=Path, default=None)
     args = parser.parse_args(argv)
+    load_solver()  # so that the first baseline does not pay for importing HiGHS
     print(
         "5. cost growth: orgd + robot daemons (clients of two routers), mixed missions, "
         "post -> final; baseline: flotilla simulate"

@@ -38,6 +38,7 @@ from typing import Any
 
 import httpx
 
+from alloc.optimum import load_solver
 from alloc.simulation import simulate
 from bench.generators import reference
 from flotilla.cluster import EXAMPLES, Cluster, eventually, json_of
@@ -374,6 +375,7 @@ def main(argv: list[str] | None = None) -> None:
         "--timeline", action="store_true", help="print each run's blocks: when, and what"
     )
     args = parser.parse_args(argv)
+    load_solver()  # so that the first baseline does not pay for importing HiGHS
     if args.lease is not None:
         os.environ["FLOTILLA_ZENOH_LEASE"] = str(args.lease)
     lease = os.environ.get("FLOTILLA_ZENOH_LEASE", "1")
