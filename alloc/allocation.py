@@ -90,26 +90,7 @@ def get_leaf_values(state: ChainState, assignments: dict[str, str]) -> dict[str,
     return values
 
 
-# The last few allocations, by the state they were computed from (the robot's planner, the
-# percepts and the API each ask for the allocation of the same state after every block).
-_RECENT: dict[int, tuple[ChainState, Allocation]] = {}
-RECENT_STATES = 8
-
-
 def compute_allocation(state: ChainState) -> Allocation:
-    """The allocation the chain's state stands for (the same on every peer). Do not
-    change what it returns: it is shared by every caller asking about that state."""
-    kept = _RECENT.get(id(state))
-    if kept is not None and kept[0] is state:
-        return kept[1]
-    allocation = _compute(state)
-    if len(_RECENT) >= RECENT_STATES:
-        del _RECENT[next(iter(_RECENT))]
-    _RECENT[id(state)] = (state, allocation)
-    return allocation
-
-
-def _compute(state: ChainState) -> Allocation:
     if not state.tasks:
         status = "idle"
     elif is_final(state):

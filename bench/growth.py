@@ -1,5 +1,6 @@
-"""Cost growth: how post → ``final`` time, transactions and bytes on the wire grow with the
-tasks (24 → 240 at 15 robots) and with the robots (5 → 100 at 24 tasks): orgd and the
+"""Cost growth: how post → ``final`` time, transactions and bytes on the wire (the payload
+bytes delivered to the daemons, ``bench.scale``) grow with the tasks (24 → 240 at 15
+robots) and with the robots (5 → 100 at 24 tasks): orgd and the
 robots as separate processes (``bench.scale``: mixed missions, robots as clients of two
 routers), each cost beside the same mission in ``flotilla simulate`` (the baseline, in the
 same run), and for each the exponent k of the power law ``cost ∝ size^k`` fitted to it by
@@ -19,6 +20,7 @@ import tempfile
 from pathlib import Path
 
 from alloc.optimum import load_solver
+from bench.plots import save
 from bench.scale import TASKS, Run, measure
 
 ROBOTS_AT = 15  # the fleet while the tasks grow
@@ -38,22 +40,24 @@ def exponent(sizes: list[float], costs: list[float]) -> float:
 COSTS = {  # name: what of a run it is
     "s": lambda r: r.seconds,
     "txs": lambda r: float(r.txs),
-    "wire MB": lambda r: r.wire_mb,
+    "delivered MB": lambda r: r.delivered_mb,
     "simulate s": lambda r: r.baseline_s,
 }
 
 
-def print_growth(title: str, size_name: str, runs: list[Run], size_of: str) -> dict[str, float]:
+def print_growth(title: str, runs: list[Run], size_of: str) -> dict[str, float]:
+    """The table of ``runs`` by their ``size_of`` ("tasks" or "robots"), and the fitted
+    exponent of each cost."""
     sizes = [float(getattr(r, size_of)) for r in runs]
     print(f"\n{title}")
     print(
-        f"{size_name:>7} {'s':>7} {'blocks':>7} {'txs':>6} {'wire MB':>8} {'KB/daemon':>10}"
+        f"{size_of:>7} {'s':>7} {'blocks':>7} {'txs':>6} {'delivered MB':>12} {'KB/daemon':>10}"
         f" {'simulate s':>10}"
     )
     for r in runs:
         print(
             f"{getattr(r, size_of):>7} {r.seconds:>7.2f} {r.blocks:>7} {r.txs:>6}"
-            f" {r.wire_mb:>8.2f} {r.wire_mb * 1000 / (r.robots + 1):>10.1f}"
+            f" {r.delivered_mb:>12.2f} {r.delivered_mb * 1000 / (r.robots + 1):>10.1f}"
             f" {r.baseline_s:>10.3f}"
         )
     fitted = {name: exponent(sizes, [cost(r) for r in runs]) for name, cost in COSTS.items()}
@@ -84,10 +88,7 @@ def plot(panels: list[tuple[str, str, list[Run], dict[str, float]]], path: Path)
         ax.set_title(title, fontsize=10)
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    print(f"plot: {path}")
+    save(fig, path)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -105,23 +106,19 @@ def main(argv: list[str] | None = None) -> None:
     panels = []
     with tempfile.TemporaryDirectory() as tmp:
         for strategy in args.strategies:
-            where = Path(tmp) / strategy
-            by_tasks = [
-                measure(ROBOTS_AT, strategy, 0, where / f"t{t}", topology="routers", tasks=t)
-                for t in args.tasks
-            ]
-            title = f"{strategy}: tasks grow, {ROBOTS_AT} robots"
-            panels.append(
-                (title, "tasks", by_tasks, print_growth(title, "tasks", by_tasks, "tasks"))
-            )
-            by_robots = [
-                measure(n, strategy, 0, where / f"r{n}", topology="routers", tasks=TASKS)
-                for n in args.robots
-            ]
-            title = f"{strategy}: robots grow, {TASKS} tasks"
-            panels.append(
-                (title, "robots", by_robots, print_growth(title, "robots", by_robots, "robots"))
-            )
+            for size_of, sizes, fixed in (
+                ("tasks", args.tasks, f"{ROBOTS_AT} robots"),
+                ("robots", args.robots, f"{TASKS} tasks"),
+            ):
+                runs = []
+                for s in sizes:
+                    robots, tasks = (s, TASKS) if size_of == "robots" else (ROBOTS_AT, s)
+                    where = Path(tmp) / f"{strategy}-{size_of}-{s}"
+                    runs.append(
+                        measure(robots, strategy, 0, where, topology="routers", tasks=tasks)
+                    )
+                title = f"{strategy}: {size_of} grow, {fixed}"
+                panels.append((title, size_of, runs, print_growth(title, runs, size_of)))
     if args.plot is not None:
         plot(panels, args.plot)
 

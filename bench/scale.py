@@ -41,6 +41,7 @@ import httpx
 from alloc.optimum import load_solver
 from alloc.simulation import simulate
 from bench.generators import reference
+from bench.plots import save
 from flotilla.cluster import EXAMPLES, Cluster, eventually, json_of
 from flotilla.instances import parse_instance
 
@@ -64,7 +65,9 @@ class Run:
     baseline_s: float
     lost: int  # robots the organisation lost sight of meanwhile (a starved Zenoh lease)
     tasks: int = TASKS
-    wire_mb: float = 0.0  # payload MB all daemons received meanwhile (each delivery once)
+    # payload MB the daemons received meanwhile, each delivery counted where it arrives
+    # (messages and replies; not Zenoh's framing, keep-alives or hops through routers)
+    delivered_mb: float = 0.0
 
 
 def robot_config(directory: Path, robot: dict[str, Any]) -> Path:
@@ -299,7 +302,7 @@ def print_table(runs: list[Run]) -> None:
     print(
         f"{'robots':>6} {'strategy':>11} {'median s':>9} {'worst s':>8} {'blocks':>7} {'txs':>6}"
         f" {'org cpu s':>9} {'robot cpu s':>15} {'org MB':>7} {'robot MB':>9} {'lost':>5}"
-        f" {'wire MB':>8} {'simulate s':>10}"
+        f" {'delivered MB':>12} {'simulate s':>10}"
     )
     keys = sorted({(r.robots, r.strategy) for r in runs}, key=lambda k: (k[1], k[0]))
     for n, strategy in keys:
@@ -315,7 +318,7 @@ def print_table(runs: list[Run]) -> None:
             f" {max(r.org_rss_mb for r in group):>7.0f}"
             f" {max(r.robot_rss_max_mb for r in group):>9.0f}"
             f" {sum(r.lost for r in group):>5}"
-            f" {statistics.median(r.wire_mb for r in group):>8.2f}"
+            f" {statistics.median(r.delivered_mb for r in group):>12.2f}"
             f" {statistics.median(r.baseline_s for r in group):>10.3f}"
         )
 
@@ -345,10 +348,7 @@ def plot(runs: list[Run], path: Path) -> None:
     ax.set_title(f"Convergence, {TASKS}-task mixed missions")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    print(f"plot: {path}")
+    save(fig, path)
 
 
 def main(argv: list[str] | None = None) -> None:

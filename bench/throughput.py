@@ -39,6 +39,7 @@ from httpx_sse import connect_sse
 from nacl.signing import VerifyKey
 
 from alloc.case_study import case_study_log
+from bench.plots import save
 from chain.crypto import VerifiedSignatures, forget_verified, use_verified
 from chain.memory import actor
 from chain.model import KIND_ROBOT, Member
@@ -293,10 +294,7 @@ def plot(results: dict[str, Latency], path: Path) -> None:
     ax.set_ylabel("fraction of transactions")
     ax.legend()
     ax.grid(True, which="both", alpha=0.3)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    print(f"plot: {path}")
+    save(fig, path)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -483,13 +483,13 @@ class TaskNode:
     role: str | None = None
     reward_milli: int = 0
     subtasks: tuple[TaskNode, ...] = ()
-    # Its leaves, gathered once (the rules and the allocation ask for them at every block).
-    _leaves: tuple[TaskNode, ...] = field(init=False, repr=False, compare=False)
+    # The leaves below it, gathered once (the rules and the allocation ask for them at every
+    # block); not itself, so that no node refers to itself.
+    _below: tuple[TaskNode, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        own = (self,) if self.type == "AT" else ()
-        leaves = own + tuple(leaf for sub in self.subtasks for leaf in sub._leaves)
-        object.__setattr__(self, "_leaves", leaves)
+        below = tuple(leaf for sub in self.subtasks for leaf in sub.leaves())
+        object.__setattr__(self, "_below", below)
 
     def to_json(self) -> dict[str, JsonValue]:
         out: dict[str, JsonValue] = {"id": self.id, "name": self.name, "type": self.type}
@@ -508,7 +508,7 @@ class TaskNode:
         return nodes
 
     def leaves(self) -> list[TaskNode]:
-        return list(self._leaves)
+        return [self, *self._below] if self.type == "AT" else list(self._below)
 
 
 @dataclass(frozen=True, slots=True)

@@ -569,7 +569,7 @@ class Node:
                 "the organisation must re-key it to this daemon's key "
                 f"({self.signer.public_key[:16]}...)"
             )
-        txs = self.outbox.sign(rep, payloads, durable)
+        txs = self.outbox.sign(rep, payloads, durable=durable)
         self._send_due(rep)
         return [tx.tx_id for tx in txs]
 

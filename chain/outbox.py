@@ -4,7 +4,10 @@
 transactions (so a call the chain would refuse fails at once, with the reason), signs
 them with the next sequence numbers and keeps them on disk before anything is
 acknowledged or sent: a restarted daemon sends them again (``load``) and never signs a
-second transaction with a sequence number it used. What is sent is a window: validators
+second transaction with a sequence number it used. An allocator's own transactions
+(``durable=False``) are kept without waiting for the disk: after a power cut one may be
+gone, its number signed again for another, and ``settle`` then signs the displaced one
+anew. What is sent is a window: validators
 hold at most ``MAX_SEQ_AHEAD`` of a sender's transactions beyond its last committed one,
 so the sender sends ``SEND_AHEAD`` (half that: room for a validator a block behind it)
 and keeps the rest here, unsent, until a block moves the window (``due``), instead of
@@ -55,7 +58,9 @@ class Outbox:
         rep.projection = (rep.state, mark, state)
         return state
 
-    def sign(self, rep: Replica, payloads: list[dict[str, Any]], durable: bool = True) -> list[Tx]:
+    def sign(
+        self, rep: Replica, payloads: list[dict[str, Any]], *, durable: bool = True
+    ) -> list[Tx]:
         """Sign ``payloads`` in order, all or none, and keep them until they are committed
         (``durable``: on the disk before this returns; else they outlive a crash of the
         daemon, not a power cut, ``chain.store``)."""

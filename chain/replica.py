@@ -32,6 +32,9 @@ class Replica:
     outbox: dict[int, tuple[Tx, int]] = field(default_factory=dict)  # seq -> (tx, sent at ms)
     # (head, (len, last seq) of the outbox, the head with the outbox applied): ``Outbox``
     projection: tuple[ChainState, tuple[int, int], ChainState] | None = None
+    # The allocation of ``state``, kept for the shell (``flotilla.percepts.allocation_of``):
+    # the robot's planner, the percepts and the API all ask for it after each block.
+    allocation: tuple[ChainState, Any] | None = None
     mempool: Mempool = field(default_factory=Mempool)
     txs: dict[str, int] = field(default_factory=dict)  # tx id -> height
     syncing: bool = False

@@ -16,9 +16,9 @@ What the node relies on:
 - the daemon's own transactions are kept (``put_pending``) before the API acknowledges
   them, until a block includes them: a restarted daemon resends them, and never signs a
   second transaction with a sequence number it already used. Those its allocator makes
-  (``durable=False``) outlive a crash of the daemon but not a power cut: the allocator
-  makes them again from the chain, and the outbox signs again one whose sequence number
-  another took;
+  (``durable=False``) outlive a crash of the daemon but not a power cut, after which a
+  number may be signed twice: the allocator makes them again from the chain, and the
+  outbox signs again the one whose number the other took;
 - every failure of the medium is a ``StorageError`` (sqlite3 errors are translated here).
 """
 

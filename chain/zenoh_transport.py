@@ -31,6 +31,7 @@ log = logging.getLogger("flotilla.transport")
 
 
 RETRY_S = 1.0  # a client's wait between attempts to reach a router at start-up
+RETRY_SAY = 30  # and how many attempts go by between two warnings that it still waits
 
 _ANY = ("declare_subscriber", "declare_liveliness_subscriber", "query", "liveliness_query")
 _ALL = (*_ANY, "put", "delete", "reply", "declare_queryable", "liveliness_token")
@@ -44,7 +45,8 @@ def access_control(peers: list[str], routers: Sequence[str] = ()) -> dict[str, A
     liveliness only on the keys that carry its own name. Everything else coming in is
     dropped by Zenoh before Flotilla sees it; nothing going out is filtered. The
     ``routers`` among them relay the others' messages, so anything under ``flotilla/`` may
-    come in on their links: each router holds its own clients to these rules."""
+    come in on their links: each router holds its own clients to these rules, and is
+    trusted to relay (its certificate may publish, and declare liveliness, as anyone)."""
     p = "flotilla/v1"
     shared = [f"{p}/chain/*/tx", f"{p}/chain/*/consensus", f"{p}/chain/*/block", f"{p}/invite/*"]
     rules: list[dict[str, Any]] = [
@@ -171,21 +173,26 @@ class ZenohTransport:
 
     async def open(self, stopping: Callable[[], bool] | None = None) -> bool:
         """Open the session. A client cannot open one before it reaches a router: it tries
-        again every second, saying so once, until one answers (True) or ``stopping()``
-        says the daemon is being stopped (False)."""
+        again every second, saying so (with Zenoh's reason: a refused TLS handshake looks
+        the same to it) at the first attempt and every ``RETRY_SAY`` after, until one
+        answers (True) or ``stopping()`` says the daemon is being stopped (False)."""
         self._loop = asyncio.get_running_loop()
-        waiting = False
+        attempts = 0
         while True:
             try:
                 self._session = await asyncio.to_thread(zenoh.open, self._config)
             except zenoh.ZError as exc:
+                # Zenoh's words (eclipse-zenoh 1.10) for "no connect endpoint answered".
                 if self._mode != "client" or "Unable to connect" not in str(exc):
                     raise
-                if not waiting:
-                    log.warning("no router answers at %s yet: trying every second", self._connect)
-                waiting = True
+                if attempts % RETRY_SAY == 0:
+                    log.warning(
+                        "no router answers at %s yet (%s): trying every second",
+                        ", ".join(self._connect), str(exc).split(" at /")[0],
+                    )  # fmt: skip
+                attempts += 1
             else:
-                if waiting:
+                if attempts:
                     log.info("a router answered: Zenoh session open")
                 return True
             if stopping is not None and stopping():

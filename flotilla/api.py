@@ -20,7 +20,6 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from sse_starlette.sse import EventSourceResponse
 
-from alloc.allocation import compute_allocation
 from chain.encoding import MAX_INT, from_milli
 from chain.exceptions import (
     ChainError,
@@ -40,7 +39,7 @@ from chain.terms import parse_term
 from flotilla.aio import until_done
 from flotilla.fleet import Fleet
 from flotilla.guard import UNAUTHORIZED, token_matches
-from flotilla.percepts import History, Percepts
+from flotilla.percepts import History, Percepts, allocation_of
 
 MAX_BATCH = 1000
 FLEET_WAIT_S = 2.5  # the longest a first read of /fleet waits for the robots' answers
@@ -252,7 +251,7 @@ def fleet_json(node: Node, fleet: Fleet) -> list[dict[str, Any]]:
 
 
 def allocation_json(rep: Replica) -> dict[str, Any]:
-    a = compute_allocation(rep.state)
+    a = allocation_of(rep)
     return {
         "chain_id": rep.local_id,
         "status": a.status,

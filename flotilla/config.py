@@ -19,7 +19,7 @@ import secrets
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Any, Literal, TypeVar, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -29,6 +29,10 @@ from chain.model import is_name
 
 NAME_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 TOKEN_FILE = "api_token"
+
+
+ZenohMode = Literal["peer", "client", "router"]
+ZENOH_MODES = get_args(ZenohMode)
 
 
 class ConfigError(Exception):
@@ -59,7 +63,7 @@ class ZenohConfig(BaseModel):
     # peer: on the mesh, linked to every other peer (gossip completes it); router: a peer
     # that also relays for clients; client: linked to one router of ``connect`` at a time,
     # moving to the next when it is lost (chain.zenoh_transport, README "Topology").
-    mode: Literal["peer", "client", "router"] = "peer"
+    mode: ZenohMode = "peer"
     listen: list[str] = Field(default_factory=list)
     connect: list[str] = Field(default_factory=list)
     multicast: bool = False
@@ -87,6 +91,10 @@ class ZenohConfig(BaseModel):
                 raise ValueError("require_tls needs [zenoh.tls] (make it with flotilla certs)")
         if self.mode == "client" and not self.connect:
             raise ValueError("mode client needs zenoh.connect: the endpoints of its routers")
+        if self.mode == "client" and self.listen:
+            raise ValueError("a client listens on nothing: drop zenoh.listen (its routers do)")
+        if self.mode == "router" and not self.listen:
+            raise ValueError("mode router needs zenoh.listen: its clients connect to it")
         if self.routers and not self.peers:
             raise ValueError("routers names relays for the access control of zenoh.peers")
         if self.peers:
@@ -131,6 +139,16 @@ class DaemonConfig(BaseModel):
     log_level: str = "info"
     log_format: str = Field(default="text", pattern="^(text|json)$")
     lost_after: float = Field(default=1.5, gt=0, le=3600)
+
+    @model_validator(mode="after")
+    def _router_named(self) -> DaemonConfig:
+        z = self.zenoh
+        if z.peers and z.mode == "router" and self.name not in z.routers:
+            raise ValueError(
+                f"zenoh.routers must name this router, {self.name}: the others let through "
+                "what it relays only from the routers listed there"
+            )
+        return self
 
     @field_validator("api")
     @classmethod

@@ -159,7 +159,12 @@ def create_app(
             peers=config.zenoh.peers,
             lease_ms=round(config.zenoh.lease * 1000),
         )
-        if not await transport.open(stopping=getattr(app.state, "stopping", None)):
+        try:
+            opened = await transport.open(stopping=getattr(app.state, "stopping", None))
+        except BaseException:
+            store.close()
+            raise
+        if not opened:
             store.close()  # stopped while it waited for a router: nothing was started
             yield
             return

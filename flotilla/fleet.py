@@ -41,6 +41,7 @@ class Fleet:
         self._told: set[str] = set()  # the chains this robot told its status since it started
         self._subscribed: Any = None  # the subscription to every robot's status, if any
         self._read_ms = 0  # when this robot's fleet was last read
+        self._waiting: list[Callable[[], None]] | None = None  # reads until the pull is in
 
     @property
     def following(self) -> bool:
@@ -62,23 +63,32 @@ class Fleet:
         )
         self._every()
 
-    def _follow(self, then: Callable[[], None] | None = None) -> None:
+    def _follow(self) -> None:
         node = self.node
         self._subscribed = node.transport.subscribe(
             key_chain("*", "status/*"), node.guard(self._on_status)
         )
-        self.pull(then=then)
+        self._waiting = []
+
+        def answered() -> None:
+            waiting, self._waiting = self._waiting or [], None
+            for then in waiting:
+                then()
+
+        self.pull(then=answered)
 
     def watch(self, then: Callable[[], None]) -> None:
         """The fleet is being read: follow it (a robot, for ``WATCH_MS`` from now), and
         call ``then`` once the statuses are in (at once if they already were)."""
         node = self.node
         self._read_ms = node.clock.now_ms()
-        if self.following:
+        if not self.following:
+            self._follow()
+            node.later(WATCH_MS, self._unwatch)
+        if self._waiting is not None:
+            self._waiting.append(then)  # the others' answers are on their way
+        else:
             then()
-            return
-        self._follow(then)
-        node.later(WATCH_MS, self._unwatch)
 
     def _unwatch(self) -> None:
         node = self.node
@@ -141,6 +151,8 @@ class Fleet:
 
     def _on_status(self, key: str, data: bytes) -> None:
         node = self.node
+        if not self.following:
+            return  # (one still on its way when this robot stopped following)
         rep = node.replicas.get(chain_of_key(key) or "")
         if rep is None or rep.private:
             return
@@ -175,10 +187,12 @@ class Fleet:
         once the answers are in."""
 
         def take(replies: list[tuple[str, bytes]]) -> None:
-            for key, data in replies:
-                self._on_status(key, data)
-            if then is not None:
-                then()
+            try:
+                for key, data in replies:
+                    self._on_status(key, data)
+            finally:
+                if then is not None:
+                    then()
 
         if robot != "*" and (robot == self.node.name or not is_name(robot)):
             if then is not None:

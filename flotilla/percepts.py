@@ -16,7 +16,7 @@ import asyncio
 from collections import Counter
 from typing import Any
 
-from alloc.allocation import compute_allocation
+from alloc.allocation import Allocation, compute_allocation
 from chain.encoding import from_milli
 from chain.model import CommittedBlock
 from chain.node import Node
@@ -75,7 +75,7 @@ class Percepts:
         self.listeners.pop(queue, None)
 
     def on_block(self, rep: Replica, cblock: CommittedBlock, live: bool) -> None:
-        if live:
+        if live and self.listeners:  # (no one listening: nothing to make)
             for event in percepts_of(rep.local_id, cblock):
                 self._emit(rep.local_id, event)
 
@@ -101,6 +101,16 @@ class Percepts:
         return out
 
 
+def allocation_of(rep: Replica) -> Allocation:
+    """The allocation of the replica's current state, computed once for all who ask (do
+    not change what it returns: they share it)."""
+    kept = rep.allocation
+    if kept is None or kept[0] is not rep.state:
+        kept = rep.allocation = (rep.state, compute_allocation(rep.state))
+    allocation: Allocation = kept[1]
+    return allocation
+
+
 class History:
     """How each chain's allocation changed: an entry whenever its status or assignments
     differ from the last one (kept in memory, rebuilt when the store is reloaded)."""
@@ -111,7 +121,7 @@ class History:
         node.observers.append(self.on_block)
 
     def on_block(self, rep: Replica, cblock: CommittedBlock, live: bool) -> None:
-        a = compute_allocation(rep.state)
+        a = allocation_of(rep)
         entries = self.entries.setdefault(rep.local_id, [])
         last = entries[-1] if entries else None
         if live and (last["status"] if last else "idle") != a.status:

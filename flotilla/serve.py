@@ -11,7 +11,7 @@ from typing import Any, TypeVar
 import uvicorn
 from fastapi import FastAPI
 
-from flotilla.config import ConfigError, DaemonConfig, load_config
+from flotilla.config import ZENOH_MODES, ConfigError, DaemonConfig, load_config
 from flotilla.daemon import configure_logging
 
 C = TypeVar("C", bound=DaemonConfig)
@@ -27,7 +27,7 @@ def common_parser(prog: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--zenoh-connect", action="append", help="Zenoh endpoint to connect to")
     p.add_argument(
         "--zenoh-mode",
-        choices=["peer", "client", "router"],
+        choices=ZENOH_MODES,
         help="peer: on the mesh; router: a peer relaying for clients; client: linked to one "
         "router of --zenoh-connect at a time (peer)",
     )

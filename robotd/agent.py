@@ -17,7 +17,7 @@ import shlex
 from collections.abc import Callable
 from typing import Any
 
-from alloc.allocation import compute_allocation, get_provisional
+from alloc.allocation import get_provisional
 from alloc.greedy import solve_greedy
 from alloc.optimum import load_solver, solve_optimum
 from alloc.problem import Problem
@@ -28,6 +28,7 @@ from chain.replica import Replica
 from flotilla.aio import TaskSet
 from flotilla.config import HookConfig
 from flotilla.fleet import Fleet
+from flotilla.percepts import allocation_of
 from robotd.bidder import Bidder
 
 _log = logging.getLogger("flotilla.robot")
@@ -72,7 +73,7 @@ class RobotAgent(Bidder):
 
     def _check_desires(self, rep: Replica) -> None:
         """Tell the robot's control software when its allocated tasks change."""
-        allocation = compute_allocation(rep.state)
+        allocation = allocation_of(rep)
         mine = tuple(
             sorted(
                 leaf

@@ -50,8 +50,9 @@ def mesh(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[tuple[Clust
     for name, kind in (("org", "orgd"), ("USV1", "robotd")):
         text = (EXAMPLES / f"{name}.toml").read_text()
         extra = f"require_tls = true\npeers = {json.dumps(PEERS)}"
-        if routed and name != "org":  # a client: it listens on nothing, trusts its router
+        if routed:  # orgd routes (and names itself so); USV1 is its client
             extra += '\nrouters = ["org"]'
+        if routed and name != "org":  # a client listens on nothing
             text = re.sub(r"(?m)^listen = .*$\n", "", text)
         text = text.replace("[zenoh]", f"[zenoh]\n{extra}")
         tls = "\n".join(f"{k} = {json.dumps(v)}" for k, v in tls_settings(certs, name).items())

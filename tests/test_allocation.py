@@ -123,14 +123,3 @@ def test_propose_values_come_from_the_declarations() -> None:
     assert "t1" not in after.values_milli
     assert after.values_milli == {"t2": 5000, "t3": 3000}
     assert after.tasks["t1"] == TaskStatus("allocated", ("USV1",), True)
-
-
-def test_the_allocation_of_a_state_is_computed_once_and_follows_each_new_state() -> None:
-    sc = case_study()
-    before = sc.state
-    first = compute_allocation(before)
-    assert compute_allocation(before) is first  # the planner, percepts and API share it
-    sc.commit([sc.tx(USV1, bid(USV1, "t1", 5000))])
-    after = compute_allocation(sc.state)
-    assert after is not first and after.assignments == {"t1": "USV1"}
-    assert compute_allocation(before) == first

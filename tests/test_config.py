@@ -39,7 +39,8 @@ def test_env_then_flags_override_the_file() -> None:
     slow = load_config(RobotConfig, EXAMPLES / "UAV1.toml", env={"FLOTILLA_ZENOH_LEASE": "5"})
     assert slow.zenoh.lease == 5.0
     assert flagged.zenoh.mode == "peer"
-    client = load_config(RobotConfig, EXAMPLES / "UAV1.toml", env={"FLOTILLA_ZENOH_MODE": "client"})
+    as_client = {"FLOTILLA_ZENOH_MODE": "client", "FLOTILLA_ZENOH_LISTEN": ""}  # listens on none
+    client = load_config(RobotConfig, EXAMPLES / "UAV1.toml", env=as_client)
     assert client.zenoh.mode == "client"
     router = load_config(RobotConfig, EXAMPLES / "UAV1.toml", env={},
                          overrides={"zenoh": {"mode": "router"}})  # fmt: skip
@@ -57,6 +58,18 @@ def test_env_then_flags_override_the_file() -> None:
         ('name = "r"\ndata_dir = "d"\n[zenoh]\nlease = 0.1', "lease"),
         ('name = "r"\ndata_dir = "d"\n[zenoh]\nmode = "hub"', "mode"),
         ('name = "r"\ndata_dir = "d"\n[zenoh]\nmode = "client"', "routers"),
+        (
+            'name = "r"\ndata_dir = "d"\n[zenoh]\nmode = "client"\nconnect = ["tcp/h:1"]\n'
+            'listen = ["tcp/h:2"]',
+            "listens on nothing",
+        ),
+        ('name = "r"\ndata_dir = "d"\n[zenoh]\nmode = "router"', "needs zenoh.listen"),
+        (
+            'name = "org"\ndata_dir = "d"\n[zenoh]\nmode = "router"\nlisten = ["tls/h:1"]\n'
+            'require_tls = true\npeers = ["org", "r"]\nrouters = ["r"]\n'
+            '[zenoh.tls]\nroot_ca_certificate = "ca.pem"\nenable_mtls = true',
+            "must name this router, org",
+        ),
         ('name = "r"\ndata_dir = "d"\n[zenoh]\nrouters = ["org"]', "access control"),
         (
             'name = "r"\ndata_dir = "d"\n[zenoh]\nmode = "client"\nconnect = ["tcp/h:7447"]\n'

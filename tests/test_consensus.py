@@ -7,7 +7,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from chain.consensus import (
@@ -41,6 +41,7 @@ from chain.rules import (
     apply_tx,
     assemble_block,
     genesis_state,
+    get_proposer,
     make_genesis,
     sign_tx,
     validate_block,
@@ -56,6 +57,7 @@ from chain.votes import (
     sign_proposal,
     sign_vote,
 )
+from tests.scenario import ORG, UAV1, UAV2, USV1, case_study
 
 NAMES = ("org", "USV1", "UAV1", "UAV2")
 SIGNERS = {n: actor(n) for n in NAMES}
@@ -396,9 +398,9 @@ def test_the_state_a_proposer_builds_is_the_one_its_block_validates_to() -> None
                           timestamp_ms=NOW)  # fmt: skip
     assert made.block.txs
     derived = validate_block(net.chain, made.block)
-    assert made.state.head_hash == derived.head_hash == made.block.block_hash
-    assert made.state.state_root == derived.state_root == made.block.header.state_root
-    assert made.state.seqs == derived.seqs and made.state.height == derived.height
+    assert made.state == derived  # every field
+    assert made.state.head_hash == made.block.block_hash
+    assert made.state.state_root == made.block.header.state_root
 
 
 def test_a_proposal_from_whoever_is_not_the_proposer_is_rejected() -> None:
@@ -718,3 +720,50 @@ def test_an_equivocators_prevote_in_a_proof_of_lock_still_counts_for_its_polka()
     assert any(isinstance(e, Misbehaviour) and e.evidence.validator == "UAV2" for e in effects)
     prevote = after.signed.get((1, PREVOTE))
     assert isinstance(prevote, Vote) and prevote.block == block_b.block_hash
+
+
+CANDIDATE_KINDS = (
+    lambda leaf, v: {"kind": "bid", "task": leaf, "value_milli": v, "robot": "?"},
+    lambda leaf, v: {"kind": "withdraw", "task": leaf},
+    lambda leaf, v: {"kind": "note", "data": v},
+    lambda leaf, v: {"kind": "agree", "basis": "0" * 64},
+    lambda leaf, v: {"kind": "task", "id": f"x{v}", "name": "x", "type": "AT"},
+)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    st.lists(
+        st.tuples(
+            st.sampled_from(["org", "USV1", "UAV1", "UAV2"]),
+            st.integers(0, len(CANDIDATE_KINDS) - 1),
+            st.sampled_from(["t1", "t2", "t3", "t9"]),
+            st.integers(-1000, 9000),
+            # the sequence number: mostly the next; else one skipped, or one used already
+            st.sampled_from([0, 0, 0, 0, 0, 1, -1]),
+        ),
+        max_size=14,
+    )
+)
+def test_the_builders_state_is_what_the_block_validates_to_whatever_is_left_out(
+    moves: list[tuple[str, int, str, int, int]],
+) -> None:
+    """Random candidates, many of them refused (a bid by the wrong robot or below the
+    standing one, a sequence number out of turn, a robot posting a task): the state the
+    proposer keeps for its block is, field for field, the one every other validator
+    derives from the block."""
+    sc = case_study()
+    signers = {s.name: s for s in (ORG, USV1, UAV1, UAV2)}
+    seqs = dict(sc.state.seqs)
+    candidates = []
+    for sender, kind, leaf, value, skew in moves:
+        payload = CANDIDATE_KINDS[kind](leaf, value)
+        if payload.get("robot") == "?":
+            payload["robot"] = sender
+        seq = seqs.get(sender, 0) + 1 + skew
+        if skew == 0:
+            seqs[sender] = seq
+        candidates.append(sign_tx(signers[sender], sc.state.chain_id, seq, payload))
+    proposer = get_proposer(sc.state.validators, sc.state.height + 1, 0)
+    made = assemble_block(sc.state, candidates, proposer, timestamp_ms=NOW)
+    assert made.state == validate_block(sc.state, made.block)

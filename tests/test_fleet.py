@@ -22,6 +22,7 @@ def test_a_status_from_a_robot_not_known_yet_is_ignored_and_a_wrong_one_refused(
     org = node_of(world, "org")
     rep = org.replicas[chain_id]
     fleet = Fleet(org)
+    fleet.start()  # orgd follows every robot's status
 
     def deliver(name: str, data: bytes) -> None:
         sealed = org.sealing.seal(rep, f"status/{name}", data)
@@ -60,14 +61,16 @@ def test_a_robot_follows_the_fleet_only_while_its_fleet_is_read() -> None:
     assert subscribed(org) and fleets["org"].following
     assert not subscribed(robot) and not fleets["USV1"].following
     assert set(fleets["USV1"].statuses) == {"USV1"}  # its own only
-    answered = []
+    answered: list[int] = []
     fleets["USV1"].watch(lambda: answered.append(world.scheduler.now))
+    fleets["USV1"].watch(lambda: answered.append(world.scheduler.now))  # before the answers
+    assert answered == []  # both wait for the others' answers
     world.scheduler.run_until(world.scheduler.now + 100)
-    assert answered and subscribed(robot)
+    assert len(answered) == 2 and subscribed(robot)
     assert "USV1" in fleets["org"].statuses
     world.scheduler.run_until(world.scheduler.now + WATCH_MS // 2)
     fleets["USV1"].watch(lambda: answered.append(world.scheduler.now))  # read again
-    assert len(answered) == 2  # at once: it follows already
+    assert len(answered) == 3  # at once: it follows already
     world.scheduler.run_until(world.scheduler.now + WATCH_MS // 2 + 1000)
     assert subscribed(robot)  # 30 s from the last read, not the first
     world.scheduler.run_until(world.scheduler.now + WATCH_MS)

@@ -7,9 +7,10 @@ from collections import Counter
 from types import SimpleNamespace
 from typing import Any, cast
 
+from alloc.allocation import compute_allocation
 from chain.node import Node
 from chain.replica import Replica
-from flotilla.percepts import QUEUE_SIZE, Percepts, percepts_of
+from flotilla.percepts import QUEUE_SIZE, Percepts, allocation_of, percepts_of
 from tests.scenario import USV1, case_study
 
 
@@ -45,3 +46,15 @@ def test_a_listener_that_falls_behind_is_told_and_dropped() -> None:
     assert keeping_up.empty()
     percepts.unlisten(keeping_up)
     assert keeping_up not in percepts.listeners
+
+
+def test_the_allocation_of_a_replica_is_computed_once_for_each_state() -> None:
+    sc = case_study()
+    rep = Replica("c", sc.state, [sc.state.head_hash])
+    first = allocation_of(rep)
+    assert allocation_of(rep) is first  # the planner, the percepts and the API share it
+    sc.commit([sc.tx(USV1, {"kind": "bid", "task": "t1", "value_milli": 5000, "robot": "USV1"})])
+    rep.state = sc.state
+    after = allocation_of(rep)
+    assert after is not first and after == compute_allocation(sc.state)
+    assert after.assignments == {"t1": "USV1"}

@@ -6,6 +6,7 @@ restarted catches up. No single daemon holds the fleet together."""
 from __future__ import annotations
 
 import secrets
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -16,6 +17,7 @@ import pytest
 from alloc.case_study import CASE_STUDY_MISSION
 from flotilla.cluster import EXAMPLES, Cluster, eventually, json_of
 from flotilla.demo import wait_final
+from tests.test_faults import new_chain
 
 TIMEOUT = 60
 VALIDATORS = ["org", "USV1", "UAV1", "UAV2"]
@@ -69,30 +71,11 @@ def only(cluster: Cluster, names: list[str]) -> Cluster:
 
 
 def test_clients_of_two_routers_keep_the_chain_going_with_the_organisation_killed(
-    routed: Cluster,
+    routed: Cluster, capsys: pytest.CaptureFixture[str]
 ) -> None:
     org = routed.client("org")
     robots = ["USV1", "UAV1", "UAV2", "UAV3"]
-
-    def create() -> str | None:
-        r = org.post("/chains", json={"name": "routed", "validators": VALIDATORS})
-        return None if r.status_code == 404 else str(json_of(r)["chain_id"])
-
-    chain_id = eventually(create, timeout=TIMEOUT, interval=0.2, what="the validators reachable")
-    eventually(
-        lambda: org.post(f"/chains/{chain_id}/share", json={"members": ["UAV3"]}).status_code
-        == 200,
-        timeout=TIMEOUT, interval=0.2, what="UAV3 reachable",
-    )  # fmt: skip
-    eventually(
-        lambda: all(
-            httpx.get(f"{routed.daemons[r].url}/chains/{chain_id}").status_code == 200
-            for r in robots
-        ),
-        timeout=TIMEOUT,
-        what="every robot to join through the routers",
-    )
-    # the clients see one another, and orgd sees them all, through the routers
+    chain_id = new_chain(routed, robots, validators=VALIDATORS)  # joined through the routers
     for name in routed.daemons:  # each sees all the others alive, through the routers
         others = sorted(set(routed.daemons) - {name})
         eventually(
@@ -110,6 +93,7 @@ def test_clients_of_two_routers_keep_the_chain_going_with_the_organisation_kille
     # orgd, the router UAV1 and UAV3 first chose, is killed: they move to USV1, and the
     # three robot validators (a quorum of four) go on committing among themselves
     routed.daemons["org"].kill()
+    killed = time.monotonic()
     left = only(routed, robots)
     height = {r: chain_of(left, r, chain_id)["height"] for r in robots}
     json_of(
@@ -124,7 +108,11 @@ def test_clients_of_two_routers_keep_the_chain_going_with_the_organisation_kille
         ),
         timeout=TIMEOUT,
         what="a block committed on every robot without orgd",
+        interval=0.02,
     )
+    with capsys.disabled():
+        print(f"\n  [measured] orgd killed -> a block on all four robots after "
+              f"{time.monotonic() - killed:.2f} s")  # fmt: skip
     top = chain_of(left, "USV1", chain_id)["height"]
 
     # orgd restarted from its data dir: USV1 links to it again and it catches up
