@@ -89,6 +89,9 @@ def online(cluster: Cluster, robot: str) -> bool:
 def test_each_peer_publishes_only_on_its_own_keys(mesh: tuple[Cluster, Path]) -> None:
     cluster, certs = mesh
     org = cluster.client("org")
+    usv1 = cluster.daemons["USV1"].url
+    eventually(lambda: "org" in json_of(httpx.get(f"{usv1}/health"))["peers"],
+               timeout=TIMEOUT, what="the TLS link up")  # fmt: skip
     code = json_of(org.post("/enrolments", json={"robot": "USV1"}))["code"]
     json_of(cluster.client("USV1").post("/enrol", json={"organisation": "org", "code": code}))
     chain_id = json_of(org.post("/chains", json={"name": "acl"}))["chain_id"]
