@@ -96,6 +96,12 @@ class Fleet:
             headers={"Authorization": f"Bearer {self.token}"},
         )  # fmt: skip
 
+    def committed(self, name: str, chain_id: str, tx_id: str) -> bool:
+        """Whether ``name`` has ``tx_id`` in a block (a peer not yet told of it answers
+        404: not yet)."""
+        r = self.call(name, "GET", f"/chains/{chain_id}/transactions/{tx_id}")
+        return r.status_code == 200 and r.json()["status"] == "committed"
+
     def get(self, name: str, path: str) -> Any:
         r = self.call(name, "GET", path)
         assert r.status_code == 200, r.text
@@ -255,10 +261,7 @@ def test_a_partition_into_two_halves_stops_both_and_forks_neither(
     for n, r in notes.items():
         tx = r.json()["tx_ids"][0]
         eventually(
-            lambda n=n, tx=tx: all(
-                fleet.get(m, f"/chains/{chain_id}/transactions/{tx}")["status"] == "committed"
-                for m in NAMES
-            ),
+            lambda n=n, tx=tx: all(fleet.committed(m, chain_id, tx) for m in NAMES),
             timeout=TIMEOUT,
             what=f"{n}'s note committed everywhere",
         )
