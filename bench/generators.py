@@ -85,4 +85,17 @@ def spatial(n_tasks: int, n_robots: int, seed: int) -> dict[str, Any]:
     return {"regions": regions, "roles": ROLES, "tasks": tasks, "robots": robots}
 
 
+def atomic(generate: Any) -> Any:
+    """The same instances with every task's leaves as tasks of their own (no DS, CN or CM:
+    the assignment problem with capacities, where CBBA and a sequential greedy agree)."""
+
+    def flat(n_tasks: int, n_robots: int, seed: int) -> dict[str, Any]:
+        data = generate(n_tasks, n_robots, seed)
+        data["tasks"] = [leaf for task in data["tasks"] for leaf in _leaves(task)]
+        return data
+
+    return flat
+
+
 GENERATORS = {"reference": reference, "spatial": spatial}
+ATOMIC = {f"{name}-atomic": atomic(generate) for name, generate in GENERATORS.items()}

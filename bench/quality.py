@@ -6,6 +6,9 @@ draws ``--instances`` instances per point (30 by default), solves the MILP optim
     propose   Flotilla's default strategy, in the simulator (chain rules, real allocators)
     market    the paper's market, in the simulator
     greedy    a sequential greedy (a baseline, computed centrally)
+    cbba      the Consensus-Based Bundle Algorithm (a baseline, ``alloc.cbba``)
+on the generators' missions and on the same missions made atomic (every leaf a task of its
+own: ``bench.generators.ATOMIC``), where CBBA and the greedy must agree.
 It prints the mean ± standard deviation of % of optimum and the minimum, rounds,
 transactions and seconds per instance, checks every allocation against the chain's rules,
 and draws ``bench/out/quality.png``. ``--scale`` adds a table of how the time grows with
@@ -20,16 +23,17 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from alloc.cbba import solve_cbba
 from alloc.greedy import solve_greedy
 from alloc.optimum import solve_optimum
 from alloc.problem import Problem
 from alloc.simulation import MemoSolver, setup_chain, simulate, true_value
-from bench.generators import GENERATORS
+from bench.generators import ATOMIC, GENERATORS
 from chain.structure import validate_assignment
 from flotilla.instances import parse_instance
 
 OUT = Path(__file__).resolve().parent / "out"
-STRATEGIES = ("propose", "market", "greedy")
+STRATEGIES = ("propose", "market", "greedy", "cbba")
 
 
 @dataclass
@@ -79,9 +83,10 @@ def run_instance(data: dict, point: Point) -> None:
             result.transactions,
             secs,
         )
-    start = time.perf_counter()
-    greedy = solve_greedy(problem)
-    record("greedy", greedy, true_value(state, profiles, greedy), 0, 0, time.perf_counter() - start)
+    for name, solve in (("greedy", solve_greedy), ("cbba", solve_cbba)):
+        start = time.perf_counter()
+        found = solve(problem)
+        record(name, found, true_value(state, profiles, found), 0, 0, time.perf_counter() - start)
 
 
 def fmt(values: list[float]) -> str:
@@ -93,13 +98,15 @@ def fmt(values: list[float]) -> str:
 
 def quality(instances: int, robots: list[int], n_tasks: int) -> dict[str, dict[int, Point]]:
     results: dict[str, dict[int, Point]] = {}
-    for gen_name, generate in GENERATORS.items():
+    for gen_name, generate in {**GENERATORS, **ATOMIC}.items():
         results[gen_name] = {}
         print(
-            f"\n{gen_name}: {n_tasks} tasks, {instances} instances per row; % of the optimum (mean ± sd, min)"
+            f"\n{gen_name}: {n_tasks} tasks{' (their leaves as tasks)' if gen_name in ATOMIC else ''},"
+            f" {instances} instances per row; % of the optimum (mean ± sd, min)"
         )
         print(
             f"{'robots':>6} | {'propose':>15} {'min':>6} | {'market':>15} {'min':>6} | {'greedy':>15} {'min':>6} |"
+            f" {'cbba':>15} {'min':>6} |"
             f" {'rounds p/m':>10} {'txs p/m':>11} | {'s opt':>6} {'s p':>6} {'s m':>6}"
         )
         for n in robots:
@@ -107,9 +114,10 @@ def quality(instances: int, robots: list[int], n_tasks: int) -> dict[str, dict[i
             for seed in range(instances):
                 run_instance(generate(n_tasks, n, seed), point)
             results[gen_name][n] = point
-            p, m, g = point.pct["propose"], point.pct["market"], point.pct["greedy"]
+            p, m, g, c = (point.pct[s] for s in STRATEGIES)
             print(
                 f"{n:>6} | {fmt(p):>15} {min(p):6.2f} | {fmt(m):>15} {min(m):6.2f} | {fmt(g):>15} {min(g):6.2f} |"
+                f" {fmt(c):>15} {min(c):6.2f} |"
                 f" {statistics.mean(point.rounds['propose']):4.1f}/{statistics.mean(point.rounds['market']):<5.1f}"
                 f" {statistics.mean(point.txs['propose']):5.0f}/{statistics.mean(point.txs['market']):<5.0f} |"
                 f" {statistics.mean(point.secs['optimum']):6.2f} {statistics.mean(point.secs['propose']):6.2f}"
@@ -125,15 +133,20 @@ def plot(results: dict[str, dict[int, Point]]) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(results), figsize=(6 * len(results), 4.5), sharey=True)
+    fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 4.5), sharey=True)
     for ax, (gen_name, points) in zip(axes, results.items(), strict=True):
         xs = sorted(points)
-        for strategy, style in (("propose", "o-"), ("market", "s--"), ("greedy", "^:")):
+        for strategy, style in (
+            ("propose", "o-"),
+            ("market", "s--"),
+            ("greedy", "^:"),
+            ("cbba", "x-."),
+        ):
             means = [statistics.mean(points[x].pct[strategy]) for x in xs]
             sds = [statistics.pstdev(points[x].pct[strategy]) for x in xs]
             ax.errorbar(xs, means, yerr=sds, fmt=style, capsize=3, label=strategy)
         ax.axhline(100, color="grey", linewidth=0.8)
-        ax.set_title(f"{gen_name} instances (24 tasks)")
+        ax.set_title(f"{gen_name} instances (from 24 tasks)", fontsize=10)
         ax.set_xlabel("robots")
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("% of the optimum (mean ± sd)")
