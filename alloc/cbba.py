@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from alloc.problem import Problem
 from chain.model import Unit
+from chain.structure import complete_roots
 
 
 def _conflicts(unit: Unit, groups: dict[str, str]) -> bool:
@@ -36,6 +37,7 @@ def solve_cbba(problem: Problem, max_rounds: int = 10_000) -> dict[str, str]:
         if problem.may_take(r, u) and (v := problem.unit_value(r, u)) is not None and v > 0
     }
     by_id = {u.id: u for u in units}
+    ranked = {r: sorted((-v, uid) for (who, uid), v in values.items() if who == r) for r in robots}
     bundles: dict[str, list[str]] = {r: [] for r in robots}
     winner: dict[str, tuple[int, str]] = {}  # unit -> (bid, robot): the consensus
     for _ in range(max_rounds):
@@ -46,10 +48,9 @@ def solve_cbba(problem: Problem, max_rounds: int = 10_000) -> dict[str, str]:
             load = sum(problem.open_size(by_id[u]) for u in bundle)
             groups = {cn: child for u in bundle for cn, child in by_id[u].groups}
             room = problem.declarations[r].max_tasks - load
-            options = sorted(
-                (-v, uid) for (robot, uid), v in values.items() if robot == r and uid not in bundle
-            )
-            for neg_v, uid in options:
+            for neg_v, uid in ranked[r]:
+                if uid in bundle:
+                    continue
                 unit = by_id[uid]
                 size = problem.open_size(unit)
                 held = winner.get(uid)
@@ -77,15 +78,6 @@ def solve_cbba(problem: Problem, max_rounds: int = 10_000) -> dict[str, str]:
                 changed = True
         if not changed:
             break
-    assignments = dict(problem.done)
-    holder = {uid: robot for uid, (_, robot) in winner.items()}
-    by_root: dict[str, list[Unit]] = {}
-    for unit in units:
-        by_root.setdefault(unit.root, []).append(unit)
-    for _root, members in sorted(by_root.items()):
-        if all(u.id in holder for u in members):
-            for unit in members:
-                for leaf in unit.leaves:
-                    if leaf not in problem.done:
-                        assignments[leaf] = holder[unit.id]
-    return dict(sorted(assignments.items()))
+    holders = {leaf: robot for uid, (_, robot) in winner.items() for leaf in by_id[uid].leaves}
+    whole = complete_roots(problem.tasks, {**holders, **problem.done})
+    return dict(sorted({**whole, **problem.done}.items()))

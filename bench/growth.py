@@ -104,6 +104,7 @@ def main(argv: list[str] | None = None) -> None:
         "post -> final; baseline: flotilla simulate"
     )
     panels = []
+    measured: dict[tuple[str, int, int], Run] = {}  # 15 robots, 24 tasks is on both axes
     with tempfile.TemporaryDirectory() as tmp:
         for strategy in args.strategies:
             for size_of, sizes, fixed in (
@@ -113,10 +114,13 @@ def main(argv: list[str] | None = None) -> None:
                 runs = []
                 for s in sizes:
                     robots, tasks = (s, TASKS) if size_of == "robots" else (ROBOTS_AT, s)
-                    where = Path(tmp) / f"{strategy}-{size_of}-{s}"
-                    runs.append(
-                        measure(robots, strategy, 0, where, topology="routers", tasks=tasks)
-                    )
+                    key = (strategy, robots, tasks)
+                    if key not in measured:
+                        where = Path(tmp) / f"{strategy}-{robots}-{tasks}"
+                        measured[key] = measure(
+                            robots, strategy, 0, where, topology="routers", tasks=tasks
+                        )
+                    runs.append(measured[key])
                 title = f"{strategy}: {size_of} grow, {fixed}"
                 panels.append((title, size_of, runs, print_growth(title, runs, size_of)))
     if args.plot is not None:

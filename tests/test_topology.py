@@ -17,7 +17,7 @@ import pytest
 from alloc.case_study import CASE_STUDY_MISSION
 from flotilla.cluster import EXAMPLES, Cluster, eventually, json_of
 from flotilla.demo import wait_final
-from tests.test_faults import new_chain
+from tests.test_faults import new_chain, only
 
 TIMEOUT = 60
 VALIDATORS = ["org", "USV1", "UAV1", "UAV2"]
@@ -62,12 +62,6 @@ def chain_of(cluster: Cluster, name: str, chain_id: str) -> dict[str, Any]:
 
 def peers_alive(cluster: Cluster, name: str) -> list[str]:
     return sorted(json_of(httpx.get(f"{cluster.daemons[name].url}/health"))["peers"])
-
-
-def only(cluster: Cluster, names: list[str]) -> Cluster:
-    part = Cluster(cluster.base, cluster.token)
-    part.daemons = {n: cluster.daemons[n] for n in names}
-    return part
 
 
 def test_clients_of_two_routers_keep_the_chain_going_with_the_organisation_killed(
