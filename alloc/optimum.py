@@ -64,16 +64,16 @@ def load_solver() -> None:
     import highspy  # noqa: F401  (its import is the point)
 
 
-def _milp(
+def _highs(
     cost: list[float],
     lower: list[float],
     upper: list[float],
     n_int: int,
     rows: _Rows,
     time_limit: float,
-) -> tuple[list[float] | None, bool]:
-    """Maximise ``cost · x`` (the first ``n_int`` variables integer): HiGHS's best solution,
-    if it has one, and whether it is proven optimal."""
+) -> Any:
+    """A HiGHS instance holding ``maximise cost · x`` (the first ``n_int`` variables
+    integer), solved."""
     import highspy
 
     lp = highspy.HighsLp()
@@ -85,8 +85,9 @@ def _milp(
     lp.col_upper_ = upper
     lp.row_lower_ = rows.lo  # math.inf is HiGHS's infinity
     lp.row_upper_ = rows.hi
-    kinds = highspy.HighsVarType
-    lp.integrality_ = [kinds.kInteger] * n_int + [kinds.kContinuous] * (len(cost) - n_int)
+    if n_int:
+        kinds = highspy.HighsVarType
+        lp.integrality_ = [kinds.kInteger] * n_int + [kinds.kContinuous] * (len(cost) - n_int)
     lp.a_matrix_.format_ = highspy.MatrixFormat.kRowwise
     lp.a_matrix_.num_col_ = len(cost)
     lp.a_matrix_.num_row_ = len(rows.lo)
@@ -101,10 +102,40 @@ def _milp(
         h.setOptionValue(key, value)
     h.passModel(lp)
     h.run()
-    status = h.getModelStatus()
+    return h
+
+
+def _milp(
+    cost: list[float],
+    lower: list[float],
+    upper: list[float],
+    n_int: int,
+    rows: _Rows,
+    time_limit: float,
+) -> tuple[list[float] | None, bool]:
+    """Maximise ``cost · x`` (the first ``n_int`` variables integer): HiGHS's best solution,
+    if it has one, and whether it is proven optimal."""
+    import highspy
+
+    h = _highs(cost, lower, upper, n_int, rows, time_limit)
     if h.getInfo().primal_solution_status != highspy.SolutionStatus.kSolutionStatusFeasible:
         return None, False  # not even a feasible point
-    return list(h.getSolution().col_value), status == highspy.HighsModelStatus.kOptimal
+    optimal = h.getModelStatus() == highspy.HighsModelStatus.kOptimal
+    return list(h.getSolution().col_value), optimal
+
+
+def _lp(
+    cost: list[float], lower: list[float], upper: list[float], rows: _Rows, time_limit: float
+) -> tuple[list[float], list[float]] | None:
+    """Maximise ``cost · x`` over the reals: the solution and the rows' dual values (how
+    much the objective gains per unit of each row's bound), None if HiGHS finds none."""
+    import highspy
+
+    h = _highs(cost, lower, upper, 0, rows, time_limit)
+    if h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
+        return None
+    solution = h.getSolution()
+    return list(solution.col_value), list(solution.row_dual)
 
 
 def solve_optimum(problem: Problem, *, time_limit: float = 30.0) -> Solution:

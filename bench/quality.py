@@ -7,6 +7,8 @@ draws ``--instances`` instances per point (30 by default), solves the MILP optim
     market    the paper's market, in the simulator
     greedy    a sequential greedy (a baseline, computed centrally)
     cbba      the Consensus-Based Bundle Algorithm (a baseline, ``alloc.cbba``)
+    bundles   price-guided bundle bids (``alloc.bundles``), in synchronous rounds: robots
+              reveal bundles and their values only (issue 11; not yet on the chain)
 on the generators' missions and on the same missions made atomic (every leaf a task of its
 own: ``bench.generators.ATOMIC``), where CBBA and the greedy must agree.
 It prints the mean ± standard deviation of % of optimum and the minimum, rounds,
@@ -23,6 +25,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from alloc.bundles import auction
 from alloc.cbba import solve_cbba
 from alloc.greedy import solve_greedy
 from alloc.optimum import solve_optimum
@@ -33,7 +36,7 @@ from chain.structure import validate_assignment
 from flotilla.instances import parse_instance
 
 OUT = Path(__file__).resolve().parent / "out"
-STRATEGIES = ("propose", "market", "greedy", "cbba")
+STRATEGIES = ("propose", "market", "greedy", "cbba", "bundles")
 
 
 @dataclass
@@ -87,6 +90,13 @@ def run_instance(data: dict, point: Point) -> None:
         start = time.perf_counter()
         found = solve(problem)
         record(name, found, true_value(state, profiles, found), 0, 0, time.perf_counter() - start)
+    start = time.perf_counter()
+    outcome = auction(problem)
+    found = outcome.assignments
+    record(
+        "bundles", found, true_value(state, profiles, found), outcome.rounds, outcome.messages,
+        time.perf_counter() - start,
+    )  # fmt: skip
 
 
 def fmt(values: list[float]) -> str:
@@ -106,22 +116,29 @@ def quality(instances: int, robots: list[int], n_tasks: int) -> dict[str, dict[i
         )
         print(
             f"{'robots':>6} | {'propose':>15} {'min':>6} | {'market':>15} {'min':>6} | {'greedy':>15} {'min':>6} |"
-            f" {'cbba':>15} {'min':>6} |"
-            f" {'rounds p/m':>10} {'txs p/m':>11} | {'s opt':>6} {'s p':>6} {'s m':>6}"
+            f" {'cbba':>15} {'min':>6} | {'bundles':>15} {'min':>6} |"
+            f" {'rounds p/m/b':>14} {'txs p/m/b':>15} | {'s opt':>6} {'s p':>6} {'s m':>6} {'s b':>6}"
         )
         for n in robots:
             point = Point()
             for seed in range(instances):
                 run_instance(generate(n_tasks, n, seed), point)
             results[gen_name][n] = point
-            p, m, g, c = (point.pct[s] for s in STRATEGIES)
+            p, m, g, c, b = (point.pct[s] for s in STRATEGIES)
+            rounds = "/".join(
+                f"{statistics.mean(point.rounds[s]):.1f}" for s in ("propose", "market", "bundles")
+            )
+            txs = "/".join(
+                f"{statistics.mean(point.txs[s]):.0f}" for s in ("propose", "market", "bundles")
+            )
+            secs = " ".join(
+                f"{statistics.mean(point.secs[s]):6.2f}"
+                for s in ("optimum", "propose", "market", "bundles")
+            )
             print(
                 f"{n:>6} | {fmt(p):>15} {min(p):6.2f} | {fmt(m):>15} {min(m):6.2f} | {fmt(g):>15} {min(g):6.2f} |"
-                f" {fmt(c):>15} {min(c):6.2f} |"
-                f" {statistics.mean(point.rounds['propose']):4.1f}/{statistics.mean(point.rounds['market']):<5.1f}"
-                f" {statistics.mean(point.txs['propose']):5.0f}/{statistics.mean(point.txs['market']):<5.0f} |"
-                f" {statistics.mean(point.secs['optimum']):6.2f} {statistics.mean(point.secs['propose']):6.2f}"
-                f" {statistics.mean(point.secs['market']):6.2f}",
+                f" {fmt(c):>15} {min(c):6.2f} | {fmt(b):>15} {min(b):6.2f} |"
+                f" {rounds:>14} {txs:>15} | {secs}",
                 flush=True,
             )
     return results
@@ -141,6 +158,7 @@ def plot(results: dict[str, dict[int, Point]]) -> Path:
             ("market", "s--"),
             ("greedy", "^:"),
             ("cbba", "x-."),
+            ("bundles", "D-"),
         ):
             means = [statistics.mean(points[x].pct[strategy]) for x in xs]
             sds = [statistics.pstdev(points[x].pct[strategy]) for x in xs]

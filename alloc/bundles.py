@@ -1,0 +1,339 @@
+"""Price-guided bundle bids: robots reveal bundles and what each is worth to them, never
+their utility tables or capacities, and still come within a fraction of a percent of the
+optimum (issue 11; not yet a chain strategy: ``make bench-quality`` runs it in rounds).
+
+A *bid* is a bundle of units (``chain.structure.get_units``) that one robot can take
+together, within its capacity and never under two children of one CN task, with the
+robot's value for the whole bundle (the sum of its utilities for its leaves). Each robot
+has at most one of its bids accepted (they are alternatives, XOR).
+
+Prices: from the bids alone anyone can solve the *master*, the linear relaxation of "at
+most one bid a robot, every unit of a chosen root covered once, nothing of an unchosen
+root" (all or nothing). Its dual values are a price for each unit (π, negative when a
+unit needs help to complete its root) and a standing surplus for each robot (σ). A robot
+bids a new bundle when its value less the bundle's price and its surplus exceeds ε, the
+best such bundle it can find (its private knapsack) and a few near it. This is
+Dantzig–Wolfe decomposition read as a market (the centre quotes prices, the divisions
+answer with plans): once no robot has a bundle with a margin above ε, the master's value
+is within ε per robot of the best fractional allocation of the whole problem, with every
+robot's options convexified (the Dantzig–Wolfe bound, at least the MILP optimum).
+
+Winners: an *offer* is a whole allocation made of bids, worth the sum of their values.
+Each robot, knowing its own utilities and everybody's bids, finds its best offer (its
+private MILP: any bundle of its own plus at most one bid of each other robot), bids the
+bundle that offer gives it and makes the offer; the best offer stands, and a new one must
+beat it by ε. Rounds of offers end when no robot can do better: at most value/ε of them.
+
+What is revealed: the bundles a robot bids and their values. Units never in a bid of a
+robot stay private to it, and its capacity only shows as a lower bound (its largest
+bundle); a peer could solve for the per-unit values of units that appear in many of its
+bundles. Pure: no clock, randomness or IO; HiGHS answers the same to the same question.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+from alloc.optimum import _lp, _milp, _Rows
+from alloc.problem import Problem
+from chain.model import Declaration, Unit
+
+EPSILON_MILLI = 100  # a tenth of a utility: the least margin worth a bid or an offer
+VARIANTS = 6  # bundles a robot bids a round: its best, and its best without each of
+# the five dearest units of it
+PRICE_ROUNDS = 40
+OFFER_ROUNDS = 4
+TIME_LIMIT_S = 10.0
+
+
+@dataclass(frozen=True, slots=True)
+class Bid:
+    robot: str
+    units: tuple[str, ...]  # sorted unit ids
+    value_milli: int
+
+
+@dataclass(frozen=True, slots=True)
+class Prices:
+    units: Mapping[str, float]
+    robots: Mapping[str, float]
+    bound: float  # the master's value: what the bids are worth fractionally
+
+
+@dataclass(frozen=True, slots=True)
+class Offer:
+    robot: str
+    value_milli: int
+    bids: tuple[Bid, ...]  # at most one a robot; the offering robot's own among them
+
+
+@dataclass(frozen=True)
+class Market:
+    """What every robot sees: the tasks, the work that may not change (``Fixed`` inside
+    a ``Problem`` without declarations), and the bids so far."""
+
+    public: Problem
+    bids: tuple[Bid, ...] = ()
+
+    @property
+    def units(self) -> list[Unit]:
+        return [u for u in self.public.units if self.public.open_size(u) > 0]
+
+    def with_bids(self, new: list[Bid]) -> Market:
+        return Market(self.public, (*self.bids, *new))
+
+    def prices(self) -> Prices:
+        """The master's dual values; all zero before the first bid."""
+        units = self.units
+        if not self.bids:
+            return Prices({}, {}, 0.0)
+        robots = sorted({b.robot for b in self.bids})
+        index = {u.id: i for i, u in enumerate(units)}
+        roots = sorted({u.root for u in units})
+        root_col = {root: len(self.bids) + i for i, root in enumerate(roots)}
+        covering: list[list[int]] = [[] for _ in units]
+        for j, bid in enumerate(self.bids):
+            for unit_id in bid.units:
+                covering[index[unit_id]].append(j)
+        rows = _Rows()
+        for i, unit in enumerate(units):
+            rows.add([*((j, 1.0) for j in covering[i]), (root_col[unit.root], -1.0)], 0.0, 0.0)
+        for robot in robots:
+            cols = [j for j, b in enumerate(self.bids) if b.robot == robot]
+            rows.add([(j, 1.0) for j in cols], -math.inf, 1.0)
+        n = len(self.bids) + len(roots)
+        cost = [float(b.value_milli) for b in self.bids] + [0.0] * len(roots)
+        solved = _lp(cost, [0.0] * n, [1.0] * n, rows, TIME_LIMIT_S)
+        if solved is None:
+            return Prices({}, {}, 0.0)
+        x, duals = solved
+        return Prices(
+            {u.id: duals[i] for i, u in enumerate(units)},
+            {r: duals[len(units) + i] for i, r in enumerate(robots)},
+            sum(c * v for c, v in zip(cost, x, strict=True)),
+        )
+
+    def assignments(self, offer: Offer | None) -> dict[str, str]:
+        """An offer as leaf -> robot, done work kept with whoever did it."""
+        out = dict(self.public.done)
+        if offer is None:
+            return out
+        by_id = {u.id: u for u in self.public.units}
+        for bid in offer.bids:
+            for unit_id in bid.units:
+                for leaf in by_id[unit_id].leaves:
+                    out[leaf] = bid.robot
+        return dict(sorted(out.items()))
+
+
+@dataclass
+class Bidder:
+    """One robot's side: its own utilities and capacity, which it never sends."""
+
+    name: str
+    declaration: Declaration
+
+    def _options(
+        self, market: Market, banned: frozenset[str] = frozenset()
+    ) -> list[tuple[Unit, int]]:
+        public = market.public
+        utilities = self.declaration.utilities
+        out = []
+        for unit in market.units:
+            if unit.id in banned or not public.may_take(self.name, unit):
+                continue
+            if all(leaf in utilities for leaf in unit.leaves):
+                value = sum(utilities[leaf] for leaf in unit.leaves)
+                if value > 0:
+                    out.append((unit, value))
+        return out
+
+    def _own_rows(
+        self, market: Market, options: list[tuple[Unit, int]], rows: _Rows, first_group: int
+    ) -> tuple[int, list[float]]:
+        """Capacity and CN rows over the first ``len(options)`` columns; the group
+        columns start at ``first_group``. Returns how many group columns, and the lower
+        bounds of the option columns (1 for work assigned to this robot)."""
+        public = market.public
+        rows.add(
+            [(i, float(public.open_size(u))) for i, (u, _) in enumerate(options)],
+            0.0,
+            float(self.declaration.max_tasks),
+        )
+        groups = sorted({g for u, _ in options for g in u.groups})
+        group_col = {g: first_group + i for i, g in enumerate(groups)}
+        for i, (unit, _) in enumerate(options):
+            for g in unit.groups:
+                rows.add([(i, 1.0), (group_col[g], -1.0)], -math.inf, 0.0)
+        per_cn: dict[str, list[int]] = {}
+        for (cn, _child), col in group_col.items():
+            per_cn.setdefault(cn, []).append(col)
+        for cols in per_cn.values():
+            rows.add([(c, 1.0) for c in cols], -math.inf, 1.0)
+        pinned = public.fixed.pinned
+        lower = [
+            1.0 if any(pinned.get(leaf) == self.name for leaf in u.leaves) else 0.0
+            for u, _ in options
+        ]
+        return len(groups), lower
+
+    def _best_bundle(
+        self, market: Market, prices: Prices, banned: frozenset[str]
+    ) -> tuple[float, Bid] | None:
+        options = self._options(market, banned)
+        if not options:
+            return None
+        rows = _Rows()
+        n_groups, lower = self._own_rows(market, options, rows, len(options))
+        n = len(options) + n_groups
+        cost = [float(v) - prices.units.get(u.id, 0.0) for u, v in options] + [0.0] * n_groups
+        x, _optimal = _milp(cost, lower + [0.0] * n_groups, [1.0] * n, n, rows, TIME_LIMIT_S)
+        if x is None:
+            return None
+        chosen = [i for i in range(len(options)) if x[i] > 0.5]
+        if not chosen:
+            return None
+        margin = sum(cost[i] for i in chosen) - prices.robots.get(self.name, 0.0)
+        units = tuple(sorted(options[i][0].id for i in chosen))
+        return margin, Bid(self.name, units, sum(options[i][1] for i in chosen))
+
+    def bids_at(
+        self, market: Market, prices: Prices, epsilon: int = EPSILON_MILLI, variants: int = VARIANTS
+    ) -> list[Bid]:
+        """New bundles whose margin at these prices exceeds ``epsilon``: the best one, and
+        the best without each of its dearest units in turn."""
+        best = self._best_bundle(market, prices, frozenset())
+        if best is None or best[0] <= epsilon:
+            return []
+        found = [best]
+        dearest = sorted(best[1].units, key=lambda u: (-prices.units.get(u, 0.0), u))
+        for unit_id in dearest[: variants - 1]:
+            other = self._best_bundle(market, prices, frozenset([unit_id]))
+            if other is not None:
+                found.append(other)
+        mine = {b.units for b in market.bids if b.robot == self.name}
+        out: list[Bid] = []
+        for margin, bid in found:
+            if margin > epsilon and bid.units not in mine:
+                mine.add(bid.units)
+                out.append(bid)
+        return out
+
+    def offer(self, market: Market) -> Offer | None:
+        """The best allocation of any bundle of this robot's and at most one bid of each
+        other robot's (its private MILP)."""
+        options = self._options(market)
+        others = [b for b in market.bids if b.robot != self.name]
+        units = market.units
+        if not options and not others:
+            return None
+        index = {u.id: i for i, u in enumerate(units)}
+        roots = sorted({u.root for u in units})
+        n_own = len(options)
+        first_bid = n_own
+        first_root = first_bid + len(others)
+        root_col = {root: first_root + i for i, root in enumerate(roots)}
+        rows = _Rows()
+        covering: list[list[int]] = [[] for _ in units]
+        for i, (unit, _) in enumerate(options):
+            covering[index[unit.id]].append(i)
+        for j, bid in enumerate(others):
+            for unit_id in bid.units:
+                covering[index[unit_id]].append(first_bid + j)
+        for i, unit in enumerate(units):
+            rows.add([*((c, 1.0) for c in covering[i]), (root_col[unit.root], -1.0)], 0.0, 0.0)
+        per_robot: dict[str, list[int]] = {}
+        for j, bid in enumerate(others):
+            per_robot.setdefault(bid.robot, []).append(first_bid + j)
+        for robot in sorted(per_robot):
+            rows.add([(c, 1.0) for c in per_robot[robot]], -math.inf, 1.0)
+        first_group = first_root + len(roots)
+        n_groups, lower = self._own_rows(market, options, rows, first_group)
+        n = first_group + n_groups
+        cost = (
+            [float(v) for _, v in options]
+            + [float(b.value_milli) for b in others]
+            + [0.0] * (len(roots) + n_groups)
+        )
+        x, _optimal = _milp(cost, lower + [0.0] * (n - n_own), [1.0] * n, n, rows, TIME_LIMIT_S)
+        if x is None:
+            return None
+        mine = [i for i in range(n_own) if x[i] > 0.5]
+        chosen = [others[j] for j in range(len(others)) if x[first_bid + j] > 0.5]
+        if mine:
+            own = Bid(self.name, tuple(sorted(options[i][0].id for i in mine)),
+                      sum(options[i][1] for i in mine))  # fmt: skip
+            chosen.append(own)
+        chosen.sort(key=lambda b: b.robot)
+        return Offer(self.name, sum(b.value_milli for b in chosen), tuple(chosen))
+
+
+@dataclass
+class Outcome:
+    assignments: dict[str, str]
+    value_milli: int
+    price_rounds: int
+    offer_rounds: int
+    bids: list[Bid] = field(default_factory=list)
+    messages: int = 0  # one a robot a round in which it bid or offered: its transactions
+    bound: float = 0.0
+
+    @property
+    def rounds(self) -> int:
+        return self.price_rounds + self.offer_rounds
+
+
+def auction(
+    problem: Problem,
+    *,
+    epsilon: int = EPSILON_MILLI,
+    variants: int = VARIANTS,
+    price_rounds: int = PRICE_ROUNDS,
+    offer_rounds: int = OFFER_ROUNDS,
+) -> Outcome:
+    """Run the auction in synchronous rounds, every robot answering the same market (one
+    block a round on a chain). Each ``Bidder`` gets only its own declaration."""
+    public = Problem(problem.tasks, {}, problem.fixed)
+    bidders = [Bidder(name, problem.declarations[name]) for name in sorted(problem.declarations)]
+    market = Market(public)
+    messages = 0
+    rounds = 0
+    while rounds < price_rounds:
+        rounds += 1
+        prices = market.prices()
+        new: list[Bid] = []
+        for bidder in bidders:
+            bids = bidder.bids_at(market, prices, epsilon, variants)
+            messages += bool(bids)
+            new.extend(bids)
+        if not new:
+            break
+        market = market.with_bids(new)
+    bound = market.prices().bound
+    best: Offer | None = None
+    offers_made = 0
+    while offers_made < offer_rounds:
+        offers_made += 1
+        offers = [o for b in bidders if (o := b.offer(market)) is not None]
+        floor = -1 if best is None else best.value_milli + epsilon - 1
+        better = [o for o in offers if o.value_milli > floor]
+        if not better:
+            break
+        messages += len(better)
+        best = min(better, key=lambda o: (-o.value_milli, o.robot))
+        known = set(market.bids)
+        market = market.with_bids(
+            [b for o in better for b in o.bids if b.robot == o.robot and b not in known]
+        )
+    assignments = market.assignments(best)
+    return Outcome(
+        assignments,
+        problem.value(assignments),
+        rounds,
+        offers_made,
+        list(market.bids),
+        messages,
+        bound,
+    )
