@@ -49,7 +49,7 @@ class Point:
     )
 
 
-def run_instance(data: dict, point: Point) -> None:
+def run_instance(data: dict, point: Point, bundles: bool = True) -> None:
     mission, robots = parse_instance(data)
     profiles = {r.name: r for r in robots}
     state = setup_chain(mission, robots, "propose").state
@@ -90,6 +90,8 @@ def run_instance(data: dict, point: Point) -> None:
         start = time.perf_counter()
         found = solve(problem)
         record(name, found, true_value(state, profiles, found), 0, 0, time.perf_counter() - start)
+    if not bundles:  # minutes an instance at 60 tasks and 100 robots: left out of --scale
+        return
     start = time.perf_counter()
     outcome = auction(problem)
     found = outcome.assignments
@@ -188,7 +190,7 @@ def scale(sizes: list[tuple[int, int]], instances: int) -> None:
         for seed in range(instances):
             data = GENERATORS["reference"](n_tasks, n_robots, seed)
             leaves = len(next(iter(data["robots"]))["utilities"])
-            run_instance(data, point)
+            run_instance(data, point, bundles=False)
         print(
             f"{n_tasks:>5} {n_robots:>6} {leaves:>6} | {statistics.mean(point.secs['optimum']):8.3f}"
             f" {statistics.mean(point.secs['propose']):8.3f} {statistics.mean(point.secs['market']):8.3f}"
