@@ -35,8 +35,9 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from functools import cached_property
 
-from alloc.optimum import _lp, _milp, _Rows
+from alloc.optimum import _lp_duals, _milp, _Rows
 from alloc.problem import Problem
 from chain.model import Declaration, Unit
 
@@ -59,7 +60,6 @@ class Bid:
 class Prices:
     units: Mapping[str, float]
     robots: Mapping[str, float]
-    bound: float  # the master's value: what the bids are worth fractionally
 
 
 @dataclass(frozen=True, slots=True)
@@ -77,42 +77,53 @@ class Market:
     public: Problem
     bids: tuple[Bid, ...] = ()
 
-    @property
+    @cached_property
     def units(self) -> list[Unit]:
         return [u for u in self.public.units if self.public.open_size(u) > 0]
+
+    def cover_rows(self, own: list[Unit], bids: list[Bid]) -> tuple[_Rows, list[str], int]:
+        """The rows both the master and an offer share, over columns ``own`` units first,
+        then ``bids``, then one a root: every unit of a chosen root covered once, nothing
+        of the others (one row a unit), and at most one bid a robot (one row a robot).
+        Returns the rows, the robots in row order and the first column after them."""
+        units = self.units
+        index = {u.id: i for i, u in enumerate(units)}
+        roots = sorted({u.root for u in units})
+        first_bid = len(own)
+        first_root = first_bid + len(bids)
+        root_col = {root: first_root + i for i, root in enumerate(roots)}
+        covering: list[list[int]] = [[] for _ in units]
+        for i, unit in enumerate(own):
+            covering[index[unit.id]].append(i)
+        per_robot: dict[str, list[int]] = {}
+        for j, bid in enumerate(bids):
+            per_robot.setdefault(bid.robot, []).append(first_bid + j)
+            for unit_id in bid.units:
+                covering[index[unit_id]].append(first_bid + j)
+        rows = _Rows()
+        for i, unit in enumerate(units):
+            rows.add([*((c, 1.0) for c in covering[i]), (root_col[unit.root], -1.0)], 0.0, 0.0)
+        robots = sorted(per_robot)
+        for robot in robots:
+            rows.add([(c, 1.0) for c in per_robot[robot]], -math.inf, 1.0)
+        return rows, robots, first_root + len(roots)
 
     def with_bids(self, new: list[Bid]) -> Market:
         return Market(self.public, (*self.bids, *new))
 
     def prices(self) -> Prices:
         """The master's dual values; all zero before the first bid."""
-        units = self.units
         if not self.bids:
-            return Prices({}, {}, 0.0)
-        robots = sorted({b.robot for b in self.bids})
-        index = {u.id: i for i, u in enumerate(units)}
-        roots = sorted({u.root for u in units})
-        root_col = {root: len(self.bids) + i for i, root in enumerate(roots)}
-        covering: list[list[int]] = [[] for _ in units]
-        for j, bid in enumerate(self.bids):
-            for unit_id in bid.units:
-                covering[index[unit_id]].append(j)
-        rows = _Rows()
-        for i, unit in enumerate(units):
-            rows.add([*((j, 1.0) for j in covering[i]), (root_col[unit.root], -1.0)], 0.0, 0.0)
-        for robot in robots:
-            cols = [j for j, b in enumerate(self.bids) if b.robot == robot]
-            rows.add([(j, 1.0) for j in cols], -math.inf, 1.0)
-        n = len(self.bids) + len(roots)
-        cost = [float(b.value_milli) for b in self.bids] + [0.0] * len(roots)
-        solved = _lp(cost, [0.0] * n, [1.0] * n, rows, TIME_LIMIT_S)
-        if solved is None:
-            return Prices({}, {}, 0.0)
-        x, duals = solved
+            return Prices({}, {})
+        units = self.units
+        rows, robots, n = self.cover_rows([], list(self.bids))
+        cost = [float(b.value_milli) for b in self.bids] + [0.0] * (n - len(self.bids))
+        duals = _lp_duals(cost, [0.0] * n, [1.0] * n, rows, TIME_LIMIT_S)
+        if duals is None:
+            return Prices({}, {})
         return Prices(
             {u.id: duals[i] for i, u in enumerate(units)},
             {r: duals[len(units) + i] for i, r in enumerate(robots)},
-            sum(c * v for c, v in zip(cost, x, strict=True)),
         )
 
     def assignments(self, offer: Offer | None) -> dict[str, str]:
@@ -226,42 +237,22 @@ class Bidder:
         other robot's (its private MILP)."""
         options = self._options(market)
         others = [b for b in market.bids if b.robot != self.name]
-        units = market.units
         if not options and not others:
             return None
-        index = {u.id: i for i, u in enumerate(units)}
-        roots = sorted({u.root for u in units})
         n_own = len(options)
-        first_bid = n_own
-        first_root = first_bid + len(others)
-        root_col = {root: first_root + i for i, root in enumerate(roots)}
-        rows = _Rows()
-        covering: list[list[int]] = [[] for _ in units]
-        for i, (unit, _) in enumerate(options):
-            covering[index[unit.id]].append(i)
-        for j, bid in enumerate(others):
-            for unit_id in bid.units:
-                covering[index[unit_id]].append(first_bid + j)
-        for i, unit in enumerate(units):
-            rows.add([*((c, 1.0) for c in covering[i]), (root_col[unit.root], -1.0)], 0.0, 0.0)
-        per_robot: dict[str, list[int]] = {}
-        for j, bid in enumerate(others):
-            per_robot.setdefault(bid.robot, []).append(first_bid + j)
-        for robot in sorted(per_robot):
-            rows.add([(c, 1.0) for c in per_robot[robot]], -math.inf, 1.0)
-        first_group = first_root + len(roots)
+        rows, _robots, first_group = market.cover_rows([u for u, _ in options], others)
         n_groups, lower = self._own_rows(market, options, rows, first_group)
         n = first_group + n_groups
         cost = (
             [float(v) for _, v in options]
             + [float(b.value_milli) for b in others]
-            + [0.0] * (len(roots) + n_groups)
+            + [0.0] * (n - n_own - len(others))
         )
         x, _optimal = _milp(cost, lower + [0.0] * (n - n_own), [1.0] * n, n, rows, TIME_LIMIT_S)
         if x is None:
             return None
         mine = [i for i in range(n_own) if x[i] > 0.5]
-        chosen = [others[j] for j in range(len(others)) if x[first_bid + j] > 0.5]
+        chosen = [others[j] for j in range(len(others)) if x[n_own + j] > 0.5]
         if mine:
             own = Bid(self.name, tuple(sorted(options[i][0].id for i in mine)),
                       sum(options[i][1] for i in mine))  # fmt: skip
@@ -278,7 +269,6 @@ class Outcome:
     offer_rounds: int
     bids: list[Bid] = field(default_factory=list)
     messages: int = 0  # one a robot a round in which it bid or offered: its transactions
-    bound: float = 0.0
 
     @property
     def rounds(self) -> int:
@@ -300,9 +290,9 @@ def auction(
     market = Market(public)
     messages = 0
     rounds = 0
+    prices = market.prices()
     while rounds < price_rounds:
         rounds += 1
-        prices = market.prices()
         new: list[Bid] = []
         for bidder in bidders:
             bids = bidder.bids_at(market, prices, epsilon, variants)
@@ -311,7 +301,7 @@ def auction(
         if not new:
             break
         market = market.with_bids(new)
-    bound = market.prices().bound
+        prices = market.prices()
     best: Offer | None = None
     offers_made = 0
     while offers_made < offer_rounds:
@@ -335,5 +325,4 @@ def auction(
         offers_made,
         list(market.bids),
         messages,
-        bound,
     )

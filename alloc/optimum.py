@@ -124,18 +124,17 @@ def _milp(
     return list(h.getSolution().col_value), optimal
 
 
-def _lp(
+def _lp_duals(
     cost: list[float], lower: list[float], upper: list[float], rows: _Rows, time_limit: float
-) -> tuple[list[float], list[float]] | None:
-    """Maximise ``cost · x`` over the reals: the solution and the rows' dual values (how
-    much the objective gains per unit of each row's bound), None if HiGHS finds none."""
+) -> list[float] | None:
+    """Maximise ``cost · x`` over the reals: the rows' dual values (how much the objective
+    gains per unit of each row's bound), None if HiGHS proves no optimum."""
     import highspy
 
     h = _highs(cost, lower, upper, 0, rows, time_limit)
     if h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
         return None
-    solution = h.getSolution()
-    return list(solution.col_value), list(solution.row_dual)
+    return list(h.getSolution().row_dual)
 
 
 def solve_optimum(problem: Problem, *, time_limit: float = 30.0) -> Solution:

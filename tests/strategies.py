@@ -11,6 +11,7 @@ from alloc.problem import Problem
 from chain.exceptions import InvalidTransaction
 from chain.model import Declaration, TaskNode
 from chain.payloads import parse_task
+from chain.structure import Fixed
 
 ROLES = {"mapper": ["fly", "camera"], "collector": ["sail", "waterCollector"]}
 
@@ -68,3 +69,14 @@ def brute_force(problem: Problem) -> int:
         except InvalidTransaction:
             continue
     return best
+
+
+def swap_problem(fixed: Fixed | None = None) -> Problem:
+    """Two atomic tasks and two robots of capacity 1: R1 is the best at both, yet the
+    optimum (17) gives it b and R2 a, where taking the best pair first gives 11."""
+    tasks = {t: TaskNode(t, t, "AT") for t in ("a", "b")}
+    declarations = {
+        "R1": Declaration(1, {"a": 10_000, "b": 9_000}),
+        "R2": Declaration(1, {"a": 8_000, "b": 1_000}),
+    }
+    return Problem(tasks, declarations, fixed if fixed is not None else Fixed())

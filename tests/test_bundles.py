@@ -17,18 +17,11 @@ from bench.generators import GENERATORS
 from chain.model import Declaration, TaskNode
 from chain.structure import Fixed
 from flotilla.instances import parse_instance
-from tests.strategies import brute_force, enumerable, problems
+from tests.strategies import brute_force, enumerable, problems, swap_problem
 
 
 def test_it_finds_the_swap_that_a_greedy_misses() -> None:
-    tasks = {t: TaskNode(t, t, "AT") for t in ("a", "b")}
-    problem = Problem(
-        tasks,
-        {
-            "R1": Declaration(1, {"a": 10_000, "b": 9_000}),
-            "R2": Declaration(1, {"a": 8_000, "b": 1_000}),
-        },
-    )
+    problem = swap_problem()
     outcome = auction(problem)
     assert outcome.assignments == {"a": "R2", "b": "R1"}  # 17, where the greedy gets 11
     assert outcome.value_milli == 17_000
@@ -52,12 +45,7 @@ def test_a_coalition_task_needs_two_robots_and_gets_them() -> None:
 
 
 def test_assigned_work_stays_with_its_robot() -> None:
-    tasks = {t: TaskNode(t, t, "AT") for t in ("a", "b")}
-    declarations = {
-        "R1": Declaration(1, {"a": 10_000, "b": 9_000}),
-        "R2": Declaration(1, {"a": 8_000, "b": 1_000}),
-    }
-    problem = Problem(tasks, declarations, Fixed(pinned={"b": "R2"}))
+    problem = swap_problem(Fixed(pinned={"b": "R2"}))
     outcome = auction(problem)
     assert outcome.assignments == {"a": "R1", "b": "R2"}
     assert outcome.value_milli == problem.value(outcome.assignments)

@@ -14,7 +14,7 @@ from alloc.greedy import solve_greedy
 from alloc.optimum import solve_optimum
 from alloc.problem import Problem
 from chain.model import Declaration, TaskNode
-from tests.strategies import brute_force, enumerable, problems
+from tests.strategies import brute_force, enumerable, problems, swap_problem
 
 
 def atomic_problem(n_tasks: int, n_robots: int, seed: int) -> Problem:
@@ -33,14 +33,7 @@ def atomic_problem(n_tasks: int, n_robots: int, seed: int) -> Problem:
 
 
 def test_it_takes_the_best_pair_first_where_the_optimum_swaps() -> None:
-    tasks = {t: TaskNode(t, t, "AT") for t in ("a", "b")}
-    problem = Problem(
-        tasks,
-        {
-            "R1": Declaration(1, {"a": 10_000, "b": 9_000}),
-            "R2": Declaration(1, {"a": 8_000, "b": 1_000}),
-        },
-    )
+    problem = swap_problem()
     assert solve_cbba(problem) == {"a": "R1", "b": "R2"}  # 11, as the greedy
 
     assert solve_optimum(problem).assignments == {"a": "R2", "b": "R1"}  # 17
