@@ -7,7 +7,7 @@ every peer reports the same assignments at the same height.
   (``chain.rules.get_winner``); a root counts only when all its units have holders and
   the CN rule holds (``chain.structure.complete_roots``).
 - ``propose`` chains: the best valid proposal on the chain (verified by every peer when
-  its transaction was applied).
+  its transaction was applied); ``bundles`` chains: the best offer, likewise.
 - ``idle``: no tasks yet. ``final``: every robot member not lost has agreed on the latest
   change (``ChainState.agreed`` holds them all). Otherwise ``bidding``.
 - Task status: while bidding, a task is ``allocated`` once done and ``bidding`` otherwise;
@@ -61,8 +61,9 @@ def get_unit_holders(state: ChainState) -> dict[str, tuple[str, int]]:
 
 def get_provisional(state: ChainState) -> dict[str, str]:
     """Who holds each leaf now, before all-or-nothing is applied: assigned work, and the
-    standing proposal (``propose``) or the units' winning bidders (``market``)."""
-    if state.strategy == "propose":
+    standing proposal or offer (``propose``, ``bundles``) or the units' winning bidders
+    (``market``)."""
+    if state.strategy != "market":
         best = dict(state.best.assignments) if state.best is not None else {}
         return {**best, **state.assigned}
     out: dict[str, str] = {}
@@ -79,6 +80,8 @@ def get_leaf_values(state: ChainState, assignments: dict[str, str]) -> dict[str,
             for leaf, robot in assignments.items()
             if robot in state.declarations and leaf in state.declarations[robot].utilities
         }
+    if state.strategy == "bundles":
+        return _bundle_values(state, assignments)
     values: dict[str, int] = {}
     for unit_id, (_robot, bid) in get_unit_holders(state).items():
         unit = state.units[unit_id]
@@ -87,6 +90,22 @@ def get_leaf_values(state: ChainState, assignments: dict[str, str]) -> dict[str,
             share, rest = divmod(bid, len(unit.leaves))
             for i, leaf in enumerate(unit.leaves):
                 values[leaf] = share + (rest if i == 0 else 0)
+    return values
+
+
+def _bundle_values(state: ChainState, assignments: dict[str, str]) -> dict[str, int]:
+    """A bundle's value split over its open leaves (remainder on the first), for display:
+    the chain knows what a bundle is worth, not what each leaf of it is."""
+    values: dict[str, int] = {}
+    best = state.best
+    for robot, units in (best.bids or {}).items() if best is not None else ():
+        value = state.bundles.get(robot, {}).get(units)
+        leaves = [x for u in units for x in state.units[u].leaves if assignments.get(x) == robot]
+        if value is None or not leaves:
+            continue
+        share, rest = divmod(value, len(leaves))
+        for i, leaf in enumerate(leaves):
+            values[leaf] = share + (rest if i == 0 else 0)
     return values
 
 

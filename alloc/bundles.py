@@ -36,12 +36,18 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Any
 
+from alloc.market import Committed, ProfileChanged, SubmitTxs
 from alloc.optimum import _lp_duals, _milp, _Rows
-from alloc.problem import Problem
-from chain.model import Declaration, Unit
+from alloc.problem import Problem, declaration_of, fixed_of
+from alloc.propose import Tick
+from alloc.utility import RobotProfile
+from chain.model import BUNDLE_EPSILON_MILLI, ChainState, Declaration, Unit
+from chain.payloads import MAX_BUNDLES_PER_TX
 
-EPSILON_MILLI = 100  # a tenth of a utility: the least margin worth a bid or an offer
+EPSILON_MILLI = BUNDLE_EPSILON_MILLI  # a tenth of a utility: the least margin worth a bid
+# or an offer (the chain's rules refuse an offer that beats the standing one by less)
 VARIANTS = 6  # bundles a robot bids a round: its best, and its best without each of
 # the five dearest units of it
 PRICE_ROUNDS = 40
@@ -85,10 +91,13 @@ class Market:
         """The rows both the master and an offer share, over columns ``own`` units first,
         then ``bids``, then one a root: every unit of a chosen root covered once, nothing
         of the others (one row a unit), and at most one bid a robot (one row a robot).
+        A unit whose open work is all assigned stays with its robot whatever the offer
+        (the chain keeps it), so it is covered at most once and chooses no root.
         Returns the rows, the robots in row order and the first column after them."""
         units = self.units
         index = {u.id: i for i, u in enumerate(units)}
-        roots = sorted({u.root for u in units})
+        kept = self.kept
+        roots = sorted({u.root for u in units if u.id not in kept})
         first_bid = len(own)
         first_root = first_bid + len(bids)
         root_col = {root: first_root + i for i, root in enumerate(roots)}
@@ -102,11 +111,26 @@ class Market:
                 covering[index[unit_id]].append(first_bid + j)
         rows = _Rows()
         for i, unit in enumerate(units):
-            rows.add([*((c, 1.0) for c in covering[i]), (root_col[unit.root], -1.0)], 0.0, 0.0)
+            if unit.id in kept:
+                rows.add([(c, 1.0) for c in covering[i]], -math.inf, 1.0)
+            else:
+                rows.add([*((c, 1.0) for c in covering[i]), (root_col[unit.root], -1.0)], 0.0, 0.0)
         robots = sorted(per_robot)
         for robot in robots:
             rows.add([(c, 1.0) for c in per_robot[robot]], -math.inf, 1.0)
         return rows, robots, first_root + len(roots)
+
+    @cached_property
+    def by_id(self) -> dict[str, Unit]:
+        return {u.id: u for u in self.public.units}
+
+    @cached_property
+    def kept(self) -> frozenset[str]:
+        """The units whose open work is all assigned (to the one robot that may bid them)."""
+        pinned, done = self.public.fixed.pinned, self.public.done
+        return frozenset(
+            u.id for u in self.units if all(leaf in pinned for leaf in u.leaves if leaf not in done)
+        )
 
     def with_bids(self, new: list[Bid]) -> Market:
         return Market(self.public, (*self.bids, *new))
@@ -131,10 +155,9 @@ class Market:
         out = dict(self.public.done)
         if offer is None:
             return out
-        by_id = {u.id: u for u in self.public.units}
         for bid in offer.bids:
             for unit_id in bid.units:
-                for leaf in by_id[unit_id].leaves:
+                for leaf in self.by_id[unit_id].leaves:
                     out[leaf] = bid.robot
         return dict(sorted(out.items()))
 
@@ -209,6 +232,42 @@ class Bidder:
         margin = sum(cost[i] for i in chosen) - prices.robots.get(self.name, 0.0)
         units = tuple(sorted(options[i][0].id for i in chosen))
         return margin, Bid(self.name, units, sum(options[i][1] for i in chosen))
+
+    def revalued(self, market: Market) -> list[Bid]:
+        """This robot's bundles on the market whose value to it is not what it bid (its
+        position or capacity changed): at their value now, 0 for one it can no longer
+        take (a unit it cannot play, more than its capacity, two children of a CN)."""
+        mine = [b for b in market.bids if b.robot == self.name]
+        if not mine:
+            return []
+        options = dict((u.id, v) for u, v in self._options(market))
+        sizes = {u.id: market.public.open_size(u) for u in market.units}
+        groups = {u.id: u.groups for u in market.units}
+        done = market.public.done
+        out = []
+        for bid in mine:
+            if any(leaf in done for u in bid.units for leaf in self._leaves(market, u)):
+                continue  # work done is worth what it was
+            value = 0
+            under: dict[str, str] = {}
+            for unit_id in bid.units:
+                if unit_id not in options:
+                    value = 0
+                    break
+                if any(under.setdefault(cn, child) != child for cn, child in groups[unit_id]):
+                    value = 0
+                    break
+                value += options[unit_id]
+            if sum(sizes.get(u, 0) for u in bid.units) > self.declaration.max_tasks:
+                value = 0
+            if value != bid.value_milli:
+                out.append(Bid(self.name, bid.units, value))
+        return out
+
+    @staticmethod
+    def _leaves(market: Market, unit_id: str) -> tuple[str, ...]:
+        unit = market.by_id.get(unit_id)
+        return unit.leaves if unit is not None else ()
 
     def bids_at(
         self, market: Market, prices: Prices, epsilon: int = EPSILON_MILLI, variants: int = VARIANTS
@@ -326,3 +385,140 @@ def auction(
         list(market.bids),
         messages,
     )
+
+
+# --- on a chain: the robot's side, sans-IO ---------------------------------------------
+
+
+def market_of(state: ChainState) -> Market:
+    """The market as a ``bundles`` chain has it: its tasks, the work that may not change,
+    and every robot's standing bundles."""
+    bids = tuple(
+        Bid(robot, units, value)
+        for robot, book in sorted(state.bundles.items())
+        for units, value in sorted(book.items())
+    )
+    return Market(Problem(dict(state.tasks), {}, fixed_of(state)), bids)
+
+
+@dataclass(frozen=True, slots=True)
+class Think:
+    """Plan this robot's next move on the market as the chain has it at ``basis`` (its
+    ``last_change``). ``plan`` solves LPs and MILPs, so the shell runs it off the event
+    loop (robotd in a worker thread, the simulator inline) and answers ``Thought``."""
+
+    basis: int
+    market: Market
+    bidder: Bidder
+    standing: int  # what the standing offer is worth
+
+
+@dataclass(frozen=True, slots=True)
+class Thought:
+    basis: int
+    payloads: tuple[dict[str, Any], ...]
+
+
+def _bundle_payloads(robot: str, bids: list[Bid]) -> list[dict[str, Any]]:
+    """``bids`` as ``bundle`` transactions of at most ``MAX_BUNDLES_PER_TX`` each."""
+    out = []
+    for i in range(0, len(bids), MAX_BUNDLES_PER_TX):
+        chunk = bids[i : i + MAX_BUNDLES_PER_TX]
+        out.append(
+            {
+                "kind": "bundle",
+                "robot": robot,
+                "bundles": [{"units": list(b.units), "value_milli": b.value_milli} for b in chunk],
+            }
+        )
+    return out
+
+
+def plan(think: Think) -> Thought:
+    """The robot's next move, in this order: correct the values of its bundles on the
+    chain that changed (its position or capacity did: 0 withdraws one it can no longer
+    take); bid its bundles worth more than their price by more than ε; make its best
+    offer, if it beats the standing one by ε (with its own bundle of it, if new); else
+    agree."""
+    market, bidder = think.market, think.bidder
+    changed = bidder.revalued(market)
+    if changed:  # the new bids come on the market they make
+        return Thought(think.basis, tuple(_bundle_payloads(bidder.name, changed)))
+    new = bidder.bids_at(market, market.prices())
+    if new:
+        return Thought(think.basis, tuple(_bundle_payloads(bidder.name, new)))
+    offer = bidder.offer(market)
+    if offer is not None and offer.value_milli >= think.standing + EPSILON_MILLI:
+        known = set(market.bids)
+        own = [b for b in offer.bids if b.robot == bidder.name and b not in known]
+        bids = {b.robot: list(b.units) for b in offer.bids}
+        return Thought(
+            think.basis,
+            (*_bundle_payloads(bidder.name, own), {"kind": "offer", "bids": bids}),
+        )
+    return Thought(think.basis, ({"kind": "agree", "basis": think.basis},))
+
+
+@dataclass(slots=True)
+class Trader:
+    """One robot's ``bundles`` allocator on one chain: it bids bundles at the master's
+    prices until none is worth its price, offers whole allocations while it finds a better
+    one, and agrees when it has nothing more to say. It acts on one state at a time (none
+    of its transactions in flight, no plan on its way); a plan that arrives after the
+    chain moved on sends only its bundles (still bids worth making) and plans again."""
+
+    profile: RobotProfile
+    state: ChainState | None = None
+    in_flight: bool = False
+    thinking: int | None = None  # the basis of the plan on its way
+    planned: int | None = None  # the basis of the last plan acted on
+    moved: bool = False  # its profile changed since its last plan: agreed or not, plan
+
+    def on_event(self, event: Committed | ProfileChanged | Thought | Tick | Any) -> list[Any]:
+        if isinstance(event, Committed):
+            self.state = event.state
+            self.in_flight = event.in_flight
+        elif isinstance(event, ProfileChanged):
+            self.profile = event.profile
+            self.planned, self.moved = None, True
+        elif isinstance(event, Thought):
+            return self._act(event)
+        elif isinstance(event, Tick):
+            # A move refused (the chain moved under it) leaves nothing in flight and the
+            # robot not agreed on a basis it already planned on: plan again.
+            state = self.state
+            if (
+                state is not None
+                and self.planned == state.last_change
+                and not self.in_flight
+                and self.profile.name not in state.agreed
+            ):
+                self.planned = None
+        return self._step()
+
+    def _act(self, thought: Thought) -> list[Any]:
+        self.thinking = None
+        state = self.state
+        payloads = list(thought.payloads)
+        if state is None or thought.basis != state.last_change:
+            payloads = [p for p in payloads if p["kind"] == "bundle"]
+            self.planned = None
+        else:
+            self.planned = thought.basis
+        if payloads and not self.in_flight:
+            self.in_flight = True
+            return [SubmitTxs(tuple(payloads))]
+        return self._step()
+
+    def _step(self) -> list[Any]:
+        state, me = self.state, self.profile.name
+        if self.in_flight or self.thinking is not None or state is None:
+            return []
+        if me not in state.members or not state.tasks or (me in state.agreed and not self.moved):
+            return []
+        if self.planned == state.last_change:
+            return []  # its move on this state is made (or on its way to a block)
+        self.thinking, self.moved = state.last_change, False
+        bidder = Bidder(me, declaration_of(self.profile, state))
+        standing = state.best.value_milli if state.best is not None else 0
+        return [Think(state.last_change, market_of(state), bidder, standing)]

@@ -1,7 +1,8 @@
 """The allocation mechanism run over an in-memory ordered log: no network, no disk.
 
 ``simulate`` posts a mission on a ``MemoryLog`` chain with the real chain rules and lets
-the same allocators the daemons run (``market.Allocator``, ``propose.Proposer``) play it
+the same allocators the daemons run (``market.Allocator``, ``propose.Proposer``,
+``bundles.Trader``) play it
 out: in each round every robot perceives the same committed state, and what they send
 becomes the next block. It stops when a round sends nothing.
 
@@ -17,6 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from alloc.allocation import compute_allocation
+from alloc.bundles import Think, Trader, plan
 from alloc.market import Allocator, Committed, ProfileChanged, SubmitTxs
 from alloc.optimum import solve_optimum
 from alloc.problem import Problem
@@ -27,6 +29,13 @@ from chain.mission import mission_payloads
 from chain.model import ChainState, Tx
 
 Solver = Callable[[Problem], dict[str, str]]
+Agent = Allocator | Proposer | Trader
+
+
+def make_agent(strategy: str, profile: RobotProfile) -> Agent:
+    """The allocator a robot runs on a chain of ``strategy``."""
+    kinds: dict[str, type[Agent]] = {"propose": Proposer, "market": Allocator, "bundles": Trader}
+    return kinds[strategy](profile)
 
 
 @dataclass
@@ -100,9 +109,7 @@ class Simulation:
         self.signers = {r.name: actor(r.name) for r in robots}
         self.solve = solver or MemoSolver()
         self.reorder = reorder
-        self.agents: dict[str, Allocator | Proposer] = {
-            r.name: (Proposer(r) if strategy == "propose" else Allocator(r)) for r in robots
-        }
+        self.agents: dict[str, Agent] = {r.name: make_agent(strategy, r) for r in robots}
         self.start_height = self.log.state.height
         self.start_txs = self.log.state.tx_count
 
@@ -174,14 +181,17 @@ def simulate(
     return sim.result()
 
 
-def run_agent(agent: Allocator | Proposer, event: Any, solve: Solver) -> list[dict[str, Any]]:
-    """Feed one event and answer its ``Solve`` effects inline; the payloads it submits."""
+def run_agent(agent: Agent, event: Any, solve: Solver) -> list[dict[str, Any]]:
+    """Feed one event and answer its ``Solve`` and ``Think`` effects inline; the payloads
+    it submits."""
     payloads: list[dict[str, Any]] = []
     pending = [event]
     while pending:
         for effect in agent.on_event(pending.pop()):
             if isinstance(effect, Solve):
                 pending.append(Solved(effect.problem.key, solve(effect.problem)))
+            elif isinstance(effect, Think):
+                pending.append(plan(effect))
             elif isinstance(effect, SubmitTxs):
                 payloads.extend(effect.payloads)
             # (Prepare: a solver here is always ready)

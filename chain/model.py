@@ -41,7 +41,11 @@ KIND_ROBOT = "robot"
 #   propose  robots declare utilities and capacity; any member proposes a whole allocation;
 #            every peer verifies it; the best valid one stands (the default)
 #   market   the paper's auction: bids on units (a leaf, or a DS bundle), outbid -> withdraw
-STRATEGIES = ("propose", "market")
+#   bundles  robots bid bundles of units, each with its value to them (never their
+#            utilities or capacity); any member offers a whole allocation made of bundles; the best
+#            offer stands, and a new one must beat it by ``BUNDLE_EPSILON_MILLI``
+STRATEGIES = ("propose", "market", "bundles")
+BUNDLE_EPSILON_MILLI = 100
 
 
 def is_name(text: object) -> bool:
@@ -464,12 +468,14 @@ class Declaration:
 
 @dataclass(frozen=True, slots=True)
 class Best:
-    """The best valid allocation proposed so far (strategy ``propose``)."""
+    """The best valid allocation proposed so far (strategies ``propose`` and ``bundles``;
+    on ``bundles`` chains ``bids`` names the bundle each robot of the offer gets)."""
 
     assignments: Mapping[str, str]
     value_milli: int
     proposer: str
     height: int
+    bids: Mapping[str, tuple[str, ...]] | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -551,6 +557,7 @@ class ChainState:
     bids: Mapping[str, Mapping[str, int]] = field(default_factory=dict)
     done: Mapping[str, str] = field(default_factory=dict)
     declarations: Mapping[str, Declaration] = field(default_factory=dict)
+    bundles: Mapping[str, Mapping[tuple[str, ...], int]] = field(default_factory=dict)
     best: Best | None = None
     last_change: int = 0
     problem_height: int = 0
@@ -615,6 +622,11 @@ class ChainState:
                 "value_milli": self.best.value_milli,
                 "proposer": self.best.proposer,
                 "height": self.best.height,
+                **(
+                    {}
+                    if self.best.bids is None
+                    else {"bids": {r: list(u) for r, u in sorted(self.best.bids.items())}}
+                ),
             },
             "last_change": self.last_change,
             "problem_height": self.problem_height,
@@ -627,6 +639,8 @@ class ChainState:
             # rekey_due (no rule reads it: the organisation's reminder, derived like the rest,
             # but chains stored before with a remove in them would not verify).
             **({"key_epoch": self.key_epoch} if self.key_epoch else {}),
+            # Only on bundles chains (the others' roots stay as they were).
+            **({"bundles": _bundles_json(self.bundles)} if self.bundles else {}),
         }
 
     @property
@@ -673,6 +687,14 @@ def _memo_encode(key: str, made_of: tuple[object, ...], make: Callable[[], JsonV
     enc = encode(make())
     _FIELD_MEMO[key] = (made_of, enc)
     return enc
+
+
+def _bundles_json(bundles: Mapping[str, Mapping[tuple[str, ...], int]]) -> JsonValue:
+    return {
+        robot: [{"units": list(units), "value_milli": v} for units, v in sorted(book.items())]
+        for robot, book in sorted(bundles.items())
+        if book
+    }
 
 
 def _by_name(member: Member) -> str:

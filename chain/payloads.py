@@ -13,6 +13,11 @@ refers to) are in ``chain.rules``. Amounts are integers in thousandths (``*_mill
     withdraw  robot         task, robot (= sender)                                     [market]
     declare   robot         max_tasks, utilities: {leaf: value_milli}                  [propose]
     propose   any member    assignments: {leaf: robot}, a whole allocation             [propose]
+    bundle    robot         bundles: [{units: [unit ids, sorted], value_milli}], robot  [bundles]
+                            (= sender): bundles it can take whole, each with its value to
+                            it; a bundle bid again takes the new value, 0 withdraws it
+    offer     any member    bids: {robot: [unit ids]}, one bundle of each robot named: a  [bundles]
+                            whole allocation, worth the sum of the bundles' values
     agree     robot         basis: the height of the last change the robot has seen
     done      robot         task (a leaf), robot (= sender)
     note      any member    data: any JSON (kept, not interpreted)
@@ -29,6 +34,7 @@ refers to) are in ``chain.rules``. Amounts are integers in thousandths (``*_mill
 
 from __future__ import annotations
 
+import itertools
 import re
 from typing import Any
 
@@ -41,13 +47,16 @@ from chain.votes import Evidence
 ORG_KINDS = frozenset(
     {"share", "region", "role", "task", "validators", "remove", "rekey", "attest", "chainkey"}
 )
-ROBOT_KINDS = frozenset({"bid", "withdraw", "declare", "agree", "done", "failed"})
+ROBOT_KINDS = frozenset({"bid", "withdraw", "declare", "agree", "done", "failed", "bundle"})
 VALIDATOR_KINDS = frozenset({"liveness"})
-ANY_KINDS = frozenset({"note", "propose", "evidence"})
+ANY_KINDS = frozenset({"note", "propose", "evidence", "offer"})
 STRATEGY_KINDS = {
     "market": frozenset({"bid", "withdraw"}),
     "propose": frozenset({"declare", "propose"}),
+    "bundles": frozenset({"bundle", "offer"}),
 }
+MAX_BUNDLES_PER_TX = 64
+MAX_BUNDLE_UNITS = 1000
 MAX_LEAVES_PER_MESSAGE = 20_000
 KINDS = ORG_KINDS | ROBOT_KINDS | ANY_KINDS | VALIDATOR_KINDS
 TASK_TYPES = ("AT", "DS", "CN", "CM")
@@ -65,6 +74,8 @@ _FIELDS: dict[str, set[str]] = {
     "withdraw": {"task", "robot"},
     "declare": {"max_tasks", "utilities"},
     "propose": {"assignments"},
+    "bundle": {"robot", "bundles"},
+    "offer": {"bids"},
     "agree": {"basis"},
     "done": {"task", "robot"},
     "note": {"data"},
@@ -174,6 +185,46 @@ def _propose(p: dict[str, Any]) -> None:
             raise InvalidTransaction(f"proposed assignment {leaf!r} -> {robot!r} malformed")
 
 
+def _unit_list(units: object, what: str) -> None:
+    if (
+        not isinstance(units, list)
+        or not 0 < len(units) <= MAX_BUNDLE_UNITS
+        or not all(isinstance(u, str) and is_id(u) for u in units)
+    ):
+        raise InvalidTransaction(f"{what} must be a list of 1 to {MAX_BUNDLE_UNITS} task ids")
+    if any(a >= b for a, b in itertools.pairwise(units)):
+        raise InvalidTransaction(f"{what} must be sorted, each id once")
+
+
+def _bundle(p: dict[str, Any]) -> None:
+    if not is_name(p["robot"]):
+        raise InvalidTransaction("bundle robot malformed")
+    bundles = p["bundles"]
+    if not isinstance(bundles, list) or not 0 < len(bundles) <= MAX_BUNDLES_PER_TX:
+        raise InvalidTransaction(f"bundles must be a list of 1 to {MAX_BUNDLES_PER_TX} bundles")
+    seen = set()
+    for b in bundles:
+        if not isinstance(b, dict) or set(b) != {"units", "value_milli"}:
+            raise InvalidTransaction("each bundle is {units: [unit ids], value_milli}")
+        _unit_list(b["units"], "bundle units")
+        if not _is_int(b["value_milli"]) or b["value_milli"] < 0:
+            raise InvalidTransaction("bundle value_milli must be a non-negative integer")
+        key = tuple(b["units"])
+        if key in seen:
+            raise InvalidTransaction(f"bundle {list(key)} appears twice")
+        seen.add(key)
+
+
+def _offer(p: dict[str, Any]) -> None:
+    bids = p["bids"]
+    if not isinstance(bids, dict) or not 0 < len(bids) <= MAX_LEAVES_PER_MESSAGE:
+        raise InvalidTransaction("offer bids must be a non-empty object {robot: [unit ids]}")
+    for robot, units in bids.items():
+        if not is_name(robot):
+            raise InvalidTransaction(f"offer robot {robot!r} malformed")
+        _unit_list(units, f"offer units of {robot}")
+
+
 def _agree(p: dict[str, Any]) -> None:
     if not _is_int(p["basis"]) or p["basis"] < 0:
         raise InvalidTransaction("agree basis must be a non-negative height")
@@ -273,6 +324,8 @@ _CHECKS = {
     "withdraw": _task_robot,
     "declare": _declare,
     "propose": _propose,
+    "bundle": _bundle,
+    "offer": _offer,
     "agree": _agree,
     "done": _task_robot,
     "note": _note,

@@ -41,6 +41,7 @@ from chain.crypto import Signer, is_public_key, verify
 from chain.encoding import TAG_VOTE, hash_value, merkle_root, sign_input
 from chain.exceptions import EncodingError, InvalidBlock, InvalidSignature, InvalidTransaction
 from chain.model import (
+    BUNDLE_EPSILON_MILLI,
     KIND_ORGANISATION,
     KIND_ROBOT,
     PROTOCOL_VERSION,
@@ -69,7 +70,7 @@ from chain.payloads import (
     parse_task,
     validate_payload_shape,
 )
-from chain.structure import Fixed, complete_roots, evaluate_proposal, get_units
+from chain.structure import Fixed, check_fixed, complete_roots, evaluate_proposal, get_units
 from chain.validators import compute_validators_hash, get_proposer, quorum
 from chain.votes import Evidence, check_evidence
 from chain.wire import MAX_BLOCK_BYTES
@@ -79,6 +80,7 @@ BLOCK_TX_BYTES = MAX_BLOCK_BYTES - 256 * 1024  # room for the header and two cer
 # A validator holds at most this many of a sender's transactions beyond its last committed
 # one (a block's worth), and a sender sends no further ahead (``chain.outbox``).
 MAX_SEQ_AHEAD = MAX_TXS_PER_BLOCK
+MAX_BUNDLES_PER_ROBOT = 2000  # a robot's standing bundles on one chain
 
 
 VALIDATOR_CHANGE_DELAY = 2  # a set named in block h signs from block h + 2 on
@@ -266,6 +268,7 @@ class _Draft:
     bids: dict[str, dict[str, int]] = field(default_factory=dict)
     done: dict[str, str] = field(default_factory=dict)
     declarations: dict[str, Declaration] = field(default_factory=dict)
+    bundles: dict[str, Mapping[tuple[str, ...], int]] = field(default_factory=dict)
     best: Best | None = None
     last_change: int = 0
     problem_height: int = 0
@@ -295,6 +298,7 @@ class _Draft:
             {k: dict(v) for k, v in s.bids.items()},
             dict(s.done),
             dict(s.declarations),
+            dict(s.bundles),  # a robot's book is replaced, never changed in place
             s.best,
             s.last_change,
             s.problem_height,
@@ -355,6 +359,7 @@ class _Draft:
             bids={k: v for k, v in self.bids.items() if v},
             done=self.done,
             declarations=self.declarations,
+            bundles={k: v for k, v in self.bundles.items() if v},
             best=self.best,
             last_change=self.last_change,
             problem_height=self.problem_height,
@@ -547,7 +552,7 @@ def _holder(d: _Draft, leaf: str) -> str | None:
     else its unit's winning bidder."""
     if leaf in d.assigned:
         return d.assigned[leaf]
-    if d.base.strategy == "propose":
+    if d.base.strategy != "market":
         return d.best.assignments.get(leaf) if d.best is not None else None
     unit = _unit_of(d, leaf)
     winner = get_winner(d.bids.get(unit.id, {})) if unit is not None else None
@@ -577,6 +582,8 @@ def _apply_failed(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     unit = _unit_of(d, leaf)
     if unit is not None:
         d.bids.get(unit.id, {}).pop(sender, None)
+        book = d.bundles.get(sender, {})
+        d.bundles[sender] = {units: v for units, v in book.items() if unit.id not in units}
     _release(d, [leaf])
     if d.best is not None:
         d.best = _reduced(d, d.best, {leaf})
@@ -618,6 +625,7 @@ def _give_back(d: _Draft, robot: str) -> None:
     the others (done work stays its own)."""
     for book in d.bids.values():
         book.pop(robot, None)
+    d.bundles.pop(robot, None)
     _release(d, [leaf for leaf, r in d.assigned.items() if r == robot and leaf not in d.done])
     if d.best is not None:
         held = {leaf for leaf, r in d.best.assignments.items() if r == robot}
@@ -635,6 +643,8 @@ def _release(d: _Draft, leaves: Iterable[str]) -> None:
 def _reduced(d: _Draft, best: Best, leaves: set[str]) -> Best | None:
     """``best`` without the roots of ``leaves``, valued under the draft as it is now; None
     when that is not a valid allocation any more."""
+    if best.bids is not None:
+        return _reduced_offer(d, best, leaves)
     roots = {d.leaves[leaf].root for leaf in leaves if leaf in d.leaves}
     kept = {
         leaf: r
@@ -656,7 +666,7 @@ def _settle(d: _Draft) -> None:
     """Every robot not lost agreed: the allocation is final, its whole roots assigned (on
     top of what was assigned before and not released since). In a market, the losing bids
     on assigned units are void: the holder keeps the unit whatever it bids later."""
-    if d.base.strategy == "propose":
+    if d.base.strategy != "market":
         holders = dict(d.best.assignments) if d.best is not None else {}
     else:
         holders = {}
@@ -665,6 +675,7 @@ def _settle(d: _Draft) -> None:
             if winner is not None and unit_id in d.units:
                 holders.update(dict.fromkeys(d.units[unit_id].leaves, winner[0]))
     d.assigned = {**complete_roots(d.tasks, holders), **d.assigned}
+    _prune_bundles(d)
     for unit_id, book in d.bids.items():
         unit = d.units.get(unit_id)
         owner = d.assigned.get(unit.leaves[0]) if unit is not None else None
@@ -720,6 +731,175 @@ def _apply_propose(d: _Draft, sender: str, p: dict[str, Any]) -> None:
         )
     d.best = Best(dict(p["assignments"]), value, sender, d.height)
     d.changed()
+
+
+# --- bundles: bids on bundles of units, and offers made of them -----------------------
+
+
+def _check_bundle(d: _Draft, robot: str, units: tuple[str, ...]) -> None:
+    """``robot`` may take ``units`` together: each is a unit of this chain with open work,
+    none of it done by or assigned to another robot, none of it a leaf the robot failed,
+    every role attested, and no two units under different children of one CN task (one
+    robot plays one of them)."""
+    under: dict[str, tuple[str, str]] = {}
+    for unit_id in units:
+        unit = d.units.get(unit_id)
+        if unit is None:
+            hint = " (bid for the DS task that contains it)" if unit_id in d.leaves else ""
+            raise InvalidTransaction(f"{unit_id} is not a task one robot can take whole{hint}")
+        if all(leaf in d.done for leaf in unit.leaves):
+            raise InvalidTransaction(f"{unit_id} is done")
+        for leaf in unit.leaves:
+            _check_owner(d, robot, leaf)
+            if leaf not in d.done:
+                if robot in d.failed.get(leaf, frozenset()):
+                    raise InvalidTransaction(f"{robot} failed {leaf}: it is not given it again")
+                _attested(d, robot, leaf)
+        for cn, child in unit.groups:
+            first_child, first_unit = under.setdefault(cn, (child, unit_id))
+            if first_child != child:
+                raise InvalidTransaction(
+                    f"{first_unit} and {unit_id} lie under different children of CN task "
+                    f"{cn}: one robot plays only one of them"
+                )
+
+
+def _check_owner(d: _Draft, robot: str, leaf: str) -> None:
+    if leaf in d.done and d.done[leaf] != robot:
+        raise InvalidTransaction(f"{leaf} was done by {d.done[leaf]}")
+    if leaf not in d.done and d.assigned.get(leaf, robot) != robot:
+        raise InvalidTransaction(f"{leaf} is assigned to {d.assigned[leaf]}")
+
+
+def _apply_bundle(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    """The sender's bundles, each with its value to it; a bundle bid again takes its new
+    value, and a value of 0 withdraws it. The standing offer is valued anew (or shrinks,
+    when a bundle of it was withdrawn)."""
+    book = dict(d.bundles.get(sender, {}))
+    for b in p["bundles"]:
+        units = tuple(b["units"])
+        if b["value_milli"] == 0:
+            if book.pop(units, None) is None:
+                raise InvalidTransaction(f"{sender} has no bundle {list(units)} to withdraw")
+            continue
+        _check_bundle(d, sender, units)
+        book[units] = b["value_milli"]
+    if len(book) > MAX_BUNDLES_PER_ROBOT:
+        raise InvalidTransaction(
+            f"{sender} would have {len(book)} bundles on this chain, at most "
+            f"{MAX_BUNDLES_PER_ROBOT}: withdraw some first"
+        )
+    d.bundles[sender] = book
+    released = _unbundled(d, sender, book)
+    _release(d, released)
+    if d.best is not None and d.best.bids is not None and sender in d.best.bids:
+        d.best = _reduced(d, d.best, set(released))
+    d.changed(problem=bool(released))
+
+
+def _unbundled(d: _Draft, robot: str, book: Mapping[tuple[str, ...], int]) -> list[str]:
+    """The robot's assigned work that no bundle of its holds any more: it keeps what its
+    bundle holding the most of that work holds (the dearer one, then the first, on a tie)
+    and gives up the rest (its position or capacity changed)."""
+    mine = {leaf for leaf, r in d.assigned.items() if r == robot and leaf not in d.done}
+    if not mine:
+        return []
+
+    def held(units: tuple[str, ...]) -> set[str]:
+        return {leaf for u in units for leaf in d.units[u].leaves} & mine
+
+    keep = min(book.items(), key=lambda kv: (-len(held(kv[0])), -kv[1], kv[0]), default=None)
+    return sorted(mine - (held(keep[0]) if keep is not None else set()))
+
+
+def _offer_leaves(d: _Draft, bids: Mapping[str, tuple[str, ...]]) -> tuple[dict[str, str], int]:
+    """The leaves an offer gives each robot, and what the offer is worth: the sum of the
+    values of the bundles it names, one of each robot, none sharing a unit."""
+    leaves: dict[str, str] = {}
+    value = 0
+    for robot, units in bids.items():
+        book = d.bundles.get(robot, {})
+        if units not in book:
+            raise InvalidTransaction(f"{robot} has no bundle {list(units)}")
+        value += book[units]
+        for unit_id in units:
+            for leaf in d.units[unit_id].leaves:
+                if leaf in leaves:
+                    raise InvalidTransaction(
+                        f"{unit_id} is in the bundles of both {leaves[leaf]} and {robot}"
+                    )
+                _check_owner(d, robot, leaf)
+                leaves[leaf] = robot
+    return leaves, value
+
+
+def _apply_offer(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    """A whole allocation made of bundles on the chain, one of each robot named, with the
+    work assigned before kept where it is; it stands when it is worth at least
+    ``BUNDLE_EPSILON_MILLI`` more than the standing offer."""
+    bids = {robot: tuple(units) for robot, units in sorted(p["bids"].items())}
+    leaves, value = _offer_leaves(d, bids)
+    fixed = d.fixed()
+    assignments = {**fixed.pinned, **fixed.done, **leaves}
+    check_fixed(d.tasks, fixed, assignments)
+    standing = d.best.value_milli if d.best is not None else 0
+    if value < standing + BUNDLE_EPSILON_MILLI:
+        raise InvalidTransaction(
+            f"offer worth {value} does not beat the standing offer worth {standing} "
+            f"by {BUNDLE_EPSILON_MILLI}"
+        )
+    d.best = Best(dict(sorted(assignments.items())), value, sender, d.height, bids)
+    d.changed()
+
+
+def _reduced_offer(d: _Draft, best: Best, leaves: set[str]) -> Best | None:
+    """The standing offer without the roots of ``leaves`` and without every robot whose
+    bundle is gone or touches a root that is no longer whole (a bundle is worth its value
+    only whole), until what is left is whole; valued at the bundles' values now."""
+    fixed = d.fixed()
+    gone = {d.leaves[leaf].root for leaf in leaves if leaf in d.leaves}
+    bids = {r: u for r, u in (best.bids or {}).items() if u in d.bundles.get(r, {})}
+    while True:
+        held: dict[str, str] = {}
+        out: set[str] = set()
+        for robot, units in bids.items():
+            for unit_id in units:
+                unit = d.units[unit_id]
+                if unit.root in gone:
+                    out.add(robot)
+                for leaf in unit.leaves:
+                    held[leaf] = robot
+                    owner = fixed.done.get(leaf) or fixed.pinned.get(leaf)
+                    if owner is not None and owner != robot:
+                        out.add(robot)
+        whole = complete_roots(d.tasks, {**fixed.pinned, **fixed.done, **held})
+        out |= {robot for leaf, robot in held.items() if leaf not in whole}
+        if not out:
+            break
+        bids = {r: u for r, u in bids.items() if r not in out}
+    if not bids:
+        return None
+    value = sum(d.bundles[r][u] for r, u in bids.items())
+    assignments = {**fixed.pinned, **fixed.done, **held}
+    return replace(
+        best, assignments=dict(sorted(assignments.items())), value_milli=value, bids=bids
+    )
+
+
+def _prune_bundles(d: _Draft) -> None:
+    """Once work is assigned, the bundles that hold some of it for another robot are void."""
+    for robot, book in list(d.bundles.items()):
+        keep = {
+            units: v
+            for units, v in book.items()
+            if all(
+                (d.done.get(leaf) or d.assigned.get(leaf) or robot) == robot
+                for u in units
+                for leaf in d.units[u].leaves
+            )
+        }
+        if len(keep) != len(book):
+            d.bundles[robot] = keep
 
 
 def _apply_note(d: _Draft, sender: str, p: dict[str, Any]) -> None:
@@ -790,6 +970,12 @@ def _apply_attest(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     for unit_id, book in d.bids.items():
         if robot in book and set(d.units[unit_id].leaves) & out:
             del book[robot]
+    if robot in d.bundles:
+        d.bundles[robot] = {
+            units: v
+            for units, v in d.bundles[robot].items()
+            if not any(set(d.units[u].leaves) & out for u in units)
+        }
     declaration = d.declarations.get(robot)
     if declaration is not None:
         kept = {x: v for x, v in declaration.utilities.items() if x not in out}
@@ -855,6 +1041,8 @@ _APPLY = {
     "withdraw": _apply_withdraw,
     "declare": _apply_declare,
     "propose": _apply_propose,
+    "bundle": _apply_bundle,
+    "offer": _apply_offer,
     "agree": _apply_agree,
     "done": _apply_done,
     "note": _apply_note,

@@ -102,17 +102,11 @@ def _check_node(node: TaskNode, assignments: Mapping[str, str]) -> None:
             _check_node(child, assignments)
 
 
-def evaluate_proposal(
-    tasks: Mapping[str, TaskNode],
-    declarations: Mapping[str, Declaration],
-    fixed: Fixed,
-    assignments: Mapping[str, str],
-) -> int:
-    """The value (thousandths) of a proposed allocation, or ``InvalidTransaction``.
-
-    Valid when the structure holds, every robot declared a utility for each leaf it gets
-    (so it can play it), no robot exceeds its declared capacity, done and pinned leaves
-    stay with their robots, no lost robot gets an open leaf and no robot a leaf it failed."""
+def check_fixed(
+    tasks: Mapping[str, TaskNode], fixed: Fixed, assignments: Mapping[str, str]
+) -> None:
+    """Raise ``InvalidTransaction`` unless the structure holds, done and pinned leaves stay
+    with their robots, no lost robot gets an open leaf and no robot a leaf it failed."""
     done = fixed.done
     validate_assignment(tasks, assignments, done)
     for leaf, robot in done.items():
@@ -121,6 +115,27 @@ def evaluate_proposal(
     for leaf, robot in fixed.pinned.items():
         if leaf not in done and assignments.get(leaf) != robot:
             raise InvalidTransaction(f"task {leaf} is assigned to {robot} and stays with it")
+    for leaf, robot in assignments.items():
+        if leaf in done:
+            continue
+        if robot in fixed.lost:
+            raise InvalidTransaction(f"{robot} is lost: it takes no task")
+        if robot in fixed.banned.get(leaf, frozenset()):
+            raise InvalidTransaction(f"{robot} failed {leaf}: it is not given it again")
+
+
+def evaluate_proposal(
+    tasks: Mapping[str, TaskNode],
+    declarations: Mapping[str, Declaration],
+    fixed: Fixed,
+    assignments: Mapping[str, str],
+) -> int:
+    """The value (thousandths) of a proposed allocation, or ``InvalidTransaction``.
+
+    Valid when ``check_fixed`` passes, every robot declared a utility for each leaf it
+    gets (so it can play it) and no robot exceeds its declared capacity."""
+    check_fixed(tasks, fixed, assignments)
+    done = fixed.done
     load: dict[str, int] = defaultdict(int)
     value = 0
     for leaf, robot in assignments.items():
@@ -131,10 +146,6 @@ def evaluate_proposal(
         if declaration is None or leaf not in declaration.utilities:
             raise InvalidTransaction(f"{robot} has not declared a utility for {leaf}")
         value += declaration.utilities[leaf]
-        if robot in fixed.lost:
-            raise InvalidTransaction(f"{robot} is lost: it takes no task")
-        if robot in fixed.banned.get(leaf, frozenset()):
-            raise InvalidTransaction(f"{robot} failed {leaf}: it is not given it again")
         load[robot] += 1
     for robot, held in sorted(load.items()):
         if held > declarations[robot].max_tasks:

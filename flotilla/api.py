@@ -123,10 +123,11 @@ class CreateChain(Strict):
         "robots named here become members at once",
         examples=[["org", "UAV1", "UAV2"]],
     )
-    strategy: Literal["propose", "market"] = Field(
+    strategy: Literal["propose", "market", "bundles"] = Field(
         default="propose",
         description="propose: robots declare utilities, verified proposals, best wins "
-        "(default); market: the paper's auction",
+        "(default); market: the paper's auction; bundles: robots bid bundles (never their "
+        "utilities), the best offer made of them wins",
     )
 
 

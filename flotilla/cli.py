@@ -59,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--keep", action="store_true", help="keep the daemons' data directories")
     demo.add_argument(
         "--strategy",
-        choices=["market", "propose"],
+        choices=["market", "propose", "bundles"],
         default="market",
         help="market: the paper's auction (default here); propose: Flotilla's default",
     )
@@ -79,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     chains.add_argument(
         "--key", help="rekey: the robot's new public key (default: ask the robot over Zenoh)"
     )
-    chains.add_argument("--strategy", choices=["propose", "market"], default="propose")
+    chains.add_argument("--strategy", choices=["propose", "market", "bundles"], default="propose")
     chains.add_argument(
         "--validators",
         help="create: comma-separated members that validate (default: the organisation), "
@@ -126,7 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Prints {assignments, value, rounds, transactions, status} as JSON.",
     )
     sim.add_argument("file", type=Path, help="JSON with regions, roles, tasks and robots")
-    sim.add_argument("--strategy", choices=["propose", "market"], default="propose")
+    sim.add_argument("--strategy", choices=["propose", "market", "bundles"], default="propose")
     opt = sub.add_parser(
         "optimum",
         help="solve the instance's MILP (SPEC §4) with HiGHS",

@@ -94,6 +94,15 @@ class PerceptPrinter(threading.Thread):
         elif kind == "propose":
             pairs = ", ".join(f"{k}→{v}" for k, v in tx["payload"]["assignments"].items())
             self.out(f"  block {tx['height']:>2}  {tx['sender']:<5} proposes {{{pairs}}}")
+        elif kind == "bundle":
+            bids = "; ".join(
+                f"{'+'.join(b['units'])}: {b['value_milli'] / 1000:g}"
+                for b in tx["payload"]["bundles"]
+            )
+            self.out(f"  block {tx['height']:>2}  {tx['sender']:<5} bids bundles {{{bids}}}")
+        elif kind == "offer":
+            pairs = ", ".join(f"{r}: {'+'.join(u)}" for r, u in tx["payload"]["bids"].items())
+            self.out(f"  block {tx['height']:>2}  {tx['sender']:<5} offers {{{pairs}}}")
         elif kind == "agree":
             self.out(
                 f"  block {tx['height']:>2}  {tx['sender']} agrees (basis {tx['payload']['basis']})"

@@ -1,8 +1,8 @@
 """The robot's daemon side of its allocator: its control software hears of its tasks.
 
 ``RobotAgent`` is the ``robotd.bidder.Bidder`` (the embedded allocator driven by the
-chain) with the solver in a worker thread (HiGHS releases the event loop), and the
-robot's integration: whenever its own tasks (or the allocation's status) change, the
+chain) with the solver and the bundle planner in worker threads (HiGHS releases the event
+loop), and the robot's integration: whenever its own tasks (or the allocation's status) change, the
 robot's control software is told without polling: an event on ``GET /robot/events`` (SSE)
 and, if configured, the ``[hook]`` command (the event as JSON on stdin) or webhook
 (POSTed). Its status (capabilities, capacity, position) goes to the fleet page.
@@ -18,6 +18,7 @@ from collections.abc import Callable
 from typing import Any
 
 from alloc.allocation import get_provisional
+from alloc.bundles import Think, Thought, plan
 from alloc.greedy import solve_greedy
 from alloc.optimum import load_solver, solve_optimum
 from alloc.problem import Problem
@@ -45,7 +46,9 @@ class RobotAgent(Bidder):
         hook: HookConfig | None = None,
         publish_status: bool = True,
     ) -> None:
-        super().__init__(node, profile, self._solve_in_thread, self._load_solver)
+        super().__init__(
+            node, profile, self._solve_in_thread, self._load_solver, self._think_in_thread
+        )
         self.tasks = tasks
         self.fleet = fleet
         self.hook = hook or HookConfig()
@@ -184,6 +187,17 @@ class RobotAgent(Bidder):
 
     def _load_solver(self) -> None:
         self.tasks.spawn(asyncio.to_thread(load_solver))
+
+    def _think_in_thread(self, think: Think, done: Callable[[Thought], None]) -> None:
+        self.tasks.spawn(self._think(think, done))
+
+    async def _think(self, think: Think, done: Callable[[Thought], None]) -> None:
+        try:
+            thought = await asyncio.to_thread(plan, think)
+        except Exception:  # the solver failed: agree, never leave the allocator waiting
+            self.log.exception("planning failed at %d; agreeing instead", think.basis)
+            thought = Thought(think.basis, ({"kind": "agree", "basis": think.basis},))
+        done(thought)
 
     def _solve_in_thread(self, problem: Problem, done: Callable[[dict[str, str]], None]) -> None:
         self.tasks.spawn(self._solve(problem, done))

@@ -1,13 +1,14 @@
 """The robot's embedded allocator, wired to its node: what bids, with no IO of its own.
 
 After every committed block on a chain the robot is a member of, the chain's allocator
-(``market.Allocator`` or ``propose.Proposer``, as the chain's genesis says) gets
-``Committed(state, in_flight)`` and answers with effects: transactions to submit, or a
-problem to solve. How a problem is solved is given (``Solver``): robotd runs the MILP in
-a worker thread, the simulator answers after a virtual delay. The answer comes back as
-``Solved``. ``update`` feeds ``ProfileChanged`` (``PATCH /robot``): a market robot whose
-capacity shrank withdraws its worst tasks, a proposing robot publishes its new capacity
-and the allocation is re-solved.
+(``market.Allocator``, ``propose.Proposer`` or ``bundles.Trader``, as the chain's genesis
+says) gets ``Committed(state, in_flight)`` and answers with effects: transactions to
+submit, a problem to solve, or a plan to think out. How a problem is solved is given
+(``Solver``): robotd runs the MILP in a worker thread, the simulator answers after a
+virtual delay. The answer comes back as ``Solved``; a plan (``bundles.Think``) likewise
+(``Thinker``), as ``Thought``. ``update`` feeds ``ProfileChanged`` (``PATCH /robot``): a
+market robot whose capacity shrank withdraws its worst tasks, a proposing robot publishes
+its new capacity and the allocation is re-solved, a bundle bidder re-values its bundles.
 
 The same ``Bidder`` runs in robotd (``robotd.agent.RobotAgent`` adds the robot's hooks)
 and in the simulator (``flotilla.chaos``).
@@ -21,9 +22,11 @@ from dataclasses import replace
 from typing import Any
 
 from alloc.allocation import get_provisional
+from alloc.bundles import Think, Thought, plan
 from alloc.market import Allocator, Committed, ProfileChanged, SubmitTxs
 from alloc.problem import Problem
-from alloc.propose import Prepare, Proposer, Solve, Solved, Tick
+from alloc.propose import Prepare, Solve, Solved, Tick
+from alloc.simulation import Agent, make_agent
 from alloc.utility import RobotProfile, get_playable_roles
 from chain.exceptions import ChainError
 from chain.model import CommittedBlock
@@ -34,6 +37,11 @@ _log = logging.getLogger("flotilla.robot")
 TICK_MS = 1000
 
 Solver = Callable[[Problem, Callable[[dict[str, str]], None]], None]
+Thinker = Callable[[Think, Callable[[Thought], None]], None]
+
+
+def think_inline(think: Think, done: Callable[[Thought], None]) -> None:
+    done(plan(think))
 
 
 class Bidder:
@@ -43,21 +51,22 @@ class Bidder:
         profile: RobotProfile,
         solver: Solver,
         prepare: Callable[[], None] | None = None,
+        thinker: Thinker = think_inline,
     ) -> None:
         self.node = node
         self.profile = profile
         self.solver = solver
         self.prepare = prepare  # load the solver ahead of its first problem
+        self.thinker = thinker
         self._ticking = False
-        self.allocators: dict[str, Allocator | Proposer] = {}
+        self.allocators: dict[str, Agent] = {}
         self.log = PeerLog(_log, {"peer": node.name})
         node.observers.append(self.on_block)
 
-    def _allocator(self, rep: Replica) -> Allocator | Proposer:
+    def _allocator(self, rep: Replica) -> Agent:
         alloc = self.allocators.get(rep.local_id)
         if alloc is None:
-            kind = Proposer if rep.state.strategy == "propose" else Allocator
-            alloc = self.allocators[rep.local_id] = kind(self.profile)
+            alloc = self.allocators[rep.local_id] = make_agent(rep.state.strategy, self.profile)
         return alloc
 
     def on_block(self, rep: Replica, cblock: CommittedBlock, live: bool) -> None:
@@ -76,7 +85,7 @@ class Bidder:
 
     def kick(self) -> None:
         """Plan on every chain as it is now (at start-up, after a reload), and tell the
-        proposing allocators every second that time goes by."""
+        proposing and bundle allocators every second that time goes by."""
         for rep in list(self.node.replicas.values()):
             self.on_commit(rep)
         if not self._ticking:
@@ -87,7 +96,7 @@ class Bidder:
         try:
             for local_id, alloc in list(self.allocators.items()):
                 rep = self.node.replicas.get(local_id)
-                if rep is not None and isinstance(alloc, Proposer):
+                if rep is not None and not isinstance(alloc, Allocator):
                     self._execute(rep, alloc.on_event(Tick()))
         finally:
             self.node.later(TICK_MS, self._tick)
@@ -123,15 +132,24 @@ class Bidder:
                     self._solved(local_id, key, assignments)
 
                 self.solver(effect.problem, solved)
+            elif isinstance(effect, Think):
+
+                def thought(answer: Thought, local_id: str = rep.local_id) -> None:
+                    self._answer(local_id, answer)
+
+                self.thinker(effect, thought)
             elif isinstance(effect, Prepare) and self.prepare is not None:
                 self.prepare()
 
     def _solved(self, local_id: str, key: str, assignments: dict[str, str]) -> None:
+        self._answer(local_id, Solved(key, assignments))
+
+    def _answer(self, local_id: str, answer: Solved | Thought) -> None:
         rep = self.node.replicas.get(local_id)
         alloc = self.allocators.get(local_id)
         if rep is None or alloc is None:
             return
-        self._execute(rep, alloc.on_event(Solved(key, assignments)))
+        self._execute(rep, alloc.on_event(answer))
 
     def held(self) -> dict[str, list[str]]:
         out: dict[str, list[str]] = {}

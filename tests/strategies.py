@@ -8,6 +8,7 @@ from typing import Any
 from hypothesis import strategies as st
 
 from alloc.problem import Problem
+from alloc.utility import RobotProfile
 from chain.exceptions import InvalidTransaction
 from chain.model import Declaration, TaskNode
 from chain.payloads import parse_task
@@ -80,3 +81,50 @@ def swap_problem(fixed: Fixed | None = None) -> Problem:
         "R2": Declaration(1, {"a": 8_000, "b": 1_000}),
     }
     return Problem(tasks, declarations, fixed if fixed is not None else Fixed())
+
+
+@st.composite
+def instances(draw: st.DrawFn) -> tuple[dict, list[RobotProfile]]:
+    """A mission of 1 to 4 random task trees in one region, and 1 to 4 robots with random
+    capabilities, capacities (0 to 3) and utilities (-2 to 6)."""
+    tasks = [draw(task_trees(f"t{i}")) for i in range(draw(st.integers(1, 4)))]
+
+    def plain(node: dict) -> dict:
+        if node["type"] == "AT":
+            return {
+                "id": node["id"],
+                "name": "job",
+                "region": "regionA",
+                "role": node["role"],
+                "reward": 0,
+            }
+        return {
+            "id": node["id"],
+            "name": "job",
+            "type": node["type"],
+            "subtasks": [plain(c) for c in node["subtasks"]],
+        }
+
+    mission = {"regions": {"regionA": [0, 0]}, "roles": ROLES, "tasks": [plain(t) for t in tasks]}
+    leaves = []
+
+    def collect(node: dict) -> None:
+        if node["type"] == "AT":
+            leaves.append(node["id"])
+        for c in node.get("subtasks", []):
+            collect(c)
+
+    for t in tasks:
+        collect(t)
+    robots = []
+    for r in range(draw(st.integers(1, 4))):
+        caps = draw(
+            st.sampled_from(
+                [ROLES["mapper"], ROLES["collector"], ROLES["mapper"] + ROLES["collector"]]
+            )
+        )
+        utilities = {leaf: draw(st.integers(-2, 6)) for leaf in leaves}
+        robots.append(
+            RobotProfile(f"R{r}", frozenset(caps), draw(st.integers(0, 3)), utilities=utilities)
+        )
+    return mission, robots

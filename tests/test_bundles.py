@@ -1,23 +1,32 @@
 """Price-guided bundle bids (``alloc.bundles``): every allocation is valid by the chain's
 rules and never above the optimum; robots' bids are honest, feasible for them and carry
 nothing but a bundle and its value; where a greedy or CBBA stops short, it reaches the
-optimum; on generated missions with scarce robots it comes close to the MILP."""
+optimum; on generated missions with scarce robots it comes close to the MILP. On a chain
+(strategy ``bundles``, the real rules and allocators over the in-memory log): nothing but
+bundles, offers and agreements is sent, whatever order blocks take it ends final on a
+valid allocation, and every peer derives the same."""
 
 from __future__ import annotations
 
 import dataclasses
+import random
 
 from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from alloc.bundles import Bid, auction
+from alloc.allocation import compute_allocation
+from alloc.bundles import Bid, Think, Thought, Trader, auction
+from alloc.market import Committed, SubmitTxs
 from alloc.optimum import solve_optimum
 from alloc.problem import Problem
-from alloc.simulation import setup_chain
+from alloc.simulation import Simulation, setup_chain, simulate
 from bench.generators import GENERATORS
-from chain.model import Declaration, TaskNode
-from chain.structure import Fixed
+from chain.model import ChainState, Declaration, TaskNode
+from chain.rules import apply_block, genesis_state
+from chain.structure import Fixed, validate_assignment
 from flotilla.instances import parse_instance
-from tests.strategies import brute_force, enumerable, problems, swap_problem
+from tests.scenario import CASE_STUDY_MISSION, CASE_STUDY_PROFILES, ORG, UAV1, UAV2, case_study
+from tests.strategies import brute_force, enumerable, instances, problems, swap_problem
 
 
 def test_it_finds_the_swap_that_a_greedy_misses() -> None:
@@ -93,3 +102,126 @@ def test_on_generated_missions_with_few_robots_it_comes_close_to_the_optimum() -
             problem = Problem.from_profiles(state, {r.name: r for r in robots})
             best = solve_optimum(problem).value_milli
             assert auction(problem).value_milli >= 0.95 * best
+
+
+# --- on a chain: the strategy ``bundles`` -----------------------------------------------
+
+SECRET_FIELDS = {"utilities", "max_tasks", "capacity", "utility", "cost_per_unit", "position"}
+
+
+def _keys(value: object) -> set[str]:
+    """Every key of every object nested in ``value``."""
+    if isinstance(value, dict):
+        return set(value) | {k for v in value.values() for k in _keys(v)}
+    if isinstance(value, list):
+        return {k for v in value for k in _keys(v)}
+    return set()
+
+
+def _replayed(sim: Simulation) -> ChainState:
+    """The chain replayed from its genesis, as another peer verifies it."""
+    state = genesis_state(sim.log.genesis)
+    for block in sim.log.blocks:
+        state = apply_block(state, block)
+    return state
+
+
+def test_on_a_chain_robots_reveal_bundles_never_utilities_or_capacity() -> None:
+    """Every transaction of a whole run, read back from the chain: the robots send only
+    bundles, offers and agreements; no payload carries a utility table, a capacity or a
+    position, and a bundle only names units its robot can play, within its capacity."""
+    mission, robots = parse_instance(GENERATORS["reference"](24, 5, 0))
+    sim = Simulation(mission, robots, "bundles")
+    sim.run(max_rounds=200)
+    result = sim.result()
+    assert result.status == "final"
+    profiles = {r.name: r for r in robots}
+    state = result.state
+    problem = Problem.from_profiles(state, profiles)
+    assert result.value_milli >= 0.97 * solve_optimum(problem).value_milli
+    kinds: dict[str, int] = {}
+    for block in sim.log.blocks:
+        for tx in block.block.txs:
+            if tx.sender not in profiles:
+                continue
+            kind = tx.payload["kind"]
+            kinds[kind] = kinds.get(kind, 0) + 1
+            assert kind in {"bundle", "offer", "agree"}, kind
+            assert not _keys(tx.payload) & SECRET_FIELDS, tx.payload
+            if kind == "bundle":
+                for b in tx.payload["bundles"]:
+                    units = [state.units[u] for u in b["units"]]
+                    size = sum(problem.open_size(u) for u in units)
+                    assert b["value_milli"] == 0 or size <= profiles[tx.sender].max_tasks
+                    for unit in units:
+                        assert problem.unit_value(tx.sender, unit) is not None
+    assert kinds["bundle"] and kinds["offer"] and kinds["agree"]
+    assert not state.declarations
+    assert _replayed(sim).state_root == state.state_root
+
+
+@settings(max_examples=30, deadline=None)
+@given(instances(), st.randoms(use_true_random=False))
+def test_on_a_chain_blocks_in_any_order_end_final_on_a_valid_allocation(
+    instance: tuple, rng: random.Random
+) -> None:
+    """Robots' transactions shuffled and split over blocks: the auction still ends final,
+    on an allocation valid by the rules and within the robots' capacities, never above
+    the optimum, and every peer replaying the chain derives the same winners."""
+    mission, robots = instance
+
+    def reorder(batches: list) -> list:
+        rng.shuffle(batches)
+        cut = rng.randint(1, len(batches))
+        return [[t for b in batches[:cut] for t in b], [t for b in batches[cut:] for t in b]]
+
+    sim = Simulation(mission, robots, "bundles", reorder=reorder)
+    sim.run(max_rounds=500)
+    result = sim.result()
+    assert result.status == "final"
+    state = result.state
+    validate_assignment(state.tasks, result.assignments)
+    profiles = {r.name: r for r in robots}
+    problem = Problem.from_profiles(state, profiles)
+    assert result.value_milli == problem.value(result.assignments)  # capacities too
+    if enumerable(problem):
+        assert result.value_milli <= brute_force(problem)
+    replay = _replayed(sim)
+    assert replay.state_root == state.state_root
+    assert compute_allocation(replay) == compute_allocation(state)
+
+
+def test_on_a_chain_it_reaches_the_optimum_of_the_case_study() -> None:
+    result = simulate(CASE_STUDY_MISSION, list(CASE_STUDY_PROFILES.values()), "bundles")
+    assert result.status == "final"
+    assert result.assignments == {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}
+    assert result.value_milli == 13_000
+
+
+def test_a_plan_that_comes_after_the_chain_moved_sends_only_its_bundles() -> None:
+    """Planning takes time (LPs and MILPs, off the event loop): a plan made on an older
+    state still bids its bundles (bids worth making), but neither offers nor agrees on
+    what it did not see, and the robot plans again."""
+    sc = case_study(strategy="bundles")
+    trader = Trader(CASE_STUDY_PROFILES["UAV1"])
+    (think,) = trader.on_event(Committed(sc.state))
+    assert isinstance(think, Think)
+    assert trader.on_event(Committed(sc.state)) == []  # one plan at a time
+    sc.commit([sc.tx(ORG, {"kind": "note", "data": 1})])
+    sc.commit([sc.tx(UAV2, {"kind": "bundle", "robot": "UAV2",
+                            "bundles": [{"units": ["t3"], "value_milli": 3000}]})])  # fmt: skip
+    assert trader.on_event(Committed(sc.state)) == []
+    stale = Thought(
+        think.basis,
+        (
+            {"kind": "bundle", "robot": "UAV1", "bundles": [{"units": ["t2"], "value_milli": 1}]},
+            {"kind": "offer", "bids": {"UAV1": ["t2"]}},
+            {"kind": "agree", "basis": think.basis},
+        ),
+    )
+    (submit,) = trader.on_event(stale)
+    assert isinstance(submit, SubmitTxs)
+    assert [p["kind"] for p in submit.payloads] == ["bundle"]
+    sc.commit([sc.tx(UAV1, submit.payloads[0])])
+    (again,) = trader.on_event(Committed(sc.state))
+    assert isinstance(again, Think) and again.basis == sc.state.last_change

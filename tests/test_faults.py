@@ -99,7 +99,7 @@ def report(capsys: pytest.CaptureFixture[str], line: str) -> None:
         print(f"\n  [measured] {line}")
 
 
-@pytest.mark.parametrize("strategy", ["propose", "market"])
+@pytest.mark.parametrize("strategy", ["propose", "market", "bundles"])
 def test_the_robot_holding_a_task_is_killed_and_another_takes_it(
     fleet: Cluster, strategy: str, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -77,7 +77,7 @@ def test_the_example_optimum_is_the_brute_force_one(capsys: pytest.CaptureFixtur
     assert round(json.loads(capsys.readouterr().out)["value"] * 1000) == best
 
 
-@pytest.mark.parametrize("strategy", ["propose", "market"])
+@pytest.mark.parametrize("strategy", ["propose", "market", "bundles"])
 def test_simulate_cli_prints_the_contract_shape(
     strategy: str, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -27,7 +27,7 @@ from tests.scenario import (
     UAV2,
     case_study,
 )
-from tests.strategies import ROLES, brute_force, enumerable, task_trees
+from tests.strategies import ROLES, brute_force, enumerable, instances
 
 DECLARED = {
     "USV1": {"t1": 5000},
@@ -134,7 +134,7 @@ def test_proposer_declares_solves_proposes_in_turn_then_agrees() -> None:
     assert agree.payloads[0] == {"kind": "agree", "basis": sc.state.last_change}
 
 
-@pytest.mark.parametrize("strategy", ["propose", "market"])
+@pytest.mark.parametrize("strategy", ["propose", "market", "bundles"])
 def test_a_capacity_change_makes_the_allocation_adapt(strategy: str) -> None:
     mission = {
         "regions": {"a": [0, 0]},
@@ -157,7 +157,7 @@ def test_a_capacity_change_makes_the_allocation_adapt(strategy: str) -> None:
     assert result.assignments == {"t0": "A", "t1": "B", "t2": "B"}
 
 
-@pytest.mark.parametrize("strategy", ["propose", "market"])
+@pytest.mark.parametrize("strategy", ["propose", "market", "bundles"])
 def test_a_capacity_change_mid_auction(strategy: str) -> None:
     """A's capacity drops from 3 to 1 after the first round, before anything is final: A
     keeps its best task (t0, worth 9 to it), B takes the others (worth 1 each to B): 11,
@@ -180,51 +180,6 @@ def test_a_capacity_change_mid_auction(strategy: str) -> None:
     assert result.status == "final"
     assert result.assignments == {"t0": "A", "t1": "B", "t2": "B"}
     assert result.value_milli == 11_000
-
-
-@st.composite
-def instances(draw: st.DrawFn) -> tuple[dict, list[RobotProfile]]:
-    tasks = [draw(task_trees(f"t{i}")) for i in range(draw(st.integers(1, 4)))]
-
-    def plain(node: dict) -> dict:
-        if node["type"] == "AT":
-            return {
-                "id": node["id"],
-                "name": "job",
-                "region": "regionA",
-                "role": node["role"],
-                "reward": 0,
-            }
-        return {
-            "id": node["id"],
-            "name": "job",
-            "type": node["type"],
-            "subtasks": [plain(c) for c in node["subtasks"]],
-        }
-
-    mission = {"regions": {"regionA": [0, 0]}, "roles": ROLES, "tasks": [plain(t) for t in tasks]}
-    leaves = []
-
-    def collect(node: dict) -> None:
-        if node["type"] == "AT":
-            leaves.append(node["id"])
-        for c in node.get("subtasks", []):
-            collect(c)
-
-    for t in tasks:
-        collect(t)
-    robots = []
-    for r in range(draw(st.integers(1, 4))):
-        caps = draw(
-            st.sampled_from(
-                [ROLES["mapper"], ROLES["collector"], ROLES["mapper"] + ROLES["collector"]]
-            )
-        )
-        utilities = {leaf: draw(st.integers(-2, 6)) for leaf in leaves}
-        robots.append(
-            RobotProfile(f"R{r}", frozenset(caps), draw(st.integers(0, 3)), utilities=utilities)
-        )
-    return mission, robots
 
 
 @settings(max_examples=40, deadline=None)
@@ -279,7 +234,7 @@ def test_the_case_study_under_the_default_strategy() -> None:
     assert result.value_milli == 13000
 
 
-@pytest.mark.parametrize("strategy", ["propose", "market"])
+@pytest.mark.parametrize("strategy", ["propose", "market", "bundles"])
 def test_a_position_change_makes_the_allocation_adapt(strategy: str) -> None:
     mission = {
         "regions": {"north": [0, 100], "south": [0, 0]},

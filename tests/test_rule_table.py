@@ -118,9 +118,56 @@ def with_t2_failed() -> Scenario:
     return sc
 
 
+def bundles() -> Scenario:
+    """The case study on a bundles chain, with a CN task t5 of two leaves (two robots)."""
+    sc = case_study(strategy="bundles")
+    sc.commit([sc.tx(ORG, {"kind": "task", "task": tree("t5", "CN", at("t5.1"), at("t5.2"))})])
+    return sc
+
+
+def bundle(robot: Signer, *bundles: tuple[list[str], int]) -> dict[str, Any]:
+    return {"kind": "bundle", "robot": robot.name,
+            "bundles": [{"units": units, "value_milli": v} for units, v in bundles]}  # fmt: skip
+
+
+def offer(**bids: list[str]) -> dict[str, Any]:
+    return {"kind": "offer", "bids": bids}
+
+
+def with_bundles() -> Scenario:
+    """USV1 bids t1 and t5.1 together (9000) or t1 alone (5000); UAV1 bids t2 with t3
+    (8000), t5.2 alone (3000); UAV2 bids t2 (4000), t5.2 (2500)."""
+    sc = bundles()
+    sc.commit([sc.tx(USV1, bundle(USV1, (["t1", "t5.1"], 9000), (["t1"], 5000))),
+               sc.tx(UAV1, bundle(UAV1, (["t2", "t3"], 8000), (["t5.2"], 3000))),
+               sc.tx(UAV2, bundle(UAV2, (["t2"], 4000), (["t5.2"], 2500)))])  # fmt: skip
+    return sc
+
+
+def with_offer() -> Scenario:
+    """The offer USV1: t1 + t5.1, UAV1: t5.2 (12000) stands."""
+    sc = with_bundles()
+    sc.commit([sc.tx(UAV2, offer(USV1=["t1", "t5.1"], UAV1=["t5.2"]))])
+    return sc
+
+
+def bundles_settled() -> Scenario:
+    """The offer USV1: t1, UAV1: t2 + t3 (13000), final and assigned."""
+    sc = with_bundles()
+    sc.commit([sc.tx(UAV2, offer(USV1=["t1"], UAV1=["t2", "t3"]))])
+    sc.commit(
+        [sc.tx(r, {"kind": "agree", "basis": sc.state.last_change}) for r in (USV1, UAV1, UAV2)]
+    )
+    assert sc.state.assigned == {"t1": "USV1", "t2": "UAV1", "t3": "UAV1"}
+    return sc
+
+
 def with_ds() -> Scenario:
     """The market with a DS task t4 of two leaves (one bid buys both)."""
-    sc = case_study()
+    return _with_ds(case_study())
+
+
+def _with_ds(sc: Scenario) -> Scenario:
     sc.commit([sc.tx(ORG, {"kind": "task", "task": tree("t4", "DS", at("t4.1"), at("t4.2"))})])
     return sc
 
@@ -285,7 +332,7 @@ CASES = [
          one(USV1, {"kind": "liveness", "robot": "UAV1", "alive": False}),
          "only validators may post liveness"),
     Case("envelope: an unknown kind", market, one(USV1, {"kind": "mint", "amount": 1}),
-         "unknown payload kind 'mint'; known: ['agree', 'attest', 'bid', 'chainkey', 'declare', 'done', 'evidence', 'failed', 'liveness', 'note', 'propose', 'region', 'rekey', 'remove', 'role', 'share', 'task', 'validators', 'withdraw']"),
+         "unknown payload kind 'mint'; known: ['agree', 'attest', 'bid', 'bundle', 'chainkey', 'declare', 'done', 'evidence', 'failed', 'liveness', 'note', 'offer', 'propose', 'region', 'rekey', 'remove', 'role', 'share', 'task', 'validators', 'withdraw']"),
     Case("envelope: a missing field", market, one(USV1, {"kind": "bid", "task": "t1", "robot": "USV1"}),
          "bid payload fields wrong (missing ['value_milli'], unexpected [])"),
     Case("envelope: an extra field", market, one(USV1, {**NOTE, "x": 1}), "note payload fields wrong (missing [], unexpected ['x'])"),
@@ -409,6 +456,74 @@ CASES = [
               one(USV1, {"kind": "propose", "assignments": {"t1": "USV1"}}),
               one(UAV1, {"kind": "propose", "assignments": {"t1": "USV1"}})),
          "proposal worth 5000 does not beat the standing allocation worth 5000"),
+    # bundle
+    Case("bundle: units one robot takes together", bundles, one(USV1, bundle(USV1, (["t1", "t5.1"], 9000))),
+         check=lambda s: s.bundles == {"USV1": {("t1", "t5.1"): 9000}}),
+    Case("bundle: bid again, at a new value", with_bundles, one(USV1, bundle(USV1, (["t1"], 6000))),
+         check=lambda s: s.bundles["USV1"] == {("t1", "t5.1"): 9000, ("t1",): 6000}),
+    Case("bundle: a value of 0 withdraws it", with_bundles, one(UAV2, bundle(UAV2, (["t2"], 0))),
+         check=lambda s: s.bundles["UAV2"] == {("t5.2",): 2500}),
+    Case("bundle: withdrawn, the standing offer shrinks by its robot", with_offer,
+         one(UAV1, bundle(UAV1, (["t5.2"], 0))), check=lambda s: s.best is None),
+    Case("bundle: re-valued, the standing offer is too", with_offer,
+         one(UAV1, bundle(UAV1, (["t5.2"], 2000))), check=lambda s: s.best is not None and s.best.value_milli == 11000),
+    Case("bundle: withdraw what was never bid", with_bundles, one(UAV2, bundle(UAV2, (["t3"], 0))),
+         "UAV2 has no bundle ['t3'] to withdraw"),
+    Case("bundle: no such task", bundles, one(USV1, bundle(USV1, (["t9"], 1000))),
+         "t9 is not a task one robot can take whole"),
+    Case("bundle: a leaf inside a DS", lambda: _with_ds(bundles()), one(UAV1, bundle(UAV1, (["t4.1"], 1000))),
+         "t4.1 is not a task one robot can take whole (bid for the DS task that contains it)"),
+    Case("bundle: two children of a CN", bundles, one(USV1, bundle(USV1, (["t5.1", "t5.2"], 9000))),
+         "t5.1 and t5.2 lie under different children of CN task t5: one robot plays only one of them"),
+    Case("bundle: units out of order", bundles, one(USV1, bundle(USV1, (["t2", "t1"], 9000))),
+         "bundle units must be sorted, each id once"),
+    Case("bundle: one bundle twice", bundles, one(USV1, bundle(USV1, (["t1"], 1), (["t1"], 2))),
+         "bundle ['t1'] appears twice"),
+    Case("bundle: a negative value", bundles, one(USV1, bundle(USV1, (["t1"], -1))),
+         "bundle value_milli must be a non-negative integer"),
+    Case("bundle: as another robot", bundles, one(USV1, bundle(UAV1, (["t1"], 1000))),
+         "USV1 may bundle only as itself"),
+    Case("bundle: work assigned to another", bundles_settled, one(UAV2, bundle(UAV2, (["t2"], 9000))),
+         "t2 is assigned to UAV1"),
+    Case("bundle: a role it is not attested for", lambda: _attested(bundles(), "UAV1", ["camera"]),
+         one(UAV1, bundle(UAV1, (["t2"], 1000))), "UAV1 is not attested for t2: role mapper needs fly"),
+    Case("bundle: on a market chain", market, one(USV1, bundle(USV1, (["t1"], 1000))),
+         "bundle belongs to the bundles strategy; this chain uses market"),
+    # offer
+    Case("offer: whole roots, one bundle a robot", with_bundles, one(UAV2, offer(USV1=["t1", "t5.1"], UAV1=["t5.2"])),
+         check=lambda s: s.best is not None and s.best.value_milli == 12000 and s.best.bids == {"UAV1": ("t5.2",), "USV1": ("t1", "t5.1")}
+         and s.best.assignments == {"t1": "USV1", "t5.1": "USV1", "t5.2": "UAV1"}),
+    Case("offer: from the organisation", with_bundles, one(ORG, offer(USV1=["t1"])),
+         check=lambda s: s.best is not None and s.best.proposer == "org"),
+    Case("offer: a bundle not bid", with_bundles, one(UAV2, offer(UAV1=["t2"])), "UAV1 has no bundle ['t2']"),
+    Case("offer: two bundles share a unit", with_bundles, one(UAV2, offer(UAV1=["t2", "t3"], UAV2=["t2"])),
+         "t2 is in the bundles of both UAV1 and UAV2"),
+    Case("offer: part of a root", with_bundles, one(UAV2, offer(UAV1=["t5.2"])),
+         "task t5 is allocated in part (all or nothing): t5.1 has no robot"),
+    Case("offer: the standing one again", with_offer, one(UAV2, offer(USV1=["t1", "t5.1"], UAV1=["t5.2"])),
+         "offer worth 12000 does not beat the standing offer worth 12000 by 100"),
+    Case("offer: better, by less than epsilon", with_offer,
+         some(one(UAV1, bundle(UAV1, (["t2", "t3"], 7099))), one(UAV2, offer(USV1=["t1"], UAV1=["t2", "t3"]))),
+         "offer worth 12099 does not beat the standing offer worth 12000 by 100"),
+    Case("offer: better by epsilon", with_offer,
+         some(one(UAV1, bundle(UAV1, (["t2", "t3"], 7100))), one(UAV2, offer(USV1=["t1"], UAV1=["t2", "t3"]))),
+         check=lambda s: s.best is not None and s.best.value_milli == 12100),
+    Case("offer: the assigned work stays, whatever the offer", bundles_settled,
+         some(one(USV1, bundle(USV1, (["t1", "t5.1"], 9500))), one(UAV2, bundle(UAV2, (["t5.2"], 3700))),
+              one(UAV2, offer(USV1=["t1", "t5.1"], UAV2=["t5.2"]))),
+         check=lambda s: s.best is not None and s.best.assignments == {"t1": "USV1", "t2": "UAV1", "t3": "UAV1", "t5.1": "USV1", "t5.2": "UAV2"}),
+    Case("offer: an empty bundle", with_bundles, one(UAV2, offer(USV1=[])),
+         "offer units of USV1 must be a list of 1 to 1000 task ids"),
+    Case("offer: on a propose chain", propose, one(UAV2, offer(USV1=["t1"])),
+         "offer belongs to the bundles strategy; this chain uses propose"),
+    Case("agree: on a bundles chain, the offer becomes assigned, others' bundles on it void", with_offer,
+         lambda sc: [sc.tx(r, {"kind": "agree", "basis": sc.state.last_change}) for r in (USV1, UAV1, UAV2)],
+         check=lambda s: s.assigned == {"t1": "USV1", "t5.1": "USV1", "t5.2": "UAV1"} and s.bundles["UAV2"] == {("t2",): 4000} and len(s.bundles["UAV1"]) == 2),
+    Case("failed: on a bundles chain, the robot's bundles of it and the offer go", with_offer,
+         one(USV1, leaf("failed", USV1, "t1")),
+         check=lambda s: s.best is None and "USV1" not in s.bundles and s.failed == {"t1": {"USV1"}}),
+    Case("remove: on a bundles chain, its bundles and its part of the offer go", with_offer,
+         one(ORG, {"kind": "remove", "member": "UAV1"}), check=lambda s: "UAV1" not in s.bundles and s.best is None),
     # note
     Case("note: the largest", market, one(USV1, {"kind": "note", "data": "x" * (MAX_NOTE_BYTES - 2)}),
          check=lambda s: s.seqs["USV1"] == 1),
@@ -1017,7 +1132,7 @@ def test_a_genesis_header_certificate_and_kind() -> None:
 def test_a_genesis_names_a_known_strategy_and_carries_nothing_else() -> None:
     with pytest.raises(InvalidTransaction) as refused:
         make_genesis(ORG, "g", created_ms=1, nonce="00", strategy="lottery")
-    assert str(refused.value) == "strategy must be one of ['propose', 'market']"
+    assert str(refused.value) == "strategy must be one of ['propose', 'market', 'bundles']"
     genesis = make_genesis(ORG, "g", created_ms=1, nonce="00")
     assert genesis.block.txs == () and genesis.block.genesis is not None
     assert genesis.block.genesis.members == () and genesis.block.genesis.validators == ("org",)

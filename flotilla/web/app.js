@@ -205,6 +205,8 @@ function renderFeed() {
     if (kind === "agree") text = `agree (basis ${tx.payload.basis})`;
     else if (kind === "declare") text = `declare(capacity ${tx.payload.max_tasks}, ${Object.keys(tx.payload.utilities).length} utilities)`;
     else if (kind === "propose") text = `propose(${Object.entries(tx.payload.assignments).map(([l, r]) => `${l}→${r}`).join(", ")})`;
+    else if (kind === "bundle") text = `bundle(${tx.payload.bundles.map((b) => `${b.units.join("+")}: ${b.value_milli / 1000}`).join("; ")})`;
+    else if (kind === "offer") text = `offer(${Object.entries(tx.payload.bids).map(([r, u]) => `${r}: ${u.join("+")}`).join(", ")})`;
     else if (kind === "share") text = `share(${tx.payload.members.map((m) => m.name).join(", ")})`;
     else if (kind === "task" && !text) text = `task(${tx.payload.task.id}, ${tx.payload.task.type} of ${tx.payload.task.subtasks.length})`;
     else if (!text) text = kind;
