@@ -1,15 +1,18 @@
 """Price-guided bundle bids: robots reveal bundles and what each is worth to them, never
 their utility tables or capacities, and still come within a fraction of a percent of the
-optimum (issue 11; not yet a chain strategy: ``make bench-quality`` runs it in rounds).
+optimum (issue 11): the strategy ``bundles``. ``Trader`` is a robot's allocator on such a
+chain; ``auction`` plays the same in synchronous rounds, without a chain.
 
 A *bid* is a bundle of units (``chain.structure.get_units``) that one robot can take
 together, within its capacity and never under two children of one CN task, with the
-robot's value for the whole bundle (the sum of its utilities for its leaves). Each robot
-has at most one of its bids accepted (they are alternatives, XOR).
+robot's value for the whole bundle (the sum of its utilities for its leaves; a unit worth
+nothing or less to it may be in one, when its root is worth more whole). Each robot has
+at most one of its bids accepted (they are alternatives, XOR).
 
 Prices: from the bids alone anyone can solve the *master*, the linear relaxation of "at
 most one bid a robot, every unit of a chosen root covered once, nothing of an unchosen
-root" (all or nothing). Its dual values are a price for each unit (π, negative when a
+root" (all or nothing), by the interior point method (central duals: fewer rounds than a
+simplex vertex's). Its dual values are a price for each unit (π, negative when a
 unit needs help to complete its root) and a standing surplus for each robot (σ). A robot
 bids a new bundle when its value less the bundle's price and its surplus exceeds ε, the
 best such bundle it can find (its private knapsack) and a few near it. This is
@@ -23,6 +26,14 @@ Each robot, knowing its own utilities and everybody's bids, finds its best offer
 private MILP: any bundle of its own plus at most one bid of each other robot), bids the
 bundle that offer gives it and makes the offer; the best offer stands, and a new one must
 beat it by ε. Rounds of offers end when no robot can do better: at most value/ε of them.
+An offer's MILP leaves out the bids that LP duality shows cannot be in a better offer.
+
+On a chain (``Trader``): a robot plans on each new state (``Think``, answered by
+``Thought``: the shell runs ``plan`` off the event loop). While the market moves, only the
+first ``SOLVERS`` robots of ``propose.get_rank`` look for offers; once an offer stands on
+the market as it is (``ChainState.market_height``: the last change to the bundles), or
+those robots have agreed, every robot looks for a better one, and agrees when it finds
+none. The chain's rules check every bundle and offer (``chain.rules``).
 
 What is revealed: the bundles a robot bids and their values. Units never in a bid of a
 robot stay private to it, and its capacity only shows as a lower bound (its largest
@@ -41,7 +52,7 @@ from typing import Any
 from alloc.market import Committed, ProfileChanged, SubmitTxs
 from alloc.optimum import _lp_duals, _milp, _Rows
 from alloc.problem import Problem, declaration_of, fixed_of
-from alloc.propose import Tick
+from alloc.propose import SOLVERS, Tick, get_rank
 from alloc.utility import RobotProfile
 from chain.model import BUNDLE_EPSILON_MILLI, ChainState, Declaration, Unit
 from chain.payloads import MAX_BUNDLES_PER_TX
@@ -53,6 +64,8 @@ VARIANTS = 6  # bundles a robot bids a round: its best, and its best without eac
 PRICE_ROUNDS = 40
 OFFER_ROUNDS = 4
 TIME_LIMIT_S = 10.0
+OFFER_GAP = 0.01  # an offer on a moving market takes the bids within 1 % of the bound
+PRUNE_TOLERANCE = 1.0  # thousandths: HiGHS's duals are exact to far less
 
 
 @dataclass(frozen=True, slots=True)
@@ -66,6 +79,17 @@ class Bid:
 class Prices:
     units: Mapping[str, float]
     robots: Mapping[str, float]
+    bound: float = math.inf  # what the master is worth: no offer of these bids is worth more
+
+    def margin(self, bid: Bid) -> float:
+        """What ``bid`` is worth beyond its units' prices and its robot's surplus (its
+        reduced cost: at most 0 for every bid, once the master is solved)."""
+        units = self.units
+        return (
+            bid.value_milli
+            - sum(units.get(u, 0.0) for u in bid.units)
+            - self.robots.get(bid.robot, 0.0)
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -142,12 +166,14 @@ class Market:
         units = self.units
         rows, robots, n = self.cover_rows([], list(self.bids))
         cost = [float(b.value_milli) for b in self.bids] + [0.0] * (n - len(self.bids))
-        duals = _lp_duals(cost, [0.0] * n, [1.0] * n, rows, TIME_LIMIT_S)
-        if duals is None:
+        solved = _lp_duals(cost, [0.0] * n, [1.0] * n, rows, TIME_LIMIT_S, interior=True)
+        if solved is None:
             return Prices({}, {})
+        duals, bound = solved
         return Prices(
             {u.id: duals[i] for i, u in enumerate(units)},
             {r: duals[len(units) + i] for i, r in enumerate(robots)},
+            bound,
         )
 
     def assignments(self, offer: Offer | None) -> dict[str, str]:
@@ -174,13 +200,18 @@ class Bidder:
     ) -> list[tuple[Unit, int]]:
         public = market.public
         utilities = self.declaration.utilities
+        pinned = public.fixed.pinned
         out = []
         for unit in market.units:
             if unit.id in banned or not public.may_take(self.name, unit):
                 continue
             if all(leaf in utilities for leaf in unit.leaves):
+                # A unit worth nothing, or less, to the robot may still be worth taking:
+                # its root is worth more, whole (its price is negative then). But work
+                # assigned to it that is worth nothing to it now, it gives up (as a
+                # proposing robot's declaration does): no bundle of its holds it then.
                 value = sum(utilities[leaf] for leaf in unit.leaves)
-                if value > 0:
+                if value > 0 or not any(pinned.get(leaf) == self.name for leaf in unit.leaves):
                     out.append((unit, value))
         return out
 
@@ -233,10 +264,11 @@ class Bidder:
         units = tuple(sorted(options[i][0].id for i in chosen))
         return margin, Bid(self.name, units, sum(options[i][1] for i in chosen))
 
-    def revalued(self, market: Market) -> list[Bid]:
+    def revalued(self, market: Market) -> list[Bid | tuple[str, ...]]:
         """This robot's bundles on the market whose value to it is not what it bid (its
-        position or capacity changed): at their value now, 0 for one it can no longer
-        take (a unit it cannot play, more than its capacity, two children of a CN)."""
+        position or capacity changed): at their value now, or just the units of one it
+        can no longer take (a unit it cannot play, more than its capacity, two children
+        of a CN), to withdraw."""
         mine = [b for b in market.bids if b.robot == self.name]
         if not mine:
             return []
@@ -244,22 +276,20 @@ class Bidder:
         sizes = {u.id: market.public.open_size(u) for u in market.units}
         groups = {u.id: u.groups for u in market.units}
         done = market.public.done
-        out = []
+        out: list[Bid | tuple[str, ...]] = []
         for bid in mine:
             if any(leaf in done for u in bid.units for leaf in self._leaves(market, u)):
                 continue  # work done is worth what it was
-            value = 0
             under: dict[str, str] = {}
+            takes = sum(sizes.get(u, 0) for u in bid.units) <= self.declaration.max_tasks
             for unit_id in bid.units:
-                if unit_id not in options:
-                    value = 0
-                    break
-                if any(under.setdefault(cn, child) != child for cn, child in groups[unit_id]):
-                    value = 0
-                    break
-                value += options[unit_id]
-            if sum(sizes.get(u, 0) for u in bid.units) > self.declaration.max_tasks:
-                value = 0
+                cn_clash = any(under.setdefault(cn, c) != c for cn, c in groups.get(unit_id, ()))
+                if unit_id not in options or cn_clash:
+                    takes = False
+            if not takes:
+                out.append(bid.units)
+                continue
+            value = sum(options[u] for u in bid.units)
             if value != bid.value_milli:
                 out.append(Bid(self.name, bid.units, value))
         return out
@@ -291,11 +321,35 @@ class Bidder:
                 out.append(bid)
         return out
 
-    def offer(self, market: Market) -> Offer | None:
+    def offer(
+        self,
+        market: Market,
+        prices: Prices | None = None,
+        standing: int = 0,
+        gap: float | None = None,
+    ) -> Offer | None:
         """The best allocation of any bundle of this robot's and at most one bid of each
-        other robot's (its private MILP)."""
+        other robot's (its private MILP).
+
+        With the master's ``prices`` for this market, an offer is worth at most the
+        master's ``bound``, plus this robot's best margin (if positive), plus the margins
+        of the others' bids it takes (each at most 0: LP duality). So a bid whose margin
+        is below ``standing + ε - bound - own margin`` cannot be in an offer that beats
+        the standing one by ε, and is left out of the MILP: most bids are, once the
+        master is near its integer optimum. With a ``gap``, so are the bids whose margin
+        is below ``-gap`` times the bound (an offer on a market still moving: quicker,
+        and not always the best)."""
         options = self._options(market)
         others = [b for b in market.bids if b.robot != self.name]
+        if prices is not None and math.isfinite(prices.bound):
+            floor = -math.inf
+            if standing > 0:
+                best = self._best_bundle(market, prices, frozenset())
+                own_margin = max(best[0], 0.0) if best is not None else 0.0
+                floor = standing + EPSILON_MILLI - prices.bound - own_margin - PRUNE_TOLERANCE
+            if gap is not None:
+                floor = max(floor, -gap * prices.bound)
+            others = [b for b in others if prices.margin(b) >= floor]
         if not options and not others:
             return None
         n_own = len(options)
@@ -365,7 +419,9 @@ def auction(
     offers_made = 0
     while offers_made < offer_rounds:
         offers_made += 1
-        offers = [o for b in bidders if (o := b.offer(market)) is not None]
+        prices = market.prices()
+        standing = 0 if best is None else best.value_milli
+        offers = [o for b in bidders if (o := b.offer(market, prices, standing)) is not None]
         floor = -1 if best is None else best.value_milli + epsilon - 1
         better = [o for o in offers if o.value_milli > floor]
         if not better:
@@ -411,6 +467,8 @@ class Think:
     market: Market
     bidder: Bidder
     standing: int  # what the standing offer is worth
+    offering: bool = True  # whether to look for an offer once it has nothing to bid
+    exact: bool = True  # whether that offer may take any bid (else: OFFER_GAP)
 
 
 @dataclass(frozen=True, slots=True)
@@ -419,43 +477,50 @@ class Thought:
     payloads: tuple[dict[str, Any], ...]
 
 
-def _bundle_payloads(robot: str, bids: list[Bid]) -> list[dict[str, Any]]:
-    """``bids`` as ``bundle`` transactions of at most ``MAX_BUNDLES_PER_TX`` each."""
-    out = []
-    for i in range(0, len(bids), MAX_BUNDLES_PER_TX):
-        chunk = bids[i : i + MAX_BUNDLES_PER_TX]
-        out.append(
-            {
-                "kind": "bundle",
-                "robot": robot,
-                "bundles": [{"units": list(b.units), "value_milli": b.value_milli} for b in chunk],
-            }
-        )
-    return out
+def _bundle_payloads(
+    robot: str, bids: list[Bid] | list[Bid | tuple[str, ...]]
+) -> list[dict[str, Any]]:
+    """``bids`` (a bare tuple of units: withdrawn) as ``bundle`` transactions of at most
+    ``MAX_BUNDLES_PER_TX`` each."""
+    entries = [
+        {"units": list(b.units), "value_milli": b.value_milli}
+        if isinstance(b, Bid)
+        else {"units": list(b), "value_milli": None}
+        for b in bids
+    ]
+    return [
+        {"kind": "bundle", "robot": robot, "bundles": entries[i : i + MAX_BUNDLES_PER_TX]}
+        for i in range(0, len(entries), MAX_BUNDLES_PER_TX)
+    ]
 
 
 def plan(think: Think) -> Thought:
     """The robot's next move, in this order: correct the values of its bundles on the
-    chain that changed (its position or capacity did: 0 withdraws one it can no longer
+    chain that changed (its position or capacity did: it withdraws one it can no longer
     take); bid its bundles worth more than their price by more than ε; make its best
-    offer, if it beats the standing one by ε (with its own bundle of it, if new); else
-    agree."""
+    offer (if it is to look for one: else it waits), if it beats the standing one by ε
+    (with its own bundle of it, if new); else agree."""
     market, bidder = think.market, think.bidder
     changed = bidder.revalued(market)
     if changed:  # the new bids come on the market they make
         return Thought(think.basis, tuple(_bundle_payloads(bidder.name, changed)))
-    new = bidder.bids_at(market, market.prices())
+    prices = market.prices()
+    new = bidder.bids_at(market, prices)
     if new:
         return Thought(think.basis, tuple(_bundle_payloads(bidder.name, new)))
-    offer = bidder.offer(market)
+    if not think.offering:  # nothing to bid, and the offers are not for it yet: it waits
+        return Thought(think.basis, ())
+    offer = bidder.offer(market, prices, think.standing, None if think.exact else OFFER_GAP)
     if offer is not None and offer.value_milli >= think.standing + EPSILON_MILLI:
         known = set(market.bids)
-        own = [b for b in offer.bids if b.robot == bidder.name and b not in known]
-        bids = {b.robot: list(b.units) for b in offer.bids}
-        return Thought(
-            think.basis,
-            (*_bundle_payloads(bidder.name, own), {"kind": "offer", "bids": bids}),
-        )
+        payload: dict[str, Any] = {
+            "kind": "offer",
+            "bids": {b.robot: list(b.units) for b in offer.bids},
+        }
+        for b in offer.bids:
+            if b.robot == bidder.name and b not in known:
+                payload["bundle"] = {"units": list(b.units), "value_milli": b.value_milli}
+        return Thought(think.basis, (payload,))
     return Thought(think.basis, ({"kind": "agree", "basis": think.basis},))
 
 
@@ -473,6 +538,7 @@ class Trader:
     thinking: int | None = None  # the basis of the plan on its way
     planned: int | None = None  # the basis of the last plan acted on
     moved: bool = False  # its profile changed since its last plan: agreed or not, plan
+    waiting: bool = False  # its last plan had nothing to bid and was not to offer yet
 
     def on_event(self, event: Committed | ProfileChanged | Thought | Tick | Any) -> list[Any]:
         if isinstance(event, Committed):
@@ -500,6 +566,7 @@ class Trader:
         self.thinking = None
         state = self.state
         payloads = list(thought.payloads)
+        self.waiting = not payloads
         if state is None or thought.basis != state.last_change:
             payloads = [p for p in payloads if p["kind"] == "bundle"]
             self.planned = None
@@ -516,9 +583,20 @@ class Trader:
             return []
         if me not in state.members or not state.tasks or (me in state.agreed and not self.moved):
             return []
-        if self.planned == state.last_change:
+        # Offers cost (a MILP over every bid). While the market moves only the first
+        # SOLVERS robots of the rank look for one (on the bids near the bound, when the
+        # last block brought bundles). Once an offer stands on the market as it is, or
+        # those robots have all agreed, every robot looks for a better one with its own
+        # bundles, over every bid; until then one with nothing to bid waits.
+        best = state.best
+        solvers = get_rank(state)[:SOLVERS]
+        solver = me in solvers
+        current = best is not None and best.height > state.market_height
+        offering = solver or current or all(r in state.agreed for r in solvers)
+        if self.planned == state.last_change and not (self.waiting and offering):
             return []  # its move on this state is made (or on its way to a block)
         self.thinking, self.moved = state.last_change, False
         bidder = Bidder(me, declaration_of(self.profile, state))
-        standing = state.best.value_milli if state.best is not None else 0
-        return [Think(state.last_change, market_of(state), bidder, standing)]
+        standing = best.value_milli if best is not None else 0
+        exact = current or state.market_height < state.height
+        return [Think(state.last_change, market_of(state), bidder, standing, offering, exact)]

@@ -71,9 +71,10 @@ def _highs(
     n_int: int,
     rows: _Rows,
     time_limit: float,
+    options: dict[str, Any] | None = None,
 ) -> Any:
     """A HiGHS instance holding ``maximise cost · x`` (the first ``n_int`` variables
-    integer), solved."""
+    integer), solved (with these HiGHS ``options`` besides ours)."""
     import highspy
 
     lp = highspy.HighsLp()
@@ -95,10 +96,11 @@ def _highs(
     lp.a_matrix_.index_ = rows.cols
     lp.a_matrix_.value_ = rows.vals
     h = highspy.Highs()  # type: ignore[no-untyped-call]
-    options: dict[str, Any] = {
+    settings: dict[str, Any] = {
         "output_flag": False, "time_limit": time_limit, "mip_rel_gap": 0.0, "threads": 1,
+        **(options or {}),
     }  # fmt: skip
-    for key, value in options.items():
+    for key, value in settings.items():
         h.setOptionValue(key, value)
     h.passModel(lp)
     h.run()
@@ -125,16 +127,32 @@ def _milp(
 
 
 def _lp_duals(
-    cost: list[float], lower: list[float], upper: list[float], rows: _Rows, time_limit: float
-) -> list[float] | None:
+    cost: list[float],
+    lower: list[float],
+    upper: list[float],
+    rows: _Rows,
+    time_limit: float,
+    *,
+    interior: bool = False,
+) -> tuple[list[float], float] | None:
     """Maximise ``cost · x`` over the reals: the rows' dual values (how much the objective
-    gains per unit of each row's bound), None if HiGHS proves no optimum."""
+    gains per unit of each row's bound) and the optimum, None if HiGHS proves none.
+    ``interior``: by the interior point method without crossover, whose duals lie inside
+    the optimal face rather than at a vertex of it (prices that guide column generation
+    in fewer rounds); the simplex method if that does not end optimal."""
     import highspy
 
-    h = _highs(cost, lower, upper, 0, rows, time_limit)
-    if h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
+    optimal = highspy.HighsModelStatus.kOptimal
+    h = None
+    if interior:
+        h = _highs(
+            cost, lower, upper, 0, rows, time_limit, {"solver": "ipm", "run_crossover": "off"}
+        )
+    if h is None or h.getModelStatus() != optimal:
+        h = _highs(cost, lower, upper, 0, rows, time_limit)
+    if h.getModelStatus() != optimal:
         return None
-    return list(h.getSolution().row_dual)
+    return list(h.getSolution().row_dual), float(h.getInfo().objective_function_value)
 
 
 def solve_optimum(problem: Problem, *, time_limit: float = 30.0) -> Solution:

@@ -7,8 +7,8 @@ draws ``--instances`` instances per point (30 by default), solves the MILP optim
     market    the paper's market, in the simulator
     greedy    a sequential greedy (a baseline, computed centrally)
     cbba      the Consensus-Based Bundle Algorithm (a baseline, ``alloc.cbba``)
-    bundles   price-guided bundle bids (``alloc.bundles``), in synchronous rounds: robots
-              reveal bundles and their values only (issue 11; not yet on the chain)
+    bundles   price-guided bundle bids (``alloc.bundles``), in the simulator: robots reveal
+              bundles and their values only (issue 11)
 on the generators' missions and on the same missions made atomic (every leaf a task of its
 own: ``bench.generators.ATOMIC``), where CBBA and the greedy must agree.
 It prints the mean ± standard deviation of % of optimum and the minimum, rounds,
@@ -25,7 +25,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from alloc.bundles import auction
 from alloc.cbba import solve_cbba
 from alloc.greedy import solve_greedy
 from alloc.optimum import solve_optimum
@@ -72,7 +71,9 @@ def run_instance(data: dict, point: Point, bundles: bool = True) -> None:
         point.txs[name].append(txs)
         point.secs[name].append(secs)
 
-    for strategy in ("propose", "market"):
+    for strategy in ("propose", "market", "bundles"):
+        if strategy == "bundles" and not bundles:
+            continue  # minutes an instance at 60 tasks and 100 robots: left out of --scale
         start = time.perf_counter()
         result = simulate(mission, robots, strategy, solver=MemoSolver(time_limit=120))
         secs = time.perf_counter() - start
@@ -90,15 +91,6 @@ def run_instance(data: dict, point: Point, bundles: bool = True) -> None:
         start = time.perf_counter()
         found = solve(problem)
         record(name, found, true_value(state, profiles, found), 0, 0, time.perf_counter() - start)
-    if not bundles:  # minutes an instance at 60 tasks and 100 robots: left out of --scale
-        return
-    start = time.perf_counter()
-    outcome = auction(problem)
-    found = outcome.assignments
-    record(
-        "bundles", found, true_value(state, profiles, found), outcome.rounds, outcome.messages,
-        time.perf_counter() - start,
-    )  # fmt: skip
 
 
 def fmt(values: list[float]) -> str:

@@ -569,6 +569,7 @@ class ChainState:
     failed: Mapping[str, frozenset[str]] = field(default_factory=dict)
     key_epoch: int = 0
     rekey_due: bool = False
+    market_height: int = 0  # bundles chains: the height of the last change to the bundles
 
     @property
     def creator(self) -> str:
@@ -641,6 +642,7 @@ class ChainState:
             **({"key_epoch": self.key_epoch} if self.key_epoch else {}),
             # Only on bundles chains (the others' roots stay as they were).
             **({"bundles": _bundles_json(self.bundles)} if self.bundles else {}),
+            **({"market_height": self.market_height} if self.market_height else {}),
         }
 
     @property

@@ -15,9 +15,10 @@ refers to) are in ``chain.rules``. Amounts are integers in thousandths (``*_mill
     propose   any member    assignments: {leaf: robot}, a whole allocation             [propose]
     bundle    robot         bundles: [{units: [unit ids, sorted], value_milli}], robot  [bundles]
                             (= sender): bundles it can take whole, each with its value to
-                            it; a bundle bid again takes the new value, 0 withdraws it
+                            it; a bundle bid again takes the new value, null withdraws it
     offer     any member    bids: {robot: [unit ids]}, one bundle of each robot named: a  [bundles]
-                            whole allocation, worth the sum of the bundles' values
+                            whole allocation, worth the sum of the bundles' values;
+                            bundle?: {units, value_milli}, a robot's own bundle bid with it
     agree     robot         basis: the height of the last change the robot has seen
     done      robot         task (a leaf), robot (= sender)
     note      any member    data: any JSON (kept, not interpreted)
@@ -88,7 +89,11 @@ _FIELDS: dict[str, set[str]] = {
     "attest": {"member", "capabilities"},
     "chainkey": {"epoch", "keys"},
 }
-_OPTIONAL: dict[str, set[str]] = {"remove": {"chain_key"}, "rekey": {"chain_key"}}
+_OPTIONAL: dict[str, set[str]] = {
+    "remove": {"chain_key"},
+    "rekey": {"chain_key"},
+    "offer": {"bundle"},
+}
 MAX_CAPABILITIES = 64
 SEALED_KEY_HEX = 160  # a 32-byte chain key in a sealed box (48 bytes more), as hex
 _SEALED_KEY = re.compile(rf"^[0-9a-f]{{{SEALED_KEY_HEX}}}$")
@@ -204,18 +209,29 @@ def _bundle(p: dict[str, Any]) -> None:
         raise InvalidTransaction(f"bundles must be a list of 1 to {MAX_BUNDLES_PER_TX} bundles")
     seen = set()
     for b in bundles:
-        if not isinstance(b, dict) or set(b) != {"units", "value_milli"}:
-            raise InvalidTransaction("each bundle is {units: [unit ids], value_milli}")
-        _unit_list(b["units"], "bundle units")
-        if not _is_int(b["value_milli"]) or b["value_milli"] < 0:
-            raise InvalidTransaction("bundle value_milli must be a non-negative integer")
+        _one_bundle(b, withdraw=True)
         key = tuple(b["units"])
         if key in seen:
             raise InvalidTransaction(f"bundle {list(key)} appears twice")
         seen.add(key)
 
 
+def _one_bundle(b: object, *, withdraw: bool = False) -> None:
+    """A bundle and its value (an integer: a unit worth less than nothing to its robot
+    may complete a root worth more), or null to withdraw it (where ``withdraw``)."""
+    if not isinstance(b, dict) or set(b) != {"units", "value_milli"}:
+        raise InvalidTransaction("each bundle is {units: [unit ids], value_milli}")
+    _unit_list(b["units"], "bundle units")
+    value = b["value_milli"]
+    if not _is_int(value) and not (withdraw and value is None):
+        raise InvalidTransaction(
+            "bundle value_milli must be an integer" + (" or null (withdrawn)" if withdraw else "")
+        )
+
+
 def _offer(p: dict[str, Any]) -> None:
+    if "bundle" in p:
+        _one_bundle(p["bundle"])
     bids = p["bids"]
     if not isinstance(bids, dict) or not 0 < len(bids) <= MAX_LEAVES_PER_MESSAGE:
         raise InvalidTransaction("offer bids must be a non-empty object {robot: [unit ids]}")

@@ -282,6 +282,7 @@ class _Draft:
     failed: dict[str, frozenset[str]] = field(default_factory=dict)
     key_epoch: int = 0
     rekey_due: bool = False
+    market_height: int = 0
 
     @classmethod
     def of(cls, s: ChainState, height: int) -> _Draft:
@@ -312,6 +313,7 @@ class _Draft:
             dict(s.failed),
             s.key_epoch,
             s.rekey_due,
+            s.market_height,
         )
 
     def node_ids(self) -> set[str]:
@@ -371,6 +373,7 @@ class _Draft:
             failed=self.failed,
             key_epoch=self.key_epoch,
             rekey_due=self.rekey_due,
+            market_height=self.market_height,
         )
 
     def fixed(self) -> Fixed:
@@ -583,7 +586,7 @@ def _apply_failed(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     if unit is not None:
         d.bids.get(unit.id, {}).pop(sender, None)
         book = d.bundles.get(sender, {})
-        d.bundles[sender] = {units: v for units, v in book.items() if unit.id not in units}
+        _set_book(d, sender, {units: v for units, v in book.items() if unit.id not in units})
     _release(d, [leaf])
     if d.best is not None:
         d.best = _reduced(d, d.best, {leaf})
@@ -625,7 +628,7 @@ def _give_back(d: _Draft, robot: str) -> None:
     the others (done work stays its own)."""
     for book in d.bids.values():
         book.pop(robot, None)
-    d.bundles.pop(robot, None)
+    _set_book(d, robot, {})
     _release(d, [leaf for leaf, r in d.assigned.items() if r == robot and leaf not in d.done])
     if d.best is not None:
         held = {leaf for leaf, r in d.best.assignments.items() if r == robot}
@@ -764,6 +767,13 @@ def _check_bundle(d: _Draft, robot: str, units: tuple[str, ...]) -> None:
                 )
 
 
+def _set_book(d: _Draft, robot: str, book: Mapping[tuple[str, ...], int]) -> None:
+    """The robot's bundles are now ``book``: the market changed at this height."""
+    if book != d.bundles.get(robot, {}):
+        d.bundles[robot] = book
+        d.market_height = d.height
+
+
 def _check_owner(d: _Draft, robot: str, leaf: str) -> None:
     if leaf in d.done and d.done[leaf] != robot:
         raise InvalidTransaction(f"{leaf} was done by {d.done[leaf]}")
@@ -773,12 +783,12 @@ def _check_owner(d: _Draft, robot: str, leaf: str) -> None:
 
 def _apply_bundle(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     """The sender's bundles, each with its value to it; a bundle bid again takes its new
-    value, and a value of 0 withdraws it. The standing offer is valued anew (or shrinks,
-    when a bundle of it was withdrawn)."""
+    value, and a value of null withdraws it. The standing offer is valued anew (or
+    shrinks, when a bundle of it was withdrawn)."""
     book = dict(d.bundles.get(sender, {}))
     for b in p["bundles"]:
         units = tuple(b["units"])
-        if b["value_milli"] == 0:
+        if b["value_milli"] is None:
             if book.pop(units, None) is None:
                 raise InvalidTransaction(f"{sender} has no bundle {list(units)} to withdraw")
             continue
@@ -789,7 +799,7 @@ def _apply_bundle(d: _Draft, sender: str, p: dict[str, Any]) -> None:
             f"{sender} would have {len(book)} bundles on this chain, at most "
             f"{MAX_BUNDLES_PER_ROBOT}: withdraw some first"
         )
-    d.bundles[sender] = book
+    _set_book(d, sender, book)
     released = _unbundled(d, sender, book)
     _release(d, released)
     if d.best is not None and d.best.bids is not None and sender in d.best.bids:
@@ -834,22 +844,47 @@ def _offer_leaves(d: _Draft, bids: Mapping[str, tuple[str, ...]]) -> tuple[dict[
 
 
 def _apply_offer(d: _Draft, sender: str, p: dict[str, Any]) -> None:
-    """A whole allocation made of bundles on the chain, one of each robot named, with the
-    work assigned before kept where it is; it stands when it is worth at least
-    ``BUNDLE_EPSILON_MILLI`` more than the standing offer."""
-    bids = {robot: tuple(units) for robot, units in sorted(p["bids"].items())}
-    leaves, value = _offer_leaves(d, bids)
-    fixed = d.fixed()
-    assignments = {**fixed.pinned, **fixed.done, **leaves}
-    check_fixed(d.tasks, fixed, assignments)
-    standing = d.best.value_milli if d.best is not None else 0
-    if value < standing + BUNDLE_EPSILON_MILLI:
-        raise InvalidTransaction(
-            f"offer worth {value} does not beat the standing offer worth {standing} "
-            f"by {BUNDLE_EPSILON_MILLI}"
-        )
+    """A whole allocation made of bundles on the chain (and the sender's own bundle bid
+    with it), one of each robot named, with the work assigned before kept where it is;
+    it stands when it is worth at least ``BUNDLE_EPSILON_MILLI`` more than the standing
+    offer."""
+    book = d.bundles.get(sender)
+    if "bundle" in p:
+        _offer_bundle(d, sender, p["bundle"])
+    try:
+        bids = {robot: tuple(units) for robot, units in sorted(p["bids"].items())}
+        leaves, value = _offer_leaves(d, bids)
+        fixed = d.fixed()
+        assignments = {**fixed.pinned, **fixed.done, **leaves}
+        check_fixed(d.tasks, fixed, assignments)
+        standing = d.best.value_milli if d.best is not None else 0
+        if value < standing + BUNDLE_EPSILON_MILLI:
+            raise InvalidTransaction(
+                f"offer worth {value} does not beat the standing offer worth {standing} "
+                f"by {BUNDLE_EPSILON_MILLI}"
+            )
+    except InvalidTransaction:  # the bundle goes with the offer it came with
+        if book is None:
+            d.bundles.pop(sender, None)
+        else:
+            d.bundles[sender] = book
+        raise
     d.best = Best(dict(sorted(assignments.items())), value, sender, d.height, bids)
     d.changed()
+
+
+def _offer_bundle(d: _Draft, sender: str, b: dict[str, Any]) -> None:
+    """An offer's own bundle, bid with it: checked as a bundle bid is, but part of the
+    offer, not of the bidding (the market's height stays: robots reading it know that
+    the bidding is over and offers are being made)."""
+    if d.members[sender].kind != KIND_ROBOT:
+        raise InvalidTransaction("only a robot bids a bundle with its offer")
+    units = tuple(b["units"])
+    _check_bundle(d, sender, units)
+    book = {**d.bundles.get(sender, {}), units: b["value_milli"]}
+    if len(book) > MAX_BUNDLES_PER_ROBOT:
+        raise InvalidTransaction(f"{sender} has {MAX_BUNDLES_PER_ROBOT} bundles on this chain")
+    d.bundles[sender] = book
 
 
 def _reduced_offer(d: _Draft, best: Best, leaves: set[str]) -> Best | None:
@@ -898,8 +933,7 @@ def _prune_bundles(d: _Draft) -> None:
                 for leaf in d.units[u].leaves
             )
         }
-        if len(keep) != len(book):
-            d.bundles[robot] = keep
+        _set_book(d, robot, keep)
 
 
 def _apply_note(d: _Draft, sender: str, p: dict[str, Any]) -> None:
@@ -971,11 +1005,11 @@ def _apply_attest(d: _Draft, sender: str, p: dict[str, Any]) -> None:
         if robot in book and set(d.units[unit_id].leaves) & out:
             del book[robot]
     if robot in d.bundles:
-        d.bundles[robot] = {
+        _set_book(d, robot, {
             units: v
             for units, v in d.bundles[robot].items()
             if not any(set(d.units[u].leaves) & out for u in units)
-        }
+        })  # fmt: skip
     declaration = d.declarations.get(robot)
     if declaration is not None:
         kept = {x: v for x, v in declaration.utilities.items() if x not in out}

@@ -225,3 +225,18 @@ def test_a_plan_that_comes_after_the_chain_moved_sends_only_its_bundles() -> Non
     sc.commit([sc.tx(UAV1, submit.payloads[0])])
     (again,) = trader.on_event(Committed(sc.state))
     assert isinstance(again, Think) and again.basis == sc.state.last_change
+
+
+def test_an_offer_left_out_of_a_block_leaves_its_own_bundle_out_too() -> None:
+    """The proposer applies candidates one by one and leaves out those that fail: a
+    refused offer must take the bundle bid with it away again, or the proposer's state
+    (and root) would differ from every other peer's."""
+    sc = case_study(strategy="bundles")
+    bid = {"kind": "bundle", "robot": "UAV1", "bundles": [{"units": ["t2"], "value_milli": 5000}]}
+    sc.commit([sc.tx(UAV1, bid), sc.tx(UAV1, {"kind": "offer", "bids": {"UAV1": ["t2"]}})])
+    refused = {"kind": "offer", "bids": {"UAV2": ["t2"]},
+               "bundle": {"units": ["t2"], "value_milli": 4000}}  # fmt: skip
+    sc.commit([sc.tx(UAV2, refused)], strict=False)
+    assert "UAV2" not in sc.state.bundles
+    assert len(sc.rejected) == 1
+    assert sc.state.best is not None and sc.state.best.bids == {"UAV1": ("t2",)}

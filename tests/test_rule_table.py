@@ -125,7 +125,7 @@ def bundles() -> Scenario:
     return sc
 
 
-def bundle(robot: Signer, *bundles: tuple[list[str], int]) -> dict[str, Any]:
+def bundle(robot: Signer, *bundles: tuple[list[str], int | None]) -> dict[str, Any]:
     return {"kind": "bundle", "robot": robot.name,
             "bundles": [{"units": units, "value_milli": v} for units, v in bundles]}  # fmt: skip
 
@@ -461,13 +461,13 @@ CASES = [
          check=lambda s: s.bundles == {"USV1": {("t1", "t5.1"): 9000}}),
     Case("bundle: bid again, at a new value", with_bundles, one(USV1, bundle(USV1, (["t1"], 6000))),
          check=lambda s: s.bundles["USV1"] == {("t1", "t5.1"): 9000, ("t1",): 6000}),
-    Case("bundle: a value of 0 withdraws it", with_bundles, one(UAV2, bundle(UAV2, (["t2"], 0))),
+    Case("bundle: a value of null withdraws it", with_bundles, one(UAV2, bundle(UAV2, (["t2"], None))),
          check=lambda s: s.bundles["UAV2"] == {("t5.2",): 2500}),
     Case("bundle: withdrawn, the standing offer shrinks by its robot", with_offer,
-         one(UAV1, bundle(UAV1, (["t5.2"], 0))), check=lambda s: s.best is None),
+         one(UAV1, bundle(UAV1, (["t5.2"], None))), check=lambda s: s.best is None),
     Case("bundle: re-valued, the standing offer is too", with_offer,
          one(UAV1, bundle(UAV1, (["t5.2"], 2000))), check=lambda s: s.best is not None and s.best.value_milli == 11000),
-    Case("bundle: withdraw what was never bid", with_bundles, one(UAV2, bundle(UAV2, (["t3"], 0))),
+    Case("bundle: withdraw what was never bid", with_bundles, one(UAV2, bundle(UAV2, (["t3"], None))),
          "UAV2 has no bundle ['t3'] to withdraw"),
     Case("bundle: no such task", bundles, one(USV1, bundle(USV1, (["t9"], 1000))),
          "t9 is not a task one robot can take whole"),
@@ -479,8 +479,23 @@ CASES = [
          "bundle units must be sorted, each id once"),
     Case("bundle: one bundle twice", bundles, one(USV1, bundle(USV1, (["t1"], 1), (["t1"], 2))),
          "bundle ['t1'] appears twice"),
-    Case("bundle: a negative value", bundles, one(USV1, bundle(USV1, (["t1"], -1))),
-         "bundle value_milli must be a non-negative integer"),
+    Case("bundle: a value below nothing (a unit that completes a root)", bundles,
+         one(USV1, bundle(USV1, (["t1"], -1))), check=lambda s: s.bundles["USV1"] == {("t1",): -1}),
+    Case("bundle: a value that is no integer", bundles, one(USV1, bundle(USV1, (["t1"], "5"))),  # type: ignore[arg-type]
+         "bundle value_milli must be an integer or null (withdrawn)"),
+    Case("offer: its own bundle withdrawn", with_bundles,
+         one(USV1, {**offer(USV1=["t1"]), "bundle": {"units": ["t1"], "value_milli": None}}),
+         "bundle value_milli must be an integer"),
+    Case("offer: with its own bundle, bid with it", with_bundles,
+         one(UAV2, {**offer(USV1=["t1"], UAV2=["t2", "t3"]), "bundle": {"units": ["t2", "t3"], "value_milli": 6000}}),
+         check=lambda s: s.best is not None and s.best.value_milli == 11000
+         and s.bundles["UAV2"][("t2", "t3")] == 6000 and s.market_height < s.height),
+    Case("offer: refused, with its own bundle", with_offer,
+         one(UAV2, {**offer(USV1=["t1", "t5.1"], UAV1=["t5.2"]), "bundle": {"units": ["t3"], "value_milli": 1}}),
+         "offer worth 12000 does not beat the standing offer worth 12000 by 100"),
+    Case("offer: from the organisation, with a bundle", with_bundles,
+         one(ORG, {**offer(USV1=["t1"]), "bundle": {"units": ["t2"], "value_milli": 1}}),
+         "only a robot bids a bundle with its offer"),
     Case("bundle: as another robot", bundles, one(USV1, bundle(UAV1, (["t1"], 1000))),
          "USV1 may bundle only as itself"),
     Case("bundle: work assigned to another", bundles_settled, one(UAV2, bundle(UAV2, (["t2"], 9000))),
