@@ -308,7 +308,9 @@ class Bidder:
         if best is None or best[0] <= epsilon:
             return []
         found = [best]
-        dearest = sorted(best[1].units, key=lambda u: (-prices.units.get(u, 0.0), u))
+        pinned = market.public.fixed.pinned
+        free = [u for u in best[1].units if not any(x in pinned for x in market.by_id[u].leaves)]
+        dearest = sorted(free, key=lambda u: (-prices.units.get(u, 0.0), u))
         for unit_id in dearest[: variants - 1]:
             other = self._best_bundle(market, prices, frozenset([unit_id]))
             if other is not None:
@@ -448,13 +450,22 @@ def auction(
 
 def market_of(state: ChainState) -> Market:
     """The market as a ``bundles`` chain has it: its tasks, the work that may not change,
-    and every robot's standing bundles."""
-    bids = tuple(
-        Bid(robot, units, value)
-        for robot, book in sorted(state.bundles.items())
-        for units, value in sorted(book.items())
-    )
-    return Market(Problem(dict(state.tasks), {}, fixed_of(state)), bids)
+    and every robot's standing bundles that an offer may still name."""
+    public = Problem(dict(state.tasks), {}, fixed_of(state))
+    open_units = {u.id for u in public.units if public.open_size(u) > 0}
+    pinned = public.fixed.pinned
+    kept: dict[str, set[str]] = {}
+    for leaf, robot in pinned.items():
+        kept.setdefault(robot, set()).add(leaf)
+    bids = []
+    for robot, book in sorted(state.bundles.items()):
+        for units, value in sorted(book.items()):
+            leaves = {x for u in units for x in state.units[u].leaves}
+            # A bundle of work all done is history; one without the robot's assigned work
+            # is no offer's (the rules refuse it).
+            if set(units) <= open_units and kept.get(robot, set()) <= leaves:
+                bids.append(Bid(robot, units, value))
+    return Market(public, tuple(bids))
 
 
 @dataclass(frozen=True, slots=True)
@@ -551,12 +562,14 @@ class Trader:
             return self._act(event)
         elif isinstance(event, Tick):
             # A move refused (the chain moved under it) leaves nothing in flight and the
-            # robot not agreed on a basis it already planned on: plan again.
+            # robot not agreed on a basis it already planned on: plan again. (A robot
+            # waiting for offers plans again when a block shows it may offer.)
             state = self.state
             if (
                 state is not None
                 and self.planned == state.last_change
                 and not self.in_flight
+                and not self.waiting
                 and self.profile.name not in state.agreed
             ):
                 self.planned = None
@@ -567,7 +580,9 @@ class Trader:
         state = self.state
         payloads = list(thought.payloads)
         self.waiting = not payloads
-        if state is None or thought.basis != state.last_change:
+        # Made on an older chain, or for the robot before its profile changed: only its
+        # bundles go (still bids worth making), and it plans again.
+        if state is None or thought.basis != state.last_change or self.moved:
             payloads = [p for p in payloads if p["kind"] == "bundle"]
             self.planned = None
         else:

@@ -783,8 +783,9 @@ def _check_owner(d: _Draft, robot: str, leaf: str) -> None:
 
 def _apply_bundle(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     """The sender's bundles, each with its value to it; a bundle bid again takes its new
-    value, and a value of null withdraws it. The standing offer is valued anew (or
-    shrinks, when a bundle of it was withdrawn)."""
+    value, and a value of null withdraws it. Assigned work no bundle of its holds any
+    more it gives up (``_unbundled``). The standing offer is valued anew when it names
+    one of the sender's bundles, and shrinks by what was withdrawn or given up."""
     book = dict(d.bundles.get(sender, {}))
     for b in p["bundles"]:
         units = tuple(b["units"])
@@ -802,7 +803,7 @@ def _apply_bundle(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     _set_book(d, sender, book)
     released = _unbundled(d, sender, book)
     _release(d, released)
-    if d.best is not None and d.best.bids is not None and sender in d.best.bids:
+    if d.best is not None and d.best.bids is not None and (released or sender in d.best.bids):
         d.best = _reduced(d, d.best, set(released))
     d.changed(problem=bool(released))
 
@@ -824,7 +825,8 @@ def _unbundled(d: _Draft, robot: str, book: Mapping[tuple[str, ...], int]) -> li
 
 def _offer_leaves(d: _Draft, bids: Mapping[str, tuple[str, ...]]) -> tuple[dict[str, str], int]:
     """The leaves an offer gives each robot, and what the offer is worth: the sum of the
-    values of the bundles it names, one of each robot, none sharing a unit."""
+    values of the bundles it names, one of each robot, none sharing a unit, each holding
+    all the work assigned to its robot."""
     leaves: dict[str, str] = {}
     value = 0
     for robot, units in bids.items():
@@ -840,6 +842,13 @@ def _offer_leaves(d: _Draft, bids: Mapping[str, tuple[str, ...]]) -> tuple[dict[
                     )
                 _check_owner(d, robot, leaf)
                 leaves[leaf] = robot
+        # Its bundle's value (and the capacity it took) counts all it will hold.
+        kept = sorted(x for x, r in d.assigned.items() if r == robot and x not in d.done)
+        for leaf in kept:
+            if leaves.get(leaf) != robot:
+                raise InvalidTransaction(
+                    f"{robot}'s bundle {list(units)} does not hold {leaf}, assigned to it"
+                )
     return leaves, value
 
 
@@ -883,7 +892,10 @@ def _offer_bundle(d: _Draft, sender: str, b: dict[str, Any]) -> None:
     _check_bundle(d, sender, units)
     book = {**d.bundles.get(sender, {}), units: b["value_milli"]}
     if len(book) > MAX_BUNDLES_PER_ROBOT:
-        raise InvalidTransaction(f"{sender} has {MAX_BUNDLES_PER_ROBOT} bundles on this chain")
+        raise InvalidTransaction(
+            f"{sender} would have {len(book)} bundles on this chain, at most "
+            f"{MAX_BUNDLES_PER_ROBOT}: withdraw some first"
+        )
     d.bundles[sender] = book
 
 
@@ -922,18 +934,12 @@ def _reduced_offer(d: _Draft, best: Best, leaves: set[str]) -> Best | None:
 
 
 def _prune_bundles(d: _Draft) -> None:
-    """Once work is assigned, the bundles that hold some of it for another robot are void."""
+    """Once an offer is final, the bundles it does not name are void (the robots bid again
+    on the next change; so no robot's book grows mission after mission)."""
+    named = d.best.bids if d.best is not None and d.best.bids is not None else {}
     for robot, book in list(d.bundles.items()):
-        keep = {
-            units: v
-            for units, v in book.items()
-            if all(
-                (d.done.get(leaf) or d.assigned.get(leaf) or robot) == robot
-                for u in units
-                for leaf in d.units[u].leaves
-            )
-        }
-        _set_book(d, robot, keep)
+        units = named.get(robot)
+        _set_book(d, robot, {units: book[units]} if units is not None and units in book else {})
 
 
 def _apply_note(d: _Draft, sender: str, p: dict[str, Any]) -> None:

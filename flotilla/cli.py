@@ -61,7 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--strategy",
         choices=["market", "propose", "bundles"],
         default="market",
-        help="market: the paper's auction (default here); propose: Flotilla's default",
+        help="market: the paper's auction (default here); propose: Flotilla's default; "
+        "bundles: bundle bids, utilities kept private",
     )
 
     chains = daemon_command(

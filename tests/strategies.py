@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import itertools
+import random
+from collections.abc import Callable
 from typing import Any
 
 from hypothesis import strategies as st
@@ -128,3 +130,15 @@ def instances(draw: st.DrawFn) -> tuple[dict, list[RobotProfile]]:
             RobotProfile(f"R{r}", frozenset(caps), draw(st.integers(0, 3)), utilities=utilities)
         )
     return mission, robots
+
+
+def shuffled_split(rng: random.Random) -> Callable[[list[list[Any]]], list[list[Any]]]:
+    """A simulator ``reorder``: a round's batches of transactions shuffled and split in two
+    blocks at a random point (the order a network and a proposer may give them)."""
+
+    def reorder(batches: list[list[Any]]) -> list[list[Any]]:
+        rng.shuffle(batches)
+        cut = rng.randint(1, len(batches))
+        return [[t for b in batches[:cut] for t in b], [t for b in batches[cut:] for t in b]]
+
+    return reorder

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from alloc.allocation import compute_allocation
 from alloc.bundles import Bid, Think, Thought, Trader, auction
-from alloc.market import Committed, SubmitTxs
+from alloc.market import Committed, ProfileChanged, SubmitTxs
 from alloc.optimum import solve_optimum
 from alloc.problem import Problem
 from alloc.simulation import Simulation, setup_chain, simulate
@@ -25,8 +25,23 @@ from chain.model import ChainState, Declaration, TaskNode
 from chain.rules import apply_block, genesis_state
 from chain.structure import Fixed, validate_assignment
 from flotilla.instances import parse_instance
-from tests.scenario import CASE_STUDY_MISSION, CASE_STUDY_PROFILES, ORG, UAV1, UAV2, case_study
-from tests.strategies import brute_force, enumerable, instances, problems, swap_problem
+from tests.scenario import (
+    CASE_STUDY_MISSION,
+    CASE_STUDY_PROFILES,
+    ORG,
+    UAV1,
+    UAV2,
+    USV1,
+    case_study,
+)
+from tests.strategies import (
+    brute_force,
+    enumerable,
+    instances,
+    problems,
+    shuffled_split,
+    swap_problem,
+)
 
 
 def test_it_finds_the_swap_that_a_greedy_misses() -> None:
@@ -170,12 +185,7 @@ def test_on_a_chain_blocks_in_any_order_end_final_on_a_valid_allocation(
     the optimum, and every peer replaying the chain derives the same winners."""
     mission, robots = instance
 
-    def reorder(batches: list) -> list:
-        rng.shuffle(batches)
-        cut = rng.randint(1, len(batches))
-        return [[t for b in batches[:cut] for t in b], [t for b in batches[cut:] for t in b]]
-
-    sim = Simulation(mission, robots, "bundles", reorder=reorder)
+    sim = Simulation(mission, robots, "bundles", reorder=shuffled_split(rng))
     sim.run(max_rounds=500)
     result = sim.result()
     assert result.status == "final"
@@ -240,3 +250,71 @@ def test_an_offer_left_out_of_a_block_leaves_its_own_bundle_out_too() -> None:
     assert "UAV2" not in sc.state.bundles
     assert len(sc.rejected) == 1
     assert sc.state.best is not None and sc.state.best.bids == {"UAV1": ("t2",)}
+
+
+def _bid(robot: str, units: list[str], value: int | None) -> dict:
+    return {"kind": "bundle", "robot": robot, "bundles": [{"units": units, "value_milli": value}]}
+
+
+def _settled_case_study():  # type: ignore[no-untyped-def]
+    """The case study on a bundles chain, final: t1 USV1, t2 UAV1, t3 UAV2."""
+    sc = case_study(strategy="bundles")
+    sc.commit([sc.tx(USV1, _bid("USV1", ["t1"], 5000)), sc.tx(UAV1, _bid("UAV1", ["t2"], 5000)),
+               sc.tx(UAV2, _bid("UAV2", ["t3"], 3000))])  # fmt: skip
+    sc.commit(
+        [sc.tx(ORG, {"kind": "offer", "bids": {"USV1": ["t1"], "UAV1": ["t2"], "UAV2": ["t3"]}})]
+    )
+    sc.commit(
+        [sc.tx(r, {"kind": "agree", "basis": sc.state.last_change}) for r in (USV1, UAV1, UAV2)]
+    )
+    assert sc.state.assigned == {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}
+    return sc
+
+
+def test_work_a_robot_gives_up_leaves_the_standing_offer_too() -> None:
+    """A robot the standing offer does not name still holds its assigned work through it;
+    when no bundle of its holds that work any more, the work leaves the offer as well, so
+    the next final does not hand it back."""
+    sc = _settled_case_study()
+    better = {"kind": "offer", "bids": {"UAV1": ["t2"], "UAV2": ["t3"]},
+              "bundle": {"units": ["t3"], "value_milli": 20_000}}  # fmt: skip
+    sc.commit([sc.tx(UAV2, better)])
+    assert sc.state.best is not None and sc.state.best.assignments["t1"] == "USV1"
+    sc.commit([sc.tx(USV1, _bid("USV1", ["t1"], None))])  # its capacity went: it gives t1 up
+    assert "t1" not in sc.state.assigned
+    assert sc.state.best is not None and "t1" not in sc.state.best.assignments
+    sc.commit(
+        [sc.tx(r, {"kind": "agree", "basis": sc.state.last_change}) for r in (USV1, UAV1, UAV2)]
+    )
+    assert sc.state.assigned == {"t2": "UAV1", "t3": "UAV2"}
+
+
+def test_after_work_is_done_a_new_task_is_still_allocated() -> None:
+    """Bundles of work all done stay on the chain as history: the robots plan around them
+    and allocate a task posted later."""
+    robots = list(CASE_STUDY_PROFILES.values())
+    sim = Simulation(CASE_STUDY_MISSION, robots, "bundles")
+    sim.run()
+    assert sim.result().assignments == {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}
+    sim.log.commit(
+        [sim.log.tx(sim.signers["UAV1"], {"kind": "done", "task": "t2", "robot": "UAV1"})]
+    )
+    sim.log.post([{"kind": "task", "task": {"id": "t4", "name": "takeImage", "type": "AT",
+                   "region": "regionA", "role": "mapper", "reward_milli": 100_000}}])  # fmt: skip
+    sim.run()
+    result = sim.result()
+    assert result.status == "final"
+    assert result.assignments["t4"] in {"UAV1", "UAV2"}
+    assert result.assignments["t1"] == "USV1" and result.state.done == {"t2": "UAV1"}
+
+
+def test_a_profile_change_during_a_plan_makes_it_plan_again() -> None:
+    """A plan made before the robot's capacity changed is not acted on (but for its
+    bundles): the robot plans again with its new profile."""
+    sc = case_study(strategy="bundles")
+    trader = Trader(CASE_STUDY_PROFILES["UAV1"])
+    (think,) = trader.on_event(Committed(sc.state))
+    assert isinstance(think, Think)
+    assert trader.on_event(ProfileChanged(dataclasses.replace(trader.profile, max_tasks=0))) == []
+    (again,) = trader.on_event(Thought(think.basis, ({"kind": "agree", "basis": think.basis},)))
+    assert isinstance(again, Think) and again.bidder.declaration.max_tasks == 0

@@ -27,7 +27,7 @@ from tests.scenario import (
     UAV2,
     case_study,
 )
-from tests.strategies import ROLES, brute_force, enumerable, instances
+from tests.strategies import ROLES, brute_force, enumerable, instances, shuffled_split
 
 DECLARED = {
     "USV1": {"t1": 5000},
@@ -202,12 +202,7 @@ def test_propose_reaches_the_optimum_and_every_peer_agrees(instance: tuple) -> N
 def test_market_always_ends_on_a_valid_allocation(instance: tuple, rng: random.Random) -> None:
     mission, robots = instance
 
-    def reorder(batches: list) -> list:
-        rng.shuffle(batches)
-        cut = rng.randint(1, len(batches))
-        return [[t for b in batches[:cut] for t in b], [t for b in batches[cut:] for t in b]]
-
-    sim = Simulation(mission, robots, "market", reorder=reorder)
+    sim = Simulation(mission, robots, "market", reorder=shuffled_split(rng))
     sim.run()
     result = sim.result()
     assert result.status == "final"
