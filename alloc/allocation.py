@@ -16,6 +16,7 @@ every peer reports the same assignments at the same height.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from chain.model import ChainState
@@ -86,26 +87,27 @@ def get_leaf_values(state: ChainState, assignments: dict[str, str]) -> dict[str,
     for unit_id, (_robot, bid) in get_unit_holders(state).items():
         unit = state.units[unit_id]
         if all(leaf in assignments for leaf in unit.leaves):
-            # A bundle's bid is split over its leaves (remainder on the first) for display.
-            share, rest = divmod(bid, len(unit.leaves))
-            for i, leaf in enumerate(unit.leaves):
-                values[leaf] = share + (rest if i == 0 else 0)
+            _split(values, bid, unit.leaves)
     return values
 
 
+def _split(values: dict[str, int], value: int, leaves: Sequence[str]) -> None:
+    """A bid on several leaves split over them for display (remainder on the first)."""
+    share, rest = divmod(value, len(leaves))
+    for i, leaf in enumerate(leaves):
+        values[leaf] = share + (rest if i == 0 else 0)
+
+
 def _bundle_values(state: ChainState, assignments: dict[str, str]) -> dict[str, int]:
-    """A bundle's value split over its open leaves (remainder on the first), for display:
-    the chain knows what a bundle is worth, not what each leaf of it is."""
+    """A bundle's value split over the leaves it gives its robot, for display: the chain
+    knows what a bundle is worth, not what each leaf of it is."""
     values: dict[str, int] = {}
     best = state.best
     for robot, units in (best.bids or {}).items() if best is not None else ():
         value = state.bundles.get(robot, {}).get(units)
         leaves = [x for u in units for x in state.units[u].leaves if assignments.get(x) == robot]
-        if value is None or not leaves:
-            continue
-        share, rest = divmod(value, len(leaves))
-        for i, leaf in enumerate(leaves):
-            values[leaf] = share + (rest if i == 0 else 0)
+        if value is not None and leaves:
+            _split(values, value, leaves)
     return values
 
 

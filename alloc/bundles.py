@@ -452,10 +452,9 @@ def market_of(state: ChainState) -> Market:
     """The market as a ``bundles`` chain has it: its tasks, the work that may not change,
     and every robot's standing bundles that an offer may still name."""
     public = Problem(dict(state.tasks), {}, fixed_of(state))
-    open_units = {u.id for u in public.units if public.open_size(u) > 0}
-    pinned = public.fixed.pinned
+    open_units = {u.id for u in Market(public).units}
     kept: dict[str, set[str]] = {}
-    for leaf, robot in pinned.items():
+    for leaf, robot in public.fixed.pinned.items():
         kept.setdefault(robot, set()).add(leaf)
     bids = []
     for robot, book in sorted(state.bundles.items()):
@@ -470,16 +469,28 @@ def market_of(state: ChainState) -> Market:
 
 @dataclass(frozen=True, slots=True)
 class Think:
-    """Plan this robot's next move on the market as the chain has it at ``basis`` (its
-    ``last_change``). ``plan`` solves LPs and MILPs, so the shell runs it off the event
-    loop (robotd in a worker thread, the simulator inline) and answers ``Thought``."""
+    """Plan this robot's next move on the market as the chain ``state`` has it. ``plan``
+    reads the market off the state and solves LPs and MILPs, so the shell runs it off the
+    event loop (robotd in a worker thread, the simulator inline) and answers ``Thought``."""
 
-    basis: int
-    market: Market
-    bidder: Bidder
-    standing: int  # what the standing offer is worth
+    state: ChainState
+    profile: RobotProfile
     offering: bool = True  # whether to look for an offer once it has nothing to bid
     exact: bool = True  # whether that offer may take any bid (else: OFFER_GAP)
+
+    @property
+    def basis(self) -> int:
+        """The change it plans on (the state's ``last_change``)."""
+        return self.state.last_change
+
+    @property
+    def standing(self) -> int:
+        """What the standing offer is worth."""
+        return self.state.best.value_milli if self.state.best is not None else 0
+
+    @property
+    def bidder(self) -> Bidder:
+        return Bidder(self.profile.name, declaration_of(self.profile, self.state))
 
 
 @dataclass(frozen=True, slots=True)
@@ -511,7 +522,7 @@ def plan(think: Think) -> Thought:
     take); bid its bundles worth more than their price by more than ε; make its best
     offer (if it is to look for one: else it waits), if it beats the standing one by ε
     (with its own bundle of it, if new); else agree."""
-    market, bidder = think.market, think.bidder
+    market, bidder = market_of(think.state), think.bidder
     changed = bidder.revalued(market)
     if changed:  # the new bids come on the market they make
         return Thought(think.basis, tuple(_bundle_payloads(bidder.name, changed)))
@@ -611,7 +622,5 @@ class Trader:
         if self.planned == state.last_change and not (self.waiting and offering):
             return []  # its move on this state is made (or on its way to a block)
         self.thinking, self.moved = state.last_change, False
-        bidder = Bidder(me, declaration_of(self.profile, state))
-        standing = best.value_milli if best is not None else 0
         exact = current or state.market_height < state.height
-        return [Think(state.last_change, market_of(state), bidder, standing, offering, exact)]
+        return [Think(state, self.profile, offering, exact)]

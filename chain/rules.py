@@ -767,6 +767,14 @@ def _check_bundle(d: _Draft, robot: str, units: tuple[str, ...]) -> None:
                 )
 
 
+def _check_book_size(robot: str, book: Mapping[tuple[str, ...], int]) -> None:
+    if len(book) > MAX_BUNDLES_PER_ROBOT:
+        raise InvalidTransaction(
+            f"{robot} would have {len(book)} bundles on this chain, at most "
+            f"{MAX_BUNDLES_PER_ROBOT}: withdraw some first"
+        )
+
+
 def _set_book(d: _Draft, robot: str, book: Mapping[tuple[str, ...], int]) -> None:
     """The robot's bundles are now ``book``: the market changed at this height."""
     if book != d.bundles.get(robot, {}):
@@ -795,11 +803,7 @@ def _apply_bundle(d: _Draft, sender: str, p: dict[str, Any]) -> None:
             continue
         _check_bundle(d, sender, units)
         book[units] = b["value_milli"]
-    if len(book) > MAX_BUNDLES_PER_ROBOT:
-        raise InvalidTransaction(
-            f"{sender} would have {len(book)} bundles on this chain, at most "
-            f"{MAX_BUNDLES_PER_ROBOT}: withdraw some first"
-        )
+    _check_book_size(sender, book)
     _set_book(d, sender, book)
     released = _unbundled(d, sender, book)
     _release(d, released)
@@ -829,6 +833,10 @@ def _offer_leaves(d: _Draft, bids: Mapping[str, tuple[str, ...]]) -> tuple[dict[
     all the work assigned to its robot."""
     leaves: dict[str, str] = {}
     value = 0
+    kept: dict[str, list[str]] = {}
+    for leaf, robot in sorted(d.assigned.items()):
+        if leaf not in d.done:
+            kept.setdefault(robot, []).append(leaf)
     for robot, units in bids.items():
         book = d.bundles.get(robot, {})
         if units not in book:
@@ -843,8 +851,7 @@ def _offer_leaves(d: _Draft, bids: Mapping[str, tuple[str, ...]]) -> tuple[dict[
                 _check_owner(d, robot, leaf)
                 leaves[leaf] = robot
         # Its bundle's value (and the capacity it took) counts all it will hold.
-        kept = sorted(x for x, r in d.assigned.items() if r == robot and x not in d.done)
-        for leaf in kept:
+        for leaf in kept.get(robot, []):
             if leaves.get(leaf) != robot:
                 raise InvalidTransaction(
                     f"{robot}'s bundle {list(units)} does not hold {leaf}, assigned to it"
@@ -891,11 +898,7 @@ def _offer_bundle(d: _Draft, sender: str, b: dict[str, Any]) -> None:
     units = tuple(b["units"])
     _check_bundle(d, sender, units)
     book = {**d.bundles.get(sender, {}), units: b["value_milli"]}
-    if len(book) > MAX_BUNDLES_PER_ROBOT:
-        raise InvalidTransaction(
-            f"{sender} would have {len(book)} bundles on this chain, at most "
-            f"{MAX_BUNDLES_PER_ROBOT}: withdraw some first"
-        )
+    _check_book_size(sender, book)
     d.bundles[sender] = book
 
 
