@@ -29,11 +29,14 @@ beat it by ε. Rounds of offers end when no robot can do better: at most value/�
 An offer's MILP leaves out the bids that LP duality shows cannot be in a better offer.
 
 On a chain (``Trader``): a robot plans on each new state (``Think``, answered by
-``Thought``: the shell runs ``plan`` off the event loop). While the market moves, only the
-first ``SOLVERS`` robots of ``propose.get_rank`` look for offers; once an offer stands on
-the market as it is (``ChainState.market_height``: the last change to the bundles), or
-those robots have agreed, every robot looks for a better one, and agrees when it finds
-none. The chain's rules check every bundle and offer (``chain.rules``).
+``Thought``: the shell runs ``plan`` off the event loop). The first robot of
+``propose.get_rank`` quotes the master's prices for the market as it is (a ``quote``
+transaction, advice that no rule reads), and every robot plans at the quote instead of
+solving the same master itself. While the market moves, only the first ``SOLVERS`` robots
+of the rank look for offers; once an offer stands on the market as it is
+(``ChainState.market_height``: the last change to the bundles), or those robots have
+agreed, every robot looks for a better one, and agrees when it finds none. The chain's
+rules check every bundle and offer (``chain.rules``).
 
 What is revealed: the bundles a robot bids and their values. Units never in a bid of a
 robot stay private to it, and its capacity only shows as a lower bound (its largest
@@ -52,9 +55,9 @@ from typing import Any
 from alloc.market import Committed, ProfileChanged, SubmitTxs
 from alloc.optimum import _lp_duals, _milp, _Rows
 from alloc.problem import Problem, declaration_of, fixed_of
-from alloc.propose import SOLVERS, Tick, get_rank
+from alloc.propose import SOLVERS, Prepare, Tick, get_rank
 from alloc.utility import RobotProfile
-from chain.model import BUNDLE_EPSILON_MILLI, ChainState, Declaration, Unit
+from chain.model import BUNDLE_EPSILON_MILLI, ChainState, Declaration, Quote, Unit
 from chain.payloads import MAX_BUNDLES_PER_TX
 
 EPSILON_MILLI = BUNDLE_EPSILON_MILLI  # a tenth of a utility: the least margin worth a bid
@@ -90,6 +93,24 @@ class Prices:
             - sum(units.get(u, 0.0) for u in bid.units)
             - self.robots.get(bid.robot, 0.0)
         )
+
+    @classmethod
+    def of_quote(cls, quote: Quote) -> Prices:
+        return cls(
+            {u: float(v) for u, v in quote.units.items()},
+            {r: float(v) for r, v in quote.robots.items()},
+        )
+
+    def quote_payload(self, basis: int) -> dict[str, Any]:
+        """These prices for the market at height ``basis`` as a ``quote`` transaction:
+        whole thousandths (a rounding of at most half a thousandth a unit, against the ε
+        of a hundred), zero left out."""
+        return {
+            "kind": "quote",
+            "basis": basis,
+            "units": {u: v for u, p in sorted(self.units.items()) if (v := round(p))},
+            "robots": {r: v for r, p in sorted(self.robots.items()) if (v := round(p))},
+        }
 
 
 @dataclass(frozen=True, slots=True)
@@ -176,6 +197,24 @@ class Market:
             bound,
         )
 
+    def bound_at(self, prices: Prices) -> float | None:
+        """What no allocation of these bids is worth more than, at any prices whose robot
+        surpluses, and prices of units kept, are at least 0 (weak duality: the master's
+        dual objective, each bid's positive margin and each root's positive price counted
+        in); None for other prices. At the master's duals, its optimum."""
+        kept = self.kept
+        if any(v < 0 for v in prices.robots.values()):
+            return None
+        if any(prices.units.get(u, 0.0) < 0 for u in kept):
+            return None
+        total = sum(prices.robots.values()) + sum(prices.units.get(u, 0.0) for u in kept)
+        roots: dict[str, float] = {}
+        for unit in self.units:
+            if unit.id not in kept:
+                roots[unit.root] = roots.get(unit.root, 0.0) + prices.units.get(unit.id, 0.0)
+        total += sum(max(0.0, v) for v in roots.values())
+        return total + sum(max(0.0, prices.margin(b)) for b in self.bids)
+
     def assignments(self, offer: Offer | None) -> dict[str, str]:
         """An offer as leaf -> robot, done work kept with whoever did it."""
         out = dict(self.public.done)
@@ -247,22 +286,42 @@ class Bidder:
     def _best_bundle(
         self, market: Market, prices: Prices, banned: frozenset[str]
     ) -> tuple[float, Bid] | None:
+        """The bundle of the greatest margin at these prices (its private knapsack):
+        by branch and bound (``_pick``), by HiGHS where that takes too long."""
         options = self._options(market, banned)
         if not options:
             return None
+        public = market.public
+        pinned = public.fixed.pinned
+        profits = [float(v) - prices.units.get(u.id, 0.0) for u, v in options]
+        sizes = [public.open_size(u) for u, _ in options]
+        forced = [
+            i for i, (u, _) in enumerate(options)
+            if any(pinned.get(leaf) == self.name for leaf in u.leaves)
+        ]  # fmt: skip
+        try:
+            picked = _pick(
+                profits, sizes, [u.groups for u, _ in options], self.declaration.max_tasks, forced
+            )
+        except _TooLong:
+            picked = self._best_bundle_milp(market, options, profits)
+        if not picked:
+            return None
+        margin = sum(profits[i] for i in picked) - prices.robots.get(self.name, 0.0)
+        units = tuple(sorted(options[i][0].id for i in picked))
+        return margin, Bid(self.name, units, sum(options[i][1] for i in picked))
+
+    def _best_bundle_milp(
+        self, market: Market, options: list[tuple[Unit, int]], profits: list[float]
+    ) -> list[int] | None:
         rows = _Rows()
         n_groups, lower = self._own_rows(market, options, rows, len(options))
         n = len(options) + n_groups
-        cost = [float(v) - prices.units.get(u.id, 0.0) for u, v in options] + [0.0] * n_groups
+        cost = profits + [0.0] * n_groups
         x, _optimal = _milp(cost, lower + [0.0] * n_groups, [1.0] * n, n, rows, TIME_LIMIT_S)
         if x is None:
             return None
-        chosen = [i for i in range(len(options)) if x[i] > 0.5]
-        if not chosen:
-            return None
-        margin = sum(cost[i] for i in chosen) - prices.robots.get(self.name, 0.0)
-        units = tuple(sorted(options[i][0].id for i in chosen))
-        return margin, Bid(self.name, units, sum(options[i][1] for i in chosen))
+        return [i for i in range(len(options)) if x[i] > 0.5]
 
     def revalued(self, market: Market) -> list[Bid | tuple[str, ...]]:
         """This robot's bundles on the market whose value to it is not what it bid (its
@@ -376,6 +435,83 @@ class Bidder:
         return Offer(self.name, sum(b.value_milli for b in chosen), tuple(chosen))
 
 
+class _TooLong(Exception):
+    """The branch and bound met its node limit."""
+
+
+PICK_NODES = 20_000  # a robot's knapsack by branch and bound, within this many nodes
+
+
+def _pick(
+    profits: list[float],
+    sizes: list[int],
+    groups: list[tuple[tuple[str, str], ...]],
+    capacity: int,
+    forced: list[int],
+) -> list[int] | None:
+    """The subset of items of the greatest total profit that holds the ``forced`` ones,
+    within ``capacity`` (the sum of sizes) and never two items under different children
+    of one CN task (``groups``): by depth-first branch and bound on the fractional bound,
+    items by profit per size. None if the forced items alone break a limit. Only items of
+    positive profit join the forced ones (another adds nothing). Raises ``_TooLong`` past
+    ``PICK_NODES`` nodes."""
+    under: dict[str, str] = {}
+    used = 0
+    for i in forced:
+        used += sizes[i]
+        for cn, child in groups[i]:
+            if under.setdefault(cn, child) != child:
+                return None
+    if used > capacity:
+        return None
+    chosen_forced = set(forced)
+    items = sorted(
+        (i for i, p in enumerate(profits) if p > 0 and i not in chosen_forced),
+        key=lambda i: (-profits[i] / sizes[i], i),
+    )
+    base = sum(profits[i] for i in forced)
+    best_value, best = base, list(forced)
+    nodes = 0
+    path: list[int] = []
+
+    def fits(i: int) -> bool:
+        return all(under.get(cn, child) == child for cn, child in groups[i])
+
+    def search(k: int, room: int, value: float) -> None:
+        nonlocal best_value, best, nodes
+        nodes += 1
+        if nodes > PICK_NODES:
+            raise _TooLong
+        if value > best_value:
+            best_value, best = value, [*forced, *path]
+        bound, left = value, room
+        for j in range(k, len(items)):
+            i = items[j]
+            if sizes[i] <= room and fits(i):
+                if sizes[i] <= left:
+                    bound, left = bound + profits[i], left - sizes[i]
+                else:
+                    bound += profits[i] * left / sizes[i]
+                    break
+        if bound <= best_value:
+            return
+        for j in range(k, len(items)):
+            i = items[j]
+            if sizes[i] > room or not fits(i):
+                continue
+            added = [cn for cn, child in groups[i] if cn not in under]
+            for cn, child in groups[i]:
+                under.setdefault(cn, child)
+            path.append(i)
+            search(j + 1, room - sizes[i], value + profits[i])
+            path.pop()
+            for cn in added:
+                del under[cn]
+
+    search(0, capacity - used, base)
+    return best
+
+
 @dataclass
 class Outcome:
     assignments: dict[str, str]
@@ -477,6 +613,8 @@ class Think:
     profile: RobotProfile
     offering: bool = True  # whether to look for an offer once it has nothing to bid
     exact: bool = True  # whether that offer may take any bid (else: OFFER_GAP)
+    prices: Prices | None = None  # the quote to bid against (else: solve the master)
+    quote: bool = False  # whether to quote its prices (it is the quoting robot)
 
     @property
     def basis(self) -> int:
@@ -516,17 +654,33 @@ def _bundle_payloads(
     ]
 
 
+def _prices(market: Market, think: Think) -> Prices:
+    """The prices to plan at: the quote, with the bound the robot draws from it itself
+    (``Market.bound_at``: an offer's pruning is exact at any prices with one), else the
+    master's duals, solved."""
+    quote = think.prices
+    bound = market.bound_at(quote) if quote is not None else None
+    if quote is None or bound is None:
+        return market.prices()
+    return Prices(quote.units, quote.robots, bound)
+
+
 def plan(think: Think) -> Thought:
     """The robot's next move, in this order: correct the values of its bundles on the
     chain that changed (its position or capacity did: it withdraws one it can no longer
-    take); bid its bundles worth more than their price by more than ε; make its best
-    offer (if it is to look for one: else it waits), if it beats the standing one by ε
-    (with its own bundle of it, if new); else agree."""
+    take); quote the master's prices (the quoting robot, when the market moved since its
+    last quote), with its own new bundles; bid its bundles worth more than their price
+    (quoted, or solved for itself) by more than ε; make its best offer (if it is to look
+    for one: else it waits), if it beats the standing one by ε (with its own bundle of it,
+    if new); else agree."""
     market, bidder = market_of(think.state), think.bidder
     changed = bidder.revalued(market)
     if changed:  # the new bids come on the market they make
         return Thought(think.basis, tuple(_bundle_payloads(bidder.name, changed)))
-    prices = market.prices()
+    if think.quote:  # alone: its own bundles, if any, it bids at its quote, as all do
+        quote = market.prices().quote_payload(think.state.market_height)
+        return Thought(think.basis, (quote,))
+    prices = _prices(market, think)
     new = bidder.bids_at(market, prices)
     if new:
         return Thought(think.basis, tuple(_bundle_payloads(bidder.name, new)))
@@ -546,21 +700,36 @@ def plan(think: Think) -> Thought:
     return Thought(think.basis, ({"kind": "agree", "basis": think.basis},))
 
 
+QUOTE_PATIENCE = 2  # ticks a robot waits for a quote on a market that moved, before it
+# solves the master itself (the quoting robot is slow, or does not quote)
+Basis = tuple[int, int]  # (the state's last change, the height of the quote it reads or -1)
+
+
 @dataclass(slots=True)
 class Trader:
     """One robot's ``bundles`` allocator on one chain: it bids bundles at the master's
     prices until none is worth its price, offers whole allocations while it finds a better
     one, and agrees when it has nothing more to say. It acts on one state at a time (none
     of its transactions in flight, no plan on its way); a plan that arrives after the
-    chain moved on sends only its bundles (still bids worth making) and plans again."""
+    chain moved on sends only its bundles (still bids worth making) and plans again.
+
+    Every robot would solve the same master for its prices at every change of the
+    market (on 35 robots, most of the cost), so the first robot of the rank quotes them
+    (``quote``) for the market as it is, and every robot plans at that quote, once for
+    each: a round is a quote and the bundles, offers and agreements that answer it. A
+    robot draws the bound for its offer's pruning from the quote itself
+    (``Market.bound_at``), so a wrong quote costs time and perhaps quality, never a valid
+    offer; it solves the master itself when no quote comes (``QUOTE_PATIENCE``)."""
 
     profile: RobotProfile
     state: ChainState | None = None
     in_flight: bool = False
-    thinking: int | None = None  # the basis of the plan on its way
-    planned: int | None = None  # the basis of the last plan acted on
+    thinking: Basis | None = None  # what the plan on its way was made on
+    planned: Basis | None = None  # what the last plan acted on was made on
     moved: bool = False  # its profile changed since its last plan: agreed or not, plan
     waiting: bool = False  # its last plan had nothing to bid and was not to offer yet
+    awaiting: tuple[int, int] = (-1, 0)  # the market height it waits for a quote on, ticks
+    prepared: bool = False  # it asked for its solver to be loaded
 
     def on_event(self, event: Committed | ProfileChanged | Thought | Tick | Any) -> list[Any]:
         if isinstance(event, Committed):
@@ -578,26 +747,35 @@ class Trader:
             state = self.state
             if (
                 state is not None
-                and self.planned == state.last_change
+                and self.planned is not None
+                and self.planned[0] == state.last_change
                 and not self.in_flight
                 and not self.waiting
                 and self.profile.name not in state.agreed
             ):
                 self.planned = None
-        return self._step()
+            height, ticks = self.awaiting
+            if state is not None and height == state.market_height:
+                self.awaiting = (height, ticks + 1)
+        effects: list[Any] = []
+        if not self.prepared and self.state is not None:
+            self.prepared = True
+            effects.append(Prepare())  # HiGHS, before the first plan needs it
+        return effects + self._step()
 
     def _act(self, thought: Thought) -> list[Any]:
-        self.thinking = None
+        made_on, self.thinking = self.thinking, None
         state = self.state
         payloads = list(thought.payloads)
         self.waiting = not payloads
         # Made on an older chain, or for the robot before its profile changed: only its
-        # bundles go (still bids worth making), and it plans again.
+        # bundles go (still bids worth making) and its quote (prices a block or two old
+        # guide as well: they are advice), and it plans again.
         if state is None or thought.basis != state.last_change or self.moved:
-            payloads = [p for p in payloads if p["kind"] == "bundle"]
+            payloads = [p for p in payloads if p["kind"] in ("bundle", "quote")]
             self.planned = None
         else:
-            self.planned = thought.basis
+            self.planned = made_on
         if payloads and not self.in_flight:
             self.in_flight = True
             return [SubmitTxs(tuple(payloads))]
@@ -619,8 +797,31 @@ class Trader:
         solver = me in solvers
         current = best is not None and best.height > state.market_height
         offering = solver or current or all(r in state.agreed for r in solvers)
-        if self.planned == state.last_change and not (self.waiting and offering):
+        # Prices: the first solver quotes them for the market as it is, when it moved;
+        # every robot (that one too) plans at the quote, once for each, or waits for it
+        # (a round is a quote and what robots answer it). A robot that waits too long
+        # (QUOTE_PATIENCE) solves the master itself.
+        quote = state.quotes.get(solvers[0]) if solvers else None
+        priced = bool(state.bundles)  # (else every price is 0: nothing to solve)
+        quoting = False
+        quoted: Prices | None = None
+        read = -1
+        if priced:
+            if quote is not None and quote.basis == state.market_height:
+                quoted, read = Prices.of_quote(quote), quote.height
+            elif me == solvers[0]:
+                quoting = True
+            elif not self.moved:  # (moved: its bundles re-valued first, at no price)
+                height, ticks = self.awaiting
+                if height != state.market_height:
+                    self.awaiting = (state.market_height, 0)
+                    return []
+                if ticks < QUOTE_PATIENCE:
+                    return []
+        basis = (state.last_change, read)
+        if self.planned == basis and not (self.waiting and offering):
             return []  # its move on this state is made (or on its way to a block)
-        self.thinking, self.moved = state.last_change, False
-        exact = current or state.market_height < state.height
-        return [Think(state, self.profile, offering, exact)]
+        self.thinking, self.moved = basis, False
+        # Every bid, once the round after the quote it reads brought no bundle.
+        exact = current or (quoted is not None and read < state.height)
+        return [Think(state, self.profile, offering, exact, quoted, quoting)]

@@ -62,6 +62,7 @@ if TYPE_CHECKING:
 
 QUIET_MS = 5
 MIN_BATCH_MS, MAX_BATCH_MS = 10, 40
+MAX_MARKET_BATCH_MS = 200  # bundles chains (``batch_ms``)
 MAX_FUTURE_HEIGHTS = 10
 MAX_FUTURE_MESSAGES = 1000
 REANNOUNCE_EVERY_MS = 1000
@@ -125,11 +126,11 @@ class Engine:
             return
         rep.waking = True
         began = now
-        longest = batch_ms(rep.state)
+        longest, quiet = batch_ms(rep.state), quiet_ms(rep.state)
 
         def go() -> None:
             now = self.node.clock.now_ms()
-            wait = min(rep.last_arrival_ms + QUIET_MS, began + longest) - now
+            wait = min(rep.last_arrival_ms + quiet, began + longest) - now
             if wait > 0:
                 self.node.later(wait, go)
                 return
@@ -137,7 +138,7 @@ class Engine:
             if rep.machine is not None and rep.mempool.candidates(rep.state):
                 self.feed(rep, TxsAvailable(now))
 
-        self.node.later(QUIET_MS, go)
+        self.node.later(quiet, go)
 
     def tick(self, rep: Replica) -> None:
         machine = rep.machine
@@ -320,8 +321,20 @@ def batch_ms(state: ChainState) -> int:
     ``MIN_BATCH_MS`` and ``MAX_BATCH_MS``. A block costs each peer its verification and a
     fleet answers a block together (declarations, agreements: one per member), so the
     larger the fleet the more a longer wait saves; a small one gets its blocks sooner
-    (four daemons at 200 tx/s: 10 ms; 36 answering a proposal: 36 ms)."""
+    (four daemons at 200 tx/s: 10 ms; 36 answering a proposal: 36 ms). On a bundles
+    chain four milliseconds a member, at most ``MAX_MARKET_BATCH_MS`` (``quiet_ms``)."""
+    if state.strategy == "bundles":
+        return min(MAX_MARKET_BATCH_MS, max(MIN_BATCH_MS, 4 * len(state.members)))
     return min(MAX_BATCH_MS, max(MIN_BATCH_MS, len(state.members)))
+
+
+def quiet_ms(state: ChainState) -> int:
+    """How long without a new transaction ends a burst: ``QUIET_MS``; on a bundles chain
+    a millisecond per member. There every robot answers a quote, or an offer, after a
+    plan of its own (35 of them share two cores: a hundred milliseconds and more), and a
+    block cut before the last answers costs every peer one more verification and every
+    robot one more plan (at 35 robots: half the blocks, and a second less to final)."""
+    return max(QUIET_MS, len(state.members)) if state.strategy == "bundles" else QUIET_MS
 
 
 def _signed_by(message: Message, names: tuple[str, ...], state: ChainState) -> bool:

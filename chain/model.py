@@ -479,6 +479,28 @@ class Best:
 
 
 @dataclass(frozen=True, slots=True)
+class Quote:
+    """A robot's prices for a ``bundles`` market as it was at height ``basis`` (its
+    ``market_height``), sent in the block at ``height``: the master's dual values in
+    thousandths, for units and for robots (absent: 0). Advice, not a rule: no rule reads
+    them; robots plan at the quote of the first robot of the rank instead of each
+    solving the same linear programme (``alloc.bundles``)."""
+
+    height: int
+    basis: int
+    units: Mapping[str, int]
+    robots: Mapping[str, int]
+
+    def to_json(self) -> JsonValue:
+        return {
+            "height": self.height,
+            "basis": self.basis,
+            "units": dict(sorted(self.units.items())),
+            "robots": dict(sorted(self.robots.items())),
+        }
+
+
+@dataclass(frozen=True, slots=True)
 class TaskNode:
     """A task of the mission tree (paper §2.1): AT, DS, CN or CM."""
 
@@ -570,6 +592,7 @@ class ChainState:
     key_epoch: int = 0
     rekey_due: bool = False
     market_height: int = 0  # bundles chains: the height of the last change to the bundles
+    quotes: Mapping[str, Quote] = field(default_factory=dict)  # bundles chains: by robot
 
     @property
     def creator(self) -> str:
@@ -598,6 +621,10 @@ class ChainState:
         out = self._small_fields()
         for key, (_, make) in _MEMO_FIELDS.items():
             out[key] = make(self)
+        if self.bundles:
+            out["bundles"] = {r: _book_json(book) for r, book in sorted(self.bundles.items())}
+        if self.quotes:
+            out["quotes"] = {r: q.to_json() for r, q in sorted(self.quotes.items())}
         return out
 
     def _small_fields(self) -> dict[str, JsonValue]:
@@ -641,9 +668,21 @@ class ChainState:
             # but chains stored before with a remove in them would not verify).
             **({"key_epoch": self.key_epoch} if self.key_epoch else {}),
             # Only on bundles chains (the others' roots stay as they were).
-            **({"bundles": _bundles_json(self.bundles)} if self.bundles else {}),
             **({"market_height": self.market_height} if self.market_height else {}),
         }
+
+    def _market_fields(self) -> dict[str, bytes]:
+        """The encodings of a ``bundles`` market's bundles and quotes, each robot's book
+        and quote encoded once while it stays the same object (a book is replaced when it
+        changes, never changed in place): hundreds of bundles, at every block."""
+        out = {}
+        if self.bundles:
+            books = {r: _encoded_once(book, _book_json) for r, book in self.bundles.items()}
+            out["bundles"] = compose(books)
+        if self.quotes:
+            quotes = {r: _encoded_once(q, Quote.to_json) for r, q in self.quotes.items()}
+            out["quotes"] = compose(quotes)
+        return out
 
     @property
     def state_root(self) -> str:
@@ -654,6 +693,7 @@ class ChainState:
         parts = {key: encode(value) for key, value in self._small_fields().items()}
         for key, (made_of, make) in _MEMO_FIELDS.items():
             parts[key] = _memo_encode(key, made_of(self), partial(make, self))
+        parts.update(self._market_fields())
         return sha256_hex(compose(parts))
 
 
@@ -691,12 +731,25 @@ def _memo_encode(key: str, made_of: tuple[object, ...], make: Callable[[], JsonV
     return enc
 
 
-def _bundles_json(bundles: Mapping[str, Mapping[tuple[str, ...], int]]) -> JsonValue:
-    return {
-        robot: [{"units": list(units), "value_milli": v} for units, v in sorted(book.items())]
-        for robot, book in sorted(bundles.items())
-        if book
-    }
+def _book_json(book: Mapping[tuple[str, ...], int]) -> JsonValue:
+    return [{"units": list(units), "value_milli": v} for units, v in sorted(book.items())]
+
+
+_ONCE_MEMO: dict[int, tuple[object, bytes]] = {}
+_ONCE_MEMO_SIZE = 8192
+
+
+def _encoded_once(value: Any, make: Callable[[Any], JsonValue]) -> bytes:
+    """``encode(make(value))``, remembered while ``value`` is the same object (it is held,
+    so its id is not reused). A pure cache: the same bytes either way."""
+    hit = _ONCE_MEMO.get(id(value))
+    if hit is not None and hit[0] is value:
+        return hit[1]
+    if len(_ONCE_MEMO) >= _ONCE_MEMO_SIZE:
+        _ONCE_MEMO.clear()
+    enc = encode(make(value))
+    _ONCE_MEMO[id(value)] = (value, enc)
+    return enc
 
 
 def _by_name(member: Member) -> str:

@@ -19,6 +19,9 @@ refers to) are in ``chain.rules``. Amounts are integers in thousandths (``*_mill
     offer     any member    bids: {robot: [unit ids]}, one bundle of each robot named: a  [bundles]
                             whole allocation, worth the sum of the bundles' values;
                             bundle?: {units, value_milli}, a robot's own bundle bid with it
+    quote     robot         basis: a market height, units: {unit id: milli}, robots:      [bundles]
+                            {robot: milli}: its prices for the market as it was at that
+                            height (advice: no rule reads them)
     agree     robot         basis: the height of the last change the robot has seen
     done      robot         task (a leaf), robot (= sender)
     note      any member    data: any JSON (kept, not interpreted)
@@ -48,13 +51,15 @@ from chain.votes import Evidence
 ORG_KINDS = frozenset(
     {"share", "region", "role", "task", "validators", "remove", "rekey", "attest", "chainkey"}
 )
-ROBOT_KINDS = frozenset({"bid", "withdraw", "declare", "agree", "done", "failed", "bundle"})
+ROBOT_KINDS = frozenset(
+    {"bid", "withdraw", "declare", "agree", "done", "failed", "bundle", "quote"}
+)
 VALIDATOR_KINDS = frozenset({"liveness"})
 ANY_KINDS = frozenset({"note", "propose", "evidence", "offer"})
 STRATEGY_KINDS = {
     "market": frozenset({"bid", "withdraw"}),
     "propose": frozenset({"declare", "propose"}),
-    "bundles": frozenset({"bundle", "offer"}),
+    "bundles": frozenset({"bundle", "offer", "quote"}),
 }
 MAX_BUNDLES_PER_TX = 64
 MAX_BUNDLE_UNITS = 1000
@@ -77,6 +82,7 @@ _FIELDS: dict[str, set[str]] = {
     "propose": {"assignments"},
     "bundle": {"robot", "bundles"},
     "offer": {"bids"},
+    "quote": {"basis", "units", "robots"},
     "agree": {"basis"},
     "done": {"task", "robot"},
     "note": {"data"},
@@ -241,6 +247,18 @@ def _offer(p: dict[str, Any]) -> None:
         _unit_list(units, f"offer units of {robot}")
 
 
+def _quote(p: dict[str, Any]) -> None:
+    if not _is_int(p["basis"]) or p["basis"] < 0:
+        raise InvalidTransaction("quote basis must be a non-negative height")
+    for field, is_key in (("units", is_id), ("robots", is_name)):
+        prices = p[field]
+        if not isinstance(prices, dict) or len(prices) > MAX_LEAVES_PER_MESSAGE:
+            raise InvalidTransaction(f"quote {field} must be an object {{id: milli}}")
+        for key, value in prices.items():
+            if not is_key(key) or not _is_int(value):
+                raise InvalidTransaction(f"quote price {key!r}: {value!r} malformed")
+
+
 def _agree(p: dict[str, Any]) -> None:
     if not _is_int(p["basis"]) or p["basis"] < 0:
         raise InvalidTransaction("agree basis must be a non-negative height")
@@ -342,6 +360,7 @@ _CHECKS = {
     "propose": _propose,
     "bundle": _bundle,
     "offer": _offer,
+    "quote": _quote,
     "agree": _agree,
     "done": _task_robot,
     "note": _note,

@@ -57,6 +57,7 @@ from chain.model import (
     Genesis,
     Leaf,
     Member,
+    Quote,
     TaskNode,
     Tx,
     Unit,
@@ -283,6 +284,7 @@ class _Draft:
     key_epoch: int = 0
     rekey_due: bool = False
     market_height: int = 0
+    quotes: dict[str, Quote] = field(default_factory=dict)
 
     @classmethod
     def of(cls, s: ChainState, height: int) -> _Draft:
@@ -314,6 +316,7 @@ class _Draft:
             s.key_epoch,
             s.rekey_due,
             s.market_height,
+            dict(s.quotes),
         )
 
     def node_ids(self) -> set[str]:
@@ -374,6 +377,7 @@ class _Draft:
             key_epoch=self.key_epoch,
             rekey_due=self.rekey_due,
             market_height=self.market_height,
+            quotes=self.quotes,
         )
 
     def fixed(self) -> Fixed:
@@ -679,6 +683,7 @@ def _settle(d: _Draft) -> None:
                 holders.update(dict.fromkeys(d.units[unit_id].leaves, winner[0]))
     d.assigned = {**complete_roots(d.tasks, holders), **d.assigned}
     _prune_bundles(d)
+    d.quotes.clear()  # the market they priced is over
     for unit_id, book in d.bids.items():
         unit = d.units.get(unit_id)
         owner = d.assigned.get(unit.leaves[0]) if unit is not None else None
@@ -945,6 +950,23 @@ def _prune_bundles(d: _Draft) -> None:
         _set_book(d, robot, {units: book[units]} if units is not None and units in book else {})
 
 
+def _apply_quote(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    """The sender's prices for the market as it was at height ``basis`` (none to come),
+    kept as its quote (replacing its last) with this height: advice for the robots
+    (``alloc.bundles``), read by no rule, so not a change that voids agreements. It prices
+    units of this chain and robot members."""
+    if p["basis"] > d.market_height:
+        raise InvalidTransaction(
+            f"quote basis {p['basis']} is after the market's last change at {d.market_height}"
+        )
+    unknown = sorted(set(p["units"]) - set(d.units))
+    if unknown:
+        raise InvalidTransaction(f"quote prices {unknown[0]}, not a unit of this chain")
+    for robot in sorted(p["robots"]):
+        _robot(d, robot)
+    d.quotes[sender] = Quote(d.height, p["basis"], dict(p["units"]), dict(p["robots"]))
+
+
 def _apply_note(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     return None
 
@@ -984,6 +1006,7 @@ def _apply_remove(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     _give_back(d, robot)
     del d.members[robot]
     d.suspicions.pop(robot, None)
+    d.quotes.pop(robot, None)
     d.lost.discard(robot)  # (and no agreement stands: _give_back voided them all)
     _next_key(d, p)  # it holds the chain key: the chain needs a new one
 
@@ -1086,6 +1109,7 @@ _APPLY = {
     "propose": _apply_propose,
     "bundle": _apply_bundle,
     "offer": _apply_offer,
+    "quote": _apply_quote,
     "agree": _apply_agree,
     "done": _apply_done,
     "note": _apply_note,

@@ -103,6 +103,9 @@ class PerceptPrinter(threading.Thread):
         elif kind == "offer":
             pairs = ", ".join(f"{r}: {'+'.join(u)}" for r, u in tx["payload"]["bids"].items())
             self.out(f"  block {tx['height']:>2}  {tx['sender']:<5} offers {{{pairs}}}")
+        elif kind == "quote":
+            prices = ", ".join(f"{u}: {v / 1000:g}" for u, v in tx["payload"]["units"].items())
+            self.out(f"  block {tx['height']:>2}  {tx['sender']:<5} quotes prices {{{prices}}}")
         elif kind == "agree":
             self.out(
                 f"  block {tx['height']:>2}  {tx['sender']} agrees (basis {tx['payload']['basis']})"

@@ -9,16 +9,31 @@ valid allocation, and every peer derives the same."""
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import random
+from typing import Any
 
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import alloc.bundles as bundles_module
 from alloc.allocation import compute_allocation
-from alloc.bundles import Bid, Think, Thought, Trader, auction
+from alloc.bundles import (
+    QUOTE_PATIENCE,
+    Bid,
+    Bidder,
+    Market,
+    Think,
+    Thought,
+    Trader,
+    _pick,
+    auction,
+    plan,
+)
 from alloc.market import Committed, ProfileChanged, SubmitTxs
 from alloc.optimum import solve_optimum
 from alloc.problem import Problem
+from alloc.propose import Prepare, Tick, get_rank
 from alloc.simulation import Simulation, setup_chain, simulate
 from bench.generators import GENERATORS
 from chain.model import ChainState, Declaration, TaskNode
@@ -143,8 +158,10 @@ def _replayed(sim: Simulation) -> ChainState:
 
 def test_on_a_chain_robots_reveal_bundles_never_utilities_or_capacity() -> None:
     """Every transaction of a whole run, read back from the chain: the robots send only
-    bundles, offers and agreements; no payload carries a utility table, a capacity or a
-    position, and a bundle only names units its robot can play, within its capacity."""
+    bundles, offers, quotes and agreements; no payload carries a utility table, a
+    capacity or a position, a bundle only names units its robot can play, within its
+    capacity, and a quote only prices units and robots (from the first robot of the
+    rank)."""
     mission, robots = parse_instance(GENERATORS["reference"](24, 5, 0))
     sim = Simulation(mission, robots, "bundles")
     sim.run(max_rounds=200)
@@ -161,8 +178,12 @@ def test_on_a_chain_robots_reveal_bundles_never_utilities_or_capacity() -> None:
                 continue
             kind = tx.payload["kind"]
             kinds[kind] = kinds.get(kind, 0) + 1
-            assert kind in {"bundle", "offer", "agree"}, kind
+            assert kind in {"bundle", "offer", "quote", "agree"}, kind
             assert not _keys(tx.payload) & SECRET_FIELDS, tx.payload
+            if kind == "quote":
+                assert set(tx.payload["units"]) <= set(state.units)
+                assert set(tx.payload["robots"]) <= set(profiles)
+                assert tx.sender == get_rank(state)[0]
             if kind == "bundle":
                 for b in tx.payload["bundles"]:
                     units = [state.units[u] for u in b["units"]]
@@ -170,7 +191,7 @@ def test_on_a_chain_robots_reveal_bundles_never_utilities_or_capacity() -> None:
                     assert b["value_milli"] == 0 or size <= profiles[tx.sender].max_tasks
                     for unit in units:
                         assert problem.unit_value(tx.sender, unit) is not None
-    assert kinds["bundle"] and kinds["offer"] and kinds["agree"]
+    assert kinds["bundle"] and kinds["offer"] and kinds["quote"] and kinds["agree"]
     assert not state.declarations
     assert _replayed(sim).state_root == state.state_root
 
@@ -214,8 +235,8 @@ def test_a_plan_that_comes_after_the_chain_moved_sends_only_its_bundles() -> Non
     what it did not see, and the robot plans again."""
     sc = case_study(strategy="bundles")
     trader = Trader(CASE_STUDY_PROFILES["UAV1"])
-    (think,) = trader.on_event(Committed(sc.state))
-    assert isinstance(think, Think)
+    prepare, think = trader.on_event(Committed(sc.state))
+    assert isinstance(prepare, Prepare) and isinstance(think, Think)  # HiGHS loads first
     assert trader.on_event(Committed(sc.state)) == []  # one plan at a time
     sc.commit([sc.tx(ORG, {"kind": "note", "data": 1})])
     sc.commit([sc.tx(UAV2, {"kind": "bundle", "robot": "UAV2",
@@ -233,8 +254,32 @@ def test_a_plan_that_comes_after_the_chain_moved_sends_only_its_bundles() -> Non
     assert isinstance(submit, SubmitTxs)
     assert [p["kind"] for p in submit.payloads] == ["bundle"]
     sc.commit([sc.tx(UAV1, submit.payloads[0])])
+    assert get_rank(sc.state)[0] == "UAV2"  # the robot that quotes
+    assert trader.on_event(Committed(sc.state)) == []  # it waits for the market's quote
+    quote = {"kind": "quote", "basis": sc.state.market_height, "units": {"t2": 50}, "robots": {}}
+    sc.commit([sc.tx(UAV2, quote)])
     (again,) = trader.on_event(Committed(sc.state))
     assert isinstance(again, Think) and again.basis == sc.state.last_change
+    assert again.prices is not None and again.prices.units == {"t2": 50.0}
+
+
+def test_a_robot_waits_for_a_quote_only_so_long() -> None:
+    """No quote for the market as it is (its robot is slow, or does not quote): after
+    ``QUOTE_PATIENCE`` ticks the robot solves the master itself."""
+    sc = case_study(strategy="bundles")
+    sc.commit([sc.tx(UAV2, {"kind": "bundle", "robot": "UAV2",
+                            "bundles": [{"units": ["t3"], "value_milli": 3000}]})])  # fmt: skip
+    trader = Trader(CASE_STUDY_PROFILES["UAV1"])
+    assert trader.on_event(Committed(sc.state)) == [Prepare()]
+    for _ in range(QUOTE_PATIENCE - 1):
+        assert trader.on_event(Tick()) == []
+    (think,) = trader.on_event(Tick())
+    assert isinstance(think, Think) and think.prices is None and not think.quote
+    quoter = Trader(CASE_STUDY_PROFILES["UAV2"])  # the first of the rank quotes at once
+    _prepare, quoting = quoter.on_event(Committed(sc.state))
+    assert isinstance(quoting, Think) and quoting.quote
+    (payload,) = plan(quoting).payloads
+    assert payload["kind"] == "quote" and payload["basis"] == sc.state.market_height
 
 
 def test_an_offer_left_out_of_a_block_leaves_its_own_bundle_out_too() -> None:
@@ -313,8 +358,65 @@ def test_a_profile_change_during_a_plan_makes_it_plan_again() -> None:
     bundles): the robot plans again with its new profile."""
     sc = case_study(strategy="bundles")
     trader = Trader(CASE_STUDY_PROFILES["UAV1"])
-    (think,) = trader.on_event(Committed(sc.state))
+    _prepare, think = trader.on_event(Committed(sc.state))
     assert isinstance(think, Think)
     assert trader.on_event(ProfileChanged(dataclasses.replace(trader.profile, max_tasks=0))) == []
     (again,) = trader.on_event(Thought(think.basis, ({"kind": "agree", "basis": think.basis},)))
     assert isinstance(again, Think) and again.bidder.declaration.max_tasks == 0
+
+
+_GROUPS = [
+    (),
+    (("c1", "a"),),
+    (("c1", "b"),),
+    (("c1", "a"), ("c2", "x")),
+    (("c1", "a"), ("c2", "y")),
+]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.data())
+def test_a_robots_knapsack_by_branch_and_bound_is_exact(data: st.DataObject) -> None:
+    """The best bundle at given prices (``_pick``), against every subset: the greatest
+    profit within capacity, holding the forced items, never two children of one CN task
+    (nested CNs too); infeasible exactly when the forced items alone break a limit."""
+    n = data.draw(st.integers(0, 9))
+    profits = [float(p) for p in data.draw(st.lists(st.integers(-50, 100), min_size=n, max_size=n))]
+    sizes = data.draw(st.lists(st.integers(1, 3), min_size=n, max_size=n))
+    groups = data.draw(st.lists(st.sampled_from(_GROUPS), min_size=n, max_size=n))
+    capacity = data.draw(st.integers(0, 8))
+    forced = data.draw(st.lists(st.integers(0, n - 1), unique=True, max_size=2)) if n else []
+
+    def feasible(subset: tuple[int, ...]) -> bool:
+        under: dict[str, str] = {}
+        return sum(sizes[i] for i in subset) <= capacity and all(
+            under.setdefault(cn, child) == child for i in subset for cn, child in groups[i]
+        )
+
+    best = None
+    for size in range(n + 1):
+        for subset in itertools.combinations(range(n), size):
+            if set(forced) <= set(subset) and feasible(subset):
+                value = sum(profits[i] for i in subset)
+                best = value if best is None else max(best, value)
+    got = _pick(profits, sizes, groups, capacity, forced)
+    if best is None:
+        assert got is None
+    else:
+        assert got is not None and set(forced) <= set(got) and feasible(tuple(got))
+        assert sum(profits[i] for i in got) == best
+
+
+def test_a_knapsack_too_long_for_branch_and_bound_goes_to_highs(monkeypatch: Any) -> None:
+    """Past its node limit the branch and bound hands the knapsack to HiGHS: the same
+    best bundle either way."""
+    problem = swap_problem()
+    market = Market(Problem(problem.tasks, {}, problem.fixed))
+    for name in sorted(problem.declarations):
+        bidder = Bidder(name, problem.declarations[name])
+        quick = bidder._best_bundle(market, market.prices(), frozenset())
+        monkeypatch.setattr(bundles_module, "PICK_NODES", 0)
+        slow = bidder._best_bundle(market, market.prices(), frozenset())
+        monkeypatch.undo()
+        assert quick is not None and slow is not None
+        assert slow[1].value_milli == quick[1].value_milli and slow[0] == quick[0]

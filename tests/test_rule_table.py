@@ -22,7 +22,7 @@ from chain.crypto import Signer
 from chain.encoding import encode, merkle_root
 from chain.exceptions import InvalidBlock, InvalidTransaction
 from chain.memory import actor
-from chain.model import KIND_ROBOT, Block, ChainState, CommittedBlock, Member, Tx
+from chain.model import KIND_ROBOT, Block, ChainState, CommittedBlock, Member, Quote, Tx
 from chain.payloads import MAX_NOTE_BYTES, validate_payload_shape
 from chain.rules import (
     BLOCK_TX_BYTES,
@@ -332,7 +332,7 @@ CASES = [
          one(USV1, {"kind": "liveness", "robot": "UAV1", "alive": False}),
          "only validators may post liveness"),
     Case("envelope: an unknown kind", market, one(USV1, {"kind": "mint", "amount": 1}),
-         "unknown payload kind 'mint'; known: ['agree', 'attest', 'bid', 'bundle', 'chainkey', 'declare', 'done', 'evidence', 'failed', 'liveness', 'note', 'offer', 'propose', 'region', 'rekey', 'remove', 'role', 'share', 'task', 'validators', 'withdraw']"),
+         "unknown payload kind 'mint'; known: ['agree', 'attest', 'bid', 'bundle', 'chainkey', 'declare', 'done', 'evidence', 'failed', 'liveness', 'note', 'offer', 'propose', 'quote', 'region', 'rekey', 'remove', 'role', 'share', 'task', 'validators', 'withdraw']"),
     Case("envelope: a missing field", market, one(USV1, {"kind": "bid", "task": "t1", "robot": "USV1"}),
          "bid payload fields wrong (missing ['value_milli'], unexpected [])"),
     Case("envelope: an extra field", market, one(USV1, {**NOTE, "x": 1}), "note payload fields wrong (missing [], unexpected ['x'])"),
@@ -543,6 +543,40 @@ CASES = [
          check=lambda s: s.best is None and "USV1" not in s.bundles and s.failed == {"t1": {"USV1"}}),
     Case("remove: on a bundles chain, its bundles and its part of the offer go", with_offer,
          one(ORG, {"kind": "remove", "member": "UAV1"}), check=lambda s: "UAV1" not in s.bundles and s.best is None),
+    # quote
+    Case("quote: prices for units and robots, kept with its height; no agreement void", with_offer,
+         lambda sc: [sc.tx(USV1, {"kind": "agree", "basis": sc.state.last_change}),
+                     sc.tx(UAV1, {"kind": "quote", "basis": 0, "units": {"t1": 4000, "t5.1": -250}, "robots": {"UAV2": 10}})],
+         check=lambda s: s.quotes["UAV1"] == Quote(s.height, 0, {"t1": 4000, "t5.1": -250}, {"UAV2": 10})
+         and s.agreed == {"USV1"} and s.market_height < s.height),
+    Case("quote: a later one replaces its last", bundles,
+         some(one(UAV1, {"kind": "quote", "basis": 0, "units": {"t1": 1}, "robots": {}}),
+              one(UAV1, {"kind": "quote", "basis": 0, "units": {"t2": 2}, "robots": {}})),
+         check=lambda s: s.quotes["UAV1"].units == {"t2": 2}),
+    Case("quote: for a market still to come", with_offer,
+         lambda sc: [sc.tx(UAV1, {"kind": "quote", "basis": sc.state.market_height + 1, "units": {}, "robots": {}})],
+         "quote basis 6 is after the market's last change at 5"),
+    Case("quote: a basis that is no height", bundles,
+         one(UAV1, {"kind": "quote", "basis": -1, "units": {}, "robots": {}}), "quote basis must be a non-negative height"),
+    Case("quote: a unit the chain does not have", bundles,
+         one(UAV1, {"kind": "quote", "basis": 0, "units": {"t9": 1}, "robots": {}}),
+         "quote prices t9, not a unit of this chain"),
+    Case("quote: a robot the chain does not have", bundles,
+         one(UAV1, {"kind": "quote", "basis": 0, "units": {}, "robots": {"org": 1}}), "org is not a robot of this chain"),
+    Case("quote: a price that is no integer", bundles,
+         one(UAV1, {"kind": "quote", "basis": 0, "units": {"t1": "5"}, "robots": {}}), "quote price 't1': '5' malformed"),
+    Case("quote: from the organisation", bundles,
+         one(ORG, {"kind": "quote", "basis": 0, "units": {}, "robots": {}}), "only robots may post quote"),
+    Case("quote: on a propose chain", propose, one(UAV1, {"kind": "quote", "basis": 0, "units": {}, "robots": {}}),
+         "quote belongs to the bundles strategy; this chain uses propose"),
+    Case("agree: on a bundles chain, final, the quotes go", with_offer,
+         lambda sc: [sc.tx(UAV1, {"kind": "quote", "basis": 0, "units": {"t1": 1}, "robots": {}}),
+                     *(sc.tx(r, {"kind": "agree", "basis": sc.state.last_change}) for r in (USV1, UAV1, UAV2))],
+         check=lambda s: s.assigned and not s.quotes),
+    Case("remove: its quote goes", bundles,
+         some(one(UAV1, {"kind": "quote", "basis": 0, "units": {"t1": 1}, "robots": {}}),
+              one(ORG, {"kind": "remove", "member": "UAV1"})),
+         check=lambda s: not s.quotes),
     # note
     Case("note: the largest", market, one(USV1, {"kind": "note", "data": "x" * (MAX_NOTE_BYTES - 2)}),
          check=lambda s: s.seqs["USV1"] == 1),

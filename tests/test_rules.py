@@ -345,7 +345,7 @@ def test_a_genesis_with_robot_validators_makes_them_members() -> None:
         make_genesis(ORG, "c", created_ms=5, nonce="ab", validators=("org", "UAV2"), members=robots)
 
 
-@pytest.mark.parametrize("strategy", ["propose", "market"])
+@pytest.mark.parametrize("strategy", ["propose", "market", "bundles"])
 def test_the_state_root_is_the_hash_of_the_whole_state_at_every_step(strategy: str) -> None:
     """The root is computed field by field, large fields reused while unchanged: at every
     state of a run it is still the hash of the state's one canonical encoding, also when

@@ -6,6 +6,7 @@ solve."""
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any
 
 import pytest
@@ -23,7 +24,7 @@ from alloc.propose import (
 )
 from alloc.simulation import Simulation, run_agent
 from bench.generators import reference
-from chain.engine import QUIET_MS, batch_ms
+from chain.engine import MAX_MARKET_BATCH_MS, QUIET_MS, batch_ms, quiet_ms
 from chain.memory import MemoryNetwork
 from chain.model import KIND_ROBOT, Member
 from chain.node import RESEND_AFTER_MS, Node
@@ -34,6 +35,7 @@ from chain.validators import get_proposer
 from chain.wire import peek_header
 from flotilla.chaos import World, make_config
 from flotilla.instances import parse_instance
+from tests.scenario import case_study
 
 ROBOTS = ("USV1", "UAV1", "UAV2")
 
@@ -411,3 +413,18 @@ def test_a_sole_validator_keeps_no_vote_log_and_sends_no_votes_until_it_has_comp
     assert set(votes) == {"org", "USV1"}
     assert rep.state.validators == ("org", "USV1")
     assert node_of(world, "USV1").replicas[chain_id].state.height == rep.state.height
+
+
+def test_a_bundles_chain_waits_for_its_fleet_to_answer_before_a_block() -> None:
+    """On a bundles chain every robot answers each quote after a plan of its own, so a
+    burst ends after a millisecond per member without a new transaction, and may last
+    four per member (at most ``MAX_MARKET_BATCH_MS``); other chains keep theirs."""
+    state = case_study(strategy="bundles").state
+    fleet = {f"R{i:03d}": next(iter(state.members.values())) for i in range(35)}
+    large = replace(state, members={**state.members, **fleet})
+    assert (quiet_ms(state), batch_ms(state)) == (QUIET_MS, 4 * len(state.members))
+    assert (quiet_ms(large), batch_ms(large)) == (len(large.members), 4 * len(large.members))
+    huge = replace(large, members={**large.members, **{f"S{i}": fleet["R000"] for i in range(60)}})
+    assert batch_ms(huge) == MAX_MARKET_BATCH_MS
+    other = case_study(strategy="propose").state
+    assert (quiet_ms(other), batch_ms(other)) == (QUIET_MS, 10)
