@@ -613,7 +613,7 @@ class Think:
     profile: RobotProfile
     offering: bool = True  # whether to look for an offer once it has nothing to bid
     exact: bool = True  # whether that offer may take any bid (else: OFFER_GAP)
-    prices: Prices | None = None  # the quote to bid against (else: solve the master)
+    prices: Prices | None = None  # the quote to plan at (else: solve the master)
     quote: bool = False  # whether to quote its prices (it is the quoting robot)
 
     @property
@@ -669,7 +669,8 @@ def plan(think: Think) -> Thought:
     """The robot's next move, in this order: correct the values of its bundles on the
     chain that changed (its position or capacity did: it withdraws one it can no longer
     take); quote the master's prices (the quoting robot, when the market moved since its
-    last quote), with its own new bundles; bid its bundles worth more than their price
+    last quote: the quote alone, its bundles it bids at the quote next); bid its bundles
+    worth more than their price
     (quoted, or solved for itself) by more than ε; make its best offer (if it is to look
     for one: else it waits), if it beats the standing one by ε (with its own bundle of it,
     if new); else agree."""
@@ -718,8 +719,9 @@ class Trader:
     (``quote``) for the market as it is, and every robot plans at that quote, once for
     each: a round is a quote and the bundles, offers and agreements that answer it. A
     robot draws the bound for its offer's pruning from the quote itself
-    (``Market.bound_at``), so a wrong quote costs time and perhaps quality, never a valid
-    offer; it solves the master itself when no quote comes (``QUOTE_PATIENCE``)."""
+    (``Market.bound_at``), so a wrong quote can cost time and quality, never let an
+    invalid offer through (the rules check every offer); it solves the master itself
+    when no quote comes (``QUOTE_PATIENCE``)."""
 
     profile: RobotProfile
     state: ChainState | None = None
