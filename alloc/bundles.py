@@ -29,10 +29,11 @@ beat it by Îµ. Rounds of offers end when no robot can do better: at most value/Î
 An offer's MILP leaves out the bids that LP duality shows cannot be in a better offer.
 
 On a chain (``Trader``): a robot plans on each new state (``Think``, answered by
-``Thought``: the shell runs ``plan`` off the event loop). The first robot of
-``propose.get_rank`` quotes the master's prices for the market as it is (a ``quote``
-transaction, advice that no rule reads), and every robot plans at the quote instead of
-solving the same master itself. While the market moves, only the first ``SOLVERS`` robots
+``Thought``: the shell runs ``plan`` off the event loop). The proposer of a block that
+moves the market quotes the master's prices for the market it leaves in that block
+(``block_quote``: a ``quote`` transaction, advice that no rule reads; else the first
+robot of ``propose.get_rank`` quotes them), and every robot plans at the quote instead
+of solving the same master itself. While the market moves, only the first ``SOLVERS`` robots
 of the rank look for offers; once an offer stands on the market as it is
 (``ChainState.market_height``: the last change to the bundles), or those robots have
 agreed, every robot looks for a better one, and agrees when it finds none. The chain's
@@ -603,6 +604,32 @@ def market_of(state: ChainState) -> Market:
     return Market(public, tuple(bids))
 
 
+def block_quote(state: ChainState) -> dict[str, Any] | None:
+    """The quote a validator adds to the block it proposes, ``state`` being the state
+    after the block's other transactions: the master's prices for the market as the block
+    leaves it, when the block changed it (its bundles), else None. So a round of the
+    market is one block (bundles in, their prices out) instead of two (the bundles, then
+    a robot's quote of them); robots read it as they read the quoting robot's. None too
+    once the block made the allocation final (it pruned the bundles: no market left)."""
+    if state.strategy != "bundles" or state.market_height != state.height or not state.bundles:
+        return None
+    if state.agreed >= set(state.active_robots()):
+        return None
+    return market_of(state).prices().quote_payload(state.market_height)
+
+
+def fresh_quote(state: ChainState, quoter: str | None) -> Quote | None:
+    """The quote for the market as ``state`` has it (its basis the last change to the
+    bundles): a validator's (the proposer's, in the block that changed it), else the
+    quoting robot's; None while neither has quoted it."""
+    senders = (*state.validators, quoter) if quoter is not None else state.validators
+    for sender in senders:
+        quote = state.quotes.get(sender)
+        if quote is not None and quote.basis == state.market_height:
+            return quote
+    return None
+
+
 @dataclass(frozen=True, slots=True)
 class Think:
     """Plan this robot's next move on the market as the chain ``state`` has it. ``plan``
@@ -715,8 +742,9 @@ class Trader:
     chain moved on sends only its bundles (still bids worth making) and plans again.
 
     Every robot would solve the same master for its prices at every change of the
-    market (on 35 robots, most of the cost), so the first robot of the rank quotes them
-    (``quote``) for the market as it is, and every robot plans at that quote, once for
+    market (on 35 robots, most of the cost), so the proposer of the block that moved it
+    quotes them in that block (``block_quote``; or, if it does not, the first robot of
+    the rank once it sees the block), and every robot plans at that quote, once for
     each: a round is a quote and the bundles, offers and agreements that answer it. A
     robot draws the bound for its offer's pruning from the quote itself
     (``Market.bound_at``), so a wrong quote can cost time and quality, never let an
@@ -737,25 +765,15 @@ class Trader:
         if isinstance(event, Committed):
             self.state = event.state
             self.in_flight = event.in_flight
+            self._refused()
         elif isinstance(event, ProfileChanged):
             self.profile = event.profile
             self.planned, self.moved = None, True
         elif isinstance(event, Thought):
             return self._act(event)
         elif isinstance(event, Tick):
-            # A move refused (the chain moved under it) leaves nothing in flight and the
-            # robot not agreed on a basis it already planned on: plan again. (A robot
-            # waiting for offers plans again when a block shows it may offer.)
+            self._refused()
             state = self.state
-            if (
-                state is not None
-                and self.planned is not None
-                and self.planned[0] == state.last_change
-                and not self.in_flight
-                and not self.waiting
-                and self.profile.name not in state.agreed
-            ):
-                self.planned = None
             height, ticks = self.awaiting
             if state is not None and height == state.market_height:
                 self.awaiting = (height, ticks + 1)
@@ -764,6 +782,23 @@ class Trader:
             self.prepared = True
             effects.append(Prepare())  # HiGHS, before the first plan needs it
         return effects + self._step()
+
+    def _refused(self) -> None:
+        """A move refused (an offer another's beat first in the same block; or the chain
+        moved under it) leaves nothing in flight, the chain as it was when the robot
+        planned and the robot not agreed: plan again, at once (a block that commits the
+        move changes the chain, or agrees the robot). A robot waiting for offers plans
+        again when a block shows it may offer."""
+        state = self.state
+        if (
+            state is not None
+            and self.planned is not None
+            and self.planned[0] == state.last_change
+            and not self.in_flight
+            and not self.waiting
+            and self.profile.name not in state.agreed
+        ):
+            self.planned = None
 
     def _act(self, thought: Thought) -> list[Any]:
         made_on, self.thinking = self.thinking, None
@@ -799,17 +834,18 @@ class Trader:
         solver = me in solvers
         current = best is not None and best.height > state.market_height
         offering = solver or current or all(r in state.agreed for r in solvers)
-        # Prices: the first solver quotes them for the market as it is, when it moved;
-        # every robot (that one too) plans at the quote, once for each, or waits for it
-        # (a round is a quote and what robots answer it). A robot that waits too long
-        # (QUOTE_PATIENCE) solves the master itself.
-        quote = state.quotes.get(solvers[0]) if solvers else None
+        # Prices: the proposer of the block that moved the market quotes them in it, or
+        # else the first solver, once it sees the block; every robot (that one too)
+        # plans at the quote, once for each, or waits for it (a round is a quote and
+        # what robots answer it). A robot that waits too long (QUOTE_PATIENCE) solves
+        # the master itself.
+        quote = fresh_quote(state, solvers[0] if solvers else None)
         priced = bool(state.bundles)  # (else every price is 0: nothing to solve)
         quoting = False
         quoted: Prices | None = None
         read = -1
         if priced:
-            if quote is not None and quote.basis == state.market_height:
+            if quote is not None:
                 quoted, read = Prices.of_quote(quote), quote.height
             elif me == solvers[0]:
                 quoting = True

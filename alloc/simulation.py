@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from alloc.allocation import compute_allocation
-from alloc.bundles import Think, Trader, plan
+from alloc.bundles import Think, Trader, block_quote, plan
 from alloc.market import Allocator, Committed, ProfileChanged, SubmitTxs
 from alloc.optimum import solve_optimum
 from alloc.problem import Problem
@@ -105,6 +105,8 @@ class Simulation:
         reorder: Callable[[list[list[Tx]]], list[list[Tx]]] | None = None,
     ) -> None:
         self.log = setup_chain(mission, robots, strategy)
+        if strategy == "bundles":  # its proposer quotes the market in the block, as daemons'
+            self.log.advise = block_quote
         self.profiles = {r.name: r for r in robots}
         self.signers = {r.name: actor(r.name) for r in robots}
         self.solve = solver or MemoSolver()

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from functools import partial
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from chain.consensus import (
     BlockBuilt,
@@ -51,7 +51,7 @@ from chain.consensus import step as consensus_step
 from chain.crypto import Signer
 from chain.exceptions import InvalidSignature, StorageError
 from chain.model import ChainState
-from chain.rules import assemble_block
+from chain.rules import Assembled, assemble_block, sign_tx
 from chain.transport import Transport
 from chain.votes import Evidence, Message, Proposal, verify_proposal, verify_vote
 from chain.wal import VoteLog
@@ -62,7 +62,7 @@ if TYPE_CHECKING:
 
 QUIET_MS = 5
 MIN_BATCH_MS, MAX_BATCH_MS = 10, 40
-MAX_MARKET_BATCH_MS = 200  # bundles chains (``batch_ms``)
+MAX_MARKET_BATCH_MS = 400  # bundles chains (``batch_ms``)
 MAX_FUTURE_HEIGHTS = 10
 MAX_FUTURE_MESSAGES = 1000
 REANNOUNCE_EVERY_MS = 1000
@@ -76,6 +76,9 @@ class Engine:
         self.transport: Transport = node.transport
         self.timeouts = timeouts or Timeouts()
         self.on_evidence: list[Callable[[Replica, Evidence], None]] = []
+        # What this daemon, as proposer, adds to its block: a payload made from the state
+        # the block's other transactions leave (``alloc.bundles.block_quote``), or None.
+        self.advise: Callable[[ChainState], dict[str, Any] | None] | None = None
 
     # --- heights -------------------------------------------------------------------
 
@@ -313,7 +316,43 @@ class Engine:
             # number on, so those still waiting here are obsolete.
             rep.mempool.drop_from(tx.sender, tx.seq)
             self.node.reject("tx", f"{tx.sender}#{tx.seq} left out of block: {reason}")
+        made = self._advised(rep, made, effect.round)
         return BlockBuilt(effect.round, made.block, self.node.clock.now_ms(), made.state)
+
+    def _advised(self, rep: Replica, made: Assembled, round_: int) -> Assembled:
+        """``made`` with this proposer's advice (``advise``) after its transactions,
+        signed with the next sequence number: only if every transaction of this daemon's
+        own still waiting is in the block (else those hold the next numbers). Not kept in
+        the outbox: if the block is not decided the advice is gone, as advice may be (one
+        of ours signed meanwhile with the same number, if this block commits, is displaced
+        and signed again: ``Outbox.settle``)."""
+        if self.advise is None:
+            return made
+        me = self.signer.name
+        if rep.outbox:
+            waiting = {tx.tx_id for tx, _ in rep.outbox.values()}
+            if not waiting <= {tx.tx_id for tx in made.block.txs if tx.sender == me}:
+                return made
+        try:
+            payload = self.advise(made.state)
+        except Exception:  # advice that fails is no reason to hold a block back
+            self.node.log.exception("%s: no advice for block %d", rep.local_id, made.state.height)
+            return made
+        if payload is None:
+            return made
+        tx = sign_tx(self.signer, rep.chain_id, made.state.seqs.get(me, 0) + 1, payload)
+        header = made.block.header
+        advised = assemble_block(
+            rep.state,
+            [*made.block.txs, tx],
+            me,
+            timestamp_ms=header.timestamp_ms,
+            round_=round_,
+        )
+        if advised.rejected or len(advised.block.txs) != len(made.block.txs) + 1:
+            return made  # refused, or no room left in the block
+        self.node.metrics["advice"] += 1
+        return Assembled(advised.block, advised.state, made.rejected)
 
 
 def batch_ms(state: ChainState) -> int:
@@ -322,19 +361,21 @@ def batch_ms(state: ChainState) -> int:
     fleet answers a block together (declarations, agreements: one per member), so the
     larger the fleet the more a longer wait saves; a small one gets its blocks sooner
     (four daemons at 200 tx/s: 10 ms; 36 answering a proposal: 36 ms). On a bundles
-    chain four milliseconds a member, at most ``MAX_MARKET_BATCH_MS`` (``quiet_ms``)."""
+    chain eight milliseconds a member, at most ``MAX_MARKET_BATCH_MS`` (``quiet_ms``)."""
     if state.strategy == "bundles":
-        return min(MAX_MARKET_BATCH_MS, max(MIN_BATCH_MS, 4 * len(state.members)))
+        return min(MAX_MARKET_BATCH_MS, max(MIN_BATCH_MS, 8 * len(state.members)))
     return min(MAX_BATCH_MS, max(MIN_BATCH_MS, len(state.members)))
 
 
 def quiet_ms(state: ChainState) -> int:
     """How long without a new transaction ends a burst: ``QUIET_MS``; on a bundles chain
-    a millisecond per member. There every robot answers a quote, or an offer, after a
-    plan of its own (35 of them share two cores: a hundred milliseconds and more), and a
-    block cut before the last answers costs every peer one more verification and every
-    robot one more plan (at 35 robots: half the blocks, and a second less to final)."""
-    return max(QUIET_MS, len(state.members)) if state.strategy == "bundles" else QUIET_MS
+    two milliseconds per member. There every robot answers the block's quote, or an
+    offer, after it verified the block and made a plan of its own (35 of them share two
+    cores here: the answers spread over 300 ms), and a block cut before the last answers
+    moves the market again: it costs every peer one more verification and every robot
+    one more plan. At 35 robots, a millisecond and four per member cut most rounds in two
+    (19 blocks, 5.5 s to final); two and eight, none (11 blocks, 4.0 s)."""
+    return max(QUIET_MS, 2 * len(state.members)) if state.strategy == "bundles" else QUIET_MS
 
 
 def _signed_by(message: Message, names: tuple[str, ...], state: ChainState) -> bool:

@@ -402,6 +402,8 @@ class MemoryLog:
     seqs: dict[str, int] = field(default_factory=dict)
     clock: int = 1_000
     rejected: list[tuple[Tx, str]] = field(default_factory=list)
+    # What the proposer adds to each block, as a daemon's ``Engine.advise`` does.
+    advise: Callable[[ChainState], dict[str, Any] | None] | None = None
 
     @classmethod
     def new(
@@ -427,6 +429,15 @@ class MemoryLog:
             reasons = [(t.sender, t.payload.get("kind"), r) for t, r in made.rejected]
             raise ValueError(f"transactions rejected: {reasons}")
         self.rejected.extend(made.rejected)
+        advice = self.advise(made.state) if self.advise is not None else None
+        if advice is not None:
+            signer = self.org if proposer == self.org.name else actor(proposer)
+            extra = self.tx(signer, advice)
+            made = assemble_block(
+                state, [*made.block.txs, extra], proposer, timestamp_ms=self.clock
+            )
+            if made.rejected:  # the proposer's own advice: a rule refused what it made
+                raise ValueError(f"advice rejected: {made.rejected}")
         # Every validator precommits it (they are actors here: their keys follow from
         # their names).
         h = made.block.header

@@ -592,7 +592,7 @@ class ChainState:
     key_epoch: int = 0
     rekey_due: bool = False
     market_height: int = 0  # bundles chains: the height of the last change to the bundles
-    quotes: Mapping[str, Quote] = field(default_factory=dict)  # bundles chains: by robot
+    quotes: Mapping[str, Quote] = field(default_factory=dict)  # bundles chains: by sender
 
     @property
     def creator(self) -> str:

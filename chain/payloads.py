@@ -51,10 +51,9 @@ from chain.votes import Evidence
 ORG_KINDS = frozenset(
     {"share", "region", "role", "task", "validators", "remove", "rekey", "attest", "chainkey"}
 )
-ROBOT_KINDS = frozenset(
-    {"bid", "withdraw", "declare", "agree", "done", "failed", "bundle", "quote"}
-)
+ROBOT_KINDS = frozenset({"bid", "withdraw", "declare", "agree", "done", "failed", "bundle"})
 VALIDATOR_KINDS = frozenset({"liveness"})
+ROBOT_OR_VALIDATOR_KINDS = frozenset({"quote"})  # (the proposer quotes in its block)
 ANY_KINDS = frozenset({"note", "propose", "evidence", "offer"})
 STRATEGY_KINDS = {
     "market": frozenset({"bid", "withdraw"}),
@@ -64,7 +63,7 @@ STRATEGY_KINDS = {
 MAX_BUNDLES_PER_TX = 64
 MAX_BUNDLE_UNITS = 1000
 MAX_LEAVES_PER_MESSAGE = 20_000
-KINDS = ORG_KINDS | ROBOT_KINDS | ANY_KINDS | VALIDATOR_KINDS
+KINDS = ORG_KINDS | ROBOT_KINDS | ANY_KINDS | VALIDATOR_KINDS | ROBOT_OR_VALIDATOR_KINDS
 TASK_TYPES = ("AT", "DS", "CN", "CM")
 MAX_TASK_NODES = 2000
 MAX_TASK_DEPTH = 16

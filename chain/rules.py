@@ -66,6 +66,7 @@ from chain.model import (
 from chain.payloads import (
     ORG_KINDS,
     ROBOT_KINDS,
+    ROBOT_OR_VALIDATOR_KINDS,
     STRATEGY_KINDS,
     VALIDATOR_KINDS,
     parse_task,
@@ -434,6 +435,12 @@ def _apply_tx(d: _Draft, tx: Tx) -> None:
             raise InvalidTransaction(f"{tx.sender} may {kind} only as itself")
     if kind in VALIDATOR_KINDS and tx.sender not in d.base.validators:
         raise InvalidTransaction(f"only validators may post {kind}")
+    if (
+        kind in ROBOT_OR_VALIDATOR_KINDS
+        and sender.kind != KIND_ROBOT
+        and tx.sender not in d.base.validators
+    ):
+        raise InvalidTransaction(f"only robots and validators may post {kind}")
     _APPLY[kind](d, tx.sender, payload)
     d.seqs[tx.sender] = tx.seq
     d.tx_count += 1
@@ -954,7 +961,8 @@ def _apply_quote(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     """The sender's prices for the market as it was at height ``basis`` (none to come),
     kept as its quote (replacing its last) with this height: advice for the robots
     (``alloc.bundles``), read by no rule, so not a change that voids agreements. It prices
-    units of this chain and robot members."""
+    units of this chain and robot members. A robot quotes, or a validator: the proposer of
+    a block that changes the market may quote it in that block, after the bundles."""
     if p["basis"] > d.market_height:
         raise InvalidTransaction(
             f"quote basis {p['basis']} is after the market's last change at {d.market_height}"

@@ -43,6 +43,7 @@ from functools import partial
 from typing import Any
 
 from alloc.allocation import compute_allocation, get_provisional
+from alloc.bundles import block_quote
 from alloc.case_study import CASE_STUDY_MISSION, CASE_STUDY_PROFILES
 from alloc.problem import Problem
 from alloc.simulation import MemoSolver
@@ -262,11 +263,13 @@ def make_config(
     faults: bool = True,
     validators: tuple[str, ...] | None = None,
     liars: tuple[str, ...] | None = None,
+    strategy: str | None = None,
 ) -> Config:
-    """Everything a seed decides before the run starts (``validators`` and ``liars``, when
-    given, replace what the seed would choose)."""
+    """Everything a seed decides before the run starts (``validators``, ``liars`` and
+    ``strategy``, when given, replace what the seed would choose)."""
     rng = random.Random(seed)
-    strategy = rng.choice(["market", "propose"])
+    drawn_strategy = rng.choice(["market", "propose"])
+    strategy = drawn_strategy if strategy is None else strategy
     robots = ("USV1", "UAV1", "UAV2") + (("UAV3",) if rng.random() < 0.3 else ())
     layout = rng.choice(["org", "three", "four", "four", "robots"])
     drawn = {
@@ -408,6 +411,7 @@ class World:
         )
         if isinstance(node.transport, _Liar):
             node.transport.keys = lambda chain_id: node.replicas[chain_id].keys
+        node.engine.advise = block_quote  # as daemons do: a bundles chain's blocks quote
         node.observers.append(partial(self._observe, peer))
         node.load()
         for rep in node.replicas.values():
@@ -931,6 +935,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, help="run (replay) this one seed")
     parser.add_argument("--processes", type=int, default=1, help="worker processes")
     parser.add_argument("--verbose", action="store_true", help="describe each seed's run")
+    parser.add_argument(
+        "--strategy",
+        choices=("market", "propose", "bundles"),
+        help="every seed's chain uses this strategy (default: the seed draws market or propose)",
+    )
     args = parser.parse_args(argv)
     if args.seed is not None:
         seeds = range(args.seed, args.seed + 1)
@@ -938,7 +947,7 @@ def main(argv: list[str] | None = None) -> int:
         seeds = range(args.first, args.first + args.seeds)
     started = time.monotonic()
     table = Table()
-    for result in run_seeds(seeds, processes=args.processes):
+    for result in run_seeds(seeds, processes=args.processes, strategy=args.strategy):
         table.add(result)
         if args.verbose:
             print(describe(result))

@@ -21,6 +21,7 @@ from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Receive, Scope, Send
 
+from alloc.bundles import block_quote
 from chain.clock import LoopClock
 from chain.exceptions import CorruptStore
 from chain.keys import load_or_create_signer
@@ -182,6 +183,7 @@ def create_app(
                 auto_join=auto_join,
                 lost_after_ms=int(config.lost_after * 1000),
             )
+            node.engine.advise = block_quote  # a bundles chain's blocks quote their market
             tasks = TaskSet(node.log, node.metrics)
             app.state.node = node
             app.state.percepts = Percepts(node, node.metrics)

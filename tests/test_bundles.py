@@ -158,10 +158,10 @@ def _replayed(sim: Simulation) -> ChainState:
 
 def test_on_a_chain_robots_reveal_bundles_never_utilities_or_capacity() -> None:
     """Every transaction of a whole run, read back from the chain: the robots send only
-    bundles, offers, quotes and agreements; no payload carries a utility table, a
-    capacity or a position, a bundle only names units its robot can play, within its
-    capacity, and a quote only prices units and robots (from the first robot of the
-    rank)."""
+    bundles, offers and agreements; no payload carries a utility table, a capacity or a
+    position, a bundle only names units its robot can play, within its capacity; and the
+    proposer quotes each block's market in that block, last, pricing only units and
+    robots."""
     mission, robots = parse_instance(GENERATORS["reference"](24, 5, 0))
     sim = Simulation(mission, robots, "bundles")
     sim.run(max_rounds=200)
@@ -173,17 +173,20 @@ def test_on_a_chain_robots_reveal_bundles_never_utilities_or_capacity() -> None:
     assert result.value_milli >= 0.97 * solve_optimum(problem).value_milli
     kinds: dict[str, int] = {}
     for block in sim.log.blocks:
-        for tx in block.block.txs:
-            if tx.sender not in profiles:
-                continue
+        txs = block.block.txs
+        for tx in txs:
             kind = tx.payload["kind"]
-            kinds[kind] = kinds.get(kind, 0) + 1
-            assert kind in {"bundle", "offer", "quote", "agree"}, kind
-            assert not _keys(tx.payload) & SECRET_FIELDS, tx.payload
             if kind == "quote":
+                assert tx.sender == ORG.name and tx is txs[-1]
+                assert tx.payload["basis"] == block.block.header.height
+                assert any(t.payload["kind"] == "bundle" or "bundle" in t.payload for t in txs)
                 assert set(tx.payload["units"]) <= set(state.units)
                 assert set(tx.payload["robots"]) <= set(profiles)
-                assert tx.sender == get_rank(state)[0]
+            if tx.sender not in profiles:
+                continue
+            kinds[kind] = kinds.get(kind, 0) + 1
+            assert kind in {"bundle", "offer", "agree"}, kind
+            assert not _keys(tx.payload) & SECRET_FIELDS, tx.payload
             if kind == "bundle":
                 for b in tx.payload["bundles"]:
                     units = [state.units[u] for u in b["units"]]
@@ -191,7 +194,8 @@ def test_on_a_chain_robots_reveal_bundles_never_utilities_or_capacity() -> None:
                     assert b["value_milli"] == 0 or size <= profiles[tx.sender].max_tasks
                     for unit in units:
                         assert problem.unit_value(tx.sender, unit) is not None
-    assert kinds["bundle"] and kinds["offer"] and kinds["quote"] and kinds["agree"]
+    assert kinds["bundle"] and kinds["offer"] and kinds["agree"]
+    assert any(tx.payload["kind"] == "quote" for b in sim.log.blocks for tx in b.block.txs)
     assert not state.declarations
     assert _replayed(sim).state_root == state.state_root
 
@@ -280,6 +284,27 @@ def test_a_robot_waits_for_a_quote_only_so_long() -> None:
     assert isinstance(quoting, Think) and quoting.quote
     (payload,) = plan(quoting).payloads
     assert payload["kind"] == "quote" and payload["basis"] == sc.state.market_height
+
+
+def test_a_robot_whose_move_was_refused_plans_again_at_the_next_block() -> None:
+    """Its offer lost to another's in the same block (or the chain moved under it): the
+    next block, which leaves its chain as it was, makes it plan again at once, not at
+    its next tick a second later; a robot whose move is still on its way does not."""
+    sc = case_study(strategy="bundles")
+    sc.commit([sc.tx(UAV2, {"kind": "bundle", "robot": "UAV2",
+                            "bundles": [{"units": ["t3"], "value_milli": 3000}]}),
+               sc.tx(ORG, {"kind": "quote", "basis": 4, "units": {"t3": 3000}, "robots": {}})])  # fmt: skip
+    trader = Trader(CASE_STUDY_PROFILES["UAV1"])
+    _prepare, think = trader.on_event(Committed(sc.state))
+    assert isinstance(think, Think) and think.prices is not None  # the org's quote
+    offer = {"kind": "offer", "bids": {"UAV2": ["t3"]}}
+    (submit,) = trader.on_event(Thought(think.basis, (offer,)))
+    assert isinstance(submit, SubmitTxs)
+    sc.commit([sc.tx(ORG, {"kind": "note", "data": 1})])  # on its way still
+    assert trader.on_event(Committed(sc.state, in_flight=True)) == []
+    sc.commit([sc.tx(ORG, {"kind": "note", "data": 2})])  # refused: out of its outbox
+    (again,) = trader.on_event(Committed(sc.state, in_flight=False))
+    assert isinstance(again, Think) and again.basis == think.basis
 
 
 def test_an_offer_left_out_of_a_block_leaves_its_own_bundle_out_too() -> None:

@@ -22,10 +22,12 @@ SEEDS = int(os.environ.get("FLOTILLA_CHAOS_SEEDS", "300"))
 FOUR = ("org", "USV1", "UAV1", "UAV2")
 
 
-def report(results: list[Result]) -> str:
+def report(results: list[Result], replay: str = "") -> str:
     lines = []
     for r in results:
-        lines.append(f"{describe(r)}\n  replay: python -m flotilla.chaos --seed {r.seed} --verbose")
+        lines.append(
+            f"{describe(r)}\n  replay: python -m flotilla.chaos --seed {r.seed} --verbose{replay}"
+        )
         lines.extend(f"  {v}" for v in r.violations)
     return "\n".join(lines)
 
@@ -42,6 +44,15 @@ def test_every_invariant_holds_under_faults() -> None:
     assert outcomes["tasks done"] > 0 and outcomes["tasks failed"] > 0
     assert outcomes["key rotations"] > 0  # and every member held the newest key at the end
     assert sum(r.blocks for r in results) > 10 * SEEDS
+
+
+def test_every_invariant_holds_under_faults_on_a_bundles_chain() -> None:
+    """The same faults on chains of the ``bundles`` strategy, whose proposers quote the
+    market in their blocks (a transaction the proposer signs while it builds)."""
+    results = list(run_seeds(range(SEEDS // 5), processes=2, strategy="bundles"))
+    failed = [r for r in results if not r.ok]
+    assert not failed, report(failed, " --strategy bundles")
+    assert sum(r.blocks for r in results) > 10 * len(results)
 
 
 def test_a_seed_replays_exactly_even_in_another_interpreter() -> None:

@@ -186,6 +186,16 @@ def validators_four(strategy: str = "market") -> Scenario:
     return sc
 
 
+def robots_validate_bundles() -> Scenario:
+    """A bundles chain whose validators are the three robots alone (not the org)."""
+    members = tuple(Member(s.name, s.public_key, KIND_ROBOT) for s in (USV1, UAV1, UAV2))
+    genesis = make_genesis(
+        ORG, "robots", created_ms=1_000, nonce="05", strategy="bundles",
+        validators=("USV1", "UAV1", "UAV2"), members=members,
+    )  # fmt: skip
+    return Scenario(ORG, genesis, genesis_state(genesis))
+
+
 def with_one_suspicion() -> Scenario:
     sc = validators_four()
     sc.commit([sc.tx(USV1, {"kind": "liveness", "robot": "UAV3", "alive": False})])
@@ -565,8 +575,12 @@ CASES = [
          one(UAV1, {"kind": "quote", "basis": 0, "units": {}, "robots": {"org": 1}}), "org is not a robot of this chain"),
     Case("quote: a price that is no integer", bundles,
          one(UAV1, {"kind": "quote", "basis": 0, "units": {"t1": "5"}, "robots": {}}), "quote price 't1': '5' malformed"),
-    Case("quote: from the organisation", bundles,
-         one(ORG, {"kind": "quote", "basis": 0, "units": {}, "robots": {}}), "only robots may post quote"),
+    Case("quote: from the organisation, a validator (the proposer quotes in its block)", bundles,
+         one(ORG, {"kind": "quote", "basis": 0, "units": {"t1": 7}, "robots": {}}),
+         check=lambda s: s.quotes["org"] == Quote(s.height, 0, {"t1": 7}, {})),
+    Case("quote: from the organisation, not a validator", robots_validate_bundles,
+         one(ORG, {"kind": "quote", "basis": 0, "units": {}, "robots": {}}),
+         "only robots and validators may post quote"),
     Case("quote: on a propose chain", propose, one(UAV1, {"kind": "quote", "basis": 0, "units": {}, "robots": {}}),
          "quote belongs to the bundles strategy; this chain uses propose"),
     Case("agree: on a bundles chain, final, the quotes go", with_offer,

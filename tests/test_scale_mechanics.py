@@ -11,6 +11,8 @@ from typing import Any
 
 import pytest
 
+from alloc.allocation import compute_allocation
+from alloc.case_study import CASE_STUDY_MISSION
 from alloc.market import Committed, SubmitTxs
 from alloc.propose import (
     SETTLE_TICKS,
@@ -26,6 +28,7 @@ from alloc.simulation import Simulation, run_agent
 from bench.generators import reference
 from chain.engine import MAX_MARKET_BATCH_MS, QUIET_MS, batch_ms, quiet_ms
 from chain.memory import MemoryNetwork
+from chain.mission import mission_payloads
 from chain.model import KIND_ROBOT, Member
 from chain.node import RESEND_AFTER_MS, Node
 from chain.outbox import SEND_AHEAD, UNSENT
@@ -40,16 +43,16 @@ from tests.scenario import case_study
 ROBOTS = ("USV1", "UAV1", "UAV2")
 
 
-def started(validators: tuple[str, ...] = ("org",)) -> tuple[World, str]:
+def started(validators: tuple[str, ...] = ("org",), strategy: str = "propose") -> tuple[World, str]:
     """The simulator's daemons, no faults, a chain of org and three robots."""
-    world = World(make_config(5, faults=False, validators=validators))
+    world = World(make_config(5, faults=False, validators=validators, strategy=strategy))
     for peer in world.peers.values():
         world.start(peer)
     world.scheduler.run_until(200)
     org = node_of(world, "org")
     robots = [Member(n, world.peers[n].signer.public_key, KIND_ROBOT) for n in ROBOTS]
     rep = org.create_chain(
-        "c", list(validators), "propose", [m for m in robots if m.name in validators]
+        "c", list(validators), strategy, [m for m in robots if m.name in validators]
     )
     org.share(rep.local_id, [m for m in robots if m.name not in validators])
     world.scheduler.run_until(world.scheduler.now + 3000)
@@ -417,14 +420,81 @@ def test_a_sole_validator_keeps_no_vote_log_and_sends_no_votes_until_it_has_comp
 
 def test_a_bundles_chain_waits_for_its_fleet_to_answer_before_a_block() -> None:
     """On a bundles chain every robot answers each quote after a plan of its own, so a
-    burst ends after a millisecond per member without a new transaction, and may last
-    four per member (at most ``MAX_MARKET_BATCH_MS``); other chains keep theirs."""
+    burst ends after two milliseconds per member without a new transaction, and may last
+    eight per member (at most ``MAX_MARKET_BATCH_MS``); other chains keep theirs."""
     state = case_study(strategy="bundles").state
     fleet = {f"R{i:03d}": next(iter(state.members.values())) for i in range(35)}
     large = replace(state, members={**state.members, **fleet})
-    assert (quiet_ms(state), batch_ms(state)) == (QUIET_MS, 4 * len(state.members))
-    assert (quiet_ms(large), batch_ms(large)) == (len(large.members), 4 * len(large.members))
+    assert (quiet_ms(state), batch_ms(state)) == (2 * len(state.members), 8 * len(state.members))
+    n = len(large.members)
+    assert (quiet_ms(large), batch_ms(large)) == (2 * n, 8 * n)
     huge = replace(large, members={**large.members, **{f"S{i}": fleet["R000"] for i in range(60)}})
     assert batch_ms(huge) == MAX_MARKET_BATCH_MS
     other = case_study(strategy="propose").state
     assert (quiet_ms(other), batch_ms(other)) == (QUIET_MS, 10)
+
+
+@pytest.mark.parametrize("validators", [("org",), ("org", "USV1", "UAV1", "UAV2")])
+def test_a_bundles_block_carries_its_proposers_quote_of_the_market_it_leaves(
+    validators: tuple[str, ...],
+) -> None:
+    """The real nodes in the simulator: a block that moves a bundles market ends with its
+    proposer's quote of the market as the block leaves it (a round of prices is one
+    block); a quote of a robot's is on the market of an earlier block (the first robot
+    of the rank quotes one that came without). The org's own transactions, signed while
+    its quoting blocks are on their way (each holds a sequence number the quote may also
+    take), all commit, once each. Each mission ends final, the same on every peer."""
+    world, chain_id = started(validators, "bundles")
+    org = node_of(world, "org")
+    rep = org.replicas[chain_id]
+
+    def final() -> bool:
+        return not rep.outbox and all(
+            compute_allocation(node_of(world, n).replicas[chain_id].state).status == "final"
+            for n in ("org", *ROBOTS)
+        )
+
+    def blocks_from(height: int) -> list[Any]:
+        return [b.block for b in org.stored_blocks(rep, height, -1)]
+
+    org.submit(chain_id, mission_payloads(CASE_STUDY_MISSION))
+    world.scheduler.run_until(world.scheduler.now + 60_000, final)
+    assert final()
+    assert compute_allocation(rep.state).assignments == {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}
+    assert proposers_quotes(blocks_from(1))
+
+    # A new task, and the org's notes all the while the robots bid on it.
+    again = rep.state.height + 1
+    task = {"id": "t4", "name": "scanArea", "region": "regionA", "role": "mapper",
+            "type": "AT", "reward": 2.0}  # fmt: skip
+    org.submit(chain_id, mission_payloads({"tasks": [task]}))
+    for n in range(40):
+        world.scheduler.call_later(
+            2 * n, lambda n=n: org.submit(chain_id, [{"kind": "note", "data": n}]), owner="org"
+        )
+    world.scheduler.run_until(world.scheduler.now + 60_000, final)
+    assert final()
+    later = blocks_from(again)
+    notes = [tx.payload["data"] for b in later for tx in b.txs if tx.payload["kind"] == "note"]
+    assert sorted(notes) == list(range(40))
+    proposers_quotes(later)  # (checked; while notes wait out of the block, robots quote)
+    roots = {node_of(world, n).replicas[chain_id].state.state_root for n in ("org", *ROBOTS)}
+    assert len(roots) == 1
+
+
+def proposers_quotes(blocks: list[Any]) -> list[tuple[Any, Any]]:
+    """The quotes each block's proposer added to it, checked: the block's last
+    transaction, on the market as the block leaves it, in a block that moved it. Every
+    other quote is a robot's, on a market of an earlier block."""
+    found = []
+    for block in blocks:
+        moved = any(t.payload["kind"] == "bundle" or "bundle" in t.payload for t in block.txs)
+        for tx in block.txs:
+            if tx.payload["kind"] != "quote":
+                continue
+            if tx.payload["basis"] == block.header.height:
+                assert tx.sender == block.header.proposer and tx is block.txs[-1] and moved
+                found.append((block, tx))
+            else:
+                assert tx.sender in ROBOTS and tx.payload["basis"] < block.header.height
+    return found
