@@ -401,6 +401,13 @@ class Node:
             raise Conflict("only an organisation creates chains (robots are invited)")
         if not is_valid_name(name):
             raise InvalidTransaction(f"chain name {name!r} must match [A-Za-z0-9_-]{{1,64}}")
+        taken = [
+            r.local_id
+            for r in self.replicas.values()
+            if not r.private and r.state.genesis.name == name and r.state.creator == self.name
+        ]
+        if taken:
+            raise Conflict(f"name taken: this organisation's chain {taken[0]} is named {name}")
         robots = {m.name: m for m in members or []}
         for m in robots.values():
             _usable(m)

@@ -34,34 +34,76 @@ if TYPE_CHECKING:
 DEFAULT_URL = "http://127.0.0.1:8000"
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """``--help`` shows each option's default, unless it has none worth saying."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default in (None, False, [], argparse.SUPPRESS) or not action.help:
+            return action.help
+        return super()._get_help_string(action)
+
+
+def connection_options() -> argparse.ArgumentParser:
+    """--url, --token and --token-file, given before the command or after it (either is
+    kept: ``flotilla --url X chains`` and ``flotilla chains --url X``)."""
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument(
+        "--url",
+        default=argparse.SUPPRESS,
+        help=f"daemon API (env FLOTILLA_URL; default {DEFAULT_URL})",
+    )
+    p.add_argument(
+        "--token", default=argparse.SUPPRESS, help="bearer token (env FLOTILLA_API_TOKEN)"
+    )
+    p.add_argument(
+        "--token-file",
+        type=Path,
+        default=argparse.SUPPRESS,
+        help="read the token from a file (<data_dir>/api_token)",
+    )
+    return p
+
+
+def connection_defaults(args: argparse.Namespace) -> argparse.Namespace:
+    """The connection options not given, from the environment, else their defaults."""
+    defaults = {
+        "url": os.environ.get("FLOTILLA_URL", DEFAULT_URL),
+        "token": os.environ.get("FLOTILLA_API_TOKEN"),
+        "token_file": None,
+    }
+    for key, value in defaults.items():
+        if not hasattr(args, key):
+            setattr(args, key, value)
+    return args
+
+
 def build_parser() -> argparse.ArgumentParser:
+    connection = connection_options()
     parser = argparse.ArgumentParser(
         prog="flotilla",
         description="Flotilla: decentralised task allocation for robots over a blockchain.",
-        epilog="Daemon commands use --url (env FLOTILLA_URL) and --token (env FLOTILLA_API_TOKEN).",
+        epilog="Daemon commands use --url (env FLOTILLA_URL) and --token (env FLOTILLA_API_TOKEN),"
+        " before the command or after it.",
+        parents=[connection],
+        formatter_class=HelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def command(name: str, **kwargs: Any) -> argparse.ArgumentParser:
+        return sub.add_parser(name, formatter_class=HelpFormatter, **kwargs)
 
     def daemon_command(
         name: str, help: str, description: str | None = None
     ) -> argparse.ArgumentParser:
-        p = sub.add_parser(name, help=help, description=description)
-        p.add_argument(
-            "--url", default=os.environ.get("FLOTILLA_URL", DEFAULT_URL), help="daemon API"
-        )
-        p.add_argument("--token", default=os.environ.get("FLOTILLA_API_TOKEN"), help="bearer token")
-        p.add_argument(
-            "--token-file", type=Path, help="read the token from a file (<data_dir>/api_token)"
-        )
-        return p
+        return command(name, help=help, description=description, parents=[connection])
 
-    demo = sub.add_parser("demo", help="run the paper's flooding case study on four daemons")
+    demo = command("demo", help="run the paper's flooding case study on four daemons")
     demo.add_argument("--keep", action="store_true", help="keep the daemons' data directories")
     demo.add_argument(
         "--strategy",
         choices=["market", "propose", "bundles"],
         default="market",
-        help="market: the paper's auction (default here); propose: Flotilla's default; "
+        help="market: the paper's auction; propose: Flotilla's default; "
         "bundles: bundle bids, utilities kept private",
     )
 
@@ -121,14 +163,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     watch.add_argument("--timeout", type=float, help="give up after this many seconds (exit 1)")
 
-    sim = sub.add_parser(
+    sim = command(
         "simulate",
         help="run the allocation mechanism on an instance file, in memory (no network)",
         description="Prints {assignments, value, rounds, transactions, status} as JSON.",
     )
     sim.add_argument("file", type=Path, help="JSON with regions, roles, tasks and robots")
     sim.add_argument("--strategy", choices=["propose", "market", "bundles"], default="propose")
-    opt = sub.add_parser(
+    opt = command(
         "optimum",
         help="solve the instance's MILP (SPEC §4) with HiGHS",
         description="Prints the optimal allocation in the same JSON shape as simulate.",
@@ -137,16 +179,16 @@ def build_parser() -> argparse.ArgumentParser:
     opt.add_argument("--greedy", action="store_true", help="the sequential greedy instead")
     opt.add_argument("--time-limit", type=float, default=60.0, help="seconds for HiGHS")
 
-    bench = sub.add_parser("bench", help="run the benchmarks (needs a source checkout)")
+    bench = command("bench", help="run the benchmarks (needs a source checkout)")
     bench.add_argument("--quality", action="store_true", help="allocation quality vs the optimum")
     bench.add_argument("--quick", action="store_true", help="fewer sizes and runs")
 
-    keys = sub.add_parser("keys", help="show or create a daemon's Ed25519 key")
+    keys = command("keys", help="show or create a daemon's Ed25519 key")
     keys.add_argument("action", choices=["show", "generate"])
     keys.add_argument("data_dir", type=Path)
     keys.add_argument("--name", default="daemon", help="only labels the output")
 
-    certs = sub.add_parser("certs", help="make a CA and per-daemon certificates for Zenoh TLS")
+    certs = command("certs", help="make a CA and per-daemon certificates for Zenoh TLS")
     certs.add_argument("names", nargs="+", help="daemon names, e.g. org USV1 UAV1 UAV2")
     certs.add_argument("--out", type=Path, required=True, help="directory for the PEM files")
     certs.add_argument(
@@ -157,7 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = connection_defaults(parser.parse_args(argv))
     try:
         return run(args)
     except KeyboardInterrupt:

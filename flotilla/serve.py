@@ -11,7 +11,7 @@ from typing import Any, TypeVar
 import uvicorn
 from fastapi import FastAPI
 
-from flotilla.config import ZENOH_MODES, ConfigError, DaemonConfig, load_config
+from flotilla.config import ZENOH_MODES, ConfigError, DaemonConfig, ZenohConfig, load_config
 from flotilla.daemon import configure_logging
 
 C = TypeVar("C", bound=DaemonConfig)
@@ -29,7 +29,7 @@ def common_parser(prog: str, description: str) -> argparse.ArgumentParser:
         "--zenoh-mode",
         choices=ZENOH_MODES,
         help="peer: on the mesh; router: a peer relaying for clients; client: linked to one "
-        "router of --zenoh-connect at a time (peer)",
+        "router of --zenoh-connect at a time",
     )
     p.add_argument(
         "--api-token",
@@ -37,17 +37,15 @@ def common_parser(prog: str, description: str) -> argparse.ArgumentParser:
         "--api-token-file; else one is generated into <data-dir>/api_token)",
     )
     p.add_argument("--api-token-file", help="read the bearer token from this file")
-    p.add_argument("--api-body-limit", type=int, help="largest request body in bytes (1048576)")
-    p.add_argument(
-        "--api-rate", type=float, help="changing calls a second per client, 0: no limit (100)"
-    )
-    p.add_argument("--api-burst", type=int, help="changing calls a client may make at once (200)")
+    p.add_argument("--api-body-limit", type=int, help="largest request body in bytes")
+    p.add_argument("--api-rate", type=float, help="changing calls a second per client, 0: no limit")
+    p.add_argument("--api-burst", type=int, help="changing calls a client may make at once")
     p.add_argument("--log-level", choices=["debug", "info", "warning", "error"])
     p.add_argument("--log-format", choices=["text", "json"], help="json: one object per line")
     p.add_argument(
         "--lost-after",
         type=float,
-        help="seconds without a sign of a robot before this validator reports it (1.5)",
+        help="seconds without a sign of a robot before this validator reports it",
     )
     return p
 
@@ -73,6 +71,25 @@ def overrides_of(args: argparse.Namespace, extra: Sequence[str] = ()) -> dict[st
     return out
 
 
+def describe_sources(parser: argparse.ArgumentParser, cls: type[DaemonConfig]) -> None:
+    """Each flag's help ends with its environment variable and its default (the config
+    model's), so ``--help`` says every way to set it and what it is when unset."""
+    zenoh_fields = ZenohConfig.model_fields
+    for action in parser._actions:
+        dest = action.dest
+        if dest.startswith("zenoh_") and dest[6:] in zenoh_fields:
+            field, env = zenoh_fields[dest[6:]], f"FLOTILLA_{dest.upper()}"
+        elif dest in cls.model_fields:
+            field, env = cls.model_fields[dest], f"FLOTILLA_{dest.upper()}"
+        else:
+            continue
+        default = field.get_default(call_default_factory=True)
+        said = "" if default in (None, [], "") or field.is_required() else f"; default {default}"
+        if isinstance(default, tuple):
+            said = "; default " + ",".join(f"{v:g}" for v in default)
+        action.help = f"{action.help or ''} [env {env}{said}]".strip()
+
+
 def serve(
     cls: type[C],
     parser: argparse.ArgumentParser,
@@ -81,6 +98,7 @@ def serve(
     extra: Sequence[str] = (),
     convert: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
 ) -> int:
+    describe_sources(parser, cls)
     args = parser.parse_args(argv)
     try:
         overrides = overrides_of(args, extra)

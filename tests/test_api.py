@@ -278,6 +278,13 @@ async def test_create_chain_validation(org: httpx.AsyncClient) -> None:
     ok = await org.post("/chains", json={"name": "c", "validators": ["org"]}, headers=AUTH)
     assert ok.status_code == 201
     assert ok.json()["validators"] == ["org"]
+    again = await org.post("/chains", json={"name": "c"}, headers=AUTH)  # the quick start again
+    assert again.status_code == 409
+    assert (
+        again.json()["detail"]
+        == f"name taken: this organisation's chain {ok.json()['chain_id']} is named c"
+    )
+    assert len((await org.get("/chains")).json()) == 1
 
 
 async def test_sharing_a_robot_not_enrolled_by_name_is_a_409(org: httpx.AsyncClient) -> None:

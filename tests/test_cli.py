@@ -87,6 +87,9 @@ def test_errors_are_clear_and_exit_codes_distinct(flooding: Cluster) -> None:
     missing = cli("mission", "post", "x", "/nonexistent.json", url=url, token=flooding.token)
     assert missing.returncode == 2
     assert "flotilla mission: /nonexistent.json not found" in missing.stderr
+    again = cli("--url", url, "--token", flooding.token, "chains", "create", "c0")  # before it
+    assert again.returncode == 1
+    assert f"409: name taken: this organisation's chain {created} is named c0" in again.stderr
     created = cli("chains", "create", "c1", url=url, token=flooding.token)
     syntax = cli("tx", created.stdout.strip(), "bid(t1 5)", url=url, token=flooding.token)
     assert syntax.returncode == 1
@@ -108,6 +111,19 @@ def test_help_lists_every_command() -> None:
         "certs",
     ):
         assert command in out
+    chains = cli("chains", "--help").stdout
+    assert "env FLOTILLA_URL; default http://127.0.0.1:8000" in " ".join(chains.split())
+    assert "(default: 15.0)" in chains  # --wait
+    for daemon in ("orgd", "robotd"):
+        text = " ".join(
+            subprocess.run(
+                [str(Path(sys.executable).parent / daemon), "--help"],
+                capture_output=True, text=True, timeout=60, check=True,
+            ).stdout.split()
+        )  # fmt: skip
+        assert "[env FLOTILLA_API_RATE; default 100.0]" in text
+        assert "[env FLOTILLA_ZENOH_MODE; default peer]" in text
+    assert "[env FLOTILLA_MAX_TASKS; default 1]" in text  # robotd's own
     nonsense = cli("nonsense")
     assert nonsense.returncode == 2
     assert "invalid choice: 'nonsense'" in nonsense.stderr
