@@ -7,6 +7,7 @@ ChainError
 ├── InvalidBlock         a block or its commit certificate breaks a chain rule
 ├── TermSyntaxError      a paper-notation term does not parse (carries the position)
 ├── StorageError         the chain store failed (translated from sqlite3)
+├── TransportError       the network could not be opened (an endpoint taken, a bad address)
 ├── UnknownChain         no chain with that id on this node
 ├── Conflict             well-formed, but clashes with the node's state
 └── NotFound             a peer, block or transaction that is not known here
@@ -47,6 +48,10 @@ class StorageError(ChainError):
 
 class CorruptStore(StorageError):
     """The store holds something that does not verify: the daemon refuses to start on it."""
+
+
+class TransportError(ChainError):
+    """The transport could not be opened: the daemon cannot start on it (Zenoh's words)."""
 
 
 class UnknownChain(ChainError):

@@ -18,12 +18,14 @@ import asyncio
 import contextlib
 import json
 import logging
+import re
 import threading
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import zenoh
 
+from chain.exceptions import TransportError
 from chain.transport import LivelinessHandler, QueryHandler, RepliesHandler, SampleHandler
 from chain.wire import parse_parameters
 
@@ -184,7 +186,7 @@ class ZenohTransport:
             except zenoh.ZError as exc:
                 # Zenoh's words (eclipse-zenoh 1.10) for "no connect endpoint answered".
                 if self._mode != "client" or "Unable to connect" not in str(exc):
-                    raise
+                    raise TransportError(_reason(exc)) from exc
                 if attempts % RETRY_SAY == 0:
                     log.warning(
                         "no router answers at %s yet (%s): trying every second",
@@ -292,3 +294,13 @@ class ZenohTransport:
 
         sub = self._session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
         self._declared.append(sub)
+
+
+def _reason(exc: Exception) -> str:
+    """Zenoh's error without the source locations it appends (`` at /root/.cargo/...``),
+    with a hint when an endpoint is taken."""
+    text = re.sub(r" at /\S+\.rs:\d+\.?", "", str(exc)).strip()
+    if "Address already in use" in text:
+        text += ": another daemon (or an earlier run of this one) listens there; stop it or"
+        text += " choose another --zenoh-listen"
+    return f"Zenoh could not open: {text}"

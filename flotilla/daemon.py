@@ -23,7 +23,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 
 from alloc.bundles import block_quote
 from chain.clock import LoopClock
-from chain.exceptions import CorruptStore
+from chain.exceptions import CorruptStore, TransportError
 from chain.keys import load_or_create_signer
 from chain.node import Node
 from chain.store import SqliteStore
@@ -162,6 +162,11 @@ def create_app(
         )
         try:
             opened = await transport.open(stopping=getattr(app.state, "stopping", None))
+        except TransportError as exc:
+            store.close()
+            refuse(app, str(exc))
+            yield
+            return
         except BaseException:
             store.close()
             raise

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import socket
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -71,6 +72,21 @@ def overrides_of(args: argparse.Namespace, extra: Sequence[str] = ()) -> dict[st
     return out
 
 
+def bind_api(host: str, port: int) -> socket.socket:
+    """The API's listening socket, bound as uvicorn binds it (SO_REUSEADDR: a restart
+    does not wait for the last run's connections to time out)."""
+    family, kind, proto, _, address = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
+    sock = socket.socket(family, kind, proto)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(address)
+    except OSError:
+        sock.close()
+        raise
+    sock.set_inheritable(True)
+    return sock
+
+
 def describe_sources(parser: argparse.ArgumentParser, cls: type[DaemonConfig]) -> None:
     """Each flag's help ends with its environment variable and its default (the config
     model's), so ``--help`` says every way to set it and what it is when unset."""
@@ -108,6 +124,16 @@ def serve(
     except (ConfigError, ValueError) as exc:
         print(f"{parser.prog}: {exc}", file=sys.stderr)
         return 2
+    try:  # bound before anything starts: a daemon that cannot serve says so, and only that
+        sock = bind_api(config.host, config.port)
+    except OSError as exc:
+        print(
+            f"{parser.prog}: the API address {config.api} cannot be used ({exc.strerror or exc}):"
+            " another daemon (or an earlier run of this one) may hold it; stop it or choose"
+            " another --api",
+            file=sys.stderr,
+        )
+        return 2
     configure_logging(config.log_level, config.log_format, config.name)
     app = make_app(config)
     server = uvicorn.Server(
@@ -122,7 +148,8 @@ def serve(
     )
     app.state.stop_server = lambda: setattr(server, "should_exit", True)
     app.state.stopping = lambda: server.should_exit  # a signal came during start-up
-    server.run()
+    with sock:
+        server.run(sockets=[sock])
     fatal = getattr(app.state, "fatal", None)
     if fatal is not None:
         print(f"{parser.prog}: {fatal}", file=sys.stderr)

@@ -209,3 +209,40 @@ def test_chains_create_with_robots_among_the_validators(flooding: Cluster) -> No
     )
     assert missing.returncode == 1
     assert "robot ghost is not enrolled with org" in missing.stderr
+
+
+def test_a_daemon_on_a_port_taken_says_so_in_one_line_and_starts_nothing(tmp_path: Path) -> None:
+    """The API's port taken: refused before anything starts (no "up" line, no Zenoh
+    session, so no robot that never started shows in anyone's fleet); Zenoh's: its
+    reason in one line, no traceback. Both exit 2."""
+    import socket
+
+    holder = socket.socket()
+    holder.bind(("127.0.0.1", 0))
+    holder.listen()
+    taken = holder.getsockname()[1]
+    try:
+        for flag, value in (
+            ("--api", f"127.0.0.1:{taken}"),
+            ("--zenoh-listen", f"tcp/127.0.0.1:{taken}"),
+        ):
+            args = {"--api": f"127.0.0.1:{free_port()}",
+                    "--zenoh-listen": f"tcp/127.0.0.1:{free_port()}", flag: value}  # fmt: skip
+            run = subprocess.run(
+                [*_script("robotd"), "--name", "USV9", "--data-dir", str(tmp_path / flag[2:]),
+                 *(x for kv in args.items() for x in kv)],
+                capture_output=True, text=True, timeout=60, check=False,
+            )  # fmt: skip
+            assert run.returncode == 2, run.stderr
+            assert "Traceback" not in run.stderr
+            assert " up, api " not in run.stderr
+            last = run.stderr.strip().splitlines()[-1]
+            if flag == "--api":
+                assert last.startswith(f"robotd: the API address 127.0.0.1:{taken} cannot be used")
+                assert "choose another --api" in last
+            else:
+                assert last.startswith("robotd: Zenoh could not open: ")
+                assert "Address already in use" in last and "--zenoh-listen" in last
+                assert ".rs:" not in last  # Zenoh's source locations left out
+    finally:
+        holder.close()
