@@ -68,6 +68,7 @@ class Outbox:
         projected = self.projected(rep)
         seq = rep.state.seqs.get(node.name, 0) + len(rep.outbox)
         txs = []
+        _no_task_twice(payloads)
         for i, payload in enumerate(payloads):
             validate_payload_shape(payload)
             tx = sign_tx(node.signer, rep.chain_id, seq + 1 + i, payload)
@@ -79,7 +80,8 @@ class Outbox:
             try:
                 projected = apply_tx(projected, tx, projected.height + 1)
             except InvalidTransaction as exc:
-                where = f" (item {i})" if len(payloads) > 1 else ""
+                named = _named(payload, i, len(payloads))
+                where = f" ({named})" if len(payloads) > 1 and named not in str(exc) else ""
                 raise InvalidTransaction(f"{exc}{where}") from exc
             txs.append(tx)
         node.store.put_pending(
@@ -173,3 +175,36 @@ class Outbox:
                 self.node.log.error(
                     "%s: a displaced %s is refused now: %s", rep.local_id, payload["kind"], exc
                 )
+
+
+def _named(payload: dict[str, Any], i: int, n: int) -> str:
+    """Which of a call's payloads failed, as its author knows it: the task by its id, the
+    region or role by its name, else by its place (from 1)."""
+    kind = payload.get("kind")
+    task = payload.get("task")
+    if kind == "task" and isinstance(task, dict) and isinstance(task.get("id"), str):
+        return f"task {task['id']}"
+    if kind in ("region", "role") and isinstance(payload.get("name"), str):
+        return f"{kind} {payload['name']}"
+    return f"{kind} {i + 1} of {n}"
+
+
+def _no_task_twice(payloads: list[dict[str, Any]]) -> None:
+    """One call may not post a task id twice (else the second would read "already used
+    in this chain", as if the chain had it before)."""
+    seen: set[str] = set()
+
+    def walk(node: object) -> None:
+        if not isinstance(node, dict):
+            return
+        tid = node.get("id")
+        if isinstance(tid, str):
+            if tid in seen:
+                raise InvalidTransaction(f"task id {tid} appears twice in what is posted")
+            seen.add(tid)
+        for child in node.get("subtasks") or ():
+            walk(child)
+
+    for payload in payloads:
+        if payload.get("kind") == "task":
+            walk(payload.get("task"))

@@ -737,12 +737,18 @@ def _apply_declare(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     d.changed(problem=True)
 
 
+def _units(milli: int) -> str:
+    """An amount kept in thousandths, as people write it (12099 -> 12.099)."""
+    return f"{milli / 1000:.3f}".rstrip("0").rstrip(".")
+
+
 def _apply_propose(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     value = evaluate_proposal(d.tasks, d.declarations, d.fixed(), p["assignments"])
     standing = d.best.value_milli if d.best is not None else 0
     if value <= standing:
         raise InvalidTransaction(
-            f"proposal worth {value} does not beat the standing allocation worth {standing}"
+            f"proposal worth {_units(value)} does not beat the standing allocation worth "
+            f"{_units(standing)}"
         )
     d.best = Best(dict(p["assignments"]), value, sender, d.height)
     d.changed()
@@ -888,8 +894,8 @@ def _apply_offer(d: _Draft, sender: str, p: dict[str, Any]) -> None:
         standing = d.best.value_milli if d.best is not None else 0
         if value < standing + BUNDLE_EPSILON_MILLI:
             raise InvalidTransaction(
-                f"offer worth {value} does not beat the standing offer worth {standing} "
-                f"by {BUNDLE_EPSILON_MILLI}"
+                f"offer worth {_units(value)} does not beat the standing offer worth "
+                f"{_units(standing)} by {_units(BUNDLE_EPSILON_MILLI)}"
             )
     except InvalidTransaction:  # the bundle goes with the offer it came with
         if book is None:

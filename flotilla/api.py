@@ -447,7 +447,7 @@ def controller_router() -> APIRouter:
             try:
                 payloads.append(item.to_payload())
             except TermSyntaxError as exc:
-                where = f"item {i}: " if len(items) > 1 else ""
+                where = f"term {i + 1} of {len(items)}: " if len(items) > 1 else ""
                 raise HTTPException(422, detail=f"{where}{exc}") from exc
         return {"chain_id": chain_id, "tx_ids": node.submit(chain_id, payloads)}
 

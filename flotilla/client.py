@@ -19,7 +19,8 @@ from typing import Any
 
 import httpx
 
-from flotilla.cluster import read_terms
+from chain.exceptions import TermSyntaxError
+from chain.terms import parse_term
 from flotilla.demo import iter_sse
 
 
@@ -103,7 +104,7 @@ def load_mission(path: Path) -> dict[str, Any]:
         elif path.suffix == ".toml":
             data = tomllib.loads(path.read_text())
         else:
-            return {"terms": read_terms(path)}
+            return {"terms": _checked_terms(path)}
     except FileNotFoundError as exc:
         raise CliError(f"{path} not found", 2) from exc
     except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
@@ -112,6 +113,22 @@ def load_mission(path: Path) -> dict[str, Any]:
         raise CliError(f"{path}: a mission is an object with regions, roles and tasks", 2)
     data.pop("robots", None)  # an instance file (simulate) may be posted as a mission too
     return data
+
+
+def _checked_terms(path: Path) -> list[str]:
+    """The terms of a ``.terms`` file, each parsed here first, so that one that does not
+    parse is named by its line (the daemon only sees the list)."""
+    terms = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        text = line.strip()
+        if not text or text.startswith("#"):
+            continue
+        try:
+            parse_term(text)
+        except TermSyntaxError as exc:
+            raise CliError(f"{path}:{number}: {exc}", 2) from exc
+        terms.append(text)
+    return terms
 
 
 def progress_line(allocation: dict[str, Any], detail: dict[str, Any]) -> str:

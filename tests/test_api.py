@@ -104,7 +104,7 @@ async def test_unknown_chains_are_404(org: httpx.AsyncClient) -> None:
         ({"term": "x", "payload": {}}, "exactly one"),
         ({}, "exactly one"),
         ([], "1 to 1000"),
-        ([{"term": "role(a, [b])"}, {"term": "role(a, [c])"}], "already defined (item 1)"),
+        ([{"term": "role(a, [b])"}, {"term": "role(a, [c])"}], "role a already defined"),
         ("not an object", "Input should be a valid list"),
     ],
 )
@@ -141,7 +141,18 @@ async def test_malformed_transactions_are_422_with_a_reason(
                     {"id": "t1", "name": "y", "region": "r", "role": "m"},
                 ],
             },
-            "already used",
+            "task id t1 appears twice in what is posted",
+        ),
+        (
+            {
+                "roles": {"m": ["fly"]},
+                "regions": {"r": [0, 0]},
+                "tasks": [
+                    {"id": "t1", "name": "x", "region": "r", "role": "m"},
+                    {"id": "t2", "name": "y", "region": "r", "role": "gone"},
+                ],
+            },
+            "task t2: unknown role gone",  # by its id, not "item 1"
         ),
         ({"regions": {"r": ["a", 0]}}, "['body', 'regions', 'r', 0]"),
         (

@@ -90,6 +90,14 @@ def test_errors_are_clear_and_exit_codes_distinct(flooding: Cluster) -> None:
     again = cli("--url", url, "--token", flooding.token, "chains", "create", "c0")  # before it
     assert again.returncode == 1
     assert f"409: name taken: this organisation's chain {created} is named c0" in again.stderr
+    terms = Path(os.environ.get("TMPDIR", "/tmp")) / f"bad-{secrets.token_hex(4)}.terms"
+    terms.write_text("# a mission\nrole(m, [fly])\n\nregion(r, [0, 0])\ntask(t1, x, r m)\n")
+    try:
+        bad_file = cli("mission", "post", created, str(terms), url=url, token=flooding.token)
+    finally:
+        terms.unlink()
+    assert bad_file.returncode == 2
+    assert f"{terms}:5: " in bad_file.stderr and "position" in bad_file.stderr
     created = cli("chains", "create", "c1", url=url, token=flooding.token)
     syntax = cli("tx", created.stdout.strip(), "bid(t1 5)", url=url, token=flooding.token)
     assert syntax.returncode == 1
@@ -246,3 +254,21 @@ def test_a_daemon_on_a_port_taken_says_so_in_one_line_and_starts_nothing(tmp_pat
                 assert ".rs:" not in last  # Zenoh's source locations left out
     finally:
         holder.close()
+
+
+def test_the_example_mission_is_the_same_in_json_toml_and_terms() -> None:
+    """The README's quick start posts any of the three files of examples/flooding: they
+    are one mission (the TOML and JSON alike; the terms make the same payloads)."""
+    from chain.mission import mission_payloads
+    from chain.terms import parse_term
+    from flotilla.client import load_mission
+
+    as_json = load_mission(EXAMPLES / "mission.json")
+    assert load_mission(EXAMPLES / "mission.toml") == as_json
+    terms = [parse_term(t) for t in load_mission(EXAMPLES / "mission.terms")["terms"]]
+    posted = mission_payloads(as_json)
+    strip = [{k: v for k, v in p.items() if k != "task"} for p in posted]
+    assert [p["kind"] for p in terms] == [p["kind"] for p in posted]
+    assert [{k: v for k, v in p.items() if k != "task"} for p in terms] == strip
+    ids = [p["task"]["id"] for p in posted if p["kind"] == "task"]
+    assert ids == [p["task"]["id"] for p in terms if p["kind"] == "task"] == ["t1", "t2", "t3"]
