@@ -19,6 +19,7 @@ from pathlib import Path
 from fastapi import APIRouter, FastAPI
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
+from fastapi_offline import FastAPIOffline
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from alloc.bundles import block_quote
@@ -216,7 +217,7 @@ def create_app(
             await transport.close()
             store.close()
 
-    app = FastAPI(
+    app = FastAPIOffline(  # /docs and /redoc with their scripts served here, not from a CDN
         title=f"Flotilla {kind} {config.name}",
         description="Blockchain controller and task allocation (see the README).",
         version="0.1.0",

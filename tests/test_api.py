@@ -40,6 +40,23 @@ async def new_chain(org: httpx.AsyncClient) -> str:
     return chain_id
 
 
+async def test_the_api_docs_need_no_internet(org: httpx.AsyncClient) -> None:
+    """/docs and /redoc load every script, style sheet and icon from the daemon itself
+    (without internet, Swagger UI from a CDN left the page blank)."""
+    import re
+
+    for page in ("/docs", "/redoc"):
+        html = (await org.get(page)).text
+        urls = re.findall(r"""(?:src|href|url)\s*[:=]\s*['"]([^'"]+)['"]""", html)
+        assert len(urls) >= 2, html
+        for url in urls:
+            assert not url.startswith(("http:", "https:", "//")), f"{page} loads {url}"
+            r = await org.get(url)
+            assert r.status_code == 200, (page, url)
+            assert r.content, url
+    assert "SwaggerUIBundle" in (await org.get("/docs")).text
+
+
 async def test_health_needs_no_token(org: httpx.AsyncClient) -> None:
     r = await org.get("/health")
     assert r.status_code == 200

@@ -107,3 +107,21 @@ def test_a_robot_serves_the_same_page_read_only(flooding: Cluster, browser: Any)
     expect(page.locator("#status")).to_have_text("final", timeout=TIMEOUT_MS)
     expect(page.locator("#tasks li[data-task='t3'] > .holder")).to_have_text("→ UAV2")
     assert page.locator("form, button").count() == 0  # nothing on the page writes
+
+    # /docs renders with nothing from outside (Swagger UI is served by the daemon).
+    origin = flooding.daemons["UAV2"].url
+    outside: list[str] = []
+    docs: Page = browser.new_page()
+
+    def local_only(route: Any) -> None:
+        if route.request.url.startswith(origin):
+            route.continue_()
+        else:
+            outside.append(route.request.url)
+            route.abort()
+
+    docs.route("**/*", local_only)
+    docs.goto(f"{origin}/docs")
+    expect(docs.locator(".opblock").first).to_be_visible(timeout=TIMEOUT_MS)
+    assert docs.locator(".opblock").count() > 10
+    assert outside == []
