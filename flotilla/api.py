@@ -266,6 +266,11 @@ def allocation_json(rep: Replica) -> dict[str, Any]:
             for tid, t in a.tasks.items()
         },
         "lost": sorted(rep.state.lost),
+        # Whom `final` waits for: the robots not lost that have not agreed on the latest
+        # change (a stopped robot holds the allocation open until it is reported lost).
+        "waiting_for": sorted(set(rep.state.active_robots()) - rep.state.agreed)
+        if a.status == "bidding"
+        else [],
         "assigned": dict(sorted(rep.state.assigned.items())),
         "failed": {leaf: sorted(r) for leaf, r in sorted(rep.state.failed.items())},
     }

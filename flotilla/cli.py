@@ -313,6 +313,8 @@ def run_daemon_command(args: argparse.Namespace) -> int:
             chain_id = client.resolve(args.chain)
             result = client.request("POST", f"/chains/{chain_id}/mission", json=body)
             out(f"posted {len(result['tx_ids'])} transactions to {chain_id}")
+            for warning in result.get("warnings", []):
+                print(f"warning: {warning}", file=sys.stderr)
             return 0
         if args.command == "watch":
             return cmd_watch(

@@ -18,12 +18,13 @@ from pydantic import Field
 from chain.enrol import new_code
 from chain.exceptions import InvalidTransaction
 from chain.mission import mission_payloads as chain_mission_payloads
-from chain.model import KIND_ORGANISATION
+from chain.model import KIND_ORGANISATION, KIND_ROBOT, ChainState
 from chain.node import Node
 from chain.terms import parse_term
-from flotilla.api import Auth, NodeDep, Strict
+from flotilla.api import Auth, FleetDep, NodeDep, Strict
 from flotilla.config import OrgConfig
 from flotilla.daemon import create_app
+from flotilla.fleet import Fleet
 
 MAX_MISSION_ITEMS = 1000
 
@@ -74,6 +75,50 @@ def mission_payloads(node: Node, chain_id: str, mission: MissionIn) -> list[dict
     return payloads
 
 
+def unplayable(
+    state: ChainState, payloads: list[dict[str, Any]], statuses: dict[str, dict[str, Any]]
+) -> list[str]:
+    """A warning for each posted atomic task whose role no robot of the chain is known to
+    be able to play: by the capabilities the organisation attested, else those the robot
+    last published (a robot that told neither may still play it: it is counted apart)."""
+    roles = {name: set(caps) for name, caps in state.roles.items()}
+    for p in payloads:
+        if p["kind"] == "role":
+            roles[p["name"]] = set(p["capabilities"])
+    known: dict[str, set[str]] = {}
+    unknown = 0
+    for member in state.members.values():
+        if member.kind != KIND_ROBOT:
+            continue
+        caps = member.capabilities or statuses.get(member.name, {}).get("capabilities")
+        if caps is None:
+            unknown += 1
+        else:
+            known[member.name] = set(caps)
+    warnings = []
+
+    def walk(node: dict[str, Any]) -> None:
+        for child in node.get("subtasks") or ():
+            walk(child)
+        role = node.get("role")
+        if not node.get("subtasks") and role in roles:
+            needs = roles[role]
+            if not any(needs <= caps for caps in known.values()):
+                near = {r: sorted(needs - caps) for r, caps in sorted(known.items())}
+                said = "; ".join(f"{r} lacks {', '.join(m)}" for r, m in near.items())
+                warnings.append(
+                    f"task {node['id']}: no robot of this chain is known to play role {role}"
+                    f" (needs {', '.join(sorted(needs))})"
+                    + (f": {said}" if said else ": the chain has no robot yet")
+                    + (f"; {unknown} robot(s) told no capabilities" if unknown else "")
+                )
+
+    for p in payloads:
+        if p["kind"] == "task":
+            walk(p["task"])
+    return warnings
+
+
 class EnrolmentIn(Strict):
     robot: str = Field(pattern=r"^[A-Za-z0-9_-]{1,64}$", examples=["UAV1"])
     key: str | None = Field(
@@ -118,21 +163,34 @@ def enrolment_router() -> APIRouter:
 def mission_router() -> APIRouter:
     r = APIRouter(tags=["mission"])
 
+    def posted(node: Node, fleet: Fleet, chain_id: str, mission: MissionIn) -> dict[str, Any]:
+        payloads = mission_payloads(node, chain_id, mission)
+        state = node.projected(node.writable(chain_id))  # (before: warnings read its roles)
+        warnings = unplayable(state, payloads, fleet.statuses)
+        tx_ids = node.submit(chain_id, payloads)
+        for warning in warnings:
+            node.log.warning("%s: %s", chain_id, warning)
+        return {"chain_id": chain_id, "tx_ids": tx_ids, "warnings": warnings}
+
     @r.post("/chains/{chain_id}/mission", status_code=202, dependencies=Auth)
-    async def post_mission(chain_id: str, body: MissionIn, node: NodeDep) -> dict[str, Any]:
-        """Post regions, roles and tasks in one call (JSON or the paper's terms)."""
-        payloads = mission_payloads(node, chain_id, body)
-        return {"chain_id": chain_id, "tx_ids": node.submit(chain_id, payloads)}
+    async def post_mission(
+        chain_id: str, body: MissionIn, node: NodeDep, fleet: FleetDep
+    ) -> dict[str, Any]:
+        """Post regions, roles and tasks in one call (JSON or the paper's terms).
+        ``warnings`` names each task no robot of the chain is known to be able to play."""
+        return posted(node, fleet, chain_id, body)
 
     @r.post("/chains/{chain_id}/roles", status_code=202, dependencies=Auth)
-    async def post_roles(chain_id: str, body: RolesIn, node: NodeDep) -> dict[str, Any]:
-        payloads = mission_payloads(node, chain_id, MissionIn(roles=body.roles))
-        return {"chain_id": chain_id, "tx_ids": node.submit(chain_id, payloads)}
+    async def post_roles(
+        chain_id: str, body: RolesIn, node: NodeDep, fleet: FleetDep
+    ) -> dict[str, Any]:
+        return posted(node, fleet, chain_id, MissionIn(roles=body.roles))
 
     @r.post("/chains/{chain_id}/tasks", status_code=202, dependencies=Auth)
-    async def post_tasks(chain_id: str, body: TasksIn, node: NodeDep) -> dict[str, Any]:
-        payloads = mission_payloads(node, chain_id, MissionIn(tasks=body.tasks))
-        return {"chain_id": chain_id, "tx_ids": node.submit(chain_id, payloads)}
+    async def post_tasks(
+        chain_id: str, body: TasksIn, node: NodeDep, fleet: FleetDep
+    ) -> dict[str, Any]:
+        return posted(node, fleet, chain_id, MissionIn(tasks=body.tasks))
 
     return r
 

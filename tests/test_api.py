@@ -3,6 +3,7 @@ a clear 4xx and changes nothing."""
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import AsyncIterator
 from pathlib import Path
 
@@ -55,6 +56,44 @@ async def test_the_api_docs_need_no_internet(org: httpx.AsyncClient) -> None:
             assert r.status_code == 200, (page, url)
             assert r.content, url
     assert "SwaggerUIBundle" in (await org.get("/docs")).text
+
+
+async def test_a_task_no_robot_can_play_is_posted_with_a_warning_and_final_says_whom_it_waits_for(
+    org: httpx.AsyncClient,
+) -> None:
+    from chain.crypto import Signer
+
+    chain_id = await new_chain(org)
+    keys = {n: Signer.from_seed(n, bytes([i]) * 32).public_key for i, n in enumerate("ABC")}
+    members = [
+        {"name": "A", "key": keys["A"], "capabilities": ["fly", "camera"]},
+        {"name": "B", "key": keys["B"], "capabilities": ["sail"]},
+        {"name": "C", "key": keys["C"]},  # attests nothing, publishes nothing (no daemon)
+    ]
+    r = await org.post(f"/chains/{chain_id}/share", json={"members": members}, headers=AUTH)
+    assert r.status_code == 200, r.text
+    mission = {
+        "regions": {"r": [0, 0]},
+        "roles": {"mapper": ["fly", "camera"], "diver": ["swim", "camera"]},
+        "tasks": [
+            {"id": "t1", "name": "map", "region": "r", "role": "mapper"},
+            {"id": "t2", "name": "dive", "region": "r", "role": "diver"},
+        ],
+    }
+    r = await org.post(f"/chains/{chain_id}/mission", json=mission, headers=AUTH)
+    assert r.status_code == 202, r.text
+    assert r.json()["warnings"] == [
+        "task t2: no robot of this chain is known to play role diver (needs camera, swim): "
+        "A lacks swim; B lacks camera, swim; 1 robot(s) told no capabilities"
+    ]
+    allocation = await org.get(f"/chains/{chain_id}/allocation")
+    for _ in range(100):
+        if allocation.json()["status"] == "bidding":
+            break
+        await asyncio.sleep(0.05)
+        allocation = await org.get(f"/chains/{chain_id}/allocation")
+    assert allocation.json()["status"] == "bidding"
+    assert allocation.json()["waiting_for"] == ["A", "B", "C"]  # no robot daemon answers
 
 
 async def test_health_needs_no_token(org: httpx.AsyncClient) -> None:
