@@ -125,3 +125,67 @@ def test_a_robot_serves_the_same_page_read_only(flooding: Cluster, browser: Any)
     expect(docs.locator(".opblock").first).to_be_visible(timeout=TIMEOUT_MS)
     assert docs.locator(".opblock").count() > 10
     assert outside == []
+
+
+def test_the_page_measures_explains_and_says_when_it_is_stale(
+    flooding: Cluster, browser: Any, tmp_path: Path
+) -> None:
+    """A task no robot can play says why it is unallocated; the map has one scale on
+    both axes, a grid and a scale bar; block times are clock times; at phone width
+    nothing overflows; a robot's page says it is read-only and marks its own tasks; once
+    the daemon stops, a banner says so and nothing shows as live (screenshots in
+    tmp_path)."""
+    chain_id = shared_chain(flooding)
+    org = flooding.client("org")
+    json_of(org.post(f"/chains/{chain_id}/transactions",
+                     json=[{"term": t} for t in read_terms(EXAMPLES / "mission.terms")]))  # fmt: skip
+    posted = json_of(org.post(f"/chains/{chain_id}/mission", json={
+        "roles": {"diver": ["swim", "camera"]},
+        "tasks": [{"id": "t4", "name": "inspect", "region": "regionB", "role": "diver"}],
+    }))  # fmt: skip
+    assert posted["warnings"][0].startswith("task t4: no robot of this chain is known")
+    origin = flooding.daemons["org"].url
+    page: Page = browser.new_page(viewport={"width": 1280, "height": 900})
+    page.goto(f"{origin}/?chain={chain_id}")
+    expect(page.locator("#status")).to_have_text("final", timeout=TIMEOUT_MS)
+    reason = page.locator("#tasks li[data-task='t4'] .reason")
+    expect(reason).to_have_text("no robot can play diver (needs swim, camera)")
+    expect(page.locator("#waiting")).to_have_text("")
+    scale = float(page.locator("#map").get_attribute("data-scale") or "0")
+    assert scale > 0
+    assert page.locator("#map line.grid").count() >= 4
+    bar = page.locator("#map line.scalebar")
+    length = float(bar.get_attribute("data-length") or "0")
+    drawn = float(bar.get_attribute("x2") or "0") - float(bar.get_attribute("x1") or "0")
+    assert abs(drawn - length * scale) < 1e-6  # the bar is as long as it says
+    # regionA (0, 0) and regionB (40, 10): one scale on both axes
+    a, b = (page.locator("#map rect.region").nth(i) for i in (0, 1))
+    dx = float(b.get_attribute("x") or "0") - float(a.get_attribute("x") or "0")
+    dy = float(a.get_attribute("y") or "0") - float(b.get_attribute("y") or "0")
+    assert abs(dx / 40 - dy / 10) < 1e-6
+    expect(page.locator("#map")).to_contain_text("regionA")
+    when = page.locator("#blocks tbody tr").first.locator("td").last.inner_text()
+    assert ":" in when and not when.isdigit()
+    page.screenshot(path=str(tmp_path / "desktop.png"), full_page=True)
+
+    page.set_viewport_size({"width": 375, "height": 800})
+    page.wait_for_timeout(200)
+    overflow = page.evaluate("document.documentElement.scrollWidth - window.innerWidth")
+    assert overflow <= 1, f"{overflow}px wider than a phone"
+    page.screenshot(path=str(tmp_path / "phone.png"), full_page=True)
+
+    robot: Page = browser.new_page()
+    robot.goto(f"{flooding.daemons['UAV1'].url}/?chain={chain_id}")
+    expect(robot.locator("#readonly")).to_contain_text("Read-only view from robot UAV1")
+    expect(robot.locator("#status")).to_have_text("final", timeout=TIMEOUT_MS)
+    expect(robot.locator("#tasks li[data-task='t2'].mine .mine-tag")).to_have_text("own")
+    assert robot.locator("#tasks li.mine").count() == 1
+    expect(robot.locator("#fleet tr.mine")).to_have_attribute("data-robot", "UAV1")
+
+    flooding.daemons["org"].stop()
+    expect(page.locator("#unreachable")).to_be_visible(timeout=TIMEOUT_MS)
+    expect(page.locator("#unreachable")).to_contain_text("The daemon does not answer")
+    assert "stale" in (page.locator("body").get_attribute("class") or "")
+    assert page.locator("#fleet .dot.on").count() == 0
+    expect(page.locator("#status")).to_have_text("final?")
+    page.screenshot(path=str(tmp_path / "unreachable.png"), full_page=True)

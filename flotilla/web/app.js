@@ -27,7 +27,30 @@ const milli = (v) => (v / 1000).toString();
 const page = {
   chain: null, source: null, detail: null, allocation: null, fleet: [], history: [],
   blocks: new Map(), feed: [], refreshTimer: null, selectedBlock: null,
+  me: null, // the robot whose daemon serves this page (read-only), if it is a robot's
+  unreachableSince: null, // when the daemon stopped answering (the page shows how it was)
 };
+
+// The daemon does not answer: say so, grey what is shown, and show no robot as online.
+function setUnreachable(down) {
+  if (down && page.unreachableSince === null) page.unreachableSince = new Date();
+  if (!down) page.unreachableSince = null;
+  document.body.classList.toggle("stale", down);
+  const banner = $("#unreachable");
+  banner.hidden = !down;
+  if (down) {
+    banner.textContent = `The daemon does not answer (since ${page.unreachableSince.toLocaleTimeString()}): ` +
+      "what is shown is how it was then; the page reconnects by itself.";
+    $("#live").textContent = "○ unreachable";
+    for (const r of page.fleet) r.online = false;
+    renderFleet(); renderMap();
+    if (page.allocation) { $("#status").textContent = `${page.allocation.status}?`; $("#status").className = "badge idle"; }
+  }
+}
+
+async function checkReachable() {
+  try { await getJSON("/health"); setUnreachable(false); return true; } catch (err) { setUnreachable(true); return false; }
+}
 
 async function getJSON(url) {
   const response = await fetch(url, { cache: "no-store" });
@@ -39,6 +62,13 @@ async function start() {
   const health = await getJSON("/health");
   $("#peer").textContent = `${health.name} · ${health.kind}`;
   document.title = `Flotilla — ${health.name}`;
+  if (health.kind === "robot") {
+    page.me = health.name;
+    const note = $("#readonly");
+    note.hidden = false;
+    note.textContent = `Read-only view from robot ${health.name}: nothing on this page writes to the chain; ` +
+      `the tasks ${health.name} holds are marked "own".`;
+  }
   $("#chain-select").addEventListener("change", (e) => selectChain(e.target.value));
   await loadChains();
   setInterval(refreshFleet, 3000); // online/offline comes from Zenoh liveliness, not the chain
@@ -69,8 +99,8 @@ function selectChain(id) {
   const url = new URL(location.href); url.searchParams.set("chain", id); history.replaceState(null, "", url);
   const source = new EventSource(`/chains/${encodeURIComponent(id)}/events?from=0`);
   page.source = source;
-  source.addEventListener("open", () => { $("#live").textContent = "● live"; });
-  source.addEventListener("error", () => { $("#live").textContent = "○ reconnecting"; });
+  source.addEventListener("open", () => { setUnreachable(false); $("#live").textContent = "● live"; scheduleRefresh(); });
+  source.addEventListener("error", () => { $("#live").textContent = "○ reconnecting"; checkReachable(); });
   source.addEventListener("transaction", (e) => {
     page.feed.push(JSON.parse(e.data));
     if (page.feed.length > 300) page.feed.shift();
@@ -105,7 +135,11 @@ let feedTimer = null;
 function renderFeedSoon() { if (!feedTimer) feedTimer = setTimeout(() => { feedTimer = null; renderFeed(); }, 60); }
 
 async function refreshFleet() {
-  try { page.fleet = await getJSON("/fleet"); renderFleet(); renderMap(); } catch (err) { console.warn(err); }
+  try {
+    page.fleet = await getJSON("/fleet");
+    if (page.unreachableSince !== null) setUnreachable(false);
+    renderFleet(); renderMap();
+  } catch (err) { console.warn(err); setUnreachable(true); }
 }
 
 function renderAll() {
@@ -115,6 +149,9 @@ function renderAll() {
   status.className = `badge ${a.status}`;
   $("#height").textContent = `height ${a.height} · head ${short(a.head_hash)} · ${page.detail.strategy}`;
   $("#value").textContent = a.status === "final" ? `value of the allocation: ${a.value}` : "";
+  const waiting = a.waiting_for || [];
+  $("#waiting").textContent = a.status === "bidding" && waiting.length ? `waiting for ${waiting.join(", ")}` : "";
+  $("#waiting").title = "robots that have not agreed to the latest change: final waits for them (a stopped one until it is reported lost)";
   renderFleet(); renderTasks(); renderMap(); renderHistory(); renderBlocks(); renderFeed();
 }
 
@@ -129,13 +166,25 @@ function holdings(name) {
   return a ? Object.entries(a.assignments).filter(([, r]) => r === name).map(([leaf]) => leaf) : [];
 }
 
+// Why an atomic task is left out of a final allocation, as far as this page can tell.
+function reasonUnallocated(t) {
+  const need = page.detail.roles[t.role] || [];
+  const members = new Set(page.detail.members.map((m) => m.name));
+  const robots = page.fleet.filter((r) => members.has(r.name) && r.capabilities);
+  const able = robots.filter((r) => need.every((c) => r.capabilities.includes(c)));
+  if (!able.length) return `no robot can play ${t.role} (needs ${need.join(", ")})`;
+  const full = able.filter((r) => r.max_tasks !== null && holdings(r.name).length >= r.max_tasks);
+  if (full.length === able.length) return `every robot that can play ${t.role} is at its capacity (${able.map((r) => r.name).join(", ")})`;
+  return "worth more to no robot than what it holds";
+}
+
 function renderFleet() {
   const body = $("#fleet tbody");
   body.replaceChildren();
   const members = page.detail ? new Set(page.detail.members.map((m) => m.name)) : null;
   for (const robot of page.fleet) {
     if (members && !members.has(robot.name)) continue;
-    body.append(el("tr", { "data-robot": robot.name },
+    body.append(el("tr", { "data-robot": robot.name, class: robot.name === page.me ? "mine" : "" },
       el("td", {}, el("span", { class: `dot ${robot.online ? "on" : ""}`, title: robot.online ? "online" : "offline" })),
       el("td", { class: "holder" }, robot.name),
       el("td", {}, (robot.capabilities || ["?"]).join(", ")),
@@ -155,7 +204,12 @@ function renderTasks() {
     if (t.type === "AT") bits.push(el("span", { class: "muted" }, `${t.role} @ ${t.region} `));
     bits.push(el("span", { class: `badge ${s.status}` }, s.done ? "done" : s.status), " ");
     bits.push(el("span", { class: "holder" }, s.robots.length ? "→ " + s.robots.join(", ") : ""));
-    const item = el("li", { "data-task": t.id }, ...bits);
+    const mine = page.me !== null && s.robots.includes(page.me);
+    if (mine) bits.push(" ", el("span", { class: "mine-tag" }, "own"));
+    if (t.type === "AT" && s.status === "unallocated" && a.status === "final") {
+      bits.push(" ", el("span", { class: "reason" }, reasonUnallocated(t)));
+    }
+    const item = el("li", { "data-task": t.id, class: mine ? "mine" : "" }, ...bits);
     if (t.subtasks) item.append(el("ul", {}, ...t.subtasks.map(node)));
     return item;
   };
@@ -173,8 +227,28 @@ function renderMap() {
   if (!points.length) { map.append(svg("text", { x: 10, y: 20 }, "no regions or positions yet")); return; }
   const xs = points.map((p) => p[0]), ys = points.map((p) => p[1]);
   const [x0, x1, y0, y1] = [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
-  const sx = (x) => 40 + (x1 > x0 ? (x - x0) / (x1 - x0) : 0.5) * 300;
-  const sy = (y) => 255 - (y1 > y0 ? (y - y0) / (y1 - y0) : 0.5) * 220;
+  // One scale for both axes (a metre is as long across as up), the extent centred.
+  const [W, H, left, top] = [330, 230, 50, 20];
+  const scale = (x1 > x0 || y1 > y0) ? Math.min(W / Math.max(x1 - x0, 1e-9), H / Math.max(y1 - y0, 1e-9)) : 1;
+  const cx = (x0 + x1) / 2, cy = (y0 + y1) / 2;
+  const sx = (x) => left + W / 2 + (x - cx) * scale;
+  const sy = (y) => top + H / 2 - (y - cy) * scale;
+  map.setAttribute("data-scale", String(scale));
+  // A grid at a round step, labelled on the axes, and a scale bar of one step.
+  const world = Math.max(W, H) / scale;
+  const step = Math.pow(10, Math.floor(Math.log10(world / 4 || 1)));
+  const nice = [1, 2, 5, 10].map((m) => m * step).find((s) => world / s <= 8) || step * 10;
+  const gx0 = Math.ceil((cx - W / 2 / scale) / nice) * nice, gy0 = Math.ceil((cy - H / 2 / scale) / nice) * nice;
+  for (let gx = gx0; sx(gx) <= left + W + 0.5; gx += nice) {
+    map.append(svg("line", { class: "grid", x1: sx(gx), y1: top, x2: sx(gx), y2: top + H }));
+    map.append(svg("text", { class: "axis", x: sx(gx) - 6, y: top + H + 12 }, +gx.toFixed(6)));
+  }
+  for (let gy = gy0; sy(gy) >= top - 0.5; gy += nice) {
+    map.append(svg("line", { class: "grid", x1: left, y1: sy(gy), x2: left + W, y2: sy(gy) }));
+    map.append(svg("text", { class: "axis", x: 4, y: sy(gy) + 3 }, +gy.toFixed(6)));
+  }
+  map.append(svg("line", { class: "scalebar", x1: left + W - nice * scale, y1: top + H + 24, x2: left + W, y2: top + H + 24, "data-length": nice }));
+  map.append(svg("text", { class: "axis", x: left + W - nice * scale, y: top + H + 20 }, `${+nice.toFixed(6)} units`));
   const where = Object.fromEntries(regions);
   const leaves = {};
   const walk = (t) => { if (t.type === "AT") leaves[t.id] = t; (t.subtasks || []).forEach(walk); };
@@ -232,7 +306,7 @@ function renderBlocks() {
     const b = page.blocks.get(h);
     const row = el("tr", { class: `clickable ${page.selectedBlock === h ? "selected" : ""}`, "data-height": h, onclick: () => showBlock(h) },
       el("td", {}, h), el("td", { class: "mono" }, short(b.hash)), el("td", {}, b.proposer), el("td", {}, b.txs),
-      el("td", { class: "muted" }, new Date(b.timestamp_ms).toLocaleTimeString()));
+      el("td", { class: "muted", title: new Date(b.timestamp_ms).toLocaleString() }, new Date(b.timestamp_ms).toLocaleTimeString()));
     body.append(row);
   }
 }
@@ -244,7 +318,8 @@ async function showBlock(height) {
   const header = data.block.header;
   const box = $("#block-detail");
   $("#block-panel").hidden = false;
-  const rows = Object.entries(header).map(([k, v]) => el("tr", {}, el("th", {}, k), el("td", { class: "mono" }, String(v))));
+  const shown = (k, v) => (k === "timestamp_ms" ? `${new Date(v).toLocaleString()} (${v})` : String(v));
+  const rows = Object.entries(header).map(([k, v]) => el("tr", {}, el("th", {}, k), el("td", { class: "mono" }, shown(k, v))));
   const signers = Object.keys(data.commit.signatures).join(", ");
   const txs = data.block.txs.map((tx) => el("tr", {},
     el("td", {}, tx.body.sender), el("td", {}, tx.body.seq), el("td", {}, tx.body.payload.kind),
