@@ -38,7 +38,7 @@ from enum import Enum
 from typing import Any
 
 from chain.crypto import Signer, is_public_key, verify
-from chain.encoding import TAG_VOTE, hash_value, merkle_root, sign_input
+from chain.encoding import TAG_VOTE, from_milli, hash_value, merkle_root, sign_input
 from chain.exceptions import EncodingError, InvalidBlock, InvalidSignature, InvalidTransaction
 from chain.model import (
     BUNDLE_EPSILON_MILLI,
@@ -739,7 +739,7 @@ def _apply_declare(d: _Draft, sender: str, p: dict[str, Any]) -> None:
 
 def _units(milli: int) -> str:
     """An amount kept in thousandths, as people write it (12099 -> 12.099)."""
-    return f"{milli / 1000:.3f}".rstrip("0").rstrip(".")
+    return str(from_milli(milli))
 
 
 def _apply_propose(d: _Draft, sender: str, p: dict[str, Any]) -> None:

@@ -23,7 +23,7 @@ from alloc.greedy import solve_greedy
 from alloc.optimum import load_solver, solve_optimum
 from alloc.problem import Problem
 from alloc.utility import RobotProfile
-from chain.encoding import to_milli
+from chain.encoding import from_milli, to_milli
 from chain.node import Node
 from chain.replica import Replica
 from flotilla.aio import TaskSet
@@ -207,7 +207,7 @@ class RobotAgent(Bidder):
             solution = await asyncio.to_thread(solve_optimum, problem)
             assignments = solution.assignments
             self.log.info(
-                "solved %s: value %d (%s)", problem.key, solution.value_milli,
+                "solved %s: value %s (%s)", problem.key, from_milli(solution.value_milli),
                 "optimal" if solution.optimal else "best found",
             )  # fmt: skip
         except Exception:  # the solver failed: fall back, never leave the allocator waiting

@@ -109,6 +109,8 @@ function selectChain(id) {
   source.addEventListener("block", (e) => {
     const b = JSON.parse(e.data);
     page.blocks.set(b.height, b);
+    // The header follows the chain panel at once (the allocation follows the refresh).
+    if (page.detail) $("#height").textContent = `height ${b.height} · head ${short(b.hash)} · ${page.detail.strategy}`;
     scheduleRefresh();
   });
   scheduleRefresh();
