@@ -68,6 +68,8 @@ VARIANTS = 6  # bundles a robot bids a round: its best, and its best without eac
 PRICE_ROUNDS = 40
 OFFER_ROUNDS = 4
 TIME_LIMIT_S = 10.0
+ADVICE_TIME_LIMIT_S = 0.5  # the proposer solves the master as it builds its block (12 ms
+# at 35 robots); one that takes longer goes without its quote (the first robot quotes)
 OFFER_GAP = 0.01  # an offer on a moving market takes the bids within 1 % of the bound
 PRUNE_TOLERANCE = 1.0  # thousandths: HiGHS's duals are exact to far less
 
@@ -182,15 +184,20 @@ class Market:
         return Market(self.public, (*self.bids, *new))
 
     def prices(self) -> Prices:
-        """The master's dual values; all zero before the first bid."""
+        """The master's dual values; all zero before the first bid (or if HiGHS fails)."""
+        return self.master(TIME_LIMIT_S) or Prices({}, {})
+
+    def master(self, time_limit: float) -> Prices | None:
+        """The master's dual values (all zero before the first bid), or None when HiGHS
+        does not solve it within ``time_limit`` seconds."""
         if not self.bids:
             return Prices({}, {})
         units = self.units
         rows, robots, n = self.cover_rows([], list(self.bids))
         cost = [float(b.value_milli) for b in self.bids] + [0.0] * (n - len(self.bids))
-        solved = _lp_duals(cost, [0.0] * n, [1.0] * n, rows, TIME_LIMIT_S, interior=True)
+        solved = _lp_duals(cost, [0.0] * n, [1.0] * n, rows, time_limit, interior=True)
         if solved is None:
-            return Prices({}, {})
+            return None
         duals, bound = solved
         return Prices(
             {u.id: duals[i] for i, u in enumerate(units)},
@@ -615,7 +622,8 @@ def block_quote(state: ChainState) -> dict[str, Any] | None:
         return None
     if state.agreed >= set(state.active_robots()):
         return None
-    return market_of(state).prices().quote_payload(state.market_height)
+    prices = market_of(state).master(ADVICE_TIME_LIMIT_S)
+    return prices.quote_payload(state.market_height) if prices is not None else None
 
 
 def fresh_quote(state: ChainState, quoter: str | None) -> Quote | None:

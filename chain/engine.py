@@ -51,7 +51,7 @@ from chain.consensus import step as consensus_step
 from chain.crypto import Signer
 from chain.exceptions import InvalidSignature, StorageError
 from chain.model import ChainState
-from chain.rules import Assembled, assemble_block, sign_tx
+from chain.rules import ADVICE_SEQ, Assembled, assemble_block, sign_tx
 from chain.transport import Transport
 from chain.votes import Evidence, Message, Proposal, verify_proposal, verify_vote
 from chain.wal import VoteLog
@@ -320,19 +320,13 @@ class Engine:
         return BlockBuilt(effect.round, made.block, self.node.clock.now_ms(), made.state)
 
     def _advised(self, rep: Replica, made: Assembled, round_: int) -> Assembled:
-        """``made`` with this proposer's advice (``advise``) after its transactions,
-        signed with the next sequence number: only if every transaction of this daemon's
-        own still waiting is in the block (else those hold the next numbers). Not kept in
-        the outbox: if the block is not decided the advice is gone, as advice may be (one
-        of ours signed meanwhile with the same number, if this block commits, is displaced
-        and signed again: ``Outbox.settle``)."""
+        """``made`` with this proposer's advice (``advise``) after its transactions: a
+        transaction bound to this block (``ADVICE_SEQ``: the rules take it from the
+        block's proposer only, once, on the market the block leaves), so it takes no
+        sequence number of this daemon's own transactions. If the block is not decided
+        the advice is gone, as advice may be."""
         if self.advise is None:
             return made
-        me = self.signer.name
-        if rep.outbox:
-            waiting = {tx.tx_id for tx, _ in rep.outbox.values()}
-            if not waiting <= {tx.tx_id for tx in made.block.txs if tx.sender == me}:
-                return made
         try:
             payload = self.advise(made.state)
         except Exception:  # advice that fails is no reason to hold a block back
@@ -340,12 +334,12 @@ class Engine:
             return made
         if payload is None:
             return made
-        tx = sign_tx(self.signer, rep.chain_id, made.state.seqs.get(me, 0) + 1, payload)
+        tx = sign_tx(self.signer, rep.chain_id, ADVICE_SEQ, payload)
         header = made.block.header
         advised = assemble_block(
             rep.state,
             [*made.block.txs, tx],
-            me,
+            self.signer.name,
             timestamp_ms=header.timestamp_ms,
             round_=round_,
         )

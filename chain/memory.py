@@ -23,13 +23,20 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 from chain.crypto import Signer
 from chain.exceptions import StorageError
 from chain.model import ChainState, CommittedBlock, Tx
-from chain.rules import apply_block, assemble_block, genesis_state, make_genesis, sign_tx
+from chain.rules import (
+    ADVICE_SEQ,
+    apply_block,
+    assemble_block,
+    genesis_state,
+    make_genesis,
+    sign_tx,
+)
 from chain.transport import LivelinessHandler, QueryHandler, RepliesHandler, SampleHandler
 from chain.validators import get_proposer
 from chain.votes import PRECOMMIT, make_commit, sign_vote
@@ -430,14 +437,15 @@ class MemoryLog:
             raise ValueError(f"transactions rejected: {reasons}")
         self.rejected.extend(made.rejected)
         advice = self.advise(made.state) if self.advise is not None else None
-        if advice is not None:
+        if advice is not None:  # bound to this block (ADVICE_SEQ), as a daemon's engine adds it
             signer = self.org if proposer == self.org.name else actor(proposer)
-            extra = self.tx(signer, advice)
-            made = assemble_block(
+            extra = sign_tx(signer, state.chain_id, ADVICE_SEQ, advice)
+            advised = assemble_block(
                 state, [*made.block.txs, extra], proposer, timestamp_ms=self.clock
             )
-            if made.rejected:  # the proposer's own advice: a rule refused what it made
-                raise ValueError(f"advice rejected: {made.rejected}")
+            if advised.rejected:  # the proposer's own advice: a rule refused what it made
+                raise ValueError(f"advice rejected: {advised.rejected}")
+            made = replace(advised, rejected=made.rejected)
         # Every validator precommits it (they are actors here: their keys follow from
         # their names).
         h = made.block.header

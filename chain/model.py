@@ -152,8 +152,8 @@ class Tx:
         if not isinstance(body["chain"], str) or not is_name(body["sender"]):
             raise EncodingError("transaction chain or sender malformed")
         seq = body["seq"]
-        if not isinstance(seq, int) or isinstance(seq, bool) or seq < 1:
-            raise EncodingError("transaction seq must be a positive integer")
+        if not isinstance(seq, int) or isinstance(seq, bool) or seq < 0:
+            raise EncodingError("transaction seq must be a non-negative integer")
         if not isinstance(body["payload"], dict):
             raise EncodingError("transaction payload must be an object")
         if not isinstance(top["signature"], str):

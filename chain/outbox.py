@@ -20,6 +20,7 @@ signed again with a new one, unless the chain would refuse it now.
 
 from __future__ import annotations
 
+import re
 from typing import TYPE_CHECKING, Any
 
 from chain.exceptions import ChainError, EncodingError, InvalidTransaction, StorageError
@@ -81,7 +82,8 @@ class Outbox:
                 projected = apply_tx(projected, tx, projected.height + 1)
             except InvalidTransaction as exc:
                 named = _named(payload, i, len(payloads))
-                where = f" ({named})" if len(payloads) > 1 and named not in str(exc) else ""
+                said = re.search(rf"\b{re.escape(named)}\b", str(exc)) is not None
+                where = f" ({named})" if len(payloads) > 1 and not said else ""
                 raise InvalidTransaction(f"{exc}{where}") from exc
             txs.append(tx)
         node.store.put_pending(

@@ -82,6 +82,7 @@ BLOCK_TX_BYTES = MAX_BLOCK_BYTES - 256 * 1024  # room for the header and two cer
 # A validator holds at most this many of a sender's transactions beyond its last committed
 # one (a block's worth), and a sender sends no further ahead (``chain.outbox``).
 MAX_SEQ_AHEAD = MAX_TXS_PER_BLOCK
+ADVICE_SEQ = 0  # the sequence number of a proposer's quote in its own block (_check_advice)
 MAX_BUNDLES_PER_ROBOT = 2000  # a robot's standing bundles on one chain
 
 
@@ -240,6 +241,8 @@ def admit_tx(state: ChainState, tx: Tx) -> Verdict:
         verify(member.key, tx.signature, tx.sign_input())
     except (InvalidSignature, EncodingError) as exc:
         return Verdict(Admission.REJECT, f"signature: {exc}")
+    if tx.seq == ADVICE_SEQ:
+        return Verdict(Admission.REJECT, "a proposer's quote travels only in its own block")
     last = state.seqs.get(tx.sender, 0)
     if tx.seq <= last:
         return Verdict(Admission.IGNORE, f"seq {tx.seq} already committed (last {last})")
@@ -286,6 +289,8 @@ class _Draft:
     rekey_due: bool = False
     market_height: int = 0
     quotes: dict[str, Quote] = field(default_factory=dict)
+    proposer: str | None = None  # the block's (None: a transaction applied alone)
+    advised: bool = False  # the block's proposer quoted its market (``ADVICE_SEQ``)
 
     @classmethod
     def of(cls, s: ChainState, height: int) -> _Draft:
@@ -395,6 +400,26 @@ def apply_tx(state: ChainState, tx: Tx, height: int) -> ChainState:
     return draft.freeze(state.head_hash, state.head_timestamp_ms, state.head_commit, block=False)
 
 
+def _check_advice(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    """A transaction without a sequence number (``ADVICE_SEQ``) is the block's proposer's
+    quote of the market its block leaves: one a block, its basis the block's height, in
+    a block that changed the market before it and does not after it (``_set_book``). Bound
+    to its height and proposer, it cannot be replayed, and it takes no number from the
+    proposer's own transactions (which an outbox hands out before the block is decided)."""
+    if p["kind"] != "quote":
+        raise InvalidTransaction("only a proposer's quote goes without a sequence number")
+    if d.proposer is None or sender != d.proposer:
+        raise InvalidTransaction(
+            f"a quote without a sequence number is the block's proposer's, not {sender}'s"
+        )
+    if d.advised:
+        raise InvalidTransaction("a block carries at most one quote of its proposer's")
+    if p["basis"] != d.height or d.market_height != d.height:
+        raise InvalidTransaction(
+            "a proposer's quote prices the market its block changed, at its height"
+        )
+
+
 def _apply_signed(d: _Draft, tx: Tx) -> None:
     """``tx`` signed by its sender's key as the draft has it now (a ``rekey`` earlier in
     the block counts), then applied."""
@@ -416,11 +441,13 @@ def _apply_tx(d: _Draft, tx: Tx) -> None:
     if sender is None:
         raise InvalidTransaction(f"{tx.sender} is not a member of the chain")
     expected = d.seqs.get(tx.sender, 0) + 1
-    if tx.seq != expected:
+    if tx.seq != expected and tx.seq != ADVICE_SEQ:
         raise InvalidTransaction(f"seq {tx.seq} from {tx.sender}, expected {expected}")
     payload = dict(tx.payload)
     validate_payload_shape(payload)
     kind = payload["kind"]
+    if tx.seq == ADVICE_SEQ:
+        _check_advice(d, tx.sender, payload)
     if kind in ORG_KINDS and tx.sender != d.base.creator:
         raise InvalidTransaction(f"only the organisation {d.base.creator} may post {kind}")
     for strategy, kinds in STRATEGY_KINDS.items():
@@ -442,7 +469,10 @@ def _apply_tx(d: _Draft, tx: Tx) -> None:
     ):
         raise InvalidTransaction(f"only robots and validators may post {kind}")
     _APPLY[kind](d, tx.sender, payload)
-    d.seqs[tx.sender] = tx.seq
+    if tx.seq == ADVICE_SEQ:
+        d.advised = True
+    else:
+        d.seqs[tx.sender] = tx.seq
     d.tx_count += 1
     # A transaction is a sign of life: suspicions lapse, a lost robot is back.
     d.suspicions.pop(tx.sender, None)
@@ -794,8 +824,11 @@ def _check_book_size(robot: str, book: Mapping[tuple[str, ...], int]) -> None:
 
 
 def _set_book(d: _Draft, robot: str, book: Mapping[tuple[str, ...], int]) -> None:
-    """The robot's bundles are now ``book``: the market changed at this height."""
+    """The robot's bundles are now ``book``: the market changed at this height (not after
+    the proposer quoted it)."""
     if book != d.bundles.get(robot, {}):
+        if d.advised:
+            raise InvalidTransaction("the market changes after its proposer's quote of it")
         d.bundles[robot] = book
         d.market_height = d.height
 
@@ -1183,6 +1216,7 @@ def assemble_block(
     if get_proposer(state.validators, height, round_) != proposer:
         raise InvalidBlock(f"{proposer} is not the proposer at height {height}, round {round_}")
     draft = _Draft.of(state, height)
+    draft.proposer = proposer
     included: list[Tx] = []
     rejected: list[tuple[Tx, str]] = []
     size = 0
@@ -1305,6 +1339,7 @@ def validate_block(state: ChainState, block: Block) -> ChainState:
     if h.tx_root != compute_tx_root(block.txs):
         raise InvalidBlock("transaction root mismatch")
     draft = _Draft.of(state, h.height)
+    draft.proposer = h.proposer
     for tx in block.txs:
         try:
             _apply_signed(draft, tx)

@@ -299,7 +299,7 @@ class ZenohTransport:
 def _reason(exc: Exception) -> str:
     """Zenoh's error without the source locations it appends (`` at /root/.cargo/...``),
     with a hint when an endpoint is taken."""
-    text = re.sub(r" at /\S+\.rs:\d+\.?", "", str(exc)).strip()
+    text = re.sub(r" at /\S+\.rs(?::\d+)+\.?", "", str(exc)).strip()
     if "Address already in use" in text:
         text += ": another daemon (or an earlier run of this one) listens there; stop it or"
         text += " choose another --zenoh-listen"

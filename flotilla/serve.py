@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import socket
 import sys
 from collections.abc import Callable, Sequence
@@ -73,13 +74,13 @@ def overrides_of(args: argparse.Namespace, extra: Sequence[str] = ()) -> dict[st
 
 
 def bind_api(host: str, port: int) -> socket.socket:
-    """The API's listening socket, bound as uvicorn binds it (SO_REUSEADDR: a restart
-    does not wait for the last run's connections to time out)."""
-    family, kind, proto, _, address = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
-    sock = socket.socket(family, kind, proto)
+    """The API's listening socket, bound as uvicorn binds it (IPv6 when the host has a
+    colon, else IPv4, so ``localhost`` is 127.0.0.1; SO_REUSEADDR: a restart does not wait
+    for the last run's connections to time out)."""
+    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET)
     try:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        sock.bind(address)
+        sock.bind((host, port))
     except OSError:
         sock.close()
         raise
@@ -127,12 +128,15 @@ def serve(
     try:  # bound before anything starts: a daemon that cannot serve says so, and only that
         sock = bind_api(config.host, config.port)
     except OSError as exc:
-        print(
-            f"{parser.prog}: the API address {config.api} cannot be used ({exc.strerror or exc}):"
-            " another daemon (or an earlier run of this one) may hold it; stop it or choose"
-            " another --api",
-            file=sys.stderr,
+        hint = (
+            "another daemon (or an earlier run of this one) holds it; stop it or choose"
+            " another --api"
+            if exc.errno == errno.EADDRINUSE
+            else "choose another --api"
         )
+        reason = exc.strerror or str(exc)
+        print(f"{parser.prog}: the API address {config.api} cannot be used ({reason}): {hint}",
+              file=sys.stderr)  # fmt: skip
         return 2
     configure_logging(config.log_level, config.log_format, config.name)
     app = make_app(config)

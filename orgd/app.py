@@ -79,8 +79,9 @@ def unplayable(
     state: ChainState, payloads: list[dict[str, Any]], statuses: dict[str, dict[str, Any]]
 ) -> list[str]:
     """A warning for each posted atomic task whose role no robot of the chain is known to
-    be able to play: by the capabilities the organisation attested, else those the robot
-    last published (a robot that told neither may still play it: it is counted apart)."""
+    be able to play: a robot plays a role with the capabilities it published (its last
+    status) and, where the organisation attested some, within those; a robot known by
+    neither may still play it (it is counted apart)."""
     roles = {name: set(caps) for name, caps in state.roles.items()}
     for p in payloads:
         if p["kind"] == "role":
@@ -90,11 +91,15 @@ def unplayable(
     for member in state.members.values():
         if member.kind != KIND_ROBOT:
             continue
-        caps = member.capabilities or statuses.get(member.name, {}).get("capabilities")
-        if caps is None:
-            unknown += 1
+        published = statuses.get(member.name, {}).get("capabilities")
+        attested = member.capabilities
+        if published is not None:
+            caps = set(published)
+            known[member.name] = caps if attested is None else caps & set(attested)
+        elif attested is not None:
+            known[member.name] = set(attested)
         else:
-            known[member.name] = set(caps)
+            unknown += 1
     warnings = []
 
     def walk(node: dict[str, Any]) -> None:

@@ -307,6 +307,18 @@ def test_a_robot_whose_move_was_refused_plans_again_at_the_next_block() -> None:
     assert isinstance(again, Think) and again.basis == think.basis
 
 
+def test_a_proposers_quote_is_never_admitted_from_the_network() -> None:
+    """A quote without a sequence number travels only in its proposer's block: gossiped
+    (or replayed from an old proposal), validators refuse it."""
+    from chain.rules import ADVICE_SEQ, Admission, admit_tx, sign_tx
+
+    sc = case_study(strategy="bundles")
+    quote = {"kind": "quote", "basis": sc.state.height + 1, "units": {}, "robots": {}}
+    verdict = admit_tx(sc.state, sign_tx(ORG, sc.state.chain_id, ADVICE_SEQ, quote))
+    assert verdict.admission == Admission.REJECT
+    assert verdict.reason == "a proposer's quote travels only in its own block"
+
+
 def test_an_offer_left_out_of_a_block_leaves_its_own_bundle_out_too() -> None:
     """The proposer applies candidates one by one and leaves out those that fail: a
     refused offer must take the bundle bid with it away again, or the proposer's state

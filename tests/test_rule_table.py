@@ -25,6 +25,7 @@ from chain.memory import actor
 from chain.model import KIND_ROBOT, Block, ChainState, CommittedBlock, Member, Quote, Tx
 from chain.payloads import MAX_NOTE_BYTES, validate_payload_shape
 from chain.rules import (
+    ADVICE_SEQ,
     BLOCK_TX_BYTES,
     MAX_TXS_PER_BLOCK,
     apply_block,
@@ -301,6 +302,16 @@ def raw(signer: Signer, seq: int, payload: dict[str, Any], chain_id: str | None 
     return lambda sc: [sign_tx(signer, chain_id or sc.state.chain_id, seq, payload)]
 
 
+def advice(
+    sc: Scenario, signer: Signer, basis: int | None = None, units: dict[str, int] | None = None
+) -> Tx:
+    """A quote bound to the next block (``ADVICE_SEQ``), as its proposer adds it."""
+    height = sc.state.height + 1
+    payload = {"kind": "quote", "basis": height if basis is None else basis,
+               "units": {"t2": 3000} if units is None else units, "robots": {}}  # fmt: skip
+    return sign_tx(signer, sc.state.chain_id, ADVICE_SEQ, payload)
+
+
 def some(*makes: Make) -> Make:
     return lambda sc: [tx for make in makes for tx in make(sc)]
 
@@ -320,7 +331,9 @@ CASES = [
     Case("envelope: signed by another key", market,
          lambda sc: [replace(sc.tx(USV1, NOTE), signature=sign_tx(UAV1, sc.state.chain_id, 1, NOTE).signature)],
          "signature does not verify"),
-    Case("envelope: the first seq is 1", market, raw(USV1, 0, NOTE), "seq 0 from USV1, expected 1"),
+    Case("envelope: the first seq is 1", market, raw(USV1, -1, NOTE), "seq -1 from USV1, expected 1"),
+    Case("envelope: seq 0 is a proposer's quote only", market, raw(USV1, 0, NOTE),
+         "only a proposer's quote goes without a sequence number"),
     Case("envelope: a replayed seq", with_bids, raw(USV1, 1, NOTE), "seq 1 from USV1, expected 2"),
     Case("envelope: a gap in seqs", with_bids, raw(USV1, 3, NOTE), "seq 3 from USV1, expected 2"),
     Case("envelope: seqs in order within a block", market, some(raw(USV1, 1, NOTE), raw(USV1, 2, NOTE)),
@@ -581,6 +594,26 @@ CASES = [
     Case("quote: from the organisation, not a validator", robots_validate_bundles,
          one(ORG, {"kind": "quote", "basis": 0, "units": {}, "robots": {}}),
          "only robots and validators may post quote"),
+    Case("quote: the proposer's, without a sequence number, after the bundles of its block", bundles,
+         lambda sc: [sc.tx(UAV1, bundle(UAV1, (["t2"], 3000))), advice(sc, ORG)],
+         check=lambda s: s.quotes["org"] == Quote(s.height, s.height, {"t2": 3000}, {})
+         and s.seqs["org"] == 9 and s.market_height == s.height),  # org's seq untouched (9 before)
+    Case("quote: without a sequence number, not the proposer's", bundles,
+         lambda sc: [sc.tx(UAV1, bundle(UAV1, (["t2"], 3000))), advice(sc, UAV1)],
+         "a quote without a sequence number is the block's proposer's, not UAV1's"),
+    Case("quote: the proposer's, in a block that did not change the market", with_bundles,
+         lambda sc: [advice(sc, ORG)],
+         "a proposer's quote prices the market its block changed, at its height"),
+    Case("quote: the proposer's, on an earlier market", with_bundles,
+         lambda sc: [sc.tx(UAV1, bundle(UAV1, (["t2"], 3000))), advice(sc, ORG, basis=sc.state.height)],
+         "a proposer's quote prices the market its block changed, at its height"),
+    Case("quote: the proposer's, twice in a block", bundles,
+         lambda sc: [sc.tx(UAV1, bundle(UAV1, (["t2"], 3000))), advice(sc, ORG), advice(sc, ORG, units={"t2": 1})],
+         "a block carries at most one quote of its proposer's"),
+    Case("quote: the market changes after the proposer's quote", bundles,
+         lambda sc: [sc.tx(UAV1, bundle(UAV1, (["t2"], 3000))), advice(sc, ORG),
+                     sc.tx(UAV2, bundle(UAV2, (["t3"], 2000)))],
+         "the market changes after its proposer's quote of it"),
     Case("quote: on a propose chain", propose, one(UAV1, {"kind": "quote", "basis": 0, "units": {}, "robots": {}}),
          "quote belongs to the bundles strategy; this chain uses propose"),
     Case("agree: on a bundles chain, final, the quotes go", with_offer,

@@ -441,9 +441,10 @@ def test_a_bundles_block_carries_its_proposers_quote_of_the_market_it_leaves(
     """The real nodes in the simulator: a block that moves a bundles market ends with its
     proposer's quote of the market as the block leaves it (a round of prices is one
     block); a quote of a robot's is on the market of an earlier block (the first robot
-    of the rank quotes one that came without). The org's own transactions, signed while
-    its quoting blocks are on their way (each holds a sequence number the quote may also
-    take), all commit, once each. Each mission ends final, the same on every peer."""
+    of the rank quotes one that came without). The proposer's quote takes no sequence
+    number: the org's own transactions, signed while its quoting blocks are on their way,
+    each depending on the one before, all commit as acknowledged. Each mission ends final,
+    the same on every peer."""
     world, chain_id = started(validators, "bundles")
     org = node_of(world, "org")
     rep = org.replicas[chain_id]
@@ -463,21 +464,33 @@ def test_a_bundles_block_carries_its_proposers_quote_of_the_market_it_leaves(
     assert compute_allocation(rep.state).assignments == {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}
     assert proposers_quotes(blocks_from(1))
 
-    # A new task, and the org's notes all the while the robots bid on it.
+    # A new task, and all the while the robots bid on it the org posts pairs of calls, the
+    # second depending on the first (a region, then a task in it), each acknowledged.
     again = rep.state.height + 1
     task = {"id": "t4", "name": "scanArea", "region": "regionA", "role": "mapper",
             "type": "AT", "reward": 2.0}  # fmt: skip
     org.submit(chain_id, mission_payloads({"tasks": [task]}))
-    for n in range(40):
-        world.scheduler.call_later(
-            2 * n, lambda n=n: org.submit(chain_id, [{"kind": "note", "data": n}]), owner="org"
-        )
+    acknowledged: list[str] = []
+
+    def pair(n: int) -> None:
+        acknowledged.extend(org.submit(chain_id, mission_payloads({"regions": {f"r{n}": [n, n]}})))
+        extra = {"id": f"x{n}", "name": "look", "region": f"r{n}", "role": "mapper"}
+        acknowledged.extend(org.submit(chain_id, mission_payloads({"tasks": [extra]})))
+
+    for name in ("UAV1", "UAV2"):  # room for more: the market moves again
+        bidder = world.peers[name].bidder
+        assert bidder is not None
+        bidder.update(max_tasks=12)
+    for n in range(15):
+        world.scheduler.call_later(7 * n, lambda n=n: pair(n), owner="org")
     world.scheduler.run_until(world.scheduler.now + 60_000, final)
     assert final()
-    later = blocks_from(again)
-    notes = [tx.payload["data"] for b in later for tx in b.txs if tx.payload["kind"] == "note"]
-    assert sorted(notes) == list(range(40))
-    proposers_quotes(later)  # (checked; while notes wait out of the block, robots quote)
+    assert len(acknowledged) == 30
+    for tx_id in acknowledged:  # every one committed as signed: none displaced or dropped
+        assert org.find_tx(rep, tx_id)["status"] == "committed"
+    assert org.metrics["tx-displaced"] == org.metrics["tx-dropped"] == 0
+    assert {f"x{n}" for n in range(15)} <= set(rep.state.tasks)
+    assert proposers_quotes(blocks_from(again))  # the org's own waiting take nothing from it
     roots = {node_of(world, n).replicas[chain_id].state.state_root for n in ("org", *ROBOTS)}
     assert len(roots) == 1
 

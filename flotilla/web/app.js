@@ -141,7 +141,7 @@ async function refreshFleet() {
     page.fleet = await getJSON("/fleet");
     if (page.unreachableSince !== null) setUnreachable(false);
     renderFleet(); renderMap();
-  } catch (err) { console.warn(err); setUnreachable(true); }
+  } catch (err) { console.warn(err); checkReachable(); } // (an error is not yet absence)
 }
 
 function renderAll() {
@@ -172,8 +172,12 @@ function holdings(name) {
 function reasonUnallocated(t) {
   const need = page.detail.roles[t.role] || [];
   const members = new Set(page.detail.members.map((m) => m.name));
-  const robots = page.fleet.filter((r) => members.has(r.name) && r.capabilities);
-  const able = robots.filter((r) => need.every((c) => r.capabilities.includes(c)));
+  const attested = Object.fromEntries(page.detail.members.filter((m) => m.capabilities).map((m) => [m.name, m.capabilities]));
+  const robots = page.fleet.filter((r) => members.has(r.name) && (r.capabilities || attested[r.name]));
+  const has = (r, c) => (!r.capabilities || r.capabilities.includes(c)) && (!attested[r.name] || attested[r.name].includes(c));
+  const able = robots.filter((r) => need.every((c) => has(r, c)));
+  const silent = page.detail.members.filter((m) => m.kind === "robot").length - robots.length;
+  if (!able.length && silent > 0) return `no robot is known to play ${t.role} (needs ${need.join(", ")}; ${silent} told nothing)`;
   if (!able.length) return `no robot can play ${t.role} (needs ${need.join(", ")})`;
   const full = able.filter((r) => r.max_tasks !== null && holdings(r.name).length >= r.max_tasks);
   if (full.length === able.length) return `every robot that can play ${t.role} is at its capacity (${able.map((r) => r.name).join(", ")})`;
@@ -241,11 +245,11 @@ function renderMap() {
   const step = Math.pow(10, Math.floor(Math.log10(world / 4 || 1)));
   const nice = [1, 2, 5, 10].map((m) => m * step).find((s) => world / s <= 8) || step * 10;
   const gx0 = Math.ceil((cx - W / 2 / scale) / nice) * nice, gy0 = Math.ceil((cy - H / 2 / scale) / nice) * nice;
-  for (let gx = gx0; sx(gx) <= left + W + 0.5; gx += nice) {
+  for (let i = 0, gx = gx0; i < 40 && sx(gx) <= left + W + 0.5; i++, gx = gx0 + i * nice) {
     map.append(svg("line", { class: "grid", x1: sx(gx), y1: top, x2: sx(gx), y2: top + H }));
     map.append(svg("text", { class: "axis", x: sx(gx) - 6, y: top + H + 12 }, +gx.toFixed(6)));
   }
-  for (let gy = gy0; sy(gy) >= top - 0.5; gy += nice) {
+  for (let i = 0, gy = gy0; i < 40 && sy(gy) >= top - 0.5; i++, gy = gy0 + i * nice) {
     map.append(svg("line", { class: "grid", x1: left, y1: sy(gy), x2: left + W, y2: sy(gy) }));
     map.append(svg("text", { class: "axis", x: 4, y: sy(gy) + 3 }, +gy.toFixed(6)));
   }
