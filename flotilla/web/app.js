@@ -28,6 +28,8 @@ const page = {
   chain: null, source: null, detail: null, allocation: null, fleet: [], history: [],
   blocks: new Map(), feed: [], refreshTimer: null, selectedBlock: null,
   me: null, // the robot whose daemon serves this page (read-only), if it is a robot's
+  robot: null, // the robot whose detail is open
+  filter: "", // the robots table shows the robots that match it
   unreachableSince: null, // when the daemon stopped answering (the page shows how it was)
 };
 
@@ -70,6 +72,7 @@ async function start() {
       `the tasks ${health.name} holds are marked "own".`;
   }
   $("#chain-select").addEventListener("change", (e) => selectChain(e.target.value));
+  $("#fleet-filter").addEventListener("input", (e) => { page.filter = e.target.value.trim().toLowerCase(); renderFleet(); });
   await loadChains();
   setInterval(refreshFleet, 3000); // online/offline comes from Zenoh liveliness, not the chain
 }
@@ -154,7 +157,7 @@ function renderAll() {
   const waiting = a.waiting_for || [];
   $("#waiting").textContent = a.status === "bidding" && waiting.length ? `waiting for ${waiting.join(", ")}` : "";
   $("#waiting").title = "robots that have not agreed to the latest change: final waits for them (a stopped one until it is reported lost)";
-  renderFleet(); renderTasks(); renderMap(); renderHistory(); renderBlocks(); renderFeed();
+  renderFleet(); renderTasks(); renderMap(); renderHistory(); renderBlocks(); renderFeed(); renderRobot();
 }
 
 function playable(robot) {
@@ -184,13 +187,22 @@ function reasonUnallocated(t) {
   return "worth more to no robot than what it holds";
 }
 
+function matches(robot) {
+  if (!page.filter) return true;
+  const words = [robot.name, ...(robot.capabilities || []), ...playable(robot), ...holdings(robot.name)];
+  return page.filter.split(/\s+/).every((w) => words.some((x) => x.toLowerCase().includes(w)));
+}
+
 function renderFleet() {
   const body = $("#fleet tbody");
   body.replaceChildren();
   const members = page.detail ? new Set(page.detail.members.map((m) => m.name)) : null;
-  for (const robot of page.fleet) {
-    if (members && !members.has(robot.name)) continue;
-    body.append(el("tr", { "data-robot": robot.name, class: robot.name === page.me ? "mine" : "" },
+  const robots = page.fleet.filter((r) => !members || members.has(r.name));
+  const shown = robots.filter(matches);
+  $("#fleet-count").textContent = page.filter ? `${shown.length} of ${robots.length}` : `${robots.length}`;
+  for (const robot of shown) {
+    const mine = robot.name === page.me ? "mine " : "";
+    body.append(el("tr", { "data-robot": robot.name, class: `${mine}clickable${page.robot === robot.name ? " selected" : ""}`, onclick: () => showRobot(robot.name) },
       el("td", {}, el("span", { class: `dot ${robot.online ? "on" : ""}`, title: robot.online ? "online" : "offline" })),
       el("td", { class: "holder" }, robot.name),
       el("td", {}, (robot.capabilities || ["?"]).join(", ")),
@@ -198,6 +210,42 @@ function renderFleet() {
       el("td", {}, robot.max_tasks ?? "?"),
       el("td", { class: "holds" }, holdings(robot.name).join(", ") || "–")));
   }
+}
+
+// One robot: what it can do, what it holds and what it said on the chain (its bids).
+function showRobot(name) {
+  page.robot = name;
+  renderFleet();
+  renderRobot();
+  $("#robot-panel").scrollIntoView({ block: "nearest" });
+}
+
+function renderRobot() {
+  const name = page.robot;
+  if (name === null) return;
+  const robot = page.fleet.find((r) => r.name === name);
+  $("#robot-panel").hidden = false;
+  const box = $("#robot-detail");
+  if (!robot) { box.replaceChildren(el("p", { class: "muted" }, `${name} is not in this daemon's fleet`)); return; }
+  const held = holdings(name);
+  const member = page.detail && page.detail.members.find((m) => m.name === name);
+  const lost = page.allocation && page.allocation.lost.includes(name);
+  const facts = [
+    ["status", robot.online ? "online" : lost ? "offline (lost: the allocation goes on without it)" : "offline"],
+    ["capabilities", (robot.capabilities || ["not published"]).join(", ")],
+    ["attested", member && member.capabilities ? member.capabilities.join(", ") : "–"],
+    ["roles", playable(robot).join(", ") || "–"],
+    ["capacity used", `${held.length} of ${robot.max_tasks ?? "?"}`],
+    ["position", robot.position ? robot.position.join(", ") : "–"],
+    ["holds", held.join(", ") || "–"],
+    ["key", robot.key ? short(robot.key) : "–"],
+  ];
+  const said = page.feed.filter((tx) => tx.sender === name).slice(-40).reverse();
+  box.replaceChildren(
+    el("p", {}, el("b", {}, name), robot.name === page.me ? " (this daemon)" : ""),
+    el("dl", {}, ...facts.flatMap(([k, v]) => [el("dt", {}, k), el("dd", { "data-fact": k }, v)])),
+    el("p", { class: "muted" }, `its last ${said.length} transactions on this chain:`),
+    el("ol", { class: "mono said", reversed: true }, ...said.map((tx) => el("li", { "data-kind": tx.payload.kind }, `#${tx.height} ${tx.term || tx.payload.kind}`))));
 }
 
 function renderTasks() {
