@@ -105,8 +105,7 @@ class Simulation:
         reorder: Callable[[list[list[Tx]]], list[list[Tx]]] | None = None,
     ) -> None:
         self.log = setup_chain(mission, robots, strategy)
-        if strategy == "bundles":  # its proposer quotes the market in the block, as daemons'
-            self.log.advise = block_quote
+        self.log.advise = block_quote  # as daemons' proposers: a bundles market in its block
         self.profiles = {r.name: r for r in robots}
         self.signers = {r.name: actor(r.name) for r in robots}
         self.solve = solver or MemoSolver()

@@ -51,7 +51,7 @@ from chain.consensus import step as consensus_step
 from chain.crypto import Signer
 from chain.exceptions import InvalidSignature, StorageError
 from chain.model import ChainState
-from chain.rules import ADVICE_SEQ, Assembled, assemble_block, sign_tx
+from chain.rules import ADVICE_SEQ, Assembled, assemble_block, sign_tx, with_advice
 from chain.transport import Transport
 from chain.votes import Evidence, Message, Proposal, verify_proposal, verify_vote
 from chain.wal import VoteLog
@@ -316,10 +316,10 @@ class Engine:
             # number on, so those still waiting here are obsolete.
             rep.mempool.drop_from(tx.sender, tx.seq)
             self.node.reject("tx", f"{tx.sender}#{tx.seq} left out of block: {reason}")
-        made = self._advised(rep, made, effect.round)
+        made = self._advised(rep, made)
         return BlockBuilt(effect.round, made.block, self.node.clock.now_ms(), made.state)
 
-    def _advised(self, rep: Replica, made: Assembled, round_: int) -> Assembled:
+    def _advised(self, rep: Replica, made: Assembled) -> Assembled:
         """``made`` with this proposer's advice (``advise``) after its transactions: a
         transaction bound to this block (``ADVICE_SEQ``: the rules take it from the
         block's proposer only, once, on the market the block leaves), so it takes no
@@ -335,18 +335,11 @@ class Engine:
         if payload is None:
             return made
         tx = sign_tx(self.signer, rep.chain_id, ADVICE_SEQ, payload)
-        header = made.block.header
-        advised = assemble_block(
-            rep.state,
-            [*made.block.txs, tx],
-            self.signer.name,
-            timestamp_ms=header.timestamp_ms,
-            round_=round_,
-        )
-        if advised.rejected or len(advised.block.txs) != len(made.block.txs) + 1:
+        advised = with_advice(rep.state, made, tx)
+        if advised is None:
             return made  # refused, or no room left in the block
         self.node.metrics["advice"] += 1
-        return Assembled(advised.block, advised.state, made.rejected)
+        return advised
 
 
 def batch_ms(state: ChainState) -> int:

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from chain.crypto import Signer
@@ -36,6 +36,7 @@ from chain.rules import (
     genesis_state,
     make_genesis,
     sign_tx,
+    with_advice,
 )
 from chain.transport import LivelinessHandler, QueryHandler, RepliesHandler, SampleHandler
 from chain.validators import get_proposer
@@ -439,13 +440,10 @@ class MemoryLog:
         advice = self.advise(made.state) if self.advise is not None else None
         if advice is not None:  # bound to this block (ADVICE_SEQ), as a daemon's engine adds it
             signer = self.org if proposer == self.org.name else actor(proposer)
-            extra = sign_tx(signer, state.chain_id, ADVICE_SEQ, advice)
-            advised = assemble_block(
-                state, [*made.block.txs, extra], proposer, timestamp_ms=self.clock
-            )
-            if advised.rejected:  # the proposer's own advice: a rule refused what it made
-                raise ValueError(f"advice rejected: {advised.rejected}")
-            made = replace(advised, rejected=made.rejected)
+            advised = with_advice(state, made, sign_tx(signer, state.chain_id, ADVICE_SEQ, advice))
+            if advised is None:  # the proposer's own advice: a rule refused what it made
+                raise ValueError(f"advice rejected: {advice}")
+            made = advised
         # Every validator precommits it (they are actors here: their keys follow from
         # their names).
         h = made.block.header

@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 from chain.exceptions import ChainError, EncodingError, InvalidTransaction, StorageError
 from chain.model import ChainState, Tx
-from chain.payloads import validate_payload_shape
+from chain.payloads import parse_task, validate_payload_shape
 from chain.rules import MAX_SEQ_AHEAD, apply_tx, sign_tx
 from chain.wire import MAX_TX_BYTES, Kind, decode_message
 
@@ -69,9 +69,17 @@ class Outbox:
         projected = self.projected(rep)
         seq = rep.state.seqs.get(node.name, 0) + len(rep.outbox)
         txs = []
-        _no_task_twice(payloads)
+        ids: set[str] = set()  # one call may not post a task id twice (else the second
+        # would read "already used in this chain", as if the chain had it before)
         for i, payload in enumerate(payloads):
             validate_payload_shape(payload)
+            if payload["kind"] == "task":
+                for node_ in parse_task(payload["task"]).walk():
+                    if node_.id in ids:
+                        raise InvalidTransaction(
+                            f"task id {node_.id} appears twice in what is posted"
+                        )
+                    ids.add(node_.id)
             tx = sign_tx(node.signer, rep.chain_id, seq + 1 + i, payload)
             size = len(tx.encoded())
             if size > MAX_TX_BYTES:
@@ -189,24 +197,3 @@ def _named(payload: dict[str, Any], i: int, n: int) -> str:
     if kind in ("region", "role") and isinstance(payload.get("name"), str):
         return f"{kind} {payload['name']}"
     return f"{kind} {i + 1} of {n}"
-
-
-def _no_task_twice(payloads: list[dict[str, Any]]) -> None:
-    """One call may not post a task id twice (else the second would read "already used
-    in this chain", as if the chain had it before)."""
-    seen: set[str] = set()
-
-    def walk(node: object) -> None:
-        if not isinstance(node, dict):
-            return
-        tid = node.get("id")
-        if isinstance(tid, str):
-            if tid in seen:
-                raise InvalidTransaction(f"task id {tid} appears twice in what is posted")
-            seen.add(tid)
-        for child in node.get("subtasks") or ():
-            walk(child)
-
-    for payload in payloads:
-        if payload.get("kind") == "task":
-            walk(payload.get("task"))

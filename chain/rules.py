@@ -767,18 +767,13 @@ def _apply_declare(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     d.changed(problem=True)
 
 
-def _units(milli: int) -> str:
-    """An amount kept in thousandths, as people write it (12099 -> 12.099)."""
-    return str(from_milli(milli))
-
-
 def _apply_propose(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     value = evaluate_proposal(d.tasks, d.declarations, d.fixed(), p["assignments"])
     standing = d.best.value_milli if d.best is not None else 0
     if value <= standing:
         raise InvalidTransaction(
-            f"proposal worth {_units(value)} does not beat the standing allocation worth "
-            f"{_units(standing)}"
+            f"proposal worth {from_milli(value)} does not beat the standing allocation worth "
+            f"{from_milli(standing)}"
         )
     d.best = Best(dict(p["assignments"]), value, sender, d.height)
     d.changed()
@@ -927,8 +922,8 @@ def _apply_offer(d: _Draft, sender: str, p: dict[str, Any]) -> None:
         standing = d.best.value_milli if d.best is not None else 0
         if value < standing + BUNDLE_EPSILON_MILLI:
             raise InvalidTransaction(
-                f"offer worth {_units(value)} does not beat the standing offer worth "
-                f"{_units(standing)} by {_units(BUNDLE_EPSILON_MILLI)}"
+                f"offer worth {from_milli(value)} does not beat the standing offer worth "
+                f"{from_milli(standing)} by {from_milli(BUNDLE_EPSILON_MILLI)}"
             )
     except InvalidTransaction:  # the bundle goes with the offer it came with
         if book is None:
@@ -1250,6 +1245,19 @@ def assemble_block(
     )
     block = Block(header, tuple(included), last_commit=state.head_commit)
     return Assembled(block, replace(after, head_hash=block.block_hash), tuple(rejected))
+
+
+def with_advice(state: ChainState, made: Assembled, advice: Tx) -> Assembled | None:
+    """The block ``made`` on ``state`` with its proposer's ``advice`` (``ADVICE_SEQ``)
+    after its transactions, as the same proposer in the same round; None when the rules
+    refuse it or the block has no room left. What ``made`` left out stays reported."""
+    h = made.block.header
+    advised = assemble_block(
+        state, [*made.block.txs, advice], h.proposer, timestamp_ms=h.timestamp_ms, round_=h.round
+    )
+    if advised.rejected or len(advised.block.txs) != len(made.block.txs) + 1:
+        return None
+    return replace(advised, rejected=made.rejected)
 
 
 @dataclass(frozen=True, slots=True)

@@ -190,7 +190,7 @@ class ZenohTransport:
                 if attempts % RETRY_SAY == 0:
                     log.warning(
                         "no router answers at %s yet (%s): trying every second",
-                        ", ".join(self._connect), str(exc).split(" at /")[0],
+                        ", ".join(self._connect), _without_locations(exc),
                     )  # fmt: skip
                 attempts += 1
             else:
@@ -296,10 +296,14 @@ class ZenohTransport:
         self._declared.append(sub)
 
 
+def _without_locations(exc: Exception) -> str:
+    """Zenoh's error without the source locations it appends (`` at /root/.cargo/...``)."""
+    return re.sub(r" at /\S+\.rs(?::\d+)+\.?", "", str(exc)).strip()
+
+
 def _reason(exc: Exception) -> str:
-    """Zenoh's error without the source locations it appends (`` at /root/.cargo/...``),
-    with a hint when an endpoint is taken."""
-    text = re.sub(r" at /\S+\.rs(?::\d+)+\.?", "", str(exc)).strip()
+    """Why Zenoh could not open, with a hint when an endpoint is taken."""
+    text = _without_locations(exc)
     if "Address already in use" in text:
         text += ": another daemon (or an earlier run of this one) listens there; stop it or"
         text += " choose another --zenoh-listen"

@@ -21,6 +21,7 @@ import httpx
 
 from chain.exceptions import TermSyntaxError
 from chain.terms import parse_term
+from flotilla.cluster import numbered_terms, read_terms
 from flotilla.demo import iter_sse
 
 
@@ -118,17 +119,12 @@ def load_mission(path: Path) -> dict[str, Any]:
 def _checked_terms(path: Path) -> list[str]:
     """The terms of a ``.terms`` file, each parsed here first, so that one that does not
     parse is named by its line (the daemon only sees the list)."""
-    terms = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
-        text = line.strip()
-        if not text or text.startswith("#"):
-            continue
+    for number, term in numbered_terms(path):
         try:
-            parse_term(text)
+            parse_term(term)
         except TermSyntaxError as exc:
             raise CliError(f"{path}:{number}: {exc}", 2) from exc
-        terms.append(text)
-    return terms
+    return read_terms(path)
 
 
 def progress_line(allocation: dict[str, Any], detail: dict[str, Any]) -> str:

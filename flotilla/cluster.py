@@ -288,9 +288,15 @@ def flooding_cluster(base: Path, token: str, examples: Path = EXAMPLES) -> Clust
     return cluster
 
 
+def numbered_terms(path: Path) -> list[tuple[int, str]]:
+    """The terms of a ``.terms`` file with their line numbers (blank lines and ``#``
+    comments left out)."""
+    lines = enumerate((line.strip() for line in path.read_text().splitlines()), start=1)
+    return [(n, line) for n, line in lines if line and not line.startswith("#")]
+
+
 def read_terms(path: Path) -> list[str]:
-    lines = [line.strip() for line in path.read_text().splitlines()]
-    return [line for line in lines if line and not line.startswith("#")]
+    return [term for _, term in numbered_terms(path)]
 
 
 def json_of(response: httpx.Response) -> Any:

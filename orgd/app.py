@@ -20,6 +20,7 @@ from chain.exceptions import InvalidTransaction
 from chain.mission import mission_payloads as chain_mission_payloads
 from chain.model import KIND_ORGANISATION, KIND_ROBOT, ChainState
 from chain.node import Node
+from chain.payloads import parse_task
 from chain.terms import parse_term
 from flotilla.api import Auth, FleetDep, NodeDep, Strict
 from flotilla.config import OrgConfig
@@ -101,26 +102,21 @@ def unplayable(
         else:
             unknown += 1
     warnings = []
-
-    def walk(node: dict[str, Any]) -> None:
-        for child in node.get("subtasks") or ():
-            walk(child)
-        role = node.get("role")
-        if not node.get("subtasks") and role in roles:
-            needs = roles[role]
-            if not any(needs <= caps for caps in known.values()):
-                near = {r: sorted(needs - caps) for r, caps in sorted(known.items())}
-                said = "; ".join(f"{r} lacks {', '.join(m)}" for r, m in near.items())
-                warnings.append(
-                    f"task {node['id']}: no robot of this chain is known to play role {role}"
-                    f" (needs {', '.join(sorted(needs))})"
-                    + (f": {said}" if said else ": the chain has no robot yet")
-                    + (f"; {unknown} robot(s) told no capabilities" if unknown else "")
-                )
-
-    for p in payloads:
-        if p["kind"] == "task":
-            walk(p["task"])
+    leaves = [
+        leaf for p in payloads if p["kind"] == "task" for leaf in parse_task(p["task"]).leaves()
+    ]
+    for leaf in leaves:
+        needs = roles.get(leaf.role or "", set())
+        if any(needs <= caps for caps in known.values()):
+            continue
+        near = {r: sorted(needs - caps) for r, caps in sorted(known.items())}
+        said = "; ".join(f"{r} lacks {', '.join(m)}" for r, m in near.items())
+        warnings.append(
+            f"task {leaf.id}: no robot of this chain is known to play role {leaf.role}"
+            f" (needs {', '.join(sorted(needs))})"
+            + (f": {said}" if said else ": the chain has no robot yet")
+            + (f"; {unknown} robot(s) told no capabilities" if unknown else "")
+        )
     return warnings
 
 
@@ -170,9 +166,9 @@ def mission_router() -> APIRouter:
 
     def posted(node: Node, fleet: Fleet, chain_id: str, mission: MissionIn) -> dict[str, Any]:
         payloads = mission_payloads(node, chain_id, mission)
-        state = node.projected(node.writable(chain_id))  # (before: warnings read its roles)
+        state = node.projected(node.writable(chain_id))  # (the robots and roles before)
+        tx_ids = node.submit(chain_id, payloads)  # (checked: the tasks parse)
         warnings = unplayable(state, payloads, fleet.statuses)
-        tx_ids = node.submit(chain_id, payloads)
         for warning in warnings:
             node.log.warning("%s: %s", chain_id, warning)
         return {"chain_id": chain_id, "tx_ids": tx_ids, "warnings": warnings}

@@ -63,7 +63,7 @@ def test_the_case_study_from_the_command_line(flooding: Cluster) -> None:
     assert len(note.stdout.strip()) == 64
 
 
-def test_errors_are_clear_and_exit_codes_distinct(flooding: Cluster) -> None:
+def test_errors_are_clear_and_exit_codes_distinct(flooding: Cluster, tmp_path: Path) -> None:
     url = flooding.daemons["org"].url
     no_token = cli("chains", "create", "x", url=url)
     assert no_token.returncode == 1
@@ -90,12 +90,9 @@ def test_errors_are_clear_and_exit_codes_distinct(flooding: Cluster) -> None:
     again = cli("--url", url, "--token", flooding.token, "chains", "create", "c0")  # before it
     assert again.returncode == 1
     assert f"409: name taken: this organisation's chain {created} is named c0" in again.stderr
-    terms = Path(os.environ.get("TMPDIR", "/tmp")) / f"bad-{secrets.token_hex(4)}.terms"
+    terms = tmp_path / "bad.terms"
     terms.write_text("# a mission\nrole(m, [fly])\n\nregion(r, [0, 0])\ntask(t1, x, r m)\n")
-    try:
-        bad_file = cli("mission", "post", created, str(terms), url=url, token=flooding.token)
-    finally:
-        terms.unlink()
+    bad_file = cli("mission", "post", created, str(terms), url=url, token=flooding.token)
     assert bad_file.returncode == 2
     assert f"{terms}:5: " in bad_file.stderr and "position" in bad_file.stderr
     created = cli("chains", "create", "c1", url=url, token=flooding.token)
