@@ -51,6 +51,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
+from itertools import repeat
 from typing import Any
 
 from alloc.market import Committed, ProfileChanged, SubmitTxs
@@ -90,10 +91,9 @@ class Prices:
     def margin(self, bid: Bid) -> float:
         """What ``bid`` is worth beyond its units' prices and its robot's surplus (its
         reduced cost: at most 0 for every bid, once the master is solved)."""
-        units = self.units
         return (
             bid.value_milli
-            - sum(units.get(u, 0.0) for u in bid.units)
+            - sum(map(self.units.get, bid.units, repeat(0.0)))
             - self.robots.get(bid.robot, 0.0)
         )
 
@@ -132,8 +132,20 @@ class Market:
     bids: tuple[Bid, ...] = ()
 
     @cached_property
+    def sizes(self) -> dict[str, int]:
+        """Each open unit's open work (its leaves not done)."""
+        done = self.public.done
+        out = {}
+        for u in self.public.units:
+            size = sum(1 for leaf in u.leaves if leaf not in done) if done else len(u.leaves)
+            if size:
+                out[u.id] = size
+        return out
+
+    @cached_property
     def units(self) -> list[Unit]:
-        return [u for u in self.public.units if self.public.open_size(u) > 0]
+        sizes = self.sizes
+        return [u for u in self.public.units if u.id in sizes]
 
     def cover_rows(self, own: list[Unit], bids: list[Bid]) -> tuple[_Rows, list[str], int]:
         """The rows both the master and an offer share, over columns ``own`` units first,
@@ -205,23 +217,29 @@ class Market:
             bound,
         )
 
-    def bound_at(self, prices: Prices) -> float | None:
+    def bounds(self, prices: Prices) -> bool:
+        """Whether ``bound_at`` holds at these prices: every robot surplus, and every
+        price of a unit kept, at least 0."""
+        if any(v < 0 for v in prices.robots.values()):
+            return False
+        return not any(prices.units.get(u, 0.0) < 0 for u in self.kept)
+
+    def bound_at(self, prices: Prices, without: str | None = None) -> float | None:
         """What no allocation of these bids is worth more than, at any prices whose robot
         surpluses, and prices of units kept, are at least 0 (weak duality: the master's
         dual objective, each bid's positive margin and each root's positive price counted
-        in); None for other prices. At the master's duals, its optimum."""
+        in); None for other prices. At the master's duals, its optimum. ``without``: the
+        bids of that robot left out (what the others' add; its own is counted apart)."""
+        if not self.bounds(prices):
+            return None
         kept = self.kept
-        if any(v < 0 for v in prices.robots.values()):
-            return None
-        if any(prices.units.get(u, 0.0) < 0 for u in kept):
-            return None
         total = sum(prices.robots.values()) + sum(prices.units.get(u, 0.0) for u in kept)
         roots: dict[str, float] = {}
         for unit in self.units:
             if unit.id not in kept:
                 roots[unit.root] = roots.get(unit.root, 0.0) + prices.units.get(unit.id, 0.0)
         total += sum(max(0.0, v) for v in roots.values())
-        return total + sum(max(0.0, prices.margin(b)) for b in self.bids)
+        return total + sum(max(0.0, prices.margin(b)) for b in self.bids if b.robot != without)
 
     def assignments(self, offer: Offer | None) -> dict[str, str]:
         """An offer as leaf -> robot, done work kept with whoever did it."""
@@ -241,16 +259,34 @@ class Bidder:
 
     name: str
     declaration: Declaration
+    # The last best bundle without bans: (market, prices, answer), held so that the
+    # identities compared stay those objects (a plan asks it for bids, then for offers).
+    _best: tuple[Market, Prices, tuple[float, Bid] | None] | None = field(
+        default=None, repr=False, compare=False
+    )
+    _opts: tuple[Market, list[tuple[Unit, int]]] | None = field(
+        default=None, repr=False, compare=False
+    )
 
     def _options(
         self, market: Market, banned: frozenset[str] = frozenset()
     ) -> list[tuple[Unit, int]]:
+        """The units this robot may take on ``market`` but ``banned``, with its value for
+        each (kept for the last market asked: a plan asks for each bundle it weighs)."""
+        last = self._opts
+        if last is None or last[0] is not market:
+            last = self._opts = (market, self._options_of(market))
+        if not banned:
+            return last[1]
+        return [(unit, value) for unit, value in last[1] if unit.id not in banned]
+
+    def _options_of(self, market: Market) -> list[tuple[Unit, int]]:
         public = market.public
         utilities = self.declaration.utilities
         pinned = public.fixed.pinned
         out = []
         for unit in market.units:
-            if unit.id in banned or not public.may_take(self.name, unit):
+            if not public.may_take(self.name, unit):
                 continue
             if all(leaf in utilities for leaf in unit.leaves):
                 # A unit worth nothing, or less, to the robot may still be worth taking:
@@ -270,7 +306,7 @@ class Bidder:
         bounds of the option columns (1 for work assigned to this robot)."""
         public = market.public
         rows.add(
-            [(i, float(public.open_size(u))) for i, (u, _) in enumerate(options)],
+            [(i, float(market.sizes[u.id])) for i, (u, _) in enumerate(options)],
             0.0,
             float(self.declaration.max_tasks),
         )
@@ -296,13 +332,30 @@ class Bidder:
     ) -> tuple[float, Bid] | None:
         """The bundle of the greatest margin at these prices (its private knapsack):
         by branch and bound (``_pick``), by HiGHS where that takes too long."""
+        if not banned:
+            last = self._best
+            if (
+                last is not None
+                and last[0] is market
+                and last[1].units is prices.units
+                and last[1].robots is prices.robots
+            ):  # (the same prices, with or without their bound)
+                return last[2]
+            found = self._best_bundle_of(market, prices, banned)
+            self._best = (market, prices, found)
+            return found
+        return self._best_bundle_of(market, prices, banned)
+
+    def _best_bundle_of(
+        self, market: Market, prices: Prices, banned: frozenset[str]
+    ) -> tuple[float, Bid] | None:
         options = self._options(market, banned)
         if not options:
             return None
         public = market.public
         pinned = public.fixed.pinned
         profits = [float(v) - prices.units.get(u.id, 0.0) for u, v in options]
-        sizes = [public.open_size(u) for u, _ in options]
+        sizes = [market.sizes[u.id] for u, _ in options]
         forced = [
             i for i, (u, _) in enumerate(options)
             if any(pinned.get(leaf) == self.name for leaf in u.leaves)
@@ -340,7 +393,7 @@ class Bidder:
         if not mine:
             return []
         options = dict((u.id, v) for u, v in self._options(market))
-        sizes = {u.id: market.public.open_size(u) for u in market.units}
+        sizes = market.sizes
         groups = {u.id: u.groups for u in market.units}
         done = market.public.done
         out: list[Bid | tuple[str, ...]] = []
@@ -390,6 +443,25 @@ class Bidder:
                 out.append(bid)
         return out
 
+    def own_margin(self, market: Market, prices: Prices) -> float:
+        """The greatest margin of any bundle of this robot's at these prices, or 0."""
+        best = self._best_bundle(market, prices, frozenset())
+        return max(best[0], 0.0) if best is not None else 0.0
+
+    def cannot_beat(self, market: Market, prices: Prices, standing: int) -> bool:
+        """Whether LP duality proves that no offer of this robot's beats the standing one
+        by ε, so that it may agree without its MILP. An offer holds one bundle of this
+        robot's (on the market or not: its margin at most the robot's best) and bids of
+        the others: it is worth at most ``bound_at`` without this robot's bids plus its
+        best margin, at any prices with a bound."""
+        if standing <= 0:
+            return False
+        others = market.bound_at(prices, without=self.name)
+        if others is None:
+            return False
+        ceiling = others + self.own_margin(market, prices) + PRUNE_TOLERANCE
+        return ceiling < standing + EPSILON_MILLI
+
     def offer(
         self,
         market: Market,
@@ -400,12 +472,13 @@ class Bidder:
         """The best allocation of any bundle of this robot's and at most one bid of each
         other robot's (its private MILP).
 
-        With the master's ``prices`` for this market, an offer is worth at most the
-        master's ``bound``, plus this robot's best margin (if positive), plus the margins
-        of the others' bids it takes (each at most 0: LP duality). So a bid whose margin
-        is below ``standing + ε - bound - own margin`` cannot be in an offer that beats
-        the standing one by ε, and is left out of the MILP: most bids are, once the
-        master is near its integer optimum. With a ``gap``, so are the bids whose margin
+        With the master's ``prices`` for this market, an offer is worth at most a
+        ceiling: the master's ``bound`` (or the others' part of it, ``cannot_beat``),
+        plus this robot's best margin (if positive), plus the margins of the others'
+        bids it takes that are below 0. So a bid whose margin is below ``standing + ε -
+        ceiling`` cannot be in an offer that beats the standing one by ε, and is left
+        out of the MILP: most bids are, once the master is near its integer optimum.
+        With a ``gap``, so are the bids whose margin
         is below ``-gap`` times the bound (an offer on a market still moving: quicker,
         and not always the best)."""
         options = self._options(market)
@@ -413,9 +486,10 @@ class Bidder:
         if prices is not None and math.isfinite(prices.bound):
             floor = -math.inf
             if standing > 0:
-                best = self._best_bundle(market, prices, frozenset())
-                own_margin = max(best[0], 0.0) if best is not None else 0.0
-                floor = standing + EPSILON_MILLI - prices.bound - own_margin - PRUNE_TOLERANCE
+                ceiling = market.bound_at(prices, without=self.name)
+                ceiling = prices.bound if ceiling is None else min(ceiling, prices.bound)
+                ceiling += self.own_margin(market, prices)
+                floor = standing + EPSILON_MILLI - ceiling - PRUNE_TOLERANCE
             if gap is not None:
                 floor = max(floor, -gap * prices.bound)
             others = [b for b in others if prices.margin(b) >= floor]
@@ -597,18 +671,44 @@ def market_of(state: ChainState) -> Market:
     and every robot's standing bundles that an offer may still name."""
     public = Problem(dict(state.tasks), {}, fixed_of(state))
     open_units = {u.id for u in Market(public).units}
+    every_unit_open = len(open_units) == len(state.units)
     kept: dict[str, set[str]] = {}
     for leaf, robot in public.fixed.pinned.items():
         kept.setdefault(robot, set()).add(leaf)
-    bids = []
+    bids: list[Bid] = []
     for robot, book in sorted(state.bundles.items()):
-        for units, value in sorted(book.items()):
-            leaves = {x for u in units for x in state.units[u].leaves}
+        standing = _book_bids(robot, book)
+        must = kept.get(robot)
+        if every_unit_open and not must:
+            bids.extend(standing)
+            continue
+        for bid in standing:
             # A bundle of work all done is history; one without the robot's assigned work
             # is no offer's (the rules refuse it).
-            if set(units) <= open_units and kept.get(robot, set()) <= leaves:
-                bids.append(Bid(robot, units, value))
+            if not open_units.issuperset(bid.units):
+                continue
+            if must and not must <= {x for u in bid.units for x in state.units[u].leaves}:
+                continue
+            bids.append(bid)
     return Market(public, tuple(bids))
+
+
+_BOOK_MEMO: dict[int, tuple[Mapping[tuple[str, ...], int], tuple[Bid, ...]]] = {}
+_BOOK_MEMO_SIZE = 4096
+
+
+def _book_bids(robot: str, book: Mapping[tuple[str, ...], int]) -> tuple[Bid, ...]:
+    """A robot's book on the chain as its bids, in order of units; remembered while the
+    book is the same object (the rules replace a book that changes, never change one in
+    place; it is held, so its id is not reused). A pure cache."""
+    hit = _BOOK_MEMO.get(id(book))
+    if hit is not None and hit[0] is book:
+        return hit[1]
+    if len(_BOOK_MEMO) >= _BOOK_MEMO_SIZE:
+        _BOOK_MEMO.clear()
+    bids = tuple(Bid(robot, units, value) for units, value in sorted(book.items()))
+    _BOOK_MEMO[id(book)] = (book, bids)
+    return bids
 
 
 def block_quote(state: ChainState) -> dict[str, Any] | None:
@@ -690,14 +790,22 @@ def _bundle_payloads(
 
 
 def _prices(market: Market, think: Think) -> Prices:
-    """The prices to plan at: the quote, with the bound the robot draws from it itself
-    (``Market.bound_at``: an offer's pruning is exact at any prices with one), else the
-    master's duals, solved."""
+    """The prices to plan at: the quote, if the robot can draw a bound from it
+    (``Market.bounds``: an offer's pruning is exact at any prices with one; it draws the
+    bound itself, ``_bounded``, once it looks beyond its bids), else the master's duals,
+    solved (with their bound)."""
     quote = think.prices
-    bound = market.bound_at(quote) if quote is not None else None
-    if quote is None or bound is None:
+    if quote is None or not market.bounds(quote):
         return market.prices()
-    return Prices(quote.units, quote.robots, bound)
+    return quote
+
+
+def _bounded(market: Market, prices: Prices) -> Prices:
+    """``prices`` with the bound the robot draws from them, if they had none."""
+    if math.isfinite(prices.bound):
+        return prices
+    bound = market.bound_at(prices)
+    return prices if bound is None else Prices(prices.units, prices.robots, bound)
 
 
 def plan(think: Think) -> Thought:
@@ -720,8 +828,12 @@ def plan(think: Think) -> Thought:
     new = bidder.bids_at(market, prices)
     if new:
         return Thought(think.basis, tuple(_bundle_payloads(bidder.name, new)))
+    agree = ({"kind": "agree", "basis": think.basis},)
+    if bidder.cannot_beat(market, prices, think.standing):  # offering or not
+        return Thought(think.basis, agree)
     if not think.offering:  # nothing to bid, and the offers are not for it yet: it waits
         return Thought(think.basis, ())
+    prices = _bounded(market, prices)
     offer = bidder.offer(market, prices, think.standing, None if think.exact else OFFER_GAP)
     if offer is not None and offer.value_milli >= think.standing + EPSILON_MILLI:
         known = set(market.bids)
@@ -733,7 +845,7 @@ def plan(think: Think) -> Thought:
             if b.robot == bidder.name and b not in known:
                 payload["bundle"] = {"units": list(b.units), "value_milli": b.value_milli}
         return Thought(think.basis, (payload,))
-    return Thought(think.basis, ({"kind": "agree", "basis": think.basis},))
+    return Thought(think.basis, agree)
 
 
 QUOTE_PATIENCE = 2  # ticks a robot waits for a quote on a market that moved, before it

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 import random
 from typing import Any
 
@@ -19,10 +20,12 @@ from hypothesis import strategies as st
 import alloc.bundles as bundles_module
 from alloc.allocation import compute_allocation
 from alloc.bundles import (
+    EPSILON_MILLI,
     QUOTE_PATIENCE,
     Bid,
     Bidder,
     Market,
+    Prices,
     Think,
     Thought,
     Trader,
@@ -120,6 +123,59 @@ def test_bids_are_honest_feasible_and_carry_only_a_bundle_and_its_value(
         for unit in bundle:
             for cn, child in unit.groups:
                 assert cn_children.setdefault(cn, child) == child
+
+
+@settings(max_examples=60, deadline=None)
+@given(problems(), st.integers(-3, 3), st.randoms(use_true_random=False))
+def test_a_robot_agrees_by_the_bound_only_when_no_offer_of_its_beats_the_standing_one(
+    instance: tuple, step: int, rng: random.Random
+) -> None:
+    """``cannot_beat`` (LP duality: the bound at the prices plus the robot's best margin)
+    lets a robot agree without its MILP. Whenever it says so, at the master's prices or
+    at any others it may read (a quote rounded, shifted, stale), the robot's exact best
+    offer over every bid does not beat the standing one by ε."""
+    tasks, declarations = instance
+    problem = Problem(tasks, declarations)
+    market = Market(Problem(problem.tasks, {}, problem.fixed), tuple(auction(problem).bids))
+    master = market.prices()
+    shifted = Prices(
+        {u: p + rng.randint(-2, 2) * EPSILON_MILLI for u, p in master.units.items()},
+        {r: max(0.0, p + rng.randint(-2, 2) * EPSILON_MILLI) for r, p in master.robots.items()},
+    )
+    bound = market.bound_at(shifted)
+    assert bound is not None  # robot surpluses of at least 0: a bound holds
+    for prices in (master, Prices(shifted.units, shifted.robots, bound)):
+        for name in sorted(declarations):
+            bidder = Bidder(name, declarations[name])
+            best = bidder.offer(market)  # every bid, no pruning
+            value = best.value_milli if best is not None else 0
+            standing = max(1, value + step * EPSILON_MILLI // 2)
+            if bidder.cannot_beat(market, prices, standing):
+                assert value < standing + EPSILON_MILLI
+
+
+def test_a_robot_that_may_not_offer_yet_agrees_when_the_bound_settles_it() -> None:
+    """On the case study's market at its end, with the best offer standing: a robot that
+    is not to look for offers (``offering`` false) agrees at once when the bound proves
+    it could not beat it, and waits when there is no standing offer to agree to."""
+    sim = Simulation(CASE_STUDY_MISSION, list(CASE_STUDY_PROFILES.values()), "bundles")
+    agreed_by_bound = 0
+    for _ in range(40):
+        state = sim.log.state
+        if state.best is not None and not compute_allocation(state).status == "final":
+            for name, profile in sorted(CASE_STUDY_PROFILES.items()):
+                thought = plan(Think(state, profile, offering=False))
+                kinds = [p["kind"] for p in thought.payloads]
+                assert "offer" not in kinds
+                if kinds == ["agree"]:
+                    agreed_by_bound += 1
+        if not sim.step():
+            break
+    assert agreed_by_bound > 0
+    first = setup_chain(CASE_STUDY_MISSION, list(CASE_STUDY_PROFILES.values()), "bundles").state
+    assert plan(Think(first, CASE_STUDY_PROFILES["UAV1"], offering=False)).payloads[0]["kind"] in (
+        "bundle",
+    )
 
 
 def test_on_generated_missions_with_few_robots_it_comes_close_to_the_optimum() -> None:
