@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import math
 import random
 from typing import Any
 
@@ -162,8 +161,8 @@ def test_a_robot_that_may_not_offer_yet_agrees_when_the_bound_settles_it() -> No
     agreed_by_bound = 0
     for _ in range(40):
         state = sim.log.state
-        if state.best is not None and not compute_allocation(state).status == "final":
-            for name, profile in sorted(CASE_STUDY_PROFILES.items()):
+        if state.best is not None and compute_allocation(state).status != "final":
+            for _name, profile in sorted(CASE_STUDY_PROFILES.items()):
                 thought = plan(Think(state, profile, offering=False))
                 kinds = [p["kind"] for p in thought.payloads]
                 assert "offer" not in kinds
