@@ -106,7 +106,9 @@ def test_a_robot_serves_the_same_page_read_only(flooding: Cluster, browser: Any)
     expect(page.locator("#peer")).to_contain_text("UAV2 · robot", timeout=TIMEOUT_MS)
     expect(page.locator("#status")).to_have_text("final", timeout=TIMEOUT_MS)
     expect(page.locator("#tasks li[data-task='t3'] > .holder")).to_have_text("→ UAV2")
-    assert page.locator("form, button").count() == 0  # nothing on the page writes
+    # Without its token nothing on the page writes (it asks for one; see the test below).
+    assert page.locator("button.act:visible").count() == 0
+    expect(page.locator("#readonly")).to_contain_text("without its API token nothing on this page writes")
 
     # /docs renders with nothing from outside (Swagger UI is served by the daemon).
     origin = flooding.daemons["UAV2"].url
@@ -191,7 +193,7 @@ def test_the_page_measures_explains_and_says_when_it_is_stale(
 
     robot: Page = browser.new_page()
     robot.goto(f"{flooding.daemons['UAV1'].url}/?chain={chain_id}")
-    expect(robot.locator("#readonly")).to_contain_text("Read-only view from robot UAV1")
+    expect(robot.locator("#readonly")).to_contain_text("View from robot UAV1")
     expect(robot.locator("#status")).to_have_text("final", timeout=TIMEOUT_MS)
     expect(robot.locator("#tasks li[data-task='t2'].mine .mine-tag")).to_have_text("own")
     assert robot.locator("#tasks li.mine").count() == 1
@@ -204,3 +206,123 @@ def test_the_page_measures_explains_and_says_when_it_is_stale(
     assert page.locator("#fleet .dot.on").count() == 0
     expect(page.locator("#status")).to_have_text("final?")
     page.screenshot(path=str(tmp_path / "unreachable.png"), full_page=True)
+
+
+def every_peer(cluster: Cluster, names: list[str], check: Any, what: str) -> None:
+    """``check(client)`` holds on each of ``names`` (their copies of the chain), in time."""
+    for name in names:
+        client = cluster.client(name)
+        eventually(lambda: check(client), timeout=30, interval=0.2, what=f"{what} on {name}")
+
+
+def task_ids(client: Any, chain_id: str) -> set[str]:
+    found: set[str] = set()
+
+    def walk(t: dict[str, Any]) -> None:
+        found.add(t["id"])
+        for sub in t.get("subtasks") or []:
+            walk(sub)
+
+    for t in json_of(client.get(f"/chains/{chain_id}"))["tasks"]:
+        walk(t)
+    return found
+
+
+def test_an_operator_acts_from_the_page_with_the_token(
+    flooding: Cluster, browser: Any, tmp_path: Path
+) -> None:
+    """With the daemon's API token (asked once, kept in the tab) the organisation's page
+    posts a task and a mission file and removes a robot; a robot's page reports its own
+    task done. Each is a transaction: every peer's copy of the chain shows it. A wrong
+    token, a bad file and a task id taken are refused with the reason, and change nothing."""
+    chain_id = shared_chain(flooding)
+    org = flooding.client("org")
+    terms = read_terms(EXAMPLES / "mission.terms")
+    json_of(org.post(f"/chains/{chain_id}/transactions", json=[{"term": t} for t in terms]))
+    everyone = ["org", *CASE_STUDY_ROBOTS]
+    page: Page = browser.new_page(viewport={"width": 1400, "height": 1100})
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.goto(f"{flooding.daemons['org'].url}/?chain={chain_id}")
+    expect(page.locator("#status")).to_have_text("final", timeout=TIMEOUT_MS)
+    expect(page.locator("#org-actions")).to_be_hidden()
+    assert page.locator("button.act:visible").count() == 0  # no token: nothing writes
+    height = json_of(org.get(f"/chains/{chain_id}"))["height"]
+
+    # A wrong token: the first action says so, forgets it, and nothing is sent.
+    page.fill("#token", "not-the-token")
+    page.click("#token-form button[type=submit]")
+    expect(page.locator("#org-actions")).to_be_visible()
+    page.fill("#task-form input[name=id]", "t4")
+    page.click("#task-form button[type=submit]")
+    expect(page.locator("#action-result")).to_contain_text("refused the token (401)")
+    expect(page.locator("#org-actions")).to_be_hidden()
+    assert json_of(org.get(f"/chains/{chain_id}"))["height"] == height
+
+    # The token: one task, from the form (region and role picked from the chain's own).
+    page.fill("#token", flooding.token)
+    page.click("#token-form button[type=submit]")
+    expect(page.locator("#token-state")).to_contain_text("kept in this tab")
+    page.fill("#task-form input[name=id]", "t4")
+    page.fill("#task-form input[name=name]", "takeImage")
+    page.select_option("#task-form select[name=region]", "regionB")
+    page.select_option("#task-form select[name=role]", "mapper")
+    page.click("#task-form button[type=submit]")
+    expect(page.locator("#action-result")).to_contain_text("post task t4: 1 transaction sent")
+    every_peer(flooding, everyone, lambda c: "t4" in task_ids(c, chain_id), "task t4")
+    expect(page.locator("#tasks li[data-task='t4']")).to_be_visible(timeout=TIMEOUT_MS)
+
+    # The same id again: refused with the reason, as the API says it.
+    page.fill("#task-form input[name=id]", "t4")
+    page.click("#task-form button[type=submit]")
+    expect(page.locator("#action-result")).to_contain_text("refused (4")
+    expect(page.locator("#action-result")).to_contain_text("t4")
+
+    # A mission file of terms, and one that is not JSON.
+    mission = tmp_path / "more.terms"
+    mission.write_text("# two more\ntask(t5, collectWater, regionB, collector)\n\n")
+    page.set_input_files("#mission-file", str(mission))
+    page.click("#mission-form button[type=submit]")
+    expect(page.locator("#action-result")).to_contain_text("post mission more.terms: 1 transaction")
+    every_peer(flooding, everyone, lambda c: "t5" in task_ids(c, chain_id), "task t5")
+    broken = tmp_path / "broken.json"
+    broken.write_text('{"tasks": [')
+    page.set_input_files("#mission-file", str(broken))
+    page.click("#mission-form button[type=submit]")
+    expect(page.locator("#action-result")).to_contain_text("broken.json is not JSON")
+
+    # The token stays with the tab: a reload keeps the actions.
+    page.reload()
+    expect(page.locator("#org-actions")).to_be_visible(timeout=TIMEOUT_MS)
+
+    # A robot's page, with its token: it reports its own task done.
+    robot: Page = browser.new_page()
+    robot.on("pageerror", lambda exc: errors.append(str(exc)))
+    robot.goto(f"{flooding.daemons['UAV2'].url}/?chain={chain_id}")
+    expect(robot.locator("#tasks li[data-task='t3'] > .holder")).to_have_text("→ UAV2", timeout=TIMEOUT_MS)
+    expect(robot.locator("#org-actions")).to_be_hidden()
+    assert robot.locator("button.act:visible").count() == 0
+    robot.fill("#token", flooding.token)
+    robot.click("#token-form button[type=submit]")
+    assert robot.locator("#tasks li[data-task='t1'] button.act").count() == 0  # not its own
+    robot.click("#tasks li[data-task='t3'] button[data-action=done]")
+    expect(robot.locator("#action-result")).to_contain_text("t3 done: 1 transaction sent")
+
+    def t3_done(client: Any) -> bool:
+        return bool(json_of(client.get(f"/chains/{chain_id}/allocation"))["tasks"]["t3"].get("done"))
+
+    every_peer(flooding, everyone, t3_done, "t3 done")
+    expect(robot.locator("#tasks li[data-task='t3'] > .badge")).to_have_text("done", timeout=TIMEOUT_MS)
+
+    # The organisation removes a robot from the chain.
+    page.click("#fleet tr[data-robot='UAV1']")
+    page.once("dialog", lambda dialog: dialog.accept())
+    page.click("#robot-detail button[data-action=remove]")
+    expect(page.locator("#action-result")).to_contain_text("remove UAV1: 1 transaction")
+
+    def without_uav1(client: Any) -> bool:
+        members = json_of(client.get(f"/chains/{chain_id}"))["members"]
+        return "UAV1" not in {m["name"] for m in members}
+
+    every_peer(flooding, ["org", "USV1", "UAV2"], without_uav1, "UAV1 removed")
+    assert errors == []

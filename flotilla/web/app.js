@@ -31,6 +31,8 @@ const page = {
   robot: null, // the robot whose detail is open
   filter: "", // the robots table shows the robots that match it
   unreachableSince: null, // when the daemon stopped answering (the page shows how it was)
+  kind: null, // "organisation" or "robot": what this daemon is
+  token: sessionStorage.getItem("flotilla-token"), // the API token, kept in this tab only
 };
 
 // The daemon does not answer: say so, grey what is shown, and show no robot as online.
@@ -60,17 +62,111 @@ async function getJSON(url) {
   return response.json();
 }
 
+// --- acting from the page: every action is a request to this daemon's API with its
+// token (asked once, kept in this tab's sessionStorage), answered by a transaction.
+
+function setToken(token) {
+  page.token = token || null;
+  if (page.token) sessionStorage.setItem("flotilla-token", page.token);
+  else sessionStorage.removeItem("flotilla-token");
+  const state = $("#token-state");
+  state.textContent = page.token ? "token kept in this tab: actions enabled" : "without the token this page only shows";
+  $("#token-forget").hidden = !page.token;
+  $("#token").value = "";
+  $("#org-actions").hidden = !(page.token && page.kind === "organisation");
+  if (page.allocation) { renderTasks(); renderRobot(); }
+}
+
+function report(text, ok) {
+  const out = $("#action-result");
+  out.textContent = text;
+  out.className = ok ? "ok" : "bad";
+}
+
+function reasonOf(data, status) {
+  const detail = data && data.detail;
+  if (typeof detail === "string") return detail;
+  if (Array.isArray(detail)) return detail.map((d) => `${(d.loc || []).slice(1).join(".")}: ${d.msg}`).join("; ");
+  return `HTTP ${status}`;
+}
+
+async function send(method, url, body) {
+  if (!page.token) throw new Error("give this daemon's API token first");
+  const headers = { Authorization: `Bearer ${page.token}` };
+  if (body !== undefined) headers["Content-Type"] = "application/json";
+  const response = await fetch(url, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
+  let data = null;
+  try { data = await response.json(); } catch (err) { data = null; }
+  if (response.status === 401) { setToken(null); throw new Error("the daemon refused the token (401): give it again"); }
+  if (!response.ok) throw new Error(`refused (${response.status}): ${reasonOf(data, response.status)}`);
+  return data;
+}
+
+async function act(what, method, url, body) {
+  try {
+    const data = await send(method, url, body);
+    const n = (data && data.tx_ids) ? data.tx_ids.length : 0;
+    const warnings = (data && data.warnings) || [];
+    report(`${what}: ${n} transaction${n === 1 ? "" : "s"} sent` + (warnings.length ? ` · warning: ${warnings.join("; ")}` : ""), true);
+    scheduleRefresh();
+    return data;
+  } catch (err) { report(`${what}: ${err.message}`, false); return null; }
+}
+
+// A mission file as POST /chains/{id}/mission takes it: JSON, or one term a line
+// (blank lines and # comments left out, as the CLI reads a .terms file).
+function missionBody(name, text) {
+  if (name.endsWith(".json")) return JSON.parse(text);
+  const terms = text.split(/\r?\n/).map((l) => l.trim()).filter((l) => l && !l.startsWith("#"));
+  return { terms };
+}
+
+function setUpActions() {
+  $("#token-form").addEventListener("submit", (e) => { e.preventDefault(); setToken($("#token").value.trim()); });
+  $("#token-forget").addEventListener("click", () => setToken(null));
+  $("#mission-form").addEventListener("submit", async (e) => {
+    e.preventDefault();
+    const file = $("#mission-file").files[0];
+    if (!file) { report("post mission: choose a file first", false); return; }
+    let body;
+    try { body = missionBody(file.name, await file.text()); } catch (err) { report(`post mission: ${file.name} is not JSON: ${err.message}`, false); return; }
+    if (await act(`post mission ${file.name}`, "POST", `/chains/${page.chain}/mission`, body)) $("#mission-file").value = "";
+  });
+  $("#task-form").addEventListener("submit", async (e) => {
+    e.preventDefault();
+    const form = new FormData(e.target);
+    const task = { id: form.get("id").trim(), type: "AT", region: form.get("region"), role: form.get("role") };
+    if (form.get("name").trim()) task.name = form.get("name").trim();
+    if (await act(`post task ${task.id}`, "POST", `/chains/${page.chain}/tasks`, { tasks: [task] })) e.target.reset();
+  });
+  setToken(page.token);
+}
+
+function renderTaskForm() {
+  if (!page.detail) return;
+  for (const [field, names] of [["region", Object.keys(page.detail.regions)], ["role", Object.keys(page.detail.roles)]]) {
+    const select = $(`#task-form select[name=${field}]`);
+    const now = [...select.options].map((o) => o.value).join("\n");
+    if (now === names.join("\n")) continue;
+    const kept = select.value;
+    select.replaceChildren(...names.map((n) => el("option", { value: n }, n)));
+    if (names.includes(kept)) select.value = kept;
+  }
+}
+
 async function start() {
   const health = await getJSON("/health");
   $("#peer").textContent = `${health.name} · ${health.kind}`;
   document.title = `Flotilla — ${health.name}`;
+  page.kind = health.kind;
   if (health.kind === "robot") {
     page.me = health.name;
     const note = $("#readonly");
     note.hidden = false;
-    note.textContent = `Read-only view from robot ${health.name}: nothing on this page writes to the chain; ` +
-      `the tasks ${health.name} holds are marked "own".`;
+    note.textContent = `View from robot ${health.name}: the tasks it holds are marked "own"; ` +
+      `without its API token nothing on this page writes, with it you report them done or failed.`;
   }
+  setUpActions();
   $("#chain-select").addEventListener("change", (e) => selectChain(e.target.value));
   $("#fleet-filter").addEventListener("input", (e) => { page.filter = e.target.value.trim().toLowerCase(); renderFleet(); });
   await loadChains();
@@ -158,6 +254,7 @@ function renderAll() {
   $("#waiting").textContent = a.status === "bidding" && waiting.length ? `waiting for ${waiting.join(", ")}` : "";
   $("#waiting").title = "robots that have not agreed to the latest change: final waits for them (a stopped one until it is reported lost)";
   renderFleet(); renderTasks(); renderMap(); renderHistory(); renderBlocks(); renderFeed(); renderRobot();
+  renderTaskForm();
 }
 
 function playable(robot) {
@@ -241,11 +338,24 @@ function renderRobot() {
     ["key", robot.key ? short(robot.key) : "–"],
   ];
   const said = page.feed.filter((tx) => tx.sender === name).slice(-40).reverse();
+  const actions = [];
+  if (page.token && page.kind === "organisation" && member) {
+    actions.push(el("button", { class: "act", "data-action": "remove", onclick: () => removeRobot(name) }, "remove from this chain"));
+  }
   box.replaceChildren(
-    el("p", {}, el("b", {}, name), robot.name === page.me ? " (this daemon)" : ""),
+    el("p", {}, el("b", {}, name), robot.name === page.me ? " (this daemon)" : "", ...actions),
     el("dl", {}, ...facts.flatMap(([k, v]) => [el("dt", {}, k), el("dd", { "data-fact": k }, v)])),
     el("p", { class: "muted" }, `its last ${said.length} transactions on this chain:`),
     el("ol", { class: "mono said", reversed: true }, ...said.map((tx) => el("li", { "data-kind": tx.payload.kind }, `#${tx.height} ${tx.term || tx.payload.kind}`))));
+}
+
+async function removeRobot(name) {
+  if (!confirm(`Remove ${name} from this chain? Its work goes back to the others.`)) return;
+  await act(`remove ${name}`, "DELETE", `/chains/${page.chain}/members/${encodeURIComponent(name)}`);
+}
+
+async function reportTask(leaf, outcome) {
+  await act(`${leaf} ${outcome}`, "POST", `/robot/tasks/${encodeURIComponent(leaf)}/${outcome}`);
 }
 
 function renderTasks() {
@@ -260,6 +370,10 @@ function renderTasks() {
     bits.push(el("span", { class: "holder" }, s.robots.length ? "→ " + s.robots.join(", ") : ""));
     const mine = page.me !== null && s.robots.includes(page.me);
     if (mine) bits.push(" ", el("span", { class: "mine-tag" }, "own"));
+    if (mine && page.token && t.type === "AT" && !s.done) {
+      bits.push(el("button", { class: "act small", "data-action": "done", onclick: () => reportTask(t.id, "done") }, "done"),
+        el("button", { class: "act small", "data-action": "failed", onclick: () => reportTask(t.id, "failed") }, "failed"));
+    }
     if (t.type === "AT" && s.status === "unallocated" && a.status === "final") {
       bits.push(" ", el("span", { class: "reason" }, reasonUnallocated(t)));
     }
