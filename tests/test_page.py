@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import shutil
 from collections.abc import Iterator
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -108,7 +109,9 @@ def test_a_robot_serves_the_same_page_read_only(flooding: Cluster, browser: Any)
     expect(page.locator("#tasks li[data-task='t3'] > .holder")).to_have_text("→ UAV2")
     # Without its token nothing on the page writes (it asks for one; see the test below).
     assert page.locator("button.act:visible").count() == 0
-    expect(page.locator("#readonly")).to_contain_text("without its API token nothing on this page writes")
+    expect(page.locator("#readonly")).to_contain_text(
+        "without its API token nothing on this page writes"
+    )
 
     # /docs renders with nothing from outside (Swagger UI is served by the daemon).
     origin = flooding.daemons["UAV2"].url
@@ -211,8 +214,8 @@ def test_the_page_measures_explains_and_says_when_it_is_stale(
 def every_peer(cluster: Cluster, names: list[str], check: Any, what: str) -> None:
     """``check(client)`` holds on each of ``names`` (their copies of the chain), in time."""
     for name in names:
-        client = cluster.client(name)
-        eventually(lambda: check(client), timeout=30, interval=0.2, what=f"{what} on {name}")
+        eventually(partial(check, cluster.client(name)), timeout=30, interval=0.2,
+                   what=f"{what} on {name}")  # fmt: skip
 
 
 def task_ids(client: Any, chain_id: str) -> set[str]:
@@ -299,7 +302,9 @@ def test_an_operator_acts_from_the_page_with_the_token(
     robot: Page = browser.new_page()
     robot.on("pageerror", lambda exc: errors.append(str(exc)))
     robot.goto(f"{flooding.daemons['UAV2'].url}/?chain={chain_id}")
-    expect(robot.locator("#tasks li[data-task='t3'] > .holder")).to_have_text("→ UAV2", timeout=TIMEOUT_MS)
+    expect(robot.locator("#tasks li[data-task='t3'] > .holder")).to_have_text(
+        "→ UAV2", timeout=TIMEOUT_MS
+    )
     expect(robot.locator("#org-actions")).to_be_hidden()
     assert robot.locator("button.act:visible").count() == 0
     robot.fill("#token", flooding.token)
@@ -309,10 +314,14 @@ def test_an_operator_acts_from_the_page_with_the_token(
     expect(robot.locator("#action-result")).to_contain_text("t3 done: 1 transaction sent")
 
     def t3_done(client: Any) -> bool:
-        return bool(json_of(client.get(f"/chains/{chain_id}/allocation"))["tasks"]["t3"].get("done"))
+        return bool(
+            json_of(client.get(f"/chains/{chain_id}/allocation"))["tasks"]["t3"].get("done")
+        )
 
     every_peer(flooding, everyone, t3_done, "t3 done")
-    expect(robot.locator("#tasks li[data-task='t3'] > .badge")).to_have_text("done", timeout=TIMEOUT_MS)
+    expect(robot.locator("#tasks li[data-task='t3'] > .badge")).to_have_text(
+        "done", timeout=TIMEOUT_MS
+    )
 
     # The organisation removes a robot from the chain.
     page.click("#fleet tr[data-robot='UAV1']")
