@@ -593,6 +593,7 @@ class ChainState:
     rekey_due: bool = False
     market_height: int = 0  # bundles chains: the height of the last change to the bundles
     quotes: Mapping[str, Quote] = field(default_factory=dict)  # bundles chains: by sender
+    cancelled: Mapping[str, TaskNode] = field(default_factory=dict)  # root tasks, by id
 
     @property
     def creator(self) -> str:
@@ -669,6 +670,12 @@ class ChainState:
             **({"key_epoch": self.key_epoch} if self.key_epoch else {}),
             # Only on bundles chains (the others' roots stay as they were).
             **({"market_height": self.market_height} if self.market_height else {}),
+            # Only once a task was cancelled (chains stored before keep their roots).
+            **(
+                {"cancelled": [t.to_json() for _, t in sorted(self.cancelled.items())]}
+                if self.cancelled
+                else {}
+            ),
         }
 
     def _market_fields(self) -> dict[str, bytes]:

@@ -49,8 +49,9 @@ from chain.model import KIND_ROBOT, TaskNode, is_id, is_name
 from chain.votes import Evidence
 
 ORG_KINDS = frozenset(
-    {"share", "region", "role", "task", "validators", "remove", "rekey", "attest", "chainkey"}
-)
+    {"share", "region", "role", "task", "cancel", "validators", "remove", "rekey", "attest",
+     "chainkey"}
+)  # fmt: skip
 ROBOT_KINDS = frozenset({"bid", "withdraw", "declare", "agree", "done", "failed", "bundle"})
 VALIDATOR_KINDS = frozenset({"liveness"})
 ROBOT_OR_VALIDATOR_KINDS = frozenset({"quote"})  # (the proposer quotes in its block)
@@ -75,6 +76,7 @@ _FIELDS: dict[str, set[str]] = {
     "region": {"name", "position_milli"},
     "role": {"name", "capabilities"},
     "task": {"task"},
+    "cancel": {"task"},
     "bid": {"task", "value_milli", "robot"},
     "withdraw": {"task", "robot"},
     "declare": {"max_tasks", "utilities"},
@@ -168,6 +170,11 @@ def _bid(p: dict[str, Any]) -> None:
     value = p["value_milli"]
     if not _is_int(value) or value <= 0:
         raise InvalidTransaction("bid value_milli must be a positive integer")
+
+
+def _cancel(p: dict[str, Any]) -> None:
+    if not isinstance(p["task"], str) or not is_id(p["task"]):
+        raise InvalidTransaction("cancel task must be a task id")
 
 
 def _task_robot(p: dict[str, Any]) -> None:
@@ -353,6 +360,7 @@ _CHECKS = {
     "region": _region,
     "role": _role,
     "task": _task,
+    "cancel": _cancel,
     "bid": _bid,
     "withdraw": _task_robot,
     "declare": _declare,

@@ -289,6 +289,7 @@ class _Draft:
     rekey_due: bool = False
     market_height: int = 0
     quotes: dict[str, Quote] = field(default_factory=dict)
+    cancelled: dict[str, TaskNode] = field(default_factory=dict)
     proposer: str | None = None  # the block's (None: a transaction applied alone)
     advised: bool = False  # the block's proposer quoted its market (``ADVICE_SEQ``)
 
@@ -323,11 +324,13 @@ class _Draft:
             s.rekey_due,
             s.market_height,
             dict(s.quotes),
+            dict(s.cancelled),
         )
 
     def node_ids(self) -> set[str]:
+        """Every task id used on the chain, a cancelled task's too (never used again)."""
         ids: set[str] = set()
-        for task in self.tasks.values():
+        for task in (*self.tasks.values(), *self.cancelled.values()):
             ids.update(n.id for n in task.walk())
         return ids
 
@@ -384,6 +387,7 @@ class _Draft:
             rekey_due=self.rekey_due,
             market_height=self.market_height,
             quotes=self.quotes,
+            cancelled=self.cancelled,
         )
 
     def fixed(self) -> Fixed:
@@ -526,6 +530,53 @@ def _apply_task(d: _Draft, sender: str, p: dict[str, Any]) -> None:
         )
     for unit in get_units(task):
         d.units[unit.id] = unit
+    d.changed(problem=True)
+
+
+def _apply_cancel(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    """The organisation cancels a task it posted (a root, none of it done yet): its
+    holders let go of it everywhere (its bids, the bundles and the assignments that hold
+    it, its place in the standing proposal or offer), and no strategy sees it again. Its
+    ids stay taken."""
+    root = p["task"]
+    task = d.tasks.get(root)
+    if task is None:
+        if root in d.cancelled:
+            raise InvalidTransaction(f"task {root} is cancelled already")
+        for top in d.tasks.values():
+            if any(node.id == root for node in top.walk()):
+                raise InvalidTransaction(
+                    f"{root} is part of task {top.id}: cancel {top.id} as a whole"
+                )
+        raise InvalidTransaction(f"no task {root} in this chain")
+    leaves = [leaf.id for leaf in task.leaves()]
+    done = [leaf for leaf in leaves if leaf in d.done]
+    if done:
+        raise InvalidTransaction(
+            f"task {root} has work done ({', '.join(done)}): only a task none of which is "
+            "done can be cancelled"
+        )
+    units = {unit.id for unit in get_units(task)}
+    for unit_id in units:
+        d.bids.pop(unit_id, None)
+    for robot, book in list(d.bundles.items()):
+        kept = {b: v for b, v in book.items() if not units.intersection(b)}
+        if len(kept) != len(book):
+            _set_book(d, robot, kept)
+    _release(d, leaves)
+    if d.best is not None:
+        d.best = _reduced(d, d.best, set(leaves))
+    for name, declaration in list(d.declarations.items()):
+        if any(leaf in declaration.utilities for leaf in leaves):
+            utilities = {x: v for x, v in declaration.utilities.items() if x not in leaves}
+            d.declarations[name] = replace(declaration, utilities=utilities)
+    for leaf in leaves:
+        del d.leaves[leaf]
+        d.failed.pop(leaf, None)
+    for unit_id in units:
+        del d.units[unit_id]
+    del d.tasks[root]
+    d.cancelled[root] = task
     d.changed(problem=True)
 
 
@@ -1145,6 +1196,7 @@ _APPLY = {
     "region": _apply_region,
     "role": _apply_role,
     "task": _apply_task,
+    "cancel": _apply_cancel,
     "bid": _apply_bid,
     "withdraw": _apply_withdraw,
     "declare": _apply_declare,

@@ -218,6 +218,7 @@ def chain_detail(node: Node, rep: Replica) -> dict[str, Any]:
             "regions": {k: [from_milli(c) for c in v] for k, v in s.regions.items()},
             "roles": {k: list(v) for k, v in s.roles.items()},
             "tasks": [t.to_json() for t in s.tasks.values()],
+            "cancelled": [t.to_json() for _, t in sorted(s.cancelled.items())],
         }
     )
     return out

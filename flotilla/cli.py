@@ -153,10 +153,16 @@ def build_parser() -> argparse.ArgumentParser:
     tx.add_argument("terms", nargs="*", help='e.g. "bid(t1, 5, USV1)"')
     tx.add_argument("--payload", action="append", default=[], help="a JSON payload (repeatable)")
 
-    mission = daemon_command("mission", help="post a mission (JSON, TOML or a file of terms)")
-    mission.add_argument("action", choices=["post"])
+    mission = daemon_command(
+        "mission",
+        help="post a mission (JSON, TOML or a file of terms), or cancel one of its tasks",
+        description="`mission post CHAIN FILE` posts regions, roles and tasks; `mission "
+        "cancel CHAIN TASK` cancels a task (a root task, none of it done): its holders let go "
+        "of it everywhere.",
+    )
+    mission.add_argument("action", choices=["post", "cancel"])
     mission.add_argument("chain")
-    mission.add_argument("file", type=Path)
+    mission.add_argument("target", metavar="FILE|TASK", help="post: the file; cancel: the task id")
 
     watch = daemon_command("watch", help="a live table of the chain's tasks and holders")
     watch.add_argument("chain")
@@ -311,8 +317,14 @@ def run_daemon_command(args: argparse.Namespace) -> int:
             for tx_id in result["tx_ids"]:
                 out(tx_id)
             return 0
+        if args.command == "mission" and args.action == "cancel":
+            chain_id = client.resolve(args.chain)
+            path = f"/chains/{chain_id}/tasks/{quote(args.target, safe='')}"
+            result = client.request("DELETE", path)
+            out(f"cancelling {args.target} on {chain_id}: {result['tx_ids'][0]}")
+            return 0
         if args.command == "mission":
-            body = load_mission(args.file)
+            body = load_mission(Path(args.target))
             chain_id = client.resolve(args.chain)
             result = client.request("POST", f"/chains/{chain_id}/mission", json=body)
             out(f"posted {len(result['tx_ids'])} transactions to {chain_id}")

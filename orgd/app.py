@@ -187,6 +187,15 @@ def mission_router() -> APIRouter:
     ) -> dict[str, Any]:
         return posted(node, fleet, chain_id, MissionIn(roles=body.roles))
 
+    @r.delete("/chains/{chain_id}/tasks/{task_id}", status_code=202, dependencies=Auth)
+    async def cancel_task(chain_id: str, task_id: str, node: NodeDep) -> dict[str, Any]:
+        """Cancel a task posted on the chain (a root task, none of it done yet): its holders
+        let go of it everywhere and the allocation goes on without it."""
+        return {
+            "chain_id": chain_id,
+            "tx_ids": node.submit(chain_id, [{"kind": "cancel", "task": task_id}]),
+        }
+
     @r.post("/chains/{chain_id}/tasks", status_code=202, dependencies=Auth)
     async def post_tasks(
         chain_id: str, body: TasksIn, node: NodeDep, fleet: FleetDep

@@ -7,10 +7,19 @@ import secrets
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 from cryptography import x509
 
-from flotilla.cluster import CASE_STUDY_ROBOTS, EXAMPLES, Cluster, _script, eventually, free_port
+from flotilla.cluster import (
+    CASE_STUDY_ROBOTS,
+    EXAMPLES,
+    Cluster,
+    _script,
+    eventually,
+    free_port,
+    json_of,
+)
 from flotilla.demo import PAPER_ALLOCATION
 
 FLOTILLA = [str(Path(sys.executable).parent / "flotilla")]
@@ -61,6 +70,25 @@ def test_the_case_study_from_the_command_line(flooding: Cluster) -> None:
     )
     assert note.returncode == 0
     assert len(note.stdout.strip()) == 64
+
+    # The organisation cancels t3: UAV2 lets go of it on every peer, and the chain is
+    # final again without it; twice, or a part of a task, is refused with the reason.
+    cancelled = cli("mission", "cancel", "bcTaskAlloc1", "t3", url=url, token=token)
+    assert cancelled.returncode == 0, cancelled.stderr
+    assert cancelled.stdout.startswith(f"cancelling t3 on {chain_id}: ")
+    for name in ("org", *CASE_STUDY_ROBOTS):
+        client = flooding.client(name)
+
+        def without_t3(client: Any = client) -> bool:
+            allocation = json_of(client.get(f"/chains/{chain_id}/allocation"))
+            return allocation["status"] == "final" and "t3" not in allocation["assignments"]
+
+        eventually(without_t3, timeout=30, interval=0.2, what=f"t3 let go on {name}")
+    again = cli("mission", "cancel", "bcTaskAlloc1", "t3", url=url, token=token)
+    assert again.returncode == 1 and "task t3 is cancelled already" in again.stderr
+    robot = cli("mission", "cancel", "bcTaskAlloc1", "t2", url=flooding.daemons["UAV1"].url,
+                token=token)  # fmt: skip
+    assert robot.returncode == 1 and "404" in robot.stderr  # a robot's daemon posts no tasks
 
 
 def test_errors_are_clear_and_exit_codes_distinct(flooding: Cluster, tmp_path: Path) -> None:

@@ -3,6 +3,7 @@ it shows the case study's allocation as it happens, with no reload."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 from collections.abc import Iterator
@@ -297,6 +298,27 @@ def test_an_operator_acts_from_the_page_with_the_token(
     # The token stays with the tab: a reload keeps the actions.
     page.reload()
     expect(page.locator("#org-actions")).to_be_visible(timeout=TIMEOUT_MS)
+
+    # Cancel t1 (USV1 holds it): every peer lets go of it, and USV1 holds no t1.
+    page.once("dialog", lambda dialog: dialog.accept())
+    page.click("#tasks li[data-task='t1'] > button[data-action=cancel]")
+    expect(page.locator("#action-result")).to_contain_text("cancel t1: 1 transaction sent")
+
+    def t1_cancelled(client: Any) -> bool:
+        detail = json_of(client.get(f"/chains/{chain_id}"))
+        allocation = json_of(client.get(f"/chains/{chain_id}/allocation"))
+        return (
+            "t1" not in task_ids(client, chain_id)
+            and [t["id"] for t in detail["cancelled"]] == ["t1"]
+            and "t1" not in allocation["assignments"]
+        )
+
+    every_peer(flooding, everyone, t1_cancelled, "t1 cancelled")
+    held = json_of(flooding.client("USV1").get("/robot"))
+    assert "t1" not in json.dumps(held)
+    expect(page.locator("#tasks li[data-task='t1'] .badge")).to_have_text(
+        "cancelled", timeout=TIMEOUT_MS
+    )
 
     # A robot's page, with its token: it reports its own task done.
     robot: Page = browser.new_page()

@@ -163,6 +163,37 @@ def bundles_settled() -> Scenario:
     return sc
 
 
+def _cancelled(task: str) -> Scenario:
+    sc = settled()
+    sc.commit([sc.tx(ORG, {"kind": "cancel", "task": task})])
+    return sc
+
+
+def _proposed() -> Scenario:
+    """The case study on a propose chain, every robot declared, UAV1 holding t2 in the
+    standing proposal."""
+    sc = case_study(strategy="propose")
+    decl = {
+        "USV1": {"t1": 5000},
+        "UAV1": {"t2": 5000, "t3": 2000},
+        "UAV2": {"t2": 4000, "t3": 3000},
+    }
+    sc.commit(
+        [
+            sc.tx(r, {"kind": "declare", "max_tasks": 1, "utilities": decl[r.name]})
+            for r in (USV1, UAV1, UAV2)
+        ]
+    )
+    sc.commit(
+        [
+            sc.tx(
+                USV1, {"kind": "propose", "assignments": {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}}
+            )
+        ]
+    )
+    return sc
+
+
 def with_ds() -> Scenario:
     """The market with a DS task t4 of two leaves (one bid buys both)."""
     return _with_ds(case_study())
@@ -355,7 +386,7 @@ CASES = [
          one(USV1, {"kind": "liveness", "robot": "UAV1", "alive": False}),
          "only validators may post liveness"),
     Case("envelope: an unknown kind", market, one(USV1, {"kind": "mint", "amount": 1}),
-         "unknown payload kind 'mint'; known: ['agree', 'attest', 'bid', 'bundle', 'chainkey', 'declare', 'done', 'evidence', 'failed', 'liveness', 'note', 'offer', 'propose', 'quote', 'region', 'rekey', 'remove', 'role', 'share', 'task', 'validators', 'withdraw']"),
+         "unknown payload kind 'mint'; known: ['agree', 'attest', 'bid', 'bundle', 'cancel', 'chainkey', 'declare', 'done', 'evidence', 'failed', 'liveness', 'note', 'offer', 'propose', 'quote', 'region', 'rekey', 'remove', 'role', 'share', 'task', 'validators', 'withdraw']"),
     Case("envelope: a missing field", market, one(USV1, {"kind": "bid", "task": "t1", "robot": "USV1"}),
          "bid payload fields wrong (missing ['value_milli'], unexpected [])"),
     Case("envelope: an extra field", market, one(USV1, {**NOTE, "x": 1}), "note payload fields wrong (missing [], unexpected ['x'])"),
@@ -396,6 +427,33 @@ CASES = [
          "task id t1 is already used in this chain"),
     Case("task: an id taken by a subtask", with_ds, one(ORG, {"kind": "task", "task": at("t4.2")}),
          "task id t4.2 is already used in this chain"),
+    Case("cancel: assigned work, its bids and its holders let go", settled,
+         one(ORG, {"kind": "cancel", "task": "t1"}),
+         check=lambda s: "t1" in s.cancelled and "t1" not in s.tasks and "t1" not in s.assigned
+         and "t1" not in s.bids and "t1" not in s.leaves and s.assigned == {"t2": "UAV1", "t3": "UAV2"}
+         and not s.agreed and s.problem_height == s.height),
+    Case("cancel: a bundles chain's books and standing offer let go of it", with_offer,
+         one(ORG, {"kind": "cancel", "task": "t5"}),
+         check=lambda s: all("t5.1" not in b and "t5.2" not in b for book in s.bundles.values() for b in book)
+         and (s.best is None or not {"t5.1", "t5.2"} & set(s.best.assignments))
+         and s.market_height == s.height),
+    Case("cancel: a proposal's place goes", lambda: _proposed(), one(ORG, {"kind": "cancel", "task": "t2"}),
+         check=lambda s: s.best is not None and "t2" not in s.best.assignments
+         and "t2" not in s.declarations["UAV1"].utilities),
+    Case("cancel: by a robot", settled, one(USV1, {"kind": "cancel", "task": "t1"}),
+         "only the organisation org may post cancel"),
+    Case("cancel: no such task", market, one(ORG, {"kind": "cancel", "task": "t9"}),
+         "no task t9 in this chain"),
+    Case("cancel: a part of a task", with_ds, one(ORG, {"kind": "cancel", "task": "t4.1"}),
+         "t4.1 is part of task t4: cancel t4 as a whole"),
+    Case("cancel: work done", with_t1_done, one(ORG, {"kind": "cancel", "task": "t1"}),
+         "task t1 has work done (t1): only a task none of which is done can be cancelled"),
+    Case("cancel: twice", lambda: _cancelled("t1"), one(ORG, {"kind": "cancel", "task": "t1"}),
+         "task t1 is cancelled already"),
+    Case("cancel: its id stays taken", lambda: _cancelled("t1"), one(ORG, {"kind": "task", "task": at("t1")}),
+         "task id t1 is already used in this chain"),
+    Case("cancel: the id malformed", market, one(ORG, {"kind": "cancel", "task": "not an id"}),
+         "cancel task must be a task id"),
     Case("task: an unknown role", market, one(ORG, {"kind": "task", "task": at("t4", role="pilot")}),
          "task t4: unknown role pilot"),
     Case("task: an unknown region", market, one(ORG, {"kind": "task", "task": at("t4", region="regionZ")}),

@@ -354,6 +354,11 @@ async function removeRobot(name) {
   await act(`remove ${name}`, "DELETE", `/chains/${page.chain}/members/${encodeURIComponent(name)}`);
 }
 
+async function cancelTask(id) {
+  if (!confirm(`Cancel task ${id}? Its holders let go of it everywhere; its id stays taken.`)) return;
+  await act(`cancel ${id}`, "DELETE", `/chains/${page.chain}/tasks/${encodeURIComponent(id)}`);
+}
+
 async function reportTask(leaf, outcome) {
   await act(`${leaf} ${outcome}`, "POST", `/robot/tasks/${encodeURIComponent(leaf)}/${outcome}`);
 }
@@ -381,8 +386,20 @@ function renderTasks() {
     if (t.subtasks) item.append(el("ul", {}, ...t.subtasks.map(node)));
     return item;
   };
-  for (const t of page.detail.tasks) list.append(node(t));
-  if (!page.detail.tasks.length) list.append(el("li", { class: "muted" }, "no tasks posted yet"));
+  const someDone = (t) => (t.type === "AT" ? Boolean((a.tasks[t.id] || {}).done) : (t.subtasks || []).some(someDone));
+  for (const t of page.detail.tasks) {
+    const item = node(t);
+    if (page.token && page.kind === "organisation" && !someDone(t)) {
+      item.insertBefore(el("button", { class: "act small", "data-action": "cancel", onclick: () => cancelTask(t.id) }, "cancel"),
+        item.querySelector(":scope > ul"));
+    }
+    list.append(item);
+  }
+  for (const t of page.detail.cancelled || []) {
+    list.append(el("li", { "data-task": t.id, class: "cancelled" }, el("span", { class: "type" }, t.type), " ",
+      el("b", {}, t.id), " ", t.name || "", " ", el("span", { class: "badge cancelled" }, "cancelled")));
+  }
+  if (!page.detail.tasks.length && !(page.detail.cancelled || []).length) list.append(el("li", { class: "muted" }, "no tasks posted yet"));
 }
 
 function renderMap() {
