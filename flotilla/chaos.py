@@ -324,6 +324,8 @@ def make_config(
             work.append((at, rng.choice(["done", "failed"]), {"peer": who}))
         elif who == "org" and roll < 0.1:  # a new chain key, while faults strike
             work.append((at, "rotate", {"peer": who}))
+        elif who == "org" and roll < 0.16:  # a task cancelled (refused once work is done)
+            work.append((at, "cancel", {"peer": who, "task": "t3"}))
         else:
             work.append((at, "note", {"peer": who, "n": at}))
     if dead is not None:
@@ -522,6 +524,8 @@ class World:
             kind = tx.payload.get("kind")
             if kind in ("done", "failed"):
                 self.outcomes[f"tasks {kind}"] += 1
+            elif kind == "cancel":
+                self.outcomes["tasks cancelled"] += 1
         lost = rep.state.lost
         self.outcomes["robots lost"] += len(lost - self.lost_before)
         self.outcomes["robots back"] += len(self.lost_before - lost)
@@ -711,6 +715,9 @@ class World:
                 peer.node.submit(self.chain_id, [{"kind": "note", "data": d["n"]}])
         elif kind == "capacity" and peer.bidder is not None:
             peer.bidder.update(max_tasks=d["max_tasks"])
+        elif kind == "cancel":
+            with contextlib.suppress(ChainError):  # cancelled, or done, already
+                peer.node.submit(self.chain_id, [{"kind": "cancel", "task": d["task"]}])
         elif kind == "rotate":
             with contextlib.suppress(ChainError):
                 peer.node.sealing.rotate(peer.node.replicas[self.chain_id])
@@ -912,7 +919,7 @@ class Table:
             rows.append((f"faults: {kind}", self.faults[kind]))
         rows += [(f"runs: {k}", n) for k, n in sorted(self.layouts.items())]
         rows.append(("blocks committed", self.blocks))
-        for what in ("robots lost", "robots back", "tasks done", "tasks failed"):
+        for what in ("robots lost", "robots back", "tasks done", "tasks failed", "tasks cancelled"):
             rows.append((what, self.outcomes[what]))
         rows.append(("violations", len(self.failed)))
         rows.append(("wall time", f"{elapsed:.1f} s"))
