@@ -944,6 +944,8 @@ class Trader:
             return []
         if me not in state.members or not state.tasks or (me in state.agreed and not self.moved):
             return []
+        if me in state.paused:  # it bids again once resumed
+            return []
         # Offers cost (a MILP over every bid). While the market moves only the first
         # SOLVERS robots of the rank look for one (on the bids near the bound, when the
         # last block brought bundles). Once an offer stands on the market as it is, or

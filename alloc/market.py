@@ -95,7 +95,7 @@ def plan_moves(
 ) -> list[dict[str, Any]]:
     """The bids and withdrawals the robot makes on this state (empty when content)."""
     me = profile.name
-    if me not in state.members:
+    if me not in state.members or me in state.paused:  # (paused: it bids once resumed)
         return []
     values = {}
     for unit in state.units.values():
@@ -158,7 +158,13 @@ def plan_moves(
 
 
 def wants_to_agree(state: ChainState, profile: RobotProfile) -> bool:
-    return profile.name in state.members and profile.name not in state.agreed and bool(state.tasks)
+    me = profile.name
+    return (
+        me in state.members
+        and me not in state.agreed
+        and me not in state.paused
+        and bool(state.tasks)
+    )
 
 
 def stalled_roots(state: ChainState, me: str) -> set[str]:

@@ -108,12 +108,13 @@ class Problem:
 
 
 def fixed_of(state: ChainState) -> Fixed:
+    out = state.lost | state.paused  # robots that take no open task
     pinned = {
         leaf: robot
         for leaf, robot in state.assigned.items()
-        if leaf not in state.done and robot not in state.lost
+        if leaf not in state.done and robot not in out
     }
-    return Fixed(dict(state.done), pinned, state.lost, dict(state.failed))
+    return Fixed(dict(state.done), pinned, out, dict(state.failed))
 
 
 def declaration_of(profile: RobotProfile, state: ChainState) -> Declaration:

@@ -143,6 +143,8 @@ class Proposer:
         state, me = self.state, self.profile.name
         if self.in_flight or state is None or me not in state.members or not state.tasks:
             return []
+        if me in state.paused:  # it declares and proposes again once resumed
+            return []
         mine = declaration_of(self.profile, state)
         if state.declarations.get(me) != mine:
             return self._submit(

@@ -594,6 +594,7 @@ class ChainState:
     market_height: int = 0  # bundles chains: the height of the last change to the bundles
     quotes: Mapping[str, Quote] = field(default_factory=dict)  # bundles chains: by sender
     cancelled: Mapping[str, TaskNode] = field(default_factory=dict)  # root tasks, by id
+    paused: frozenset[str] = frozenset()  # robots that take no task until resumed
 
     @property
     def creator(self) -> str:
@@ -613,8 +614,8 @@ class ChainState:
         return self.validators + (pending[1] if pending else ())
 
     def active_robots(self) -> list[str]:
-        """The robots the allocation waits for: members not lost."""
-        return [r for r in self.robots() if r not in self.lost]
+        """The robots the allocation waits for: members neither lost nor paused."""
+        return [r for r in self.robots() if r not in self.lost and r not in self.paused]
 
     def to_json(self) -> dict[str, JsonValue]:
         """Everything the state root commits to (the head hash excepted: it names the block
@@ -670,7 +671,9 @@ class ChainState:
             **({"key_epoch": self.key_epoch} if self.key_epoch else {}),
             # Only on bundles chains (the others' roots stay as they were).
             **({"market_height": self.market_height} if self.market_height else {}),
-            # Only once a task was cancelled (chains stored before keep their roots).
+            # Only once a robot is paused, a task cancelled (chains stored before keep
+            # their roots).
+            **({"paused": sorted(self.paused)} if self.paused else {}),
             **(
                 {"cancelled": [t.to_json() for _, t in sorted(self.cancelled.items())]}
                 if self.cancelled

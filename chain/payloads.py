@@ -55,7 +55,8 @@ ORG_KINDS = frozenset(
 ROBOT_KINDS = frozenset({"bid", "withdraw", "declare", "agree", "done", "failed", "bundle"})
 VALIDATOR_KINDS = frozenset({"liveness"})
 ROBOT_OR_VALIDATOR_KINDS = frozenset({"quote"})  # (the proposer quotes in its block)
-ANY_KINDS = frozenset({"note", "propose", "evidence", "offer"})
+ANY_KINDS = frozenset({"note", "propose", "evidence", "offer", "pause"})  # (pause: its rule
+# lets the organisation or the robot itself post it)
 STRATEGY_KINDS = {
     "market": frozenset({"bid", "withdraw"}),
     "propose": frozenset({"declare", "propose"}),
@@ -77,6 +78,7 @@ _FIELDS: dict[str, set[str]] = {
     "role": {"name", "capabilities"},
     "task": {"task"},
     "cancel": {"task"},
+    "pause": {"robot", "paused"},
     "bid": {"task", "value_milli", "robot"},
     "withdraw": {"task", "robot"},
     "declare": {"max_tasks", "utilities"},
@@ -175,6 +177,11 @@ def _bid(p: dict[str, Any]) -> None:
 def _cancel(p: dict[str, Any]) -> None:
     if not isinstance(p["task"], str) or not is_id(p["task"]):
         raise InvalidTransaction("cancel task must be a task id")
+
+
+def _pause(p: dict[str, Any]) -> None:
+    if not is_name(p["robot"]) or not isinstance(p["paused"], bool):
+        raise InvalidTransaction("pause needs a robot name and paused true or false")
 
 
 def _task_robot(p: dict[str, Any]) -> None:
@@ -361,6 +368,7 @@ _CHECKS = {
     "role": _role,
     "task": _task,
     "cancel": _cancel,
+    "pause": _pause,
     "bid": _bid,
     "withdraw": _task_robot,
     "declare": _declare,

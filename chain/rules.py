@@ -290,6 +290,7 @@ class _Draft:
     market_height: int = 0
     quotes: dict[str, Quote] = field(default_factory=dict)
     cancelled: dict[str, TaskNode] = field(default_factory=dict)
+    paused: set[str] = field(default_factory=set)
     proposer: str | None = None  # the block's (None: a transaction applied alone)
     advised: bool = False  # the block's proposer quoted its market (``ADVICE_SEQ``)
 
@@ -325,6 +326,7 @@ class _Draft:
             s.market_height,
             dict(s.quotes),
             dict(s.cancelled),
+            set(s.paused),
         )
 
     def node_ids(self) -> set[str]:
@@ -388,11 +390,12 @@ class _Draft:
             market_height=self.market_height,
             quotes=self.quotes,
             cancelled=self.cancelled,
+            paused=frozenset(self.paused),
         )
 
     def fixed(self) -> Fixed:
         pinned = {leaf: r for leaf, r in self.assigned.items() if leaf not in self.done}
-        return Fixed(self.done, pinned, frozenset(self.lost), self.failed)
+        return Fixed(self.done, pinned, frozenset(self.lost | self.paused), self.failed)
 
 
 def apply_tx(state: ChainState, tx: Tx, height: int) -> ChainState:
@@ -472,6 +475,8 @@ def _apply_tx(d: _Draft, tx: Tx) -> None:
         and tx.sender not in d.base.validators
     ):
         raise InvalidTransaction(f"only robots and validators may post {kind}")
+    if kind in BIDDING_KINDS and tx.sender in d.paused:
+        raise InvalidTransaction(f"{tx.sender} is paused: it bids again once resumed")
     _APPLY[kind](d, tx.sender, payload)
     if tx.seq == ADVICE_SEQ:
         d.advised = True
@@ -578,6 +583,31 @@ def _apply_cancel(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     del d.tasks[root]
     d.cancelled[root] = task
     d.changed(problem=True)
+
+
+BIDDING_KINDS = frozenset({"bid", "declare", "bundle"})  # what a paused robot may not post
+
+
+def _apply_pause(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    """The organisation, or the robot itself, pauses a robot: it gives up its bids,
+    bundles and assigned work (as a removed robot does), takes no task and bids no more,
+    and the allocation is final without it; resumed, it bids again."""
+    robot = p["robot"]
+    _robot(d, robot)
+    if sender not in (d.base.creator, robot):
+        raise InvalidTransaction(
+            f"only the organisation {d.base.creator} or {robot} pauses {robot}"
+        )
+    if p["paused"]:
+        if robot in d.paused:
+            raise InvalidTransaction(f"{robot} is paused already")
+        _give_back(d, robot)
+        d.paused.add(robot)
+    else:
+        if robot not in d.paused:
+            raise InvalidTransaction(f"{robot} is not paused")
+        d.paused.discard(robot)
+        d.changed(problem=True)
 
 
 def validate_task_refs(
@@ -754,7 +784,11 @@ def _reduced(d: _Draft, best: Best, leaves: set[str]) -> Best | None:
 
 
 def _active_robots(d: _Draft) -> list[str]:
-    return sorted(n for n, m in d.members.items() if m.kind == KIND_ROBOT and n not in d.lost)
+    return sorted(
+        n
+        for n, m in d.members.items()
+        if m.kind == KIND_ROBOT and n not in d.lost and n not in d.paused
+    )
 
 
 def _settle(d: _Draft) -> None:
@@ -1197,6 +1231,7 @@ _APPLY = {
     "role": _apply_role,
     "task": _apply_task,
     "cancel": _apply_cancel,
+    "pause": _apply_pause,
     "bid": _apply_bid,
     "withdraw": _apply_withdraw,
     "declare": _apply_declare,

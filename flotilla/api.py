@@ -146,6 +146,10 @@ class AttestRequest(Strict):
     capabilities: list[str] = Field(max_length=64, examples=[["fly", "camera"]])
 
 
+class PauseRequest(Strict):
+    paused: bool = Field(examples=[True])
+
+
 class ShareRequest(Strict):
     members: list[str | MemberIn] = Field(min_length=1, max_length=1000)
 
@@ -219,6 +223,7 @@ def chain_detail(node: Node, rep: Replica) -> dict[str, Any]:
             "roles": {k: list(v) for k, v in s.roles.items()},
             "tasks": [t.to_json() for t in s.tasks.values()],
             "cancelled": [t.to_json() for _, t in sorted(s.cancelled.items())],
+            "paused": sorted(s.paused),
         }
     )
     return out
@@ -267,6 +272,7 @@ def allocation_json(rep: Replica) -> dict[str, Any]:
             for tid, t in a.tasks.items()
         },
         "lost": sorted(rep.state.lost),
+        "paused": sorted(rep.state.paused),
         # Whom `final` waits for: the robots not lost that have not agreed on the latest
         # change (a stopped robot holds the allocation open until it is reported lost).
         "waiting_for": sorted(set(rep.state.active_robots()) - rep.state.agreed)
@@ -401,6 +407,18 @@ def controller_router() -> APIRouter:
             "chain_id": chain_id,
             "tx_ids": node.attest_member(chain_id, name, body.capabilities),
         }
+
+    @r.put(
+        "/chains/{chain_id}/members/{name}/paused",
+        status_code=202,
+        dependencies=Auth,
+        summary="Pause a robot (it gives up its work and bids no more) or resume it",
+    )
+    async def pause_member(
+        chain_id: str, name: str, body: PauseRequest, node: NodeDep
+    ) -> dict[str, Any]:
+        payload = {"kind": "pause", "robot": name, "paused": body.paused}
+        return {"chain_id": chain_id, "tx_ids": node.submit(chain_id, [payload])}
 
     @r.post("/chains/{chain_id}/join", dependencies=Auth, summary="joinBlockchain")
     async def join(chain_id: str, node: NodeDep) -> dict[str, Any]:

@@ -326,6 +326,8 @@ def make_config(
             work.append((at, "rotate", {"peer": who}))
         elif who == "org" and roll < 0.16:  # a task cancelled (refused once work is done)
             work.append((at, "cancel", {"peer": who, "task": "t3"}))
+        elif who != "org" and roll < 0.41:  # a robot paused (by itself) or resumed
+            work.append((at, "pause", {"peer": who, "paused": roll < 0.38}))
         else:
             work.append((at, "note", {"peer": who, "n": at}))
     if dead is not None:
@@ -526,6 +528,8 @@ class World:
                 self.outcomes[f"tasks {kind}"] += 1
             elif kind == "cancel":
                 self.outcomes["tasks cancelled"] += 1
+            elif kind == "pause":
+                self.outcomes["robots paused" if tx.payload["paused"] else "robots resumed"] += 1
         lost = rep.state.lost
         self.outcomes["robots lost"] += len(lost - self.lost_before)
         self.outcomes["robots back"] += len(self.lost_before - lost)
@@ -606,6 +610,15 @@ class World:
         self.scheduler.run_until(self.scheduler.now + 500)
         org = self.peers["org"].node
         assert org is not None
+        copy = org.replicas.get(self.chain_id or "")
+        if copy is not None:  # the robots paused meanwhile bid again on what comes next
+            resume = [
+                {"kind": "pause", "robot": r, "paused": False} for r in sorted(copy.state.paused)
+            ]
+            if resume:  # (refused if a robot resumed itself meanwhile: then it is)
+                with contextlib.suppress(ChainError):
+                    org.submit(self.chain_id, resume)
+                self.scheduler.run_until(self.scheduler.now + 5_000, lambda: not copy.outbox)
         self._post_when_possible(mission_payloads(SECOND_MISSION))
         deadline = self.scheduler.now + CONVERGE_MS
         self.scheduler.run_until(deadline, self._converged)
@@ -715,6 +728,10 @@ class World:
                 peer.node.submit(self.chain_id, [{"kind": "note", "data": d["n"]}])
         elif kind == "capacity" and peer.bidder is not None:
             peer.bidder.update(max_tasks=d["max_tasks"])
+        elif kind == "pause":
+            payload = {"kind": "pause", "robot": peer.name, "paused": d["paused"]}
+            with contextlib.suppress(ChainError):  # paused, or not, already
+                peer.node.submit(self.chain_id, [payload])
         elif kind == "cancel":
             with contextlib.suppress(ChainError):  # cancelled, or done, already
                 peer.node.submit(self.chain_id, [{"kind": "cancel", "task": d["task"]}])
@@ -919,7 +936,15 @@ class Table:
             rows.append((f"faults: {kind}", self.faults[kind]))
         rows += [(f"runs: {k}", n) for k, n in sorted(self.layouts.items())]
         rows.append(("blocks committed", self.blocks))
-        for what in ("robots lost", "robots back", "tasks done", "tasks failed", "tasks cancelled"):
+        for what in (
+            "robots lost",
+            "robots back",
+            "tasks done",
+            "tasks failed",
+            "tasks cancelled",
+            "robots paused",
+            "robots resumed",
+        ):
             rows.append((what, self.outcomes[what]))
         rows.append(("violations", len(self.failed)))
         rows.append(("wall time", f"{elapsed:.1f} s"))

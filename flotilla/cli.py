@@ -111,16 +111,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
 
     chains = daemon_command(
-        "chains", help="list, create, show, share, remove, rekey, join or delete chains"
+        "chains",
+        help="list, create, show, share, remove, rekey, attest, pause, resume, join or delete "
+        "chains",
     )
     chains.add_argument("action", nargs="?", default="list",
                         choices=["list", "create", "show", "share", "remove", "rekey", "attest",
-                                 "join", "delete"])  # fmt: skip
+                                 "pause", "resume", "join", "delete"])  # fmt: skip
     chains.add_argument(
         "args",
         nargs="*",
         help="create NAME | show CHAIN | share CHAIN ROBOT... | remove CHAIN ROBOT | "
-        "rekey CHAIN ROBOT | attest CHAIN ROBOT CAP,CAP... | join CHAIN | delete CHAIN",
+        "rekey CHAIN ROBOT | attest CHAIN ROBOT CAP,CAP... | pause CHAIN ROBOT | "
+        "resume CHAIN ROBOT | join CHAIN | delete CHAIN",
     )
     chains.add_argument(
         "--key", help="rekey: the robot's new public key (default: ask the robot over Zenoh)"
@@ -398,7 +401,7 @@ def run_chains(client: Client, args: argparse.Namespace) -> int:
         raise CliError(f"chains {args.action} takes one argument", 2)
     if args.action == "share" and len(args.args) < 2:
         raise CliError("chains share CHAIN ROBOT [ROBOT...]", 2)
-    if args.action in ("remove", "rekey") and len(args.args) != 2:
+    if args.action in ("remove", "rekey", "pause", "resume") and len(args.args) != 2:
         raise CliError(f"chains {args.action} CHAIN ROBOT", 2)
     if args.action == "attest" and len(args.args) != 3:
         raise CliError("chains attest CHAIN ROBOT CAPABILITY[,CAPABILITY...]", 2)
@@ -425,6 +428,14 @@ def run_chains(client: Client, args: argparse.Namespace) -> int:
         chain_id, robot = client.resolve(args.args[0]), args.args[1]
         client.request("DELETE", f"/chains/{chain_id}/members/{quote(robot, safe='')}")
         print(f"removing {robot} from {chain_id}")
+    elif args.action in ("pause", "resume"):
+        chain_id, robot = client.resolve(args.args[0]), args.args[1]
+        client.request(
+            "PUT",
+            f"/chains/{chain_id}/members/{quote(robot, safe='')}/paused",
+            json={"paused": args.action == "pause"},
+        )
+        print(f"{'pausing' if args.action == 'pause' else 'resuming'} {robot} on {chain_id}")
     elif args.action == "rekey":
         chain_id, robot = client.resolve(args.args[0]), args.args[1]
         body = {} if args.key is None else {"key": args.key}

@@ -90,6 +90,34 @@ def test_the_case_study_from_the_command_line(flooding: Cluster) -> None:
                 token=token)  # fmt: skip
     assert robot.returncode == 1 and "404" in robot.stderr  # a robot's daemon posts no tasks
 
+    # Pause UAV1: it lets go of t2 on every peer (UAV2, free since t3 went, takes it);
+    # resumed, it bids again.
+    paused = cli("chains", "pause", "bcTaskAlloc1", "UAV1", url=url, token=token)
+    assert paused.returncode == 0 and paused.stdout.startswith("pausing UAV1 on "), paused.stderr
+
+    def holder_of_t2(client: Any) -> str | None:
+        allocation = json_of(client.get(f"/chains/{chain_id}/allocation"))
+        if allocation["status"] != "final":
+            return "?"
+        return allocation["assignments"].get("t2")
+
+    for name in ("org", *CASE_STUDY_ROBOTS):
+        client = flooding.client(name)
+        eventually(lambda c=client: holder_of_t2(c) == "UAV2", timeout=30, interval=0.2,
+                   what=f"t2 let go on {name}")  # fmt: skip
+    twice = cli("chains", "pause", "bcTaskAlloc1", "UAV1", url=url, token=token)
+    assert twice.returncode == 1 and "UAV1 is paused already" in twice.stderr
+    resumed = cli("chains", "resume", "bcTaskAlloc1", "UAV1", url=url, token=token)
+    assert resumed.returncode == 0, resumed.stderr
+
+    def resumed_on_every_peer() -> bool:
+        return all(
+            json_of(flooding.client(n).get(f"/chains/{chain_id}"))["paused"] == []
+            for n in ("org", *CASE_STUDY_ROBOTS)
+        )
+
+    eventually(resumed_on_every_peer, timeout=30, interval=0.2, what="UAV1 resumed")
+
 
 def test_errors_are_clear_and_exit_codes_distinct(flooding: Cluster, tmp_path: Path) -> None:
     url = flooding.daemons["org"].url

@@ -345,6 +345,28 @@ def test_an_operator_acts_from_the_page_with_the_token(
         "done", timeout=TIMEOUT_MS
     )
 
+    # The organisation pauses UAV1 (it holds t2): every peer shows it paused and t2 let
+    # go; resumed, it is no longer paused anywhere.
+    page.click("#fleet tr[data-robot='UAV1']")
+    page.once("dialog", lambda dialog: dialog.accept())
+    page.click("#robot-detail button[data-action=pause]")
+    expect(page.locator("#action-result")).to_contain_text("pause UAV1: 1 transaction sent")
+
+    def uav1_paused(client: Any) -> bool:
+        detail = json_of(client.get(f"/chains/{chain_id}"))
+        allocation = json_of(client.get(f"/chains/{chain_id}/allocation"))
+        return detail["paused"] == ["UAV1"] and allocation["assignments"].get("t2") != "UAV1"
+
+    every_peer(flooding, everyone, uav1_paused, "UAV1 paused")
+    expect(page.locator("#robot-detail dd[data-fact='status']")).to_contain_text(
+        "paused", timeout=TIMEOUT_MS
+    )
+    expect(page.locator("#fleet tr[data-robot='UAV1'] .paused-tag")).to_be_visible()
+    page.click("#robot-detail button[data-action=resume]")
+    expect(page.locator("#action-result")).to_contain_text("resume UAV1: 1 transaction sent")
+    every_peer(flooding, everyone,
+               lambda c: json_of(c.get(f"/chains/{chain_id}"))["paused"] == [], "UAV1 resumed")  # fmt: skip
+
     # The organisation removes a robot from the chain.
     page.click("#fleet tr[data-robot='UAV1']")
     page.once("dialog", lambda dialog: dialog.accept())

@@ -18,6 +18,7 @@ from typing import Any
 
 import pytest
 
+from alloc.allocation import compute_allocation
 from chain.crypto import Signer
 from chain.encoding import encode, merkle_root
 from chain.exceptions import InvalidBlock, InvalidTransaction
@@ -160,6 +161,12 @@ def bundles_settled() -> Scenario:
         [sc.tx(r, {"kind": "agree", "basis": sc.state.last_change}) for r in (USV1, UAV1, UAV2)]
     )
     assert sc.state.assigned == {"t1": "USV1", "t2": "UAV1", "t3": "UAV1"}
+    return sc
+
+
+def _paused(robot: str) -> Scenario:
+    sc = settled()
+    sc.commit([sc.tx(ORG, {"kind": "pause", "robot": robot, "paused": True})])
     return sc
 
 
@@ -386,7 +393,7 @@ CASES = [
          one(USV1, {"kind": "liveness", "robot": "UAV1", "alive": False}),
          "only validators may post liveness"),
     Case("envelope: an unknown kind", market, one(USV1, {"kind": "mint", "amount": 1}),
-         "unknown payload kind 'mint'; known: ['agree', 'attest', 'bid', 'bundle', 'cancel', 'chainkey', 'declare', 'done', 'evidence', 'failed', 'liveness', 'note', 'offer', 'propose', 'quote', 'region', 'rekey', 'remove', 'role', 'share', 'task', 'validators', 'withdraw']"),
+         "unknown payload kind 'mint'; known: ['agree', 'attest', 'bid', 'bundle', 'cancel', 'chainkey', 'declare', 'done', 'evidence', 'failed', 'liveness', 'note', 'offer', 'pause', 'propose', 'quote', 'region', 'rekey', 'remove', 'role', 'share', 'task', 'validators', 'withdraw']"),
     Case("envelope: a missing field", market, one(USV1, {"kind": "bid", "task": "t1", "robot": "USV1"}),
          "bid payload fields wrong (missing ['value_milli'], unexpected [])"),
     Case("envelope: an extra field", market, one(USV1, {**NOTE, "x": 1}), "note payload fields wrong (missing [], unexpected ['x'])"),
@@ -454,6 +461,31 @@ CASES = [
          "task id t1 is already used in this chain"),
     Case("cancel: the id malformed", market, one(ORG, {"kind": "cancel", "task": "not an id"}),
          "cancel task must be a task id"),
+    Case("pause: by the organisation, its work and bids go back", settled,
+         one(ORG, {"kind": "pause", "robot": "UAV1", "paused": True}),
+         check=lambda s: s.paused == {"UAV1"} and "t2" not in s.assigned and "UAV1" not in s.active_robots()
+         and not s.agreed),
+    Case("pause: by the robot itself", with_bids, one(UAV1, {"kind": "pause", "robot": "UAV1", "paused": True}),
+         check=lambda s: s.paused == {"UAV1"} and all("UAV1" not in book for book in s.bids.values())),
+    Case("pause: by another robot", with_bids, one(UAV2, {"kind": "pause", "robot": "UAV1", "paused": True}),
+         "only the organisation org or UAV1 pauses UAV1"),
+    Case("pause: twice", lambda: _paused("UAV1"), one(ORG, {"kind": "pause", "robot": "UAV1", "paused": True}),
+         "UAV1 is paused already"),
+    Case("pause: a paused robot bids no more", lambda: _paused("UAV1"), one(UAV1, bid(UAV1, "t2")),
+         "UAV1 is paused: it bids again once resumed"),
+    Case("pause: the allocation is final without it", lambda: _paused("UAV1"),
+         lambda sc: [sc.tx(r, {"kind": "agree", "basis": sc.state.last_change}) for r in (USV1, UAV2)],
+         check=lambda s: s.agreed == {"USV1", "UAV2"} and s.assigned == {"t1": "USV1", "t3": "UAV2"}
+         and compute_allocation(s).status == "final"),
+    Case("pause: resumed, it bids again", lambda: _paused("UAV1"),
+         some(one(ORG, {"kind": "pause", "robot": "UAV1", "paused": False}), one(UAV1, bid(UAV1, "t2"))),
+         check=lambda s: not s.paused and s.bids["t2"].get("UAV1") == 5000),
+    Case("pause: resume a robot not paused", market, one(ORG, {"kind": "pause", "robot": "UAV1", "paused": False}),
+         "UAV1 is not paused"),
+    Case("pause: not a robot of the chain", market, one(ORG, {"kind": "pause", "robot": "UAV9", "paused": True}),
+         "UAV9 is not a robot of this chain"),
+    Case("pause: paused must be true or false", market, one(ORG, {"kind": "pause", "robot": "UAV1", "paused": 1}),
+         "pause needs a robot name and paused true or false"),
     Case("task: an unknown role", market, one(ORG, {"kind": "task", "task": at("t4", role="pilot")}),
          "task t4: unknown role pilot"),
     Case("task: an unknown region", market, one(ORG, {"kind": "task", "task": at("t4", region="regionZ")}),

@@ -301,7 +301,7 @@ function renderFleet() {
     const mine = robot.name === page.me ? "mine " : "";
     body.append(el("tr", { "data-robot": robot.name, class: `${mine}clickable${page.robot === robot.name ? " selected" : ""}`, onclick: () => showRobot(robot.name) },
       el("td", {}, el("span", { class: `dot ${robot.online ? "on" : ""}`, title: robot.online ? "online" : "offline" })),
-      el("td", { class: "holder" }, robot.name),
+      el("td", { class: "holder" }, robot.name, page.detail && (page.detail.paused || []).includes(robot.name) ? el("span", { class: "paused-tag" }, " paused") : ""),
       el("td", {}, (robot.capabilities || ["?"]).join(", ")),
       el("td", {}, playable(robot).join(", ") || "–"),
       el("td", {}, robot.max_tasks ?? "?"),
@@ -327,8 +327,10 @@ function renderRobot() {
   const held = holdings(name);
   const member = page.detail && page.detail.members.find((m) => m.name === name);
   const lost = page.allocation && page.allocation.lost.includes(name);
+  const paused = page.detail && (page.detail.paused || []).includes(name);
+  const online = robot.online ? "online" : lost ? "offline (lost: the allocation goes on without it)" : "offline";
   const facts = [
-    ["status", robot.online ? "online" : lost ? "offline (lost: the allocation goes on without it)" : "offline"],
+    ["status", paused ? `${online} · paused: it takes no task and bids no more until resumed` : online],
     ["capabilities", (robot.capabilities || ["not published"]).join(", ")],
     ["attested", member && member.capabilities ? member.capabilities.join(", ") : "–"],
     ["roles", playable(robot).join(", ") || "–"],
@@ -339,6 +341,11 @@ function renderRobot() {
   ];
   const said = page.feed.filter((tx) => tx.sender === name).slice(-40).reverse();
   const actions = [];
+  if (page.token && member && (page.kind === "organisation" || name === page.me)) {
+    actions.push(paused
+      ? el("button", { class: "act", "data-action": "resume", onclick: () => pauseRobot(name, false) }, "resume")
+      : el("button", { class: "act", "data-action": "pause", onclick: () => pauseRobot(name, true) }, "pause"));
+  }
   if (page.token && page.kind === "organisation" && member) {
     actions.push(el("button", { class: "act", "data-action": "remove", onclick: () => removeRobot(name) }, "remove from this chain"));
   }
@@ -347,6 +354,11 @@ function renderRobot() {
     el("dl", {}, ...facts.flatMap(([k, v]) => [el("dt", {}, k), el("dd", { "data-fact": k }, v)])),
     el("p", { class: "muted" }, `its last ${said.length} transactions on this chain:`),
     el("ol", { class: "mono said", reversed: true }, ...said.map((tx) => el("li", { "data-kind": tx.payload.kind }, `#${tx.height} ${tx.term || tx.payload.kind}`))));
+}
+
+async function pauseRobot(name, paused) {
+  if (paused && !confirm(`Pause ${name}? It gives up its tasks and bids no more until resumed.`)) return;
+  await act(`${paused ? "pause" : "resume"} ${name}`, "PUT", `/chains/${page.chain}/members/${encodeURIComponent(name)}/paused`, { paused });
 }
 
 async function removeRobot(name) {
