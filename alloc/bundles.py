@@ -261,7 +261,7 @@ class Bidder:
     declaration: Declaration
     # The last best bundle without bans: (market, prices, answer), held so that the
     # identities compared stay those objects (a plan asks it for bids, then for offers).
-    _best: tuple[Market, Prices, tuple[float, Bid] | None] | None = field(
+    _best: tuple[Market, Prices, tuple[float, Bid] | None, bool] | None = field(
         default=None, repr=False, compare=False
     )
     _opts: tuple[Market, list[tuple[Unit, int]]] | None = field(
@@ -332,6 +332,12 @@ class Bidder:
     ) -> tuple[float, Bid] | None:
         """The bundle of the greatest margin at these prices (its private knapsack):
         by branch and bound (``_pick``), by HiGHS where that takes too long."""
+        return self._best_bundle_proven(market, prices, banned)[0]
+
+    def _best_bundle_proven(
+        self, market: Market, prices: Prices, banned: frozenset[str]
+    ) -> tuple[tuple[float, Bid] | None, bool]:
+        """``_best_bundle``, and whether it is proven the best (HiGHS may stop short)."""
         if not banned:
             last = self._best
             if (
@@ -340,18 +346,18 @@ class Bidder:
                 and last[1].units is prices.units
                 and last[1].robots is prices.robots
             ):  # (the same prices, with or without their bound)
-                return last[2]
-            found = self._best_bundle_of(market, prices, banned)
-            self._best = (market, prices, found)
-            return found
+                return last[2], last[3]
+            found, proven = self._best_bundle_of(market, prices, banned)
+            self._best = (market, prices, found, proven)
+            return found, proven
         return self._best_bundle_of(market, prices, banned)
 
     def _best_bundle_of(
         self, market: Market, prices: Prices, banned: frozenset[str]
-    ) -> tuple[float, Bid] | None:
+    ) -> tuple[tuple[float, Bid] | None, bool]:
         options = self._options(market, banned)
         if not options:
-            return None
+            return None, True
         public = market.public
         pinned = public.fixed.pinned
         profits = [float(v) - prices.units.get(u.id, 0.0) for u, v in options]
@@ -360,29 +366,30 @@ class Bidder:
             i for i, (u, _) in enumerate(options)
             if any(pinned.get(leaf) == self.name for leaf in u.leaves)
         ]  # fmt: skip
+        proven = True
         try:
             picked = _pick(
                 profits, sizes, [u.groups for u, _ in options], self.declaration.max_tasks, forced
             )
         except _TooLong:
-            picked = self._best_bundle_milp(market, options, profits)
+            picked, proven = self._best_bundle_milp(market, options, profits)
         if not picked:
-            return None
+            return None, proven
         margin = sum(profits[i] for i in picked) - prices.robots.get(self.name, 0.0)
         units = tuple(sorted(options[i][0].id for i in picked))
-        return margin, Bid(self.name, units, sum(options[i][1] for i in picked))
+        return (margin, Bid(self.name, units, sum(options[i][1] for i in picked))), proven
 
     def _best_bundle_milp(
         self, market: Market, options: list[tuple[Unit, int]], profits: list[float]
-    ) -> list[int] | None:
+    ) -> tuple[list[int] | None, bool]:
         rows = _Rows()
         n_groups, lower = self._own_rows(market, options, rows, len(options))
         n = len(options) + n_groups
         cost = profits + [0.0] * n_groups
-        x, _optimal = _milp(cost, lower + [0.0] * n_groups, [1.0] * n, n, rows, TIME_LIMIT_S)
+        x, optimal = _milp(cost, lower + [0.0] * n_groups, [1.0] * n, n, rows, TIME_LIMIT_S)
         if x is None:
-            return None
-        return [i for i in range(len(options)) if x[i] > 0.5]
+            return None, optimal
+        return [i for i in range(len(options)) if x[i] > 0.5], optimal
 
     def revalued(self, market: Market) -> list[Bid | tuple[str, ...]]:
         """This robot's bundles on the market whose value to it is not what it bid (its
@@ -443,9 +450,12 @@ class Bidder:
                 out.append(bid)
         return out
 
-    def own_margin(self, market: Market, prices: Prices) -> float:
-        """The greatest margin of any bundle of this robot's at these prices, or 0."""
-        best = self._best_bundle(market, prices, frozenset())
+    def own_margin(self, market: Market, prices: Prices) -> float | None:
+        """The greatest margin of any bundle of this robot's at these prices, or 0; None
+        when that is not proven (its knapsack went to HiGHS, which stopped short)."""
+        best, proven = self._best_bundle_proven(market, prices, frozenset())
+        if not proven:
+            return None
         return max(best[0], 0.0) if best is not None else 0.0
 
     def cannot_beat(self, market: Market, prices: Prices, standing: int) -> bool:
@@ -457,9 +467,10 @@ class Bidder:
         if standing <= 0:
             return False
         others = market.bound_at(prices, without=self.name)
-        if others is None:
+        own = self.own_margin(market, prices)
+        if others is None or own is None:
             return False
-        ceiling = others + self.own_margin(market, prices) + PRUNE_TOLERANCE
+        ceiling = others + own + PRUNE_TOLERANCE
         return ceiling < standing + EPSILON_MILLI
 
     def offer(
@@ -485,11 +496,11 @@ class Bidder:
         others = [b for b in market.bids if b.robot != self.name]
         if prices is not None and math.isfinite(prices.bound):
             floor = -math.inf
-            if standing > 0:
+            own_margin = self.own_margin(market, prices)
+            if standing > 0 and own_margin is not None:  # (unproven: no floor)
                 ceiling = market.bound_at(prices, without=self.name)
                 ceiling = prices.bound if ceiling is None else min(ceiling, prices.bound)
-                ceiling += self.own_margin(market, prices)
-                floor = standing + EPSILON_MILLI - ceiling - PRUNE_TOLERANCE
+                floor = standing + EPSILON_MILLI - ceiling - own_margin - PRUNE_TOLERANCE
             if gap is not None:
                 floor = max(floor, -gap * prices.bound)
             others = [b for b in others if prices.margin(b) >= floor]

@@ -108,7 +108,7 @@ class Problem:
 
 
 def fixed_of(state: ChainState) -> Fixed:
-    out = state.lost | state.paused  # robots that take no open task
+    out = state.lost | set(state.paused)  # robots that take no open task
     pinned = {
         leaf: robot
         for leaf, robot in state.assigned.items()

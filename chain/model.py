@@ -594,7 +594,7 @@ class ChainState:
     market_height: int = 0  # bundles chains: the height of the last change to the bundles
     quotes: Mapping[str, Quote] = field(default_factory=dict)  # bundles chains: by sender
     cancelled: Mapping[str, TaskNode] = field(default_factory=dict)  # root tasks, by id
-    paused: frozenset[str] = frozenset()  # robots that take no task until resumed
+    paused: Mapping[str, str] = field(default_factory=dict)  # robot -> who paused it
 
     @property
     def creator(self) -> str:
@@ -673,7 +673,7 @@ class ChainState:
             **({"market_height": self.market_height} if self.market_height else {}),
             # Only once a robot is paused, a task cancelled (chains stored before keep
             # their roots).
-            **({"paused": sorted(self.paused)} if self.paused else {}),
+            **({"paused": dict(sorted(self.paused.items()))} if self.paused else {}),
             **(
                 {"cancelled": [t.to_json() for _, t in sorted(self.cancelled.items())]}
                 if self.cancelled

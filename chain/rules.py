@@ -290,7 +290,7 @@ class _Draft:
     market_height: int = 0
     quotes: dict[str, Quote] = field(default_factory=dict)
     cancelled: dict[str, TaskNode] = field(default_factory=dict)
-    paused: set[str] = field(default_factory=set)
+    paused: dict[str, str] = field(default_factory=dict)  # robot -> who paused it
     proposer: str | None = None  # the block's (None: a transaction applied alone)
     advised: bool = False  # the block's proposer quoted its market (``ADVICE_SEQ``)
 
@@ -326,7 +326,7 @@ class _Draft:
             s.market_height,
             dict(s.quotes),
             dict(s.cancelled),
-            set(s.paused),
+            dict(s.paused),
         )
 
     def node_ids(self) -> set[str]:
@@ -390,12 +390,12 @@ class _Draft:
             market_height=self.market_height,
             quotes=self.quotes,
             cancelled=self.cancelled,
-            paused=frozenset(self.paused),
+            paused=self.paused,
         )
 
     def fixed(self) -> Fixed:
         pinned = {leaf: r for leaf, r in self.assigned.items() if leaf not in self.done}
-        return Fixed(self.done, pinned, frozenset(self.lost | self.paused), self.failed)
+        return Fixed(self.done, pinned, frozenset(self.lost | set(self.paused)), self.failed)
 
 
 def apply_tx(state: ChainState, tx: Tx, height: int) -> ChainState:
@@ -562,12 +562,17 @@ def _apply_cancel(d: _Draft, sender: str, p: dict[str, Any]) -> None:
             "done can be cancelled"
         )
     units = {unit.id for unit in get_units(task)}
+    books = {
+        robot: {b: v for b, v in book.items() if not units.intersection(b)}
+        for robot, book in d.bundles.items()
+        if any(units.intersection(b) for b in book)
+    }
+    if books and d.advised:  # (checked before anything is written)
+        raise InvalidTransaction("the market changes after its proposer's quote of it")
     for unit_id in units:
         d.bids.pop(unit_id, None)
-    for robot, book in list(d.bundles.items()):
-        kept = {b: v for b, v in book.items() if not units.intersection(b)}
-        if len(kept) != len(book):
-            _set_book(d, robot, kept)
+    for robot, kept in books.items():
+        _set_book(d, robot, kept)
     _release(d, leaves)
     if d.best is not None:
         d.best = _reduced(d, d.best, set(leaves))
@@ -591,7 +596,8 @@ BIDDING_KINDS = frozenset({"bid", "declare", "bundle"})  # what a paused robot m
 def _apply_pause(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     """The organisation, or the robot itself, pauses a robot: it gives up its bids,
     bundles and assigned work (as a removed robot does), takes no task and bids no more,
-    and the allocation is final without it; resumed, it bids again."""
+    and the allocation is final without it; resumed, it bids again. The organisation
+    resumes any robot, a robot only a pause of its own."""
     robot = p["robot"]
     _robot(d, robot)
     if sender not in (d.base.creator, robot):
@@ -602,11 +608,15 @@ def _apply_pause(d: _Draft, sender: str, p: dict[str, Any]) -> None:
         if robot in d.paused:
             raise InvalidTransaction(f"{robot} is paused already")
         _give_back(d, robot)
-        d.paused.add(robot)
+        d.paused[robot] = sender
     else:
         if robot not in d.paused:
             raise InvalidTransaction(f"{robot} is not paused")
-        d.paused.discard(robot)
+        if sender != d.base.creator and d.paused[robot] != sender:
+            raise InvalidTransaction(
+                f"{robot} was paused by the organisation {d.base.creator}: only it resumes {robot}"
+            )
+        del d.paused[robot]
         d.changed(problem=True)
 
 
@@ -1026,6 +1036,8 @@ def _offer_bundle(d: _Draft, sender: str, b: dict[str, Any]) -> None:
     the bidding is over and offers are being made)."""
     if d.members[sender].kind != KIND_ROBOT:
         raise InvalidTransaction("only a robot bids a bundle with its offer")
+    if sender in d.paused:
+        raise InvalidTransaction(f"{sender} is paused: it bids again once resumed")
     units = tuple(b["units"])
     _check_bundle(d, sender, units)
     book = {**d.bundles.get(sender, {}), units: b["value_milli"]}
@@ -1135,6 +1147,7 @@ def _apply_remove(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     d.suspicions.pop(robot, None)
     d.quotes.pop(robot, None)
     d.lost.discard(robot)  # (and no agreement stands: _give_back voided them all)
+    d.paused.pop(robot, None)  # (shared again, it starts unpaused)
     _next_key(d, p)  # it holds the chain key: the chain needs a new one
 
 

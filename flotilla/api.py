@@ -17,7 +17,7 @@ from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Path, Query, Request
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, model_validator
 from sse_starlette.sse import EventSourceResponse
 
 from chain.encoding import MAX_INT, from_milli
@@ -147,7 +147,7 @@ class AttestRequest(Strict):
 
 
 class PauseRequest(Strict):
-    paused: bool = Field(examples=[True])
+    paused: StrictBool = Field(examples=[True])
 
 
 class ShareRequest(Strict):

@@ -512,3 +512,21 @@ def test_a_knapsack_too_long_for_branch_and_bound_goes_to_highs(monkeypatch: Any
         monkeypatch.undo()
         assert quick is not None and slow is not None
         assert slow[1].value_milli == quick[1].value_milli and slow[0] == quick[0]
+
+
+def test_a_knapsack_highs_did_not_prove_settles_nothing(monkeypatch: Any) -> None:
+    """The bound lets a robot agree without its MILP only on its own best margin proven:
+    a knapsack handed to HiGHS that stops short (its time limit) proves nothing, so the
+    robot does not agree by the bound (and its offer's MILP prunes nothing by it)."""
+    problem = swap_problem()
+    market = Market(Problem(problem.tasks, {}, problem.fixed), tuple(auction(problem).bids))
+    prices = market.prices()
+    name = sorted(problem.declarations)[0]
+    huge = 10**9  # a standing offer no offer can beat: the bound settles it, if proven
+    assert Bidder(name, problem.declarations[name]).cannot_beat(market, prices, huge)
+    monkeypatch.setattr(bundles_module, "PICK_NODES", 0)
+    real = bundles_module._milp
+    monkeypatch.setattr(bundles_module, "_milp", lambda *a: (real(*a)[0], False))
+    bidder = Bidder(name, problem.declarations[name])
+    assert bidder.own_margin(market, prices) is None
+    assert not bidder.cannot_beat(market, prices, huge)

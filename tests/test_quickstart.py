@@ -86,9 +86,10 @@ def test_the_readmes_quick_start_runs_as_written(tmp_path: Path) -> None:
     )
     try:
         out, _ = proc.communicate(timeout=300)
-    finally:
-        if proc.poll() is None:
+    finally:  # the block's background daemons share its process group: all go
+        with contextlib.suppress(ProcessLookupError):
             os.killpg(proc.pid, signal.SIGKILL)
+        if proc.poll() is None:
             proc.wait(timeout=30)
         for line in pids.read_text().split() if pids.exists() else []:
             with contextlib.suppress(ProcessLookupError):

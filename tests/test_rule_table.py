@@ -164,9 +164,11 @@ def bundles_settled() -> Scenario:
     return sc
 
 
-def _paused(robot: str) -> Scenario:
-    sc = settled()
-    sc.commit([sc.tx(ORG, {"kind": "pause", "robot": robot, "paused": True})])
+def _paused(
+    robot: str, *, by: Signer = ORG, start: Callable[[], Scenario] | None = None
+) -> Scenario:
+    sc = (start or settled)()
+    sc.commit([sc.tx(by, {"kind": "pause", "robot": robot, "paused": True})])
     return sc
 
 
@@ -463,10 +465,10 @@ CASES = [
          "cancel task must be a task id"),
     Case("pause: by the organisation, its work and bids go back", settled,
          one(ORG, {"kind": "pause", "robot": "UAV1", "paused": True}),
-         check=lambda s: s.paused == {"UAV1"} and "t2" not in s.assigned and "UAV1" not in s.active_robots()
+         check=lambda s: s.paused == {"UAV1": "org"} and "t2" not in s.assigned and "UAV1" not in s.active_robots()
          and not s.agreed),
     Case("pause: by the robot itself", with_bids, one(UAV1, {"kind": "pause", "robot": "UAV1", "paused": True}),
-         check=lambda s: s.paused == {"UAV1"} and all("UAV1" not in book for book in s.bids.values())),
+         check=lambda s: s.paused == {"UAV1": "UAV1"} and all("UAV1" not in book for book in s.bids.values())),
     Case("pause: by another robot", with_bids, one(UAV2, {"kind": "pause", "robot": "UAV1", "paused": True}),
          "only the organisation org or UAV1 pauses UAV1"),
     Case("pause: twice", lambda: _paused("UAV1"), one(ORG, {"kind": "pause", "robot": "UAV1", "paused": True}),
@@ -480,6 +482,17 @@ CASES = [
     Case("pause: resumed, it bids again", lambda: _paused("UAV1"),
          some(one(ORG, {"kind": "pause", "robot": "UAV1", "paused": False}), one(UAV1, bid(UAV1, "t2"))),
          check=lambda s: not s.paused and s.bids["t2"].get("UAV1") == 5000),
+    Case("pause: a robot does not lift the organisation's pause", lambda: _paused("UAV1"),
+         one(UAV1, {"kind": "pause", "robot": "UAV1", "paused": False}),
+         "UAV1 was paused by the organisation org: only it resumes UAV1"),
+    Case("pause: a robot lifts its own", lambda: _paused("UAV1", by=UAV1),
+         one(UAV1, {"kind": "pause", "robot": "UAV1", "paused": False}), check=lambda s: not s.paused),
+    Case("pause: a paused robot's offer brings no bundle", lambda: _paused("UAV2", start=with_bundles),
+         one(UAV2, {**offer(USV1=["t1"], UAV1=["t2", "t3"]), "bundle": {"units": ["t5.2"], "value_milli": 9999}}),
+         "UAV2 is paused: it bids again once resumed"),
+    Case("pause: removed, a robot is paused no more", lambda: _paused("UAV2"),
+         one(ORG, {"kind": "remove", "member": "UAV2"}),
+         check=lambda s: "UAV2" not in s.members and not s.paused),
     Case("pause: resume a robot not paused", market, one(ORG, {"kind": "pause", "robot": "UAV1", "paused": False}),
          "UAV1 is not paused"),
     Case("pause: not a robot of the chain", market, one(ORG, {"kind": "pause", "robot": "UAV9", "paused": True}),
