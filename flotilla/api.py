@@ -252,6 +252,10 @@ def fleet_json(node: Node, fleet: Fleet) -> list[dict[str, Any]]:
                 "position": [from_milli(c) for c in position] if position else None,
                 "cost_per_unit": from_milli(cost) if cost is not None else None,
                 "chains": sorted(chains.get(name, [])),
+                # When its last status arrived here, and when it last came or went (its
+                # Zenoh liveliness, as this daemon saw it): epoch ms, or None.
+                "status_ms": fleet.heard_ms.get(name),
+                "since_ms": fleet.since_ms.get(name),
             }
         )
     return out

@@ -42,6 +42,8 @@ class Fleet:
         self._subscribed: Any = None  # the subscription to every robot's status, if any
         self._read_ms = 0  # when this robot's fleet was last read
         self._waiting: list[Callable[[], None]] | None = None  # reads until the pull is in
+        self.heard_ms: dict[str, int] = {}  # robot -> when its last status arrived
+        self.since_ms: dict[str, int] = {}  # robot -> when it last came or went (liveliness)
 
     @property
     def following(self) -> bool:
@@ -58,10 +60,13 @@ class Fleet:
             self._follow()
         # A peer that appears is asked for its own status only: a fleet coming up would
         # otherwise have every daemon ask every other at every arrival (N³ replies).
-        node.peer_watchers.append(
-            lambda peer, alive: self.pull(peer) if alive and self.following else None
-        )
+        node.peer_watchers.append(self._on_peer)
         self._every()
+
+    def _on_peer(self, peer: str, alive: bool) -> None:
+        self.since_ms[peer] = self.node.clock.now_ms()
+        if alive and self.following:
+            self.pull(peer)
 
     def _follow(self) -> None:
         node = self.node
@@ -113,6 +118,7 @@ class Fleet:
         signer = self.node.signer
         body = {"name": signer.name, "key": signer.public_key, **self.provider()}
         self.statuses[signer.name] = body  # its own, whether it follows the fleet or not
+        self.heard_ms[signer.name] = self.node.clock.now_ms()
         return encode({"status": body, "signature": signer.sign(sign_input(TAG_STATUS, body))})
 
     def _sealed(self, chain_expr: str = "*") -> list[tuple[str, bytes]]:
@@ -181,6 +187,7 @@ class Fleet:
             node.reject("status", f"status for {body['name']}: not a robot of {rep.local_id}")
             return
         self.statuses[body["name"]] = dict(body)
+        self.heard_ms[body["name"]] = node.clock.now_ms()
 
     def pull(self, robot: str = "*", then: Callable[[], None] | None = None) -> None:
         """Ask for ``robot``'s status on every chain (``*``: every robot's); ``then``

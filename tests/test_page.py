@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 from collections.abc import Iterator
 from functools import partial
@@ -378,4 +379,42 @@ def test_an_operator_acts_from_the_page_with_the_token(
         return "UAV1" not in {m["name"] for m in members}
 
     every_peer(flooding, ["org", "USV1", "UAV2"], without_uav1, "UAV1 removed")
+    assert errors == []
+
+
+def test_alerts_name_what_needs_attention(flooding: Cluster, browser: Any) -> None:
+    """The alerts panel: a task no robot can play, with why; a robot that stops, offline
+    since when it went and how long ago its last status came (also in its detail); and
+    nothing to say while all is well. /fleet gives the times it is drawn from."""
+    chain_id = shared_chain(flooding)
+    org = flooding.client("org")
+    terms = [*read_terms(EXAMPLES / "mission.terms"), "role(diver, [swim, camera])",
+             "task(t4, dive, regionA, diver)"]  # fmt: skip
+    page: Page = browser.new_page(viewport={"width": 1400, "height": 1100})
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.goto(f"{flooding.daemons['org'].url}/?chain={chain_id}")
+    expect(page.locator("#alerts")).to_have_text("nothing needs attention", timeout=TIMEOUT_MS)
+    json_of(org.post(f"/chains/{chain_id}/transactions", json=[{"term": t} for t in terms]))
+    expect(page.locator("#status")).to_have_text("final", timeout=TIMEOUT_MS)
+    alert = page.locator("#alerts li[data-about='t4']")
+    expect(alert).to_have_text(
+        "t4 unallocated: no robot can play diver (needs swim, camera)", timeout=TIMEOUT_MS
+    )
+    assert page.locator("#alerts li").count() == 1
+
+    fleet = {r["name"]: r for r in json_of(org.get("/fleet"))}
+    assert isinstance(fleet["UAV2"]["status_ms"], int) and isinstance(
+        fleet["UAV2"]["since_ms"], int
+    )
+    flooding.daemons["UAV2"].stop()
+    offline = page.locator("#alerts li[data-about='UAV2']")
+    # (offline at once, lost once the validators' leases run out: either says since when)
+    expect(offline).to_have_text(re.compile(r"UAV2 is (offline|lost) since "), timeout=TIMEOUT_MS)
+    expect(offline).to_contain_text("last status")
+    expect(offline).to_contain_text("s ago")
+    page.click("#fleet tr[data-robot='UAV2']")
+    expect(page.locator("#robot-detail dd[data-fact='heard']")).to_contain_text("offline since")
+    after = {r["name"]: r for r in json_of(org.get("/fleet"))}["UAV2"]
+    assert after["online"] is False and after["since_ms"] > fleet["UAV2"]["since_ms"]
     assert errors == []

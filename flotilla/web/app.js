@@ -33,6 +33,7 @@ const page = {
   unreachableSince: null, // when the daemon stopped answering (the page shows how it was)
   kind: null, // "organisation" or "robot": what this daemon is
   token: sessionStorage.getItem("flotilla-token"), // the API token, kept in this tab only
+  waitingKey: "", waitingSince: 0, // whom final waits for, and since when (alerts)
 };
 
 // The daemon does not answer: say so, grey what is shown, and show no robot as online.
@@ -239,7 +240,7 @@ async function refreshFleet() {
   try {
     page.fleet = await getJSON("/fleet");
     if (page.unreachableSince !== null) setUnreachable(false);
-    renderFleet(); renderMap();
+    renderFleet(); renderMap(); renderAlerts(); renderHeard();
   } catch (err) { console.warn(err); checkReachable(); } // (an error is not yet absence)
 }
 
@@ -254,7 +255,49 @@ function renderAll() {
   $("#waiting").textContent = a.status === "bidding" && waiting.length ? `waiting for ${waiting.join(", ")}` : "";
   $("#waiting").title = "robots that have not agreed to the latest change: final waits for them (a stopped one until it is reported lost)";
   renderFleet(); renderTasks(); renderMap(); renderHistory(); renderBlocks(); renderFeed(); renderRobot();
-  renderTaskForm();
+  renderTaskForm(); renderAlerts();
+}
+
+// What needs an operator's attention, from what this daemon knows: robots offline or lost
+// (with when they went and when their last status came), paused, tasks no robot plays
+// (and why), and final held up by named robots.
+const ago = (ms) => `${Math.max(0, Math.round((Date.now() - ms) / 1000))} s ago`;
+const clock = (ms) => new Date(ms).toLocaleTimeString();
+
+function heard(robot) {
+  return robot && robot.status_ms ? `last status ${ago(robot.status_ms)}` : "no status heard";
+}
+
+function renderAlerts() {
+  const d = page.detail, a = page.allocation;
+  if (!d || !a) return;
+  const out = [];
+  const robots = d.members.filter((m) => m.kind === "robot").map((m) => m.name);
+  for (const name of robots) {
+    const r = page.fleet.find((x) => x.name === name);
+    const since = r && r.since_ms ? ` since ${clock(r.since_ms)}` : "";
+    if (a.lost.includes(name)) out.push(["bad", name, `${name} is lost${since}: the allocation goes on without it (${heard(r)})`]);
+    else if (r && !r.online) out.push(["bad", name, `${name} is offline${since} (${heard(r)})`]);
+    if ((d.paused || []).includes(name)) out.push(["warn", name, `${name} is paused: it takes no task until resumed`]);
+  }
+  const walk = (t) => {
+    if (t.type !== "AT") { (t.subtasks || []).forEach(walk); return; }
+    const s = a.tasks[t.id] || {};
+    if (s.status !== "unallocated" && a.status === "final") return;
+    const reason = reasonUnallocated(t);
+    if (a.status === "final" || reason.startsWith("no robot")) out.push(["warn", t.id, `${t.id} ${a.status === "final" ? "unallocated" : "has no robot"}: ${reason}`]);
+  };
+  d.tasks.forEach(walk);
+  const waiting = a.status === "bidding" ? (a.waiting_for || []) : [];
+  const key = waiting.join(",");
+  if (key !== page.waitingKey) { page.waitingKey = key; page.waitingSince = Date.now(); }
+  if (waiting.length && Date.now() - page.waitingSince > 10000) {
+    out.push(["warn", "final", `final waits for ${waiting.join(", ")} (since ${clock(page.waitingSince)})`]);
+  }
+  const list = $("#alerts");
+  list.replaceChildren(...out.map(([level, about, text]) => el("li", { class: level, "data-about": about }, text)));
+  if (!out.length) list.append(el("li", { class: "muted" }, "nothing needs attention"));
+  $("#alert-count").textContent = out.length ? String(out.length) : "";
 }
 
 function playable(robot) {
@@ -317,6 +360,17 @@ function showRobot(name) {
   $("#robot-panel").scrollIntoView({ block: "nearest" });
 }
 
+function heardFact(robot) {
+  return heard(robot) + (robot.since_ms ? ` · ${robot.online ? "online" : "offline"} since ${clock(robot.since_ms)}` : "");
+}
+
+// The open robot's heartbeat, as the fleet refreshes (the rest of its detail stays put).
+function renderHeard() {
+  const dd = $("#robot-detail dd[data-fact='heard']");
+  const robot = page.robot !== null && page.fleet.find((r) => r.name === page.robot);
+  if (dd && robot) dd.textContent = heardFact(robot);
+}
+
 function renderRobot() {
   const name = page.robot;
   if (name === null) return;
@@ -336,6 +390,7 @@ function renderRobot() {
     ["roles", playable(robot).join(", ") || "–"],
     ["capacity used", `${held.length} of ${robot.max_tasks ?? "?"}`],
     ["position", robot.position ? robot.position.join(", ") : "–"],
+    ["heard", heardFact(robot)],
     ["holds", held.join(", ") || "–"],
     ["key", robot.key ? short(robot.key) : "–"],
   ];
