@@ -52,7 +52,9 @@ ORG_KINDS = frozenset(
     {"share", "region", "role", "task", "cancel", "validators", "remove", "rekey", "attest",
      "chainkey"}
 )  # fmt: skip
-ROBOT_KINDS = frozenset({"bid", "withdraw", "declare", "agree", "done", "failed", "bundle"})
+ROBOT_KINDS = frozenset(
+    {"bid", "withdraw", "declare", "agree", "done", "failed", "bundle", "progress"}
+)
 VALIDATOR_KINDS = frozenset({"liveness"})
 ROBOT_OR_VALIDATOR_KINDS = frozenset({"quote"})  # (the proposer quotes in its block)
 ANY_KINDS = frozenset({"note", "propose", "evidence", "offer", "pause"})  # (pause: its rule
@@ -88,6 +90,7 @@ _FIELDS: dict[str, set[str]] = {
     "quote": {"basis", "units", "robots"},
     "agree": {"basis"},
     "done": {"task", "robot"},
+    "progress": {"task", "robot", "percent"},
     "note": {"data"},
     "validators": {"validators"},
     "evidence": {"votes"},
@@ -182,6 +185,12 @@ def _cancel(p: dict[str, Any]) -> None:
 def _pause(p: dict[str, Any]) -> None:
     if not is_name(p["robot"]) or not isinstance(p["paused"], bool):
         raise InvalidTransaction("pause needs a robot name and paused true or false")
+
+
+def _progress(p: dict[str, Any]) -> None:
+    _task_robot(p)
+    if not _is_int(p["percent"]) or not 0 <= p["percent"] <= 100:
+        raise InvalidTransaction("progress percent must be an integer from 0 to 100")
 
 
 def _task_robot(p: dict[str, Any]) -> None:
@@ -378,6 +387,7 @@ _CHECKS = {
     "quote": _quote,
     "agree": _agree,
     "done": _task_robot,
+    "progress": _progress,
     "note": _note,
     "validators": _validators,
     "evidence": _evidence,

@@ -698,6 +698,15 @@ def _unit_of(d: _Draft, leaf: str) -> Unit | None:
     return next((u for u in d.units.values() if leaf in u.leaves), None)
 
 
+def _apply_progress(d: _Draft, sender: str, p: dict[str, Any]) -> None:
+    """The holder of an open leaf reports it underway, with how much is done (in percent):
+    a record on the chain for every peer's task lifecycle; the allocation is unchanged."""
+    leaf = p["task"]
+    _leaf_open(d, leaf)
+    if _holder(d, leaf) != sender:
+        raise InvalidTransaction(f"{sender} does not hold {leaf}")
+
+
 def _apply_done(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     leaf = p["task"]
     _leaf_open(d, leaf)
@@ -1254,6 +1263,7 @@ _APPLY = {
     "quote": _apply_quote,
     "agree": _apply_agree,
     "done": _apply_done,
+    "progress": _apply_progress,
     "note": _apply_note,
     "validators": _apply_validators,
     "evidence": _apply_evidence,

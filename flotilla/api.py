@@ -522,6 +522,16 @@ def controller_router() -> APIRouter:
             for entry in history.of(node.replica(chain_id))
         ]
 
+    @r.get(
+        "/chains/{chain_id}/lifecycle",
+        summary="Each task's lifecycle: posted, bidding, assigned, underway, done, failed, "
+        "cancelled, with times",
+    )
+    async def lifecycle(
+        chain_id: str, node: NodeDep, history: HistoryDep
+    ) -> dict[str, dict[str, Any]]:
+        return history.lifecycle(node.replica(chain_id))
+
     @r.get("/fleet", summary="Robots this daemon knows: online, capabilities, capacity, position")
     async def fleet(node: NodeDep, fleet: FleetDep) -> list[dict[str, Any]]:
         # A robot follows the others' statuses only while its fleet is read: the first

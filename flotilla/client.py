@@ -145,15 +145,34 @@ def _is_leaf(task_id: str, tasks: list[dict[str, Any]]) -> bool:
     return False
 
 
-def render_watch(allocation: dict[str, Any], detail: dict[str, Any]) -> str:
+def stage_of(life: dict[str, Any] | None) -> tuple[str, str]:
+    """An atomic task's lifecycle stage (with its progress, since when) and how long it
+    waited to be assigned, as ``watch`` shows them."""
+    if life is None:
+        return "-", "-"
+    stage = life["stage"]
+    if stage == "underway" and life.get("progress") is not None:
+        stage += f" {life['progress']}%"
+    since = time.strftime("%H:%M:%S", time.localtime(life["events"][-1]["at_ms"] / 1000))
+    waited = "-" if life.get("waited_ms") is None else f"{life['waited_ms'] / 1000:.1f} s"
+    return f"{stage} since {since}", waited
+
+
+def render_watch(
+    allocation: dict[str, Any],
+    detail: dict[str, Any],
+    lifecycle: dict[str, dict[str, Any]] | None = None,
+) -> str:
     rows: list[list[str]] = []
+    lives = lifecycle or {}
 
     def walk(task: dict[str, Any], depth: int) -> None:
         status = allocation["tasks"].get(task["id"], {"status": "bidding", "robots": []})
         where = f"{task.get('role')} @ {task.get('region')}" if task["type"] == "AT" else ""
         shown = status["status"] + (" (done)" if status.get("done") else "")
         holder = ", ".join(status["robots"]) or "-"
-        rows.append(["  " * depth + task["id"], task["type"], where, shown, holder])
+        stage, waited = stage_of(lives.get(task["id"])) if task["type"] == "AT" else ("", "")
+        rows.append(["  " * depth + task["id"], task["type"], where, shown, stage, waited, holder])
         for sub in task.get("subtasks", []):
             walk(sub, depth + 1)
 
@@ -161,7 +180,8 @@ def render_watch(allocation: dict[str, Any], detail: dict[str, Any]) -> str:
         walk(task, 0)
     head = f"{detail['name']} ({detail['chain_id']}) · {detail['strategy']}"
     head += f" · {progress_line(allocation, detail)}"
-    return head + "\n" + table(rows, ["task", "type", "role @ region", "status", "holder"])
+    columns = ["task", "type", "role @ region", "status", "stage", "waited", "holder"]
+    return head + "\n" + table(rows, columns)
 
 
 def cmd_watch(
@@ -180,7 +200,11 @@ def cmd_watch(
     def show() -> str:
         allocation = client.request("GET", f"/chains/{chain_id}/allocation")
         detail = client.request("GET", f"/chains/{chain_id}")
-        text = render_watch(allocation, detail)
+        try:
+            lifecycle = client.request("GET", f"/chains/{chain_id}/lifecycle")
+        except CliError:  # a daemon of the version before: no lifecycle to show
+            lifecycle = None
+        text = render_watch(allocation, detail, lifecycle)
         out(("\x1b[2J\x1b[H" if tty else "") + text + ("" if tty else "\n"))
         return str(allocation["status"])
 

@@ -18,8 +18,9 @@ from typing import Any
 
 from alloc.allocation import Allocation, compute_allocation
 from chain.encoding import from_milli
-from chain.model import CommittedBlock
+from chain.model import ChainState, CommittedBlock
 from chain.node import Node
+from chain.payloads import parse_task
 from chain.replica import Replica
 from chain.terms import format_payload
 
@@ -111,17 +112,80 @@ def allocation_of(rep: Replica) -> Allocation:
     return allocation
 
 
+TERMINAL = ("done", "cancelled")
+
+
+def lifecycle_step(
+    tasks: dict[str, dict[str, Any]],
+    state: ChainState,
+    cblock: CommittedBlock,
+    allocation: Allocation,
+) -> None:
+    """Advance each atomic task's lifecycle by one committed block, ``state`` and
+    ``allocation`` being what follows it: posted → bidding → assigned → underway → done,
+    or failed (then bidding again), or cancelled; unallocated when a final allocation
+    leaves it out. Each change is an event with the block's time and height; ``waited_ms``
+    is how long the task waited from posted to first assigned. Derived from the chain
+    alone, so every peer shows the same."""
+    at, height = cblock.block.header.timestamp_ms, cblock.block.height
+
+    def move(leaf: str, stage: str, **info: Any) -> None:
+        entry = tasks[leaf]
+        entry["stage"] = stage
+        entry.update(info)
+        entry["events"].append({"stage": stage, "at_ms": at, "height": height, **info})
+
+    for tx in cblock.block.txs:
+        p = tx.payload
+        kind = p.get("kind")
+        if kind == "task":
+            task = parse_task(p["task"])
+            for node in task.leaves():
+                tasks[node.id] = {
+                    "stage": "posted", "root": task.id, "robot": None, "progress": None,
+                    "posted_ms": at, "waited_ms": None,
+                    "events": [{"stage": "posted", "at_ms": at, "height": height}],
+                }  # fmt: skip
+        elif kind == "progress" and p["task"] in tasks:
+            entry = tasks[p["task"]]
+            if (entry["stage"], entry["progress"]) != ("underway", p["percent"]):
+                move(p["task"], "underway", robot=tx.sender, progress=p["percent"])
+        elif kind in ("done", "failed") and p["task"] in tasks:
+            move(p["task"], kind, robot=tx.sender)
+        elif kind == "cancel":
+            for leaf, entry in tasks.items():
+                if entry["root"] == p["task"] and entry["stage"] not in TERMINAL:
+                    move(leaf, "cancelled")
+    open_stages = ("posted", "bidding", "failed", "unallocated")
+    for leaf, entry in tasks.items():
+        stage = entry["stage"]
+        if stage in TERMINAL:
+            continue
+        holder = state.assigned.get(leaf)
+        if holder is not None:
+            if stage in open_stages or entry["robot"] != holder:
+                if entry["waited_ms"] is None:
+                    entry["waited_ms"] = at - entry["posted_ms"]
+                move(leaf, "assigned", robot=holder, progress=None)
+        elif allocation.status == "bidding" and stage != "bidding":
+            move(leaf, "bidding", robot=None, progress=None)
+        elif allocation.status == "final" and stage != "unallocated":
+            move(leaf, "unallocated", robot=None, progress=None)
+
+
 class History:
     """How each chain's allocation changed: an entry whenever its status or assignments
     differ from the last one (kept in memory, rebuilt when the store is reloaded)."""
 
     def __init__(self, node: Node) -> None:
         self.entries: dict[str, list[dict[str, Any]]] = {}
+        self.lifecycles: dict[str, dict[str, dict[str, Any]]] = {}
         self.log = node.log
         node.observers.append(self.on_block)
 
     def on_block(self, rep: Replica, cblock: CommittedBlock, live: bool) -> None:
         a = allocation_of(rep)
+        lifecycle_step(self.lifecycles.setdefault(rep.local_id, {}), rep.state, cblock, a)
         entries = self.entries.setdefault(rep.local_id, [])
         last = entries[-1] if entries else None
         if live and (last["status"] if last else "idle") != a.status:
@@ -141,3 +205,10 @@ class History:
 
     def of(self, rep: Replica) -> list[dict[str, Any]]:
         return list(self.entries.get(rep.local_id, []))
+
+    def lifecycle(self, rep: Replica) -> dict[str, dict[str, Any]]:
+        """Each atomic task's stage, holder, progress and events (``lifecycle_step``)."""
+        return {
+            leaf: {**entry, "events": list(entry["events"])}
+            for leaf, entry in self.lifecycles.get(rep.local_id, {}).items()
+        }

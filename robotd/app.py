@@ -95,6 +95,12 @@ def robot_router() -> APIRouter:
         """Report an allocated atomic task as carried out (it frees capacity)."""
         return report_task(node, leaf, "done")
 
+    @r.post("/robot/tasks/{leaf}/progress", status_code=202, dependencies=Auth)
+    async def task_progress(leaf: str, body: ProgressIn, node: NodeDep) -> dict[str, Any]:
+        """Report a task this robot holds as underway, with how much of it is done (0 to
+        100 %): every peer's lifecycle of the task shows it."""
+        return report_task(node, leaf, "progress", percent=body.percent)
+
     @r.post("/robot/tasks/{leaf}/failed", status_code=202, dependencies=Auth)
     async def task_failed(leaf: str, node: NodeDep) -> dict[str, Any]:
         """Report that this robot cannot carry out a task it holds: the task goes back to
@@ -104,13 +110,17 @@ def robot_router() -> APIRouter:
     return r
 
 
-def report_task(node: Node, leaf: str, kind: str) -> dict[str, Any]:
+class ProgressIn(Strict):
+    percent: int = Field(default=0, ge=0, le=100, strict=True)
+
+
+def report_task(node: Node, leaf: str, kind: str, **extra: Any) -> dict[str, Any]:
     for local_id, rep in node.replicas.items():
         if rep.private:
             continue
         holder = get_provisional(rep.state).get(leaf)
         if holder == node.name and leaf not in rep.state.done:
-            payload = {"kind": kind, "task": leaf, "robot": node.name}
+            payload = {"kind": kind, "task": leaf, "robot": node.name, **extra}
             return {"chain_id": local_id, "tx_ids": node.submit(local_id, [payload])}
     raise NotFound(f"{node.name} holds no open task {leaf}")
 

@@ -62,6 +62,9 @@ def test_the_case_study_from_the_command_line(flooding: Cluster) -> None:
         assert any(
             line.split()[0] == leaf and line.split()[-1] == robot for line in last.splitlines()[3:]
         )
+    head = last.splitlines()[1].split()  # the lifecycle: stage (since when) and wait
+    assert head[head.index("status") + 1 : head.index("holder")] == ["stage", "waited"], last
+    assert all(" assigned since " in line for line in last.splitlines()[3:]), last
     listed = cli("chains", url=url)
     assert chain_id in listed.stdout
     assert "bcTaskAlloc1" in listed.stdout

@@ -333,6 +333,21 @@ def test_an_operator_acts_from_the_page_with_the_token(
     robot.fill("#token", flooding.token)
     robot.click("#token-form button[type=submit]")
     assert robot.locator("#tasks li[data-task='t1'] button.act").count() == 0  # not its own
+    uav2 = flooding.client("UAV2")
+    for bad in (101, -1, "50", None):  # the robot's API refuses what is not 0 to 100
+        assert uav2.post("/robot/tasks/t3/progress", json={"percent": bad}).status_code == 422
+    assert uav2.post("/robot/tasks/t1/progress", json={"percent": 5}).status_code == 404
+    robot.click("#tasks li[data-task='t3'] button[data-action=underway]")
+    expect(robot.locator("#action-result")).to_contain_text("t3 progress: 1 transaction sent")
+
+    def t3_underway(client: Any) -> bool:
+        life = json_of(client.get(f"/chains/{chain_id}/lifecycle"))["t3"]
+        return (life["stage"], life["robot"], life["progress"]) == ("underway", "UAV2", 0)
+
+    every_peer(flooding, everyone, t3_underway, "t3 underway")
+    expect(page.locator("#tasks li[data-task='t3'] > .stage")).to_contain_text(
+        "underway 0% since", timeout=TIMEOUT_MS
+    )
     robot.click("#tasks li[data-task='t3'] button[data-action=done]")
     expect(robot.locator("#action-result")).to_contain_text("t3 done: 1 transaction sent")
 
@@ -342,6 +357,9 @@ def test_an_operator_acts_from_the_page_with_the_token(
         )
 
     every_peer(flooding, everyone, t3_done, "t3 done")
+    life = json_of(org.get(f"/chains/{chain_id}/lifecycle"))["t3"]
+    assert [e["stage"] for e in life["events"]][-3:] == ["assigned", "underway", "done"]
+    assert life["waited_ms"] is not None and life["waited_ms"] >= 0
     expect(robot.locator("#tasks li[data-task='t3'] > .badge")).to_have_text(
         "done", timeout=TIMEOUT_MS
     )

@@ -8,10 +8,13 @@ from types import SimpleNamespace
 from typing import Any, cast
 
 from alloc.allocation import compute_allocation
+from alloc.simulation import Simulation
+from chain.memory import actor
 from chain.node import Node
 from chain.replica import Replica
-from flotilla.percepts import QUEUE_SIZE, Percepts, allocation_of, percepts_of
-from tests.scenario import USV1, case_study
+from chain.rules import apply_block, genesis_state
+from flotilla.percepts import QUEUE_SIZE, Percepts, allocation_of, lifecycle_step, percepts_of
+from tests.scenario import CASE_STUDY_MISSION, CASE_STUDY_PROFILES, USV1, case_study
 
 
 def test_a_listener_that_falls_behind_is_told_and_dropped() -> None:
@@ -58,3 +61,41 @@ def test_the_allocation_of_a_replica_is_computed_once_for_each_state() -> None:
     after = allocation_of(rep)
     assert after is not first and after == compute_allocation(sc.state)
     assert after.assignments == {"t1": "USV1"}
+
+
+def test_a_tasks_lifecycle_follows_the_chain_stage_by_stage() -> None:
+    """Each atomic task's lifecycle, from the blocks alone: posted, bidding, assigned (with
+    how long it waited), underway with its progress, done; failed then assigned again;
+    cancelled. Every stage is an event with its block's height and time."""
+    sim = Simulation(CASE_STUDY_MISSION, list(CASE_STUDY_PROFILES.values()), "market")
+    sim.run()
+    log = sim.log
+    uav2, uav1 = actor("UAV2"), actor("UAV1")
+    log.commit([log.tx(uav2, {"kind": "progress", "task": "t3", "robot": "UAV2", "percent": 40})])
+    log.commit([log.tx(uav2, {"kind": "progress", "task": "t3", "robot": "UAV2", "percent": 40})])
+    log.commit([log.tx(uav2, {"kind": "done", "task": "t3", "robot": "UAV2"})])
+    log.commit([log.tx(uav1, {"kind": "failed", "task": "t2", "robot": "UAV1"})])
+    sim.run()
+    log.commit([log.tx(log.org, {"kind": "cancel", "task": "t1"})])
+    sim.run()
+    tasks: dict[str, dict[str, Any]] = {}
+    state = genesis_state(log.genesis)
+    for cblock in log.blocks:
+        state = apply_block(state, cblock)
+        lifecycle_step(tasks, state, cblock, compute_allocation(state))
+
+    def stages(leaf: str) -> list[tuple[str, str | None]]:
+        return [(e["stage"], e.get("robot")) for e in tasks[leaf]["events"]]
+
+    assert stages("t3") == [("posted", None), ("bidding", None), ("assigned", "UAV2"),
+                            ("underway", "UAV2"), ("done", "UAV2")]  # fmt: skip
+    assert tasks["t3"]["events"][3]["progress"] == 40  # the same report twice: one event
+    assert stages("t2")[:4] == [("posted", None), ("bidding", None), ("assigned", "UAV1"),
+                                ("failed", "UAV1")]  # fmt: skip
+    assert tasks["t2"]["stage"] in ("bidding", "assigned", "unallocated")
+    assert "UAV1" not in [r for s, r in stages("t2")[4:]]  # it is not given it again
+    assert stages("t1")[-1] == ("cancelled", None) and tasks["t1"]["stage"] == "cancelled"
+    heights = [e["height"] for e in tasks["t3"]["events"]]
+    times = [e["at_ms"] for e in tasks["t3"]["events"]]
+    assert heights == sorted(heights) and times == sorted(times)
+    assert tasks["t3"]["waited_ms"] == times[2] - times[0] > 0

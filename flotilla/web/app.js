@@ -222,11 +222,12 @@ function scheduleRefresh() {
     page.refreshTimer = null;
     const id = page.chain;
     try {
-      const [detail, allocation, hist] = await Promise.all([
+      const [detail, allocation, hist, lifecycle] = await Promise.all([
         getJSON(`/chains/${id}`), getJSON(`/chains/${id}/allocation`), getJSON(`/chains/${id}/history`),
+        getJSON(`/chains/${id}/lifecycle`),
       ]);
       if (id !== page.chain) return;
-      Object.assign(page, { detail, allocation, history: hist });
+      Object.assign(page, { detail, allocation, history: hist, lifecycle });
       await refreshFleet();
       renderAll();
     } catch (err) { console.warn(err); }
@@ -426,8 +427,21 @@ async function cancelTask(id) {
   await act(`cancel ${id}`, "DELETE", `/chains/${page.chain}/tasks/${encodeURIComponent(id)}`);
 }
 
-async function reportTask(leaf, outcome) {
-  await act(`${leaf} ${outcome}`, "POST", `/robot/tasks/${encodeURIComponent(leaf)}/${outcome}`);
+async function reportTask(leaf, outcome, body) {
+  await act(`${leaf} ${outcome}`, "POST", `/robot/tasks/${encodeURIComponent(leaf)}/${outcome}`, body);
+}
+
+// A task's lifecycle (GET /chains/{id}/lifecycle): its stage now, since when, how long it
+// waited to be assigned; every stage with its time in the tooltip.
+function lifeText(life) {
+  const last = life.events[life.events.length - 1];
+  const pct = life.stage === "underway" && life.progress !== null ? ` ${life.progress}%` : "";
+  const waited = life.waited_ms !== null ? ` · waited ${(life.waited_ms / 1000).toFixed(1)} s` : "";
+  return `${life.stage}${pct} since ${clock(last.at_ms)}${waited}`;
+}
+
+function lifeTitle(life) {
+  return life.events.map((e) => `${clock(e.at_ms)} #${e.height} ${e.stage}${e.robot ? " " + e.robot : ""}${e.progress != null ? " " + e.progress + "%" : ""}`).join("\n");
 }
 
 function renderTasks() {
@@ -441,9 +455,12 @@ function renderTasks() {
     bits.push(el("span", { class: `badge ${s.status}` }, s.done ? "done" : s.status), " ");
     bits.push(el("span", { class: "holder" }, s.robots.length ? "→ " + s.robots.join(", ") : ""));
     const mine = page.me !== null && s.robots.includes(page.me);
+    const life = (page.lifecycle || {})[t.id];
+    if (life) bits.push(" ", el("span", { class: "stage", "data-stage": life.stage, title: lifeTitle(life) }, lifeText(life)));
     if (mine) bits.push(" ", el("span", { class: "mine-tag" }, "own"));
     if (mine && page.token && t.type === "AT" && !s.done) {
-      bits.push(el("button", { class: "act small", "data-action": "done", onclick: () => reportTask(t.id, "done") }, "done"),
+      bits.push(el("button", { class: "act small", "data-action": "underway", onclick: () => reportTask(t.id, "progress", { percent: 0 }) }, "underway"),
+        el("button", { class: "act small", "data-action": "done", onclick: () => reportTask(t.id, "done") }, "done"),
         el("button", { class: "act small", "data-action": "failed", onclick: () => reportTask(t.id, "failed") }, "failed"));
     }
     if (t.type === "AT" && s.status === "unallocated" && a.status === "final") {
