@@ -284,6 +284,11 @@ def allocation_json(rep: Replica) -> dict[str, Any]:
         else [],
         "assigned": dict(sorted(rep.state.assigned.items())),
         "failed": {leaf: sorted(r) for leaf, r in sorted(rep.state.failed.items())},
+        # The standing bids by task (market chains: what each holder won against).
+        "bids": {
+            unit: {robot: from_milli(v) for robot, v in sorted(book.items())}
+            for unit, book in sorted(rep.state.bids.items())
+        },
     }
 
 

@@ -361,6 +361,26 @@ function showRobot(name) {
   $("#robot-panel").scrollIntoView({ block: "nearest" });
 }
 
+// Why a robot holds what it holds: on a market chain its bid against the runner-up's for
+// each task it won; otherwise what the task is worth to it in the chosen allocation.
+function whyItWon(name, held) {
+  const a = page.allocation;
+  if (!a || !held.length) return "–";
+  const bids = a.bids || {};
+  const won = Object.entries(bids).filter(([, book]) => {
+    const best = Math.max(...Object.values(book));
+    return book[name] === best;
+  });
+  if (page.detail && page.detail.strategy === "market" && won.length) {
+    return won.map(([unit, book]) => {
+      const others = Object.entries(book).filter(([r]) => r !== name).sort((x, y) => y[1] - x[1]);
+      const runner = others.length ? ` against ${others[0][0]}'s ${others[0][1]}` : ", the only standing bid";
+      return `${unit}: its bid ${book[name]}${runner}`;
+    }).join("; ");
+  }
+  return held.map((leaf) => `${leaf}: worth ${a.values[leaf] ?? "?"} to it in the allocation chosen`).join("; ");
+}
+
 function heardFact(robot) {
   return heard(robot) + (robot.since_ms ? ` · ${robot.online ? "online" : "offline"} since ${clock(robot.since_ms)}` : "");
 }
@@ -393,6 +413,7 @@ function renderRobot() {
     ["position", robot.position ? robot.position.join(", ") : "–"],
     ["heard", heardFact(robot)],
     ["holds", held.join(", ") || "–"],
+    ["why it won", whyItWon(name, held)],
     ["key", robot.key ? short(robot.key) : "–"],
   ];
   const said = page.feed.filter((tx) => tx.sender === name).slice(-40).reverse();
