@@ -14,6 +14,7 @@ from typing import Any
 
 import pytest
 
+from chain.memory import actor
 from flotilla.cluster import CASE_STUDY_ROBOTS, EXAMPLES, Cluster, eventually, json_of, read_terms
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
@@ -450,4 +451,60 @@ def test_alerts_name_what_needs_attention(flooding: Cluster, browser: Any) -> No
     expect(page.locator("#robot-detail dd[data-fact='heard']")).to_contain_text("offline since")
     after = {r["name"]: r for r in json_of(org.get("/fleet"))}["UAV2"]
     assert after["online"] is False and after["since_ms"] > fleet["UAV2"]["since_ms"]
+    assert errors == []
+
+
+def test_the_page_at_a_hundred_robots_and_240_tasks(flooding: Cluster, browser: Any) -> None:
+    """A chain of 100 robots (the paper's three, running, and 97 members known by their
+    keys only, never online) and 240 tasks: the page shows every robot and task, filters
+    them, sums up the offline ones in one alert and whom final waits for in a few names,
+    follows a new block, and fits a phone's width; no script error."""
+    org = flooding.client("org")
+    chain_id = json_of(org.post("/chains", json={"name": "big", "strategy": "market"}))["chain_id"]
+    others = [{"name": f"R{i:03d}", "key": actor(f"R{i:03d}").public_key} for i in range(97)]
+    eventually(
+        lambda: org.post(f"/chains/{chain_id}/share",
+                         json={"members": [*CASE_STUDY_ROBOTS, *others]}).status_code == 200,
+        timeout=60, interval=0.5, what="share",
+    )  # fmt: skip
+    roles = {"mapper": ["fly", "camera"], "collector": ["sail", "waterCollector"]}
+    tasks = [
+        {"id": f"k{i:03d}", "name": "survey", "type": "AT", "region": f"area{i % 12}",
+         "role": "mapper" if i % 3 else "collector"}
+        for i in range(240)
+    ]  # fmt: skip
+    regions = {f"area{i}": [i * 10, (i % 4) * 10] for i in range(12)}
+    json_of(org.post(f"/chains/{chain_id}/mission",
+                     json={"regions": regions, "roles": roles, "tasks": tasks}))  # fmt: skip
+    page: Page = browser.new_page(viewport={"width": 1400, "height": 1100})
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.goto(f"{flooding.daemons['org'].url}/?chain={chain_id}")
+    expect(page.locator("#tasks > li[data-task]")).to_have_count(240, timeout=TIMEOUT_MS)
+    expect(page.locator("#fleet-count")).to_have_text("100", timeout=TIMEOUT_MS)
+    expect(page.locator("#fleet tbody tr")).to_have_count(100)
+    page.fill("#fleet-filter", "R05")
+    expect(page.locator("#fleet tbody tr")).to_have_count(10)
+    expect(page.locator("#fleet-count")).to_have_text("10 of 100")
+    page.fill("#fleet-filter", "")
+    # The 97 never seen are offline, then lost: one line for them all, and one a reason
+    # for the tasks left out.
+    gone = page.locator("#alerts li[data-about='97 robots']")
+    expect(gone).to_have_text(
+        re.compile(r"^97 robots: R000, R001, R002, R003, R004 … \(92 more\) are (offline|lost)"),
+        timeout=TIMEOUT_MS,
+    )
+    expect(page.locator("#status")).to_have_text("final", timeout=TIMEOUT_MS)
+    expect(page.locator("#alerts li[data-about$=' tasks']").first).to_contain_text(" tasks: k")
+    assert page.locator("#alerts li").count() <= 26
+    assert len(page.locator("#waiting").inner_text()) < 120
+
+    # A new block shows up (the page keeps up with a chain this size).
+    json_of(org.post(f"/chains/{chain_id}/tasks",
+                     json={"tasks": [{"id": "k240", "type": "AT", "region": "area0",
+                                      "role": "mapper"}]}))  # fmt: skip
+    expect(page.locator("#tasks > li[data-task='k240']")).to_be_visible(timeout=TIMEOUT_MS)
+    page.set_viewport_size({"width": 375, "height": 800})
+    page.wait_for_timeout(300)
+    assert page.evaluate("document.documentElement.scrollWidth - window.innerWidth") <= 1
     assert errors == []

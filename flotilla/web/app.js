@@ -22,6 +22,9 @@ const svg = (tag, attrs = {}, text) => {
   return node;
 };
 const short = (hash) => (hash ? hash.slice(0, 12) + "…" : "");
+// A list of names, the first few of a long one and how many more (a fleet of hundreds).
+const names = (list, shown = 5, noun = "robots") => (list.length <= shown ? list.join(", ")
+  : `${list.length} ${noun}: ${list.slice(0, shown).join(", ")} … (${list.length - shown} more)`);
 const milli = (v) => (v / 1000).toString();
 
 const page = {
@@ -253,7 +256,7 @@ function renderAll() {
   $("#height").textContent = `height ${a.height} · head ${short(a.head_hash)} · ${page.detail.strategy}`;
   $("#value").textContent = a.status === "final" ? `value of the allocation: ${a.value}` : "";
   const waiting = a.waiting_for || [];
-  $("#waiting").textContent = a.status === "bidding" && waiting.length ? `waiting for ${waiting.join(", ")}` : "";
+  $("#waiting").textContent = a.status === "bidding" && waiting.length ? `waiting for ${names(waiting)}` : "";
   $("#waiting").title = "robots that have not agreed to the latest change: final waits for them (a stopped one until it is reported lost)";
   renderFleet(); renderTasks(); renderMap(); renderHistory(); renderBlocks(); renderFeed(); renderRobot();
   renderTaskForm(); renderAlerts();
@@ -272,33 +275,53 @@ function heard(robot) {
 function renderAlerts() {
   const d = page.detail, a = page.allocation;
   if (!d || !a) return;
-  const out = [];
+  const out = []; // [level, subject, what]: "<subject> <what>"
   const robots = d.members.filter((m) => m.kind === "robot").map((m) => m.name);
   for (const name of robots) {
     const r = page.fleet.find((x) => x.name === name);
     const since = r && r.since_ms ? ` since ${clock(r.since_ms)}` : "";
-    if (a.lost.includes(name)) out.push(["bad", name, `${name} is lost${since}: the allocation goes on without it (${heard(r)})`]);
-    else if (r && !r.online) out.push(["bad", name, `${name} is offline${since} (${heard(r)})`]);
-    if ((d.paused || []).includes(name)) out.push(["warn", name, `${name} is paused: it takes no task until resumed`]);
+    if (a.lost.includes(name)) out.push(["bad", name, `is lost${since}: the allocation goes on without it (${heard(r)})`]);
+    else if (r && !r.online) out.push(["bad", name, `is offline${since} (${heard(r)})`]);
+    if ((d.paused || []).includes(name)) out.push(["warn", name, "is paused: it takes no task until resumed"]);
   }
   const walk = (t) => {
     if (t.type !== "AT") { (t.subtasks || []).forEach(walk); return; }
     const s = a.tasks[t.id] || {};
     if (s.status !== "unallocated" && a.status === "final") return;
     const reason = reasonUnallocated(t);
-    if (a.status === "final" || reason.startsWith("no robot")) out.push(["warn", t.id, `${t.id} ${a.status === "final" ? "unallocated" : "has no robot"}: ${reason}`]);
+    if (a.status === "final" || reason.startsWith("no robot")) out.push(["warn", t.id, `${a.status === "final" ? "unallocated" : "has no robot"}: ${reason}`]);
   };
   d.tasks.forEach(walk);
   const waiting = a.status === "bidding" ? (a.waiting_for || []) : [];
   const key = waiting.join(",");
   if (key !== page.waitingKey) { page.waitingKey = key; page.waitingSince = Date.now(); }
   if (waiting.length && Date.now() - page.waitingSince > 10000) {
-    out.push(["warn", "final", `final waits for ${waiting.join(", ")} (since ${clock(page.waitingSince)})`]);
+    out.push(["warn", "final", `waits for ${names(waiting)} (since ${clock(page.waitingSince)})`]);
   }
+  // What more than five robots or tasks share (offline, lost, the same reason) is one line.
+  const shared = new Map();
+  for (const item of out) {
+    const what = item[2].replace(/ since \S+( [AP]M)?/, "").replace(/ \(last status .*\)$/, "");
+    if (!shared.has(what)) shared.set(what, []);
+    shared.get(what).push(item);
+  }
+  const lines = [];
+  for (const [what, items] of shared) {
+    if (items.length > 5) {
+      const subjects = items.map(([, subject]) => subject);
+      const noun = robots.includes(subjects[0]) ? "robots" : "tasks";
+      const plural = what.replace(/^is /, "are ").replace(/^has /, "have ");
+      lines.push([items[0][0], `${items.length} ${noun}`, `${names(subjects, 5, noun)} ${plural}`]);
+    } else {
+      for (const [level, subject, text] of items) lines.push([level, subject, `${subject} ${text}`]);
+    }
+  }
+  const cap = 25;
+  if (lines.length > cap) lines.splice(cap, lines.length - cap, ["warn", "more", `… and ${lines.length - cap} more`]);
   const list = $("#alerts");
-  list.replaceChildren(...out.map(([level, about, text]) => el("li", { class: level, "data-about": about }, text)));
-  if (!out.length) list.append(el("li", { class: "muted" }, "nothing needs attention"));
-  $("#alert-count").textContent = out.length ? String(out.length) : "";
+  list.replaceChildren(...lines.map(([level, about, text]) => el("li", { class: level, "data-about": about }, text)));
+  if (!lines.length) list.append(el("li", { class: "muted" }, "nothing needs attention"));
+  $("#alert-count").textContent = lines.length ? String(lines.length) : "";
 }
 
 function playable(robot) {
