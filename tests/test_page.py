@@ -508,3 +508,59 @@ def test_the_page_at_a_hundred_robots_and_240_tasks(flooding: Cluster, browser: 
     page.wait_for_timeout(300)
     assert page.evaluate("document.documentElement.scrollWidth - window.innerWidth") <= 1
     assert errors == []
+
+
+def test_the_map_draws_trails_and_zooms_and_pans_to_scale(flooding: Cluster, browser: Any) -> None:
+    """A robot that moves (``PATCH /robot``) leaves a trail of the positions the page saw;
+    zooming in scales everything by the same factor, grid and scale bar included (the bar
+    stays as long as it says); dragging pans by as much as the pointer moved; "fit" puts
+    it back."""
+    chain_id = shared_chain(flooding)
+    org = flooding.client("org")
+    json_of(org.post(f"/chains/{chain_id}/transactions",
+                     json=[{"term": t} for t in read_terms(EXAMPLES / "mission.terms")]))  # fmt: skip
+    page: Page = browser.new_page(viewport={"width": 1280, "height": 900})
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.goto(f"{flooding.daemons['org'].url}/?chain={chain_id}")
+    expect(page.locator("#status")).to_have_text("final", timeout=TIMEOUT_MS)
+    usv1 = flooding.client("USV1")
+    for x, y in ((8.0, 2.0), (12.0, 6.0)):
+        assert usv1.patch("/robot", json={"position": [x, y]}).status_code == 200
+        eventually(
+            lambda x=x, y=y: {r["name"]: r for r in json_of(org.get("/fleet"))}["USV1"]["position"]
+            == [x, y], timeout=30, interval=0.2, what=f"USV1 at {x}, {y}",
+        )  # fmt: skip
+        page.wait_for_timeout(3500)  # the page reads the fleet every 3 s
+    trail = page.locator("#map polyline.trail[data-robot='USV1']")
+    expect(trail).to_be_visible(timeout=TIMEOUT_MS)
+    assert len((trail.get_attribute("points") or "").split()) >= 3  # from (5, 0), then two
+
+    def scale() -> float:
+        return float(page.locator("#map").get_attribute("data-scale") or "0")
+
+    def bar_is_true() -> None:
+        bar = page.locator("#map line.scalebar")
+        length = float(bar.get_attribute("data-length") or "0")
+        drawn = float(bar.get_attribute("x2") or "0") - float(bar.get_attribute("x1") or "0")
+        assert abs(drawn - length * scale()) < 1e-6
+
+    fitted = scale()
+    page.click("#zoom-in")
+    assert abs(scale() - fitted * 1.5) < 1e-9
+    bar_is_true()
+    circle = page.locator("#map circle[data-robot='UAV2']")
+    before = float(circle.get_attribute("cx") or "0")
+    box = page.locator("#map").bounding_box()
+    assert box is not None
+    ctm = page.evaluate("document.querySelector('#map').getScreenCTM().a")
+    page.mouse.move(box["x"] + 200, box["y"] + 150)
+    page.mouse.down()
+    page.mouse.move(box["x"] + 260, box["y"] + 150, steps=4)
+    page.mouse.up()
+    after = float(circle.get_attribute("cx") or "0")
+    assert abs((after - before) * ctm - 60) < 1.5  # it moved with the pointer, 60 px
+    page.click("#zoom-reset")
+    assert abs(scale() - fitted) < 1e-9
+    bar_is_true()
+    assert errors == []

@@ -37,7 +37,45 @@ const page = {
   kind: null, // "organisation" or "robot": what this daemon is
   token: sessionStorage.getItem("flotilla-token"), // the API token, kept in this tab only
   waitingKey: "", waitingSince: 0, // whom final waits for, and since when (alerts)
+  view: { zoom: 1, dx: 0, dy: 0 }, // the map's zoom and pan (world units)
+  mapScale: 1, // pixels a world unit, as last drawn
+  trails: new Map(), // robot -> the positions this page saw it at, oldest first
 };
+
+// Each robot's trail: a point whenever its position changes (the last 200 kept).
+function recordTrails() {
+  for (const r of page.fleet) {
+    if (!r.position) continue;
+    const trail = page.trails.get(r.name) || [];
+    const last = trail[trail.length - 1];
+    if (!last || last[0] !== r.position[0] || last[1] !== r.position[1]) trail.push(r.position);
+    if (trail.length > 200) trail.shift();
+    page.trails.set(r.name, trail);
+  }
+}
+
+function setUpMap() {
+  const map = $("#map");
+  const zoom = (factor) => { page.view.zoom = Math.min(64, Math.max(1 / 8, page.view.zoom * factor)); renderMap(); };
+  $("#zoom-in").addEventListener("click", () => zoom(1.5));
+  $("#zoom-out").addEventListener("click", () => zoom(1 / 1.5));
+  $("#zoom-reset").addEventListener("click", () => { page.view = { zoom: 1, dx: 0, dy: 0 }; renderMap(); });
+  map.addEventListener("wheel", (e) => { e.preventDefault(); zoom(e.deltaY < 0 ? 1.25 : 0.8); }, { passive: false });
+  let drag = null;
+  map.addEventListener("pointerdown", (e) => { drag = { x: e.clientX, y: e.clientY }; map.setPointerCapture(e.pointerId); });
+  map.addEventListener("pointermove", (e) => {
+    if (!drag) return;
+    const ctm = map.getScreenCTM(); // client pixels per SVG unit
+    const k = (ctm ? ctm.a : 1) * page.mapScale;
+    page.view.dx -= (e.clientX - drag.x) / k;
+    page.view.dy += (e.clientY - drag.y) / k;
+    drag = { x: e.clientX, y: e.clientY };
+    renderMap();
+  });
+  const end = () => { drag = null; };
+  map.addEventListener("pointerup", end);
+  map.addEventListener("pointercancel", end);
+}
 
 // The daemon does not answer: say so, grey what is shown, and show no robot as online.
 function setUnreachable(down) {
@@ -171,6 +209,7 @@ async function start() {
       `without its API token nothing on this page writes, with it you report them done or failed.`;
   }
   setUpActions();
+  setUpMap();
   $("#chain-select").addEventListener("change", (e) => selectChain(e.target.value));
   $("#fleet-filter").addEventListener("input", (e) => { page.filter = e.target.value.trim().toLowerCase(); renderFleet(); });
   await loadChains();
@@ -243,6 +282,7 @@ function renderFeedSoon() { if (!feedTimer) feedTimer = setTimeout(() => { feedT
 async function refreshFleet() {
   try {
     page.fleet = await getJSON("/fleet");
+    recordTrails();
     if (page.unreachableSince !== null) setUnreachable(false);
     renderFleet(); renderMap(); renderAlerts(); renderHeard();
   } catch (err) { console.warn(err); checkReachable(); } // (an error is not yet absence)
@@ -542,8 +582,13 @@ function renderMap() {
   const [x0, x1, y0, y1] = [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
   // One scale for both axes (a metre is as long across as up), the extent centred.
   const [W, H, left, top] = [330, 230, 50, 20];
-  const scale = (x1 > x0 || y1 > y0) ? Math.min(W / Math.max(x1 - x0, 1e-9), H / Math.max(y1 - y0, 1e-9)) : 1;
-  const cx = (x0 + x1) / 2, cy = (y0 + y1) / 2;
+  let scale = (x1 > x0 || y1 > y0) ? Math.min(W / Math.max(x1 - x0, 1e-9), H / Math.max(y1 - y0, 1e-9)) : 1;
+  // The operator's zoom and pan, in world units (the grid and scale bar follow them).
+  const view = page.view;
+  const scaleFit = scale;
+  scale = scaleFit * view.zoom;
+  const cx = (x0 + x1) / 2 + view.dx, cy = (y0 + y1) / 2 + view.dy;
+  page.mapScale = scale;
   const sx = (x) => left + W / 2 + (x - cx) * scale;
   const sy = (y) => top + H / 2 - (y - cy) * scale;
   map.setAttribute("data-scale", String(scale));
@@ -562,6 +607,20 @@ function renderMap() {
   }
   map.append(svg("line", { class: "scalebar", x1: left + W - nice * scale, y1: top + H + 24, x2: left + W, y2: top + H + 24, "data-length": nice }));
   map.append(svg("text", { class: "axis", x: left + W - nice * scale, y: top + H + 20 }, `${+nice.toFixed(6)} units`));
+  // What lies in the plot area only (zoomed in, the rest is clipped); each robot's trail
+  // of the positions this page saw it at.
+  const defs = svg("defs");
+  const clip = svg("clipPath", { id: "plot" });
+  clip.append(svg("rect", { x: left - 12, y: top - 12, width: W + 24, height: H + 24 }));
+  defs.append(clip);
+  map.append(defs);
+  const plot = svg("g", { "clip-path": "url(#plot)" });
+  map.append(plot);
+  for (const [name, trail] of page.trails) {
+    if (trail.length > 1) {
+      plot.append(svg("polyline", { class: "trail", "data-robot": name, points: trail.map(([x, y]) => `${sx(x)},${sy(y)}`).join(" ") }));
+    }
+  }
   const where = Object.fromEntries(regions);
   const leaves = {};
   const walk = (t) => { if (t.type === "AT") leaves[t.id] = t; (t.subtasks || []).forEach(walk); };
@@ -569,17 +628,17 @@ function renderMap() {
   for (const robot of robots) {
     for (const leaf of holdings(robot.name)) {
       const region = where[leaves[leaf]?.region];
-      if (region) map.append(svg("line", { class: "link", x1: sx(robot.position[0]), y1: sy(robot.position[1]), x2: sx(region[0]), y2: sy(region[1]) }));
+      if (region) plot.append(svg("line", { class: "link", x1: sx(robot.position[0]), y1: sy(robot.position[1]), x2: sx(region[0]), y2: sy(region[1]) }));
     }
   }
   for (const [name, [x, y]] of regions) {
-    map.append(svg("rect", { class: "region", x: sx(x) - 9, y: sy(y) - 9, width: 18, height: 18, rx: 3 }));
-    map.append(svg("text", { x: sx(x) - 9, y: sy(y) + 22 }, name));
+    plot.append(svg("rect", { class: "region", x: sx(x) - 9, y: sy(y) - 9, width: 18, height: 18, rx: 3 }));
+    plot.append(svg("text", { x: sx(x) - 9, y: sy(y) + 22 }, name));
   }
   for (const robot of robots) {
     const [x, y] = robot.position;
-    map.append(svg("circle", { class: `robot ${robot.online ? "" : "off"}`, cx: sx(x), cy: sy(y), r: 6, "data-robot": robot.name }));
-    map.append(svg("text", { x: sx(x) + 8, y: sy(y) - 8 }, robot.name));
+    plot.append(svg("circle", { class: `robot ${robot.online ? "" : "off"}`, cx: sx(x), cy: sy(y), r: 6, "data-robot": robot.name }));
+    plot.append(svg("text", { x: sx(x) + 8, y: sy(y) - 8 }, robot.name));
   }
 }
 
