@@ -373,6 +373,25 @@ def test_an_operator_acts_from_the_page_with_the_token(
         )
 
     every_peer(flooding, everyone, t3_done, "t3 done")
+
+    # UAV1 reports t2 failed from its own page: every peer records it, and t2 is not
+    # given to UAV1 again.
+    flier: Page = browser.new_page()
+    flier.on("pageerror", lambda exc: errors.append(str(exc)))
+    flier.goto(f"{flooding.daemons['UAV1'].url}/?chain={chain_id}")
+    flier.fill("#token", flooding.token)
+    flier.click("#token-form button[type=submit]")
+    flier.click("#tasks li[data-task='t2'] button[data-action=failed]", timeout=TIMEOUT_MS)
+    expect(flier.locator("#action-result")).to_contain_text("t2 failed: 1 transaction sent")
+
+    def t2_failed(client: Any) -> bool:
+        life = json_of(client.get(f"/chains/{chain_id}/lifecycle"))["t2"]
+        allocation = json_of(client.get(f"/chains/{chain_id}/allocation"))
+        return ("failed", "UAV1") in [(e["stage"], e.get("robot")) for e in life["events"]] and (
+            allocation["assignments"].get("t2") != "UAV1"
+        )
+
+    every_peer(flooding, everyone, t2_failed, "t2 failed")
     life = json_of(org.get(f"/chains/{chain_id}/lifecycle"))["t3"]
     assert [e["stage"] for e in life["events"]][-3:] == ["assigned", "underway", "done"]
     assert life["waited_ms"] is not None and life["waited_ms"] >= 0
@@ -380,8 +399,8 @@ def test_an_operator_acts_from_the_page_with_the_token(
         "done", timeout=TIMEOUT_MS
     )
 
-    # The organisation pauses UAV1 (it holds t2): every peer shows it paused and t2 let
-    # go; resumed, it is no longer paused anywhere.
+    # The organisation pauses UAV1: every peer shows it paused; resumed, it is no longer
+    # paused anywhere.
     page.click("#fleet tr[data-robot='UAV1']")
     page.once("dialog", lambda dialog: dialog.accept())
     page.click("#robot-detail button[data-action=pause]")
