@@ -699,12 +699,13 @@ def _unit_of(d: _Draft, leaf: str) -> Unit | None:
 
 
 def _apply_progress(d: _Draft, sender: str, p: dict[str, Any]) -> None:
-    """The holder of an open leaf reports it underway, with how much is done (in percent):
-    a record on the chain for every peer's task lifecycle; the allocation is unchanged."""
+    """The robot a final allocation assigned an open leaf to reports it underway, with how
+    much is done (in percent): a record on the chain for every peer's task lifecycle; the
+    allocation is unchanged. (Before final, what a robot holds may still change.)"""
     leaf = p["task"]
     _leaf_open(d, leaf)
-    if _holder(d, leaf) != sender:
-        raise InvalidTransaction(f"{sender} does not hold {leaf}")
+    if d.assigned.get(leaf) != sender:
+        raise InvalidTransaction(f"{leaf} is not assigned to {sender}: work starts once final")
 
 
 def _apply_done(d: _Draft, sender: str, p: dict[str, Any]) -> None:

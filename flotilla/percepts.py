@@ -125,8 +125,9 @@ def lifecycle_step(
     ``allocation`` being what follows it: posted → bidding → assigned → underway → done,
     or failed (then bidding again), or cancelled; unallocated when a final allocation
     leaves it out. Each change is an event with the block's time and height; ``waited_ms``
-    is how long the task waited from posted to first assigned. Derived from the chain
-    alone, so every peer shows the same."""
+    is how long the task waited from posted to first assigned; ``bids`` the standing bids
+    on it (thousandths) until it was assigned (what its robot won against). Derived from
+    the chain alone, so every peer shows the same."""
     at, height = cblock.block.header.timestamp_ms, cblock.block.height
 
     def move(leaf: str, stage: str, **info: Any) -> None:
@@ -143,7 +144,7 @@ def lifecycle_step(
             for node in task.leaves():
                 tasks[node.id] = {
                     "stage": "posted", "root": task.id, "robot": None, "progress": None,
-                    "posted_ms": at, "waited_ms": None,
+                    "posted_ms": at, "waited_ms": None, "bids": {},
                     "events": [{"stage": "posted", "at_ms": at, "height": height}],
                 }  # fmt: skip
         elif kind == "progress" and p["task"] in tasks:
@@ -157,15 +158,19 @@ def lifecycle_step(
                 if entry["root"] == p["task"] and entry["stage"] not in TERMINAL:
                     move(leaf, "cancelled")
     open_stages = ("posted", "bidding", "failed", "unallocated")
+    unit_of = {x: unit.id for unit in state.units.values() for x in unit.leaves}
     for leaf, entry in tasks.items():
         stage = entry["stage"]
         if stage in TERMINAL:
             continue
         holder = state.assigned.get(leaf)
+        if holder is None:  # the standing bids on its unit (market chains): what it is won against
+            book = state.bids.get(unit_of.get(leaf, ""), {})
+            entry["bids"] = dict(sorted(book.items()))
+        elif entry["waited_ms"] is None:
+            entry["waited_ms"] = at - entry["posted_ms"]
         if holder is not None:
             if stage in open_stages or entry["robot"] != holder:
-                if entry["waited_ms"] is None:
-                    entry["waited_ms"] = at - entry["posted_ms"]
                 move(leaf, "assigned", robot=holder, progress=None)
         elif allocation.status == "bidding" and stage != "bidding":
             move(leaf, "bidding", robot=None, progress=None)

@@ -188,17 +188,13 @@ def test_the_page_measures_explains_and_says_when_it_is_stale(
     expect(detail.locator("dd[data-fact='capacity used']")).to_have_text("1 of 1")
     expect(detail.locator("dd[data-fact='holds']")).to_have_text("t2")
     # (UAV2 withdrew its bid of 4 on t2 and bid t3, which UAV1, at its capacity, did not)
-    expect(detail.locator("dd[data-fact='why it won']")).to_have_text(
-        "t2: its bid 5, the only standing bid"
-    )
+    expect(detail.locator("dd[data-fact='why it won']")).to_have_text("t2: its bid 5, the only bid")
     page.locator("#fleet tr[data-robot='UAV2']").click()
-    expect(detail.locator("dd[data-fact='why it won']")).to_have_text(
-        "t3: its bid 3, the only standing bid"
-    )
+    expect(detail.locator("dd[data-fact='why it won']")).to_have_text("t3: its bid 3, the only bid")
     runner_up = page.evaluate(
-        """() => { const kept = page.allocation;
-                   page.allocation = { ...kept, bids: { t9: { A: 5, B: 7, C: 6 } } };
-                   try { return whyItWon("B", ["t9"]); } finally { page.allocation = kept; } }"""
+        """() => { const kept = page.lifecycle;
+                   page.lifecycle = { t9: { bids: { A: 5000, B: 7000, C: 6000 } } };
+                   try { return whyItWon("B", ["t9"]); } finally { page.lifecycle = kept; } }"""
     )
     assert runner_up == "t9: its bid 7 against C's 6"
     page.locator("#fleet tr[data-robot='UAV1']").click()

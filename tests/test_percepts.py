@@ -3,6 +3,7 @@ lagged and dropped, never waited for; the others go on."""
 
 from __future__ import annotations
 
+import itertools
 from collections import Counter
 from types import SimpleNamespace
 from typing import Any, cast
@@ -99,3 +100,10 @@ def test_a_tasks_lifecycle_follows_the_chain_stage_by_stage() -> None:
     times = [e["at_ms"] for e in tasks["t3"]["events"]]
     assert heights == sorted(heights) and times == sorted(times)
     assert tasks["t3"]["waited_ms"] == times[2] - times[0] > 0
+    # The bids as they stood before it was assigned (market: what UAV2 won against).
+    assert tasks["t3"]["bids"] == {"UAV2": 3000}
+    # Work starts once final: progress while bidding is refused, so no stage goes back.
+    for leaf, entry in tasks.items():
+        stages_seen = [e["stage"] for e in entry["events"]]
+        for earlier, later in itertools.pairwise(stages_seen):
+            assert (earlier, later) != ("underway", "bidding"), (leaf, stages_seen)

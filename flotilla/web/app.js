@@ -70,9 +70,12 @@ function setUpMap() {
     page.view.dx -= (e.clientX - drag.x) / k;
     page.view.dy += (e.clientY - drag.y) / k;
     drag = { x: e.clientX, y: e.clientY };
-    renderMap();
+    if (!page.mapFrame) page.mapFrame = requestAnimationFrame(() => { page.mapFrame = null; renderMap(); });
   });
-  const end = () => { drag = null; };
+  const end = () => {
+    drag = null;
+    if (page.mapFrame) { cancelAnimationFrame(page.mapFrame); page.mapFrame = null; renderMap(); }
+  };
   map.addEventListener("pointerup", end);
   map.addEventListener("pointercancel", end);
 }
@@ -315,43 +318,44 @@ function heard(robot) {
 function renderAlerts() {
   const d = page.detail, a = page.allocation;
   if (!d || !a) return;
-  const out = []; // [level, subject, what]: "<subject> <what>"
+  const out = []; // [level, subject, text, key, what a group of them is]
   const robots = d.members.filter((m) => m.kind === "robot").map((m) => m.name);
   for (const name of robots) {
     const r = page.fleet.find((x) => x.name === name);
     const since = r && r.since_ms ? ` since ${clock(r.since_ms)}` : "";
-    if (a.lost.includes(name)) out.push(["bad", name, `is lost${since}: the allocation goes on without it (${heard(r)})`]);
-    else if (r && !r.online) out.push(["bad", name, `is offline${since} (${heard(r)})`]);
-    if ((d.paused || []).includes(name)) out.push(["warn", name, "is paused: it takes no task until resumed"]);
+    if (a.lost.includes(name)) out.push(["bad", name, `is lost${since}: the allocation goes on without it (${heard(r)})`, "lost", "are lost: the allocation goes on without them"]);
+    else if (r && !r.online) out.push(["bad", name, `is offline${since} (${heard(r)})`, "offline", "are offline"]);
+    if ((d.paused || []).includes(name)) out.push(["warn", name, "is paused: it takes no task until resumed", "paused", "are paused: they take no task until resumed"]);
   }
+  const reasons = new Map(); // by role: the same for every task of it
+  const reasonOf = (t) => { if (!reasons.has(t.role)) reasons.set(t.role, reasonUnallocated(t)); return reasons.get(t.role); };
   const walk = (t) => {
     if (t.type !== "AT") { (t.subtasks || []).forEach(walk); return; }
     const s = a.tasks[t.id] || {};
     if (s.status !== "unallocated" && a.status === "final") return;
-    const reason = reasonUnallocated(t);
-    if (a.status === "final" || reason.startsWith("no robot")) out.push(["warn", t.id, `${a.status === "final" ? "unallocated" : "has no robot"}: ${reason}`]);
+    const reason = reasonOf(t);
+    const what = `${a.status === "final" ? "unallocated" : "has no robot"}: ${reason}`;
+    if (a.status === "final" || reason.startsWith("no robot")) out.push(["warn", t.id, what, what, what.replace(/^has /, "have ")]);
   };
   d.tasks.forEach(walk);
   const waiting = a.status === "bidding" ? (a.waiting_for || []) : [];
   const key = waiting.join(",");
   if (key !== page.waitingKey) { page.waitingKey = key; page.waitingSince = Date.now(); }
   if (waiting.length && Date.now() - page.waitingSince > 10000) {
-    out.push(["warn", "final", `waits for ${names(waiting)} (since ${clock(page.waitingSince)})`]);
+    out.push(["warn", "final", `waits for ${names(waiting)} (since ${clock(page.waitingSince)})`, "final", ""]);
   }
   // What more than five robots or tasks share (offline, lost, the same reason) is one line.
   const shared = new Map();
   for (const item of out) {
-    const what = item[2].replace(/ since \S+( [AP]M)?/, "").replace(/ \(last status .*\)$/, "");
-    if (!shared.has(what)) shared.set(what, []);
-    shared.get(what).push(item);
+    if (!shared.has(item[3])) shared.set(item[3], []);
+    shared.get(item[3]).push(item);
   }
   const lines = [];
-  for (const [what, items] of shared) {
+  for (const items of shared.values()) {
     if (items.length > 5) {
       const subjects = items.map(([, subject]) => subject);
       const noun = robots.includes(subjects[0]) ? "robots" : "tasks";
-      const plural = what.replace(/^is /, "are ").replace(/^has /, "have ");
-      lines.push([items[0][0], `${items.length} ${noun}`, `${names(subjects, 5, noun)} ${plural}`]);
+      lines.push([items[0][0], `${items.length} ${noun}`, `${names(subjects, 5, noun)} ${items[0][4]}`]);
     } else {
       for (const [level, subject, text] of items) lines.push([level, subject, `${subject} ${text}`]);
     }
@@ -424,24 +428,20 @@ function showRobot(name) {
   $("#robot-panel").scrollIntoView({ block: "nearest" });
 }
 
-// Why a robot holds what it holds: on a market chain its bid against the runner-up's for
-// each task it won; otherwise what the task is worth to it in the chosen allocation.
+// Why a robot holds what it holds: on a market chain its bid against the runner-up's, as
+// the bids stood when the task was assigned (its lifecycle keeps them); otherwise what the
+// task is worth to it in the allocation chosen.
 function whyItWon(name, held) {
   const a = page.allocation;
   if (!a || !held.length) return "–";
-  const bids = a.bids || {};
-  const won = Object.entries(bids).filter(([, book]) => {
-    const best = Math.max(...Object.values(book));
-    return book[name] === best;
-  });
-  if (page.detail && page.detail.strategy === "market" && won.length) {
-    return won.map(([unit, book]) => {
-      const others = Object.entries(book).filter(([r]) => r !== name).sort((x, y) => y[1] - x[1]);
-      const runner = others.length ? ` against ${others[0][0]}'s ${others[0][1]}` : ", the only standing bid";
-      return `${unit}: its bid ${book[name]}${runner}`;
-    }).join("; ");
-  }
-  return held.map((leaf) => `${leaf}: worth ${a.values[leaf] ?? "?"} to it in the allocation chosen`).join("; ");
+  const market = page.detail && page.detail.strategy === "market";
+  return held.map((leaf) => {
+    const book = ((page.lifecycle || {})[leaf] || {}).bids || {};
+    if (!market || !(name in book)) return `${leaf}: worth ${a.values[leaf] ?? "?"} to it in the allocation chosen`;
+    const others = Object.entries(book).filter(([r]) => r !== name).sort((x, y) => y[1] - x[1] || (x[0] < y[0] ? -1 : 1));
+    const runner = others.length ? ` against ${others[0][0]}'s ${others[0][1] / 1000}` : ", the only bid";
+    return `${leaf}: its bid ${book[name] / 1000}${runner}`;
+  }).join("; ");
 }
 
 function heardFact(robot) {
@@ -543,8 +543,10 @@ function renderTasks() {
     if (life) bits.push(" ", el("span", { class: "stage", "data-stage": life.stage, title: lifeTitle(life) }, lifeText(life)));
     if (mine) bits.push(" ", el("span", { class: "mine-tag" }, "own"));
     if (mine && page.token && t.type === "AT" && !s.done) {
-      bits.push(el("button", { class: "act small", "data-action": "underway", onclick: () => reportTask(t.id, "progress", { percent: 0 }) }, "underway"),
-        el("button", { class: "act small", "data-action": "done", onclick: () => reportTask(t.id, "done") }, "done"),
+      if ((a.assigned || {})[t.id] === page.me) { // (work starts once final)
+        bits.push(el("button", { class: "act small", "data-action": "underway", onclick: () => reportTask(t.id, "progress", { percent: 0 }) }, "underway"));
+      }
+      bits.push(el("button", { class: "act small", "data-action": "done", onclick: () => reportTask(t.id, "done") }, "done"),
         el("button", { class: "act small", "data-action": "failed", onclick: () => reportTask(t.id, "failed") }, "failed"));
     }
     if (t.type === "AT" && s.status === "unallocated" && a.status === "final") {
