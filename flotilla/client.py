@@ -21,7 +21,7 @@ import httpx
 
 from chain.exceptions import TermSyntaxError
 from chain.terms import parse_term
-from flotilla.cluster import numbered_terms, read_terms
+from flotilla.cluster import numbered_terms
 from flotilla.demo import iter_sse
 
 
@@ -119,12 +119,13 @@ def load_mission(path: Path) -> dict[str, Any]:
 def _checked_terms(path: Path) -> list[str]:
     """The terms of a ``.terms`` file, each parsed here first, so that one that does not
     parse is named by its line (the daemon only sees the list)."""
-    for number, term in numbered_terms(path):
+    numbered = numbered_terms(path)
+    for number, term in numbered:
         try:
             parse_term(term)
         except TermSyntaxError as exc:
             raise CliError(f"{path}:{number}: {exc}", 2) from exc
-    return read_terms(path)
+    return [term for _, term in numbered]
 
 
 def progress_line(allocation: dict[str, Any], detail: dict[str, Any]) -> str:

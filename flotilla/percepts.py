@@ -164,15 +164,15 @@ def lifecycle_step(
         if stage in TERMINAL:
             continue
         holder = state.assigned.get(leaf)
-        if holder is None:  # the standing bids on its unit (market chains): what it is won against
-            book = state.bids.get(unit_of.get(leaf, ""), {})
-            entry["bids"] = dict(sorted(book.items()))
-        elif entry["waited_ms"] is None:
-            entry["waited_ms"] = at - entry["posted_ms"]
         if holder is not None:
+            if entry["waited_ms"] is None:
+                entry["waited_ms"] = at - entry["posted_ms"]
             if stage in open_stages or entry["robot"] != holder:
                 move(leaf, "assigned", robot=holder, progress=None)
-        elif allocation.status == "bidding" and stage != "bidding":
+            continue
+        # The standing bids on its unit (market chains): what its robot wins against.
+        entry["bids"] = dict(sorted(state.bids.get(unit_of.get(leaf, ""), {}).items()))
+        if allocation.status == "bidding" and stage != "bidding":
             move(leaf, "bidding", robot=None, progress=None)
         elif allocation.status == "final" and stage != "unallocated":
             move(leaf, "unallocated", robot=None, progress=None)

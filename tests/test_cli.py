@@ -146,7 +146,7 @@ def test_errors_are_clear_and_exit_codes_distinct(flooding: Cluster, tmp_path: P
     missing = cli("mission", "post", "x", "/nonexistent.json", url=url, token=flooding.token)
     assert missing.returncode == 2
     assert "flotilla mission: /nonexistent.json not found" in missing.stderr
-    again = cli("--url", url, "--token", flooding.token, "chains", "create", "c0")  # before it
+    again = cli("--url", url, f"--token={flooding.token}", "chains", "create", "c0")  # before it
     assert again.returncode == 1
     assert f"409: name taken: this organisation's chain {created} is named c0" in again.stderr
     terms = tmp_path / "bad.terms"

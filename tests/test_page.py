@@ -245,6 +245,19 @@ def task_ids(client: Any, chain_id: str) -> set[str]:
     return found
 
 
+def give_token(page: Page, token: str) -> None:
+    """Give the page a token in its Act panel, as an operator does."""
+    page.fill("#token", token)
+    page.click("#token-form button[type=submit]")
+
+
+def confirmed(page: Page, button: str, said: str) -> None:
+    """Click an action that asks first, accept, and see the page say ``said``."""
+    page.once("dialog", lambda dialog: dialog.accept())
+    page.click(button)
+    expect(page.locator("#action-result")).to_contain_text(said)
+
+
 def test_an_operator_acts_from_the_page_with_the_token(
     flooding: Cluster, browser: Any, tmp_path: Path
 ) -> None:
@@ -267,8 +280,7 @@ def test_an_operator_acts_from_the_page_with_the_token(
     height = json_of(org.get(f"/chains/{chain_id}"))["height"]
 
     # A wrong token: the first action says so, forgets it, and nothing is sent.
-    page.fill("#token", "not-the-token")
-    page.click("#token-form button[type=submit]")
+    give_token(page, "not-the-token")
     expect(page.locator("#org-actions")).to_be_visible()
     page.fill("#task-form input[name=id]", "t4")
     page.click("#task-form button[type=submit]")
@@ -277,8 +289,7 @@ def test_an_operator_acts_from_the_page_with_the_token(
     assert json_of(org.get(f"/chains/{chain_id}"))["height"] == height
 
     # The token: one task, from the form (region and role picked from the chain's own).
-    page.fill("#token", flooding.token)
-    page.click("#token-form button[type=submit]")
+    give_token(page, flooding.token)
     expect(page.locator("#token-state")).to_contain_text("kept in this tab")
     page.fill("#task-form input[name=id]", "t4")
     page.fill("#task-form input[name=name]", "takeImage")
@@ -313,9 +324,11 @@ def test_an_operator_acts_from_the_page_with_the_token(
     expect(page.locator("#org-actions")).to_be_visible(timeout=TIMEOUT_MS)
 
     # Cancel t1 (USV1 holds it): every peer lets go of it, and USV1 holds no t1.
-    page.once("dialog", lambda dialog: dialog.accept())
-    page.click("#tasks li[data-task='t1'] > button[data-action=cancel]")
-    expect(page.locator("#action-result")).to_contain_text("cancel t1: 1 transaction sent")
+    confirmed(
+        page,
+        "#tasks li[data-task='t1'] > button[data-action=cancel]",
+        "cancel t1: 1 transaction sent",
+    )
 
     def t1_cancelled(client: Any) -> bool:
         detail = json_of(client.get(f"/chains/{chain_id}"))
@@ -342,8 +355,7 @@ def test_an_operator_acts_from_the_page_with_the_token(
     )
     expect(robot.locator("#org-actions")).to_be_hidden()
     assert robot.locator("button.act:visible").count() == 0
-    robot.fill("#token", flooding.token)
-    robot.click("#token-form button[type=submit]")
+    give_token(robot, flooding.token)
     assert robot.locator("#tasks li[data-task='t1'] button.act").count() == 0  # not its own
     uav2 = flooding.client("UAV2")
     for bad in (101, -1, "50", None):  # the robot's API refuses what is not 0 to 100
@@ -375,8 +387,7 @@ def test_an_operator_acts_from_the_page_with_the_token(
     flier: Page = browser.new_page()
     flier.on("pageerror", lambda exc: errors.append(str(exc)))
     flier.goto(f"{flooding.daemons['UAV1'].url}/?chain={chain_id}")
-    flier.fill("#token", flooding.token)
-    flier.click("#token-form button[type=submit]")
+    give_token(flier, flooding.token)
     flier.click("#tasks li[data-task='t2'] button[data-action=failed]", timeout=TIMEOUT_MS)
     expect(flier.locator("#action-result")).to_contain_text("t2 failed: 1 transaction sent")
 
@@ -398,9 +409,7 @@ def test_an_operator_acts_from_the_page_with_the_token(
     # The organisation pauses UAV1: every peer shows it paused; resumed, it is no longer
     # paused anywhere.
     page.click("#fleet tr[data-robot='UAV1']")
-    page.once("dialog", lambda dialog: dialog.accept())
-    page.click("#robot-detail button[data-action=pause]")
-    expect(page.locator("#action-result")).to_contain_text("pause UAV1: 1 transaction sent")
+    confirmed(page, "#robot-detail button[data-action=pause]", "pause UAV1: 1 transaction sent")
 
     def uav1_paused(client: Any) -> bool:
         detail = json_of(client.get(f"/chains/{chain_id}"))
@@ -419,9 +428,7 @@ def test_an_operator_acts_from_the_page_with_the_token(
 
     # The organisation removes a robot from the chain.
     page.click("#fleet tr[data-robot='UAV1']")
-    page.once("dialog", lambda dialog: dialog.accept())
-    page.click("#robot-detail button[data-action=remove]")
-    expect(page.locator("#action-result")).to_contain_text("remove UAV1: 1 transaction")
+    confirmed(page, "#robot-detail button[data-action=remove]", "remove UAV1: 1 transaction")
 
     def without_uav1(client: Any) -> bool:
         members = json_of(client.get(f"/chains/{chain_id}"))["members"]
@@ -512,15 +519,16 @@ def test_the_page_at_a_hundred_robots_and_240_tasks(flooding: Cluster, browser: 
     expect(page.locator("#status")).to_have_text("final", timeout=TIMEOUT_MS)
     expect(page.locator("#alerts li[data-about$=' tasks']").first).to_contain_text(" tasks: k")
     assert page.locator("#alerts li").count() <= 26
-    assert len(page.locator("#waiting").inner_text()) < 120
+    # (whom final waits for is cut the same way; the chain is final here, so asked direct)
+    waiting = page.evaluate("names(Array.from({ length: 97 }, (_, i) => `R${i}`))")
+    assert waiting == "97 robots: R0, R1, R2, R3, R4 … (92 more)"
 
     # A new block shows up (the page keeps up with a chain this size).
     json_of(org.post(f"/chains/{chain_id}/tasks",
                      json={"tasks": [{"id": "k240", "type": "AT", "region": "area0",
                                       "role": "mapper"}]}))  # fmt: skip
     expect(page.locator("#tasks > li[data-task='k240']")).to_be_visible(timeout=TIMEOUT_MS)
-    page.set_viewport_size({"width": 375, "height": 800})
-    page.wait_for_timeout(300)
+    page.set_viewport_size({"width": 375, "height": 800})  # (reading the width lays it out)
     assert page.evaluate("document.documentElement.scrollWidth - window.innerWidth") <= 1
     assert errors == []
 
@@ -540,13 +548,18 @@ def test_the_map_draws_trails_and_zooms_and_pans_to_scale(flooding: Cluster, bro
     page.goto(f"{flooding.daemons['org'].url}/?chain={chain_id}")
     expect(page.locator("#status")).to_have_text("final", timeout=TIMEOUT_MS)
     usv1 = flooding.client("USV1")
-    for x, y in ((8.0, 2.0), (12.0, 6.0)):
+    for points, (x, y) in enumerate(((8.0, 2.0), (12.0, 6.0)), start=2):
         assert usv1.patch("/robot", json={"position": [x, y]}).status_code == 200
         eventually(
             lambda x=x, y=y: {r["name"]: r for r in json_of(org.get("/fleet"))}["USV1"]["position"]
             == [x, y], timeout=30, interval=0.2, what=f"USV1 at {x}, {y}",
         )  # fmt: skip
-        page.wait_for_timeout(3500)  # the page reads the fleet every 3 s
+        page.wait_for_function(  # the page reads the fleet every 3 s: a point more
+            "n => (document.querySelector(\"#map polyline.trail[data-robot='USV1']\")"
+            "?.getAttribute('points') || '').split(' ').length >= n",
+            arg=points,
+            timeout=TIMEOUT_MS,
+        )
     trail = page.locator("#map polyline.trail[data-robot='USV1']")
     expect(trail).to_be_visible(timeout=TIMEOUT_MS)
     assert len((trail.get_attribute("points") or "").split()) >= 3  # from (5, 0), then two
