@@ -419,13 +419,20 @@ class CommittedBlock:
 
     block: Block
     commit: Commit
+    # Its canonical encoding, made once: a peer checks it on decoding a block, then
+    # stores it (a pure cache, not compared).
+    _encoded: bytes | None = field(default=None, init=False, repr=False, compare=False)
 
     def to_json(self) -> dict[str, JsonValue]:
         return {"block": self.block.to_json(), "commit": self.commit.to_json()}
 
     def encoded(self) -> bytes:
         """``encode(self.to_json())``, from the block's encoding."""
-        return compose({"block": self.block.encoded(), "commit": encode(self.commit.to_json())})
+        enc = self._encoded
+        if enc is None:
+            enc = compose({"block": self.block.encoded(), "commit": encode(self.commit.to_json())})
+            object.__setattr__(self, "_encoded", enc)
+        return enc
 
     @classmethod
     def from_json(cls, obj: object) -> CommittedBlock:
@@ -687,10 +694,10 @@ class ChainState:
         changes, never changed in place): hundreds of bundles, at every block."""
         out = {}
         if self.bundles:
-            books = {r: _encoded_once(book, _book_json) for r, book in self.bundles.items()}
+            books = {r: _encoded_once(book, _book_bytes) for r, book in self.bundles.items()}
             out["bundles"] = compose(books)
         if self.quotes:
-            quotes = {r: _encoded_once(q, Quote.to_json) for r, q in self.quotes.items()}
+            quotes = {r: _encoded_once(q, _quote_bytes) for r, q in self.quotes.items()}
             out["quotes"] = compose(quotes)
         return out
 
@@ -745,21 +752,45 @@ def _book_json(book: Mapping[tuple[str, ...], int]) -> JsonValue:
     return [{"units": list(units), "value_milli": v} for units, v in sorted(book.items())]
 
 
+_BID_MEMO: dict[tuple[tuple[str, ...], int], bytes] = {}
+_BID_MEMO_SIZE = 65_536
+
+
+def _book_bytes(book: Mapping[tuple[str, ...], int]) -> bytes:
+    """``encode(_book_json(book))``, each bid encoded once: a robot's book grows by a
+    few bids a round and is replaced whole, so without this every round would encode
+    all its bids again. A pure cache: the same bytes either way."""
+    parts = []
+    for bid in sorted(book.items()):
+        enc = _BID_MEMO.get(bid)
+        if enc is None:
+            if len(_BID_MEMO) >= _BID_MEMO_SIZE:
+                _BID_MEMO.clear()
+            enc = encode({"units": list(bid[0]), "value_milli": bid[1]})
+            _BID_MEMO[bid] = enc
+        parts.append(enc)
+    return compose_list(parts)
+
+
 _ONCE_MEMO: dict[int, tuple[object, bytes]] = {}
 _ONCE_MEMO_SIZE = 8192
 
 
-def _encoded_once(value: Any, make: Callable[[Any], JsonValue]) -> bytes:
-    """``encode(make(value))``, remembered while ``value`` is the same object (it is held,
-    so its id is not reused). A pure cache: the same bytes either way."""
+def _encoded_once(value: Any, encoder: Callable[[Any], bytes]) -> bytes:
+    """``encoder(value)``, remembered while ``value`` is the same object (it is held, so
+    its id is not reused). A pure cache: the same bytes either way."""
     hit = _ONCE_MEMO.get(id(value))
     if hit is not None and hit[0] is value:
         return hit[1]
     if len(_ONCE_MEMO) >= _ONCE_MEMO_SIZE:
         _ONCE_MEMO.clear()
-    enc = encode(make(value))
+    enc = encoder(value)
     _ONCE_MEMO[id(value)] = (value, enc)
     return enc
+
+
+def _quote_bytes(quote: Quote) -> bytes:
+    return encode(quote.to_json())
 
 
 def _by_name(member: Member) -> str:

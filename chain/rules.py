@@ -887,25 +887,25 @@ def _apply_propose(d: _Draft, sender: str, p: dict[str, Any]) -> None:
 # --- bundles: bids on bundles of units, and offers made of them -----------------------
 
 
-def _check_bundle(d: _Draft, robot: str, units: tuple[str, ...]) -> None:
+def _check_bundle(
+    d: _Draft, robot: str, units: tuple[str, ...], takes: set[str] | None = None
+) -> None:
     """``robot`` may take ``units`` together: each is a unit of this chain with open work,
     none of it done by or assigned to another robot, none of it a leaf the robot failed,
     every role attested, and no two units under different children of one CN task (one
-    robot plays one of them)."""
+    robot plays one of them). ``takes``: the units already found that ``robot`` may take
+    on this draft as it is (the bundles of one transaction share most of their units),
+    added to."""
     under: dict[str, tuple[str, str]] = {}
     for unit_id in units:
         unit = d.units.get(unit_id)
         if unit is None:
             hint = " (bid for the DS task that contains it)" if unit_id in d.leaves else ""
             raise InvalidTransaction(f"{unit_id} is not a task one robot can take whole{hint}")
-        if all(leaf in d.done for leaf in unit.leaves):
-            raise InvalidTransaction(f"{unit_id} is done")
-        for leaf in unit.leaves:
-            _check_owner(d, robot, leaf)
-            if leaf not in d.done:
-                if robot in d.failed.get(leaf, frozenset()):
-                    raise InvalidTransaction(f"{robot} failed {leaf}: it is not given it again")
-                _attested(d, robot, leaf)
+        if takes is None or unit_id not in takes:
+            _check_unit(d, robot, unit_id, unit)
+            if takes is not None:
+                takes.add(unit_id)
         for cn, child in unit.groups:
             first_child, first_unit = under.setdefault(cn, (child, unit_id))
             if first_child != child:
@@ -913,6 +913,17 @@ def _check_bundle(d: _Draft, robot: str, units: tuple[str, ...]) -> None:
                     f"{first_unit} and {unit_id} lie under different children of CN task "
                     f"{cn}: one robot plays only one of them"
                 )
+
+
+def _check_unit(d: _Draft, robot: str, unit_id: str, unit: Unit) -> None:
+    if all(leaf in d.done for leaf in unit.leaves):
+        raise InvalidTransaction(f"{unit_id} is done")
+    for leaf in unit.leaves:
+        _check_owner(d, robot, leaf)
+        if leaf not in d.done:
+            if robot in d.failed.get(leaf, frozenset()):
+                raise InvalidTransaction(f"{robot} failed {leaf}: it is not given it again")
+            _attested(d, robot, leaf)
 
 
 def _check_book_size(robot: str, book: Mapping[tuple[str, ...], int]) -> None:
@@ -946,13 +957,14 @@ def _apply_bundle(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     more it gives up (``_unbundled``). The standing offer is valued anew when it names
     one of the sender's bundles, and shrinks by what was withdrawn or given up."""
     book = dict(d.bundles.get(sender, {}))
+    takes: set[str] = set()
     for b in p["bundles"]:
         units = tuple(b["units"])
         if b["value_milli"] is None:
             if book.pop(units, None) is None:
                 raise InvalidTransaction(f"{sender} has no bundle {list(units)} to withdraw")
             continue
-        _check_bundle(d, sender, units)
+        _check_bundle(d, sender, units, takes)
         book[units] = b["value_milli"]
     _check_book_size(sender, book)
     _set_book(d, sender, book)

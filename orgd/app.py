@@ -10,11 +10,13 @@ same definition are skipped, so posting a mission twice is harmless.
 
 from __future__ import annotations
 
+import asyncio
 from typing import Any, Literal
 
 from fastapi import APIRouter, FastAPI
 from pydantic import Field
 
+from alloc.optimum import load_solver
 from chain.enrol import new_code
 from chain.exceptions import InvalidTransaction
 from chain.mission import mission_payloads as chain_mission_payloads
@@ -22,6 +24,7 @@ from chain.model import KIND_ORGANISATION, KIND_ROBOT, ChainState
 from chain.node import Node
 from chain.payloads import parse_task
 from chain.terms import parse_term
+from flotilla.aio import TaskSet
 from flotilla.api import Auth, FleetDep, NodeDep, Strict
 from flotilla.config import OrgConfig
 from flotilla.daemon import create_app
@@ -205,5 +208,18 @@ def mission_router() -> APIRouter:
     return r
 
 
+def _load_solver_ahead(app: FastAPI, node: Node, tasks: TaskSet) -> None:
+    """The organisation proposes its chains' blocks, and on a bundles chain each block
+    that moves the market quotes it (the master LP, ``alloc.bundles.block_quote``):
+    HiGHS and numpy take a fifth of a second of CPU to import, which the first quote of
+    a mission would otherwise pay while every robot waits for it."""
+    tasks.spawn(asyncio.to_thread(load_solver))
+
+
 def create_org_app(config: OrgConfig) -> FastAPI:
-    return create_app(config, KIND_ORGANISATION, routers=(mission_router(), enrolment_router()))
+    return create_app(
+        config,
+        KIND_ORGANISATION,
+        routers=(mission_router(), enrolment_router()),
+        setup=_load_solver_ahead,
+    )

@@ -16,7 +16,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from flotilla.cluster import EXAMPLES, Cluster, Daemon
+from flotilla.cluster import EXAMPLES, Cluster, Daemon, eventually
 from flotilla.guard import RateLimiter
 
 LIMIT = 64 * 1024
@@ -213,3 +213,16 @@ def test_an_empty_or_missing_token_file_stops_the_daemon_with_the_reason(tmp_pat
         finally:
             daemon.stop()
         assert f"api_token_file {path}" in daemon.logs() and reason in daemon.logs()
+
+
+def test_orgd_loads_the_solver_at_start_not_at_its_first_quote(
+    org: tuple[Cluster, Daemon],
+) -> None:
+    """The organisation quotes every bundles market its blocks move (HiGHS); it imports
+    the solver in the background at start, so the first quote of a mission does not."""
+    _, daemon = org
+
+    def loaded() -> bool:
+        return "highspy" in Path(f"/proc/{daemon.proc.pid}/maps").read_text()
+
+    eventually(loaded, timeout=30, interval=0.2, what="orgd to map HiGHS's library")

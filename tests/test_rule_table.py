@@ -619,6 +619,16 @@ CASES = [
          "t4.1 is not a task one robot can take whole (bid for the DS task that contains it)"),
     Case("bundle: two children of a CN", bundles, one(USV1, bundle(USV1, (["t5.1", "t5.2"], 9000))),
          "t5.1 and t5.2 lie under different children of CN task t5: one robot plays only one of them"),
+    # the units of one transaction's bundles are checked once each (they share most):
+    # a later bundle that shares a checked unit is still refused for its others
+    Case("bundle: two children of a CN, the first unit checked before", bundles,
+         one(USV1, bundle(USV1, (["t1", "t5.1"], 9000), (["t1", "t5.2"], 7000), (["t5.1", "t5.2"], 1))),
+         "t5.1 and t5.2 lie under different children of CN task t5: one robot plays only one of them"),
+    Case("bundle: work assigned to another, beside a unit checked before", bundles_settled,
+         one(UAV2, bundle(UAV2, (["t5.2"], 3000), (["t2", "t5.2"], 9000))), "t2 is assigned to UAV1"),
+    Case("bundle: several sharing units", bundles,
+         one(USV1, bundle(USV1, (["t1", "t5.1"], 9000), (["t1"], 5000), (["t5.1"], 4000))),
+         check=lambda s: s.bundles == {"USV1": {("t1", "t5.1"): 9000, ("t1",): 5000, ("t5.1",): 4000}}),
     Case("bundle: units out of order", bundles, one(USV1, bundle(USV1, (["t2", "t1"], 9000))),
          "bundle units must be sorted, each id once"),
     Case("bundle: one bundle twice", bundles, one(USV1, bundle(USV1, (["t1"], 1), (["t1"], 2))),
