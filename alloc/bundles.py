@@ -131,16 +131,11 @@ class Market:
     public: Problem
     bids: tuple[Bid, ...] = ()
 
-    @cached_property
+    @property
     def sizes(self) -> dict[str, int]:
-        """Each open unit's open work (its leaves not done)."""
-        done = self.public.done
-        out = {}
-        for u in self.public.units:
-            size = sum(1 for leaf in u.leaves if leaf not in done) if done else len(u.leaves)
-            if size:
-                out[u.id] = size
-        return out
+        """Each open unit's open work (its leaves not done): the problem's, which every
+        market on it shares (``with_bids``)."""
+        return self.public.open_sizes
 
     @cached_property
     def units(self) -> list[Unit]:

@@ -92,6 +92,17 @@ class Problem:
     def units(self) -> list[Unit]:
         return [u for task in self.tasks.values() for u in get_units(task)]
 
+    @cached_property
+    def open_sizes(self) -> dict[str, int]:
+        """Each open unit's open work (its leaves not done), by unit id."""
+        done = self.done
+        out = {}
+        for u in self.units:
+            size = sum(1 for leaf in u.leaves if leaf not in done) if done else len(u.leaves)
+            if size:
+                out[u.id] = size
+        return out
+
     def unit_value(self, robot: str, unit: Unit) -> int | None:
         """The robot's declared value for a whole unit, None if it cannot play a leaf."""
         utilities = self.declarations[robot].utilities

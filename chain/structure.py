@@ -24,8 +24,26 @@ from dataclasses import dataclass, field
 from chain.exceptions import InvalidTransaction
 from chain.model import Declaration, TaskNode, Unit
 
+_UNITS_MEMO: dict[int, tuple[TaskNode, tuple[Unit, ...]]] = {}
+_UNITS_MEMO_SIZE = 16_384
+
 
 def get_units(root: TaskNode) -> list[Unit]:
+    """The units of ``root``: its AT and DS nodes, each with the CN choices above it.
+    Remembered while ``root`` is the same object (a task is never changed in place, and
+    states share their tasks: every plan and rule would cut the same trees again). A pure
+    cache."""
+    hit = _UNITS_MEMO.get(id(root))
+    if hit is not None and hit[0] is root:
+        return list(hit[1])
+    if len(_UNITS_MEMO) >= _UNITS_MEMO_SIZE:
+        _UNITS_MEMO.clear()
+    units = _cut_units(root)
+    _UNITS_MEMO[id(root)] = (root, tuple(units))
+    return units
+
+
+def _cut_units(root: TaskNode) -> list[Unit]:
     units: list[Unit] = []
 
     def walk(node: TaskNode, groups: tuple[tuple[str, str], ...]) -> None:

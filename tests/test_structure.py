@@ -37,6 +37,21 @@ def test_units_and_their_cn_groups() -> None:
     assert all(u.root == "t4" for u in units.values())
 
 
+def test_units_are_remembered_by_task_and_never_shared() -> None:
+    """``get_units`` remembers a task's units while it is the same object: the same
+    answer again, for an equal task built anew too, and a caller's list is its own."""
+    first = get_units(LEVEE)
+    first.append(first[0])  # a caller changes its list: not the remembered one
+    again = get_units(LEVEE)
+    assert [u.id for u in again] == ["t4.1", "t4.2", "t4.3.1", "t4.3.2"]
+    anew = parse_task({"id": "t4", "name": "surveyLevee", "type": "CN", "subtasks": [
+        at("t4.1"),
+        {"id": "t4.2", "name": "sweep", "type": "DS", "subtasks": [at("t4.2.1"), at("t4.2.2")]},
+        {"id": "t4.3", "name": "spread", "type": "CM", "subtasks": [at("t4.3.1"), at("t4.3.2")]},
+    ]})  # fmt: skip
+    assert anew is not LEVEE and get_units(anew) == again
+
+
 def test_a_valid_allocation_passes() -> None:
     validate_assignment(TASKS, ALL)
     validate_assignment(
