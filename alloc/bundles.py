@@ -71,7 +71,10 @@ OFFER_ROUNDS = 4
 TIME_LIMIT_S = 10.0
 ADVICE_TIME_LIMIT_S = 0.5  # the proposer solves the master as it builds its block (12 ms
 # at 35 robots); one that takes longer goes without its quote (the first robot quotes)
-OFFER_GAP = 0.01  # an offer on a moving market takes the bids within 1 % of the bound
+OFFER_GAP = 0.001  # an offer on a moving market takes the bids within 0.1 % of the bound
+# (its MILP's size: at 1 % the first offer of a 35-robot market took HiGHS half a second
+# at its root node; `make bench-quality` found the same allocations at 0.1 %, in a
+# quarter of the time, and a few more rounds at 0)
 PRUNE_TOLERANCE = 1.0  # thousandths: HiGHS's duals are exact to far less
 
 
