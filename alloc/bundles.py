@@ -73,8 +73,8 @@ ADVICE_TIME_LIMIT_S = 0.5  # the proposer solves the master as it builds its blo
 # at 35 robots); one that takes longer goes without its quote (the first robot quotes)
 OFFER_GAP = 0.001  # an offer on a moving market takes the bids within 0.1 % of the bound
 # (its MILP's size: at 1 % the first offer of a 35-robot market took HiGHS half a second
-# at its root node; `make bench-quality` found the same allocations at 0.1 %, in a
-# quarter of the time, and a few more rounds at 0)
+# at its root node; `python -m bench.quality --instances 4 --robots 5 15 25 35` found the
+# same allocations at 0.1 %, in a quarter of the time, and a few more rounds at 0)
 PRUNE_TOLERANCE = 1.0  # thousandths: HiGHS's duals are exact to far less
 
 
@@ -135,7 +135,7 @@ class Market:
     bids: tuple[Bid, ...] = ()
 
     @property
-    def sizes(self) -> dict[str, int]:
+    def sizes(self) -> Mapping[str, int]:
         """Each open unit's open work (its leaves not done): the problem's, which every
         market on it shares (``with_bids``)."""
         return self.public.open_sizes

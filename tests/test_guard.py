@@ -221,8 +221,10 @@ def test_orgd_loads_the_solver_at_start_not_at_its_first_quote(
     """The organisation quotes every bundles market its blocks move (HiGHS); it imports
     the solver in the background at start, so the first quote of a mission does not."""
     _, daemon = org
+    assert daemon.proc is not None
+    pid = daemon.proc.pid
 
     def loaded() -> bool:
-        return "highspy" in Path(f"/proc/{daemon.proc.pid}/maps").read_text()
+        return "highspy" in Path(f"/proc/{pid}/maps").read_text()
 
     eventually(loaded, timeout=30, interval=0.2, what="orgd to map HiGHS's library")

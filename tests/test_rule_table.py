@@ -625,7 +625,7 @@ CASES = [
          one(USV1, bundle(USV1, (["t1", "t5.1"], 9000), (["t1", "t5.2"], 7000), (["t5.1", "t5.2"], 1))),
          "t5.1 and t5.2 lie under different children of CN task t5: one robot plays only one of them"),
     Case("bundle: work assigned to another, beside a unit checked before", bundles_settled,
-         one(UAV2, bundle(UAV2, (["t5.2"], 3000), (["t2", "t5.2"], 9000))), "t2 is assigned to UAV1"),
+         one(USV1, bundle(USV1, (["t1"], 5000), (["t1", "t2"], 9000))), "t2 is assigned to UAV1"),
     Case("bundle: several sharing units", bundles,
          one(USV1, bundle(USV1, (["t1", "t5.1"], 9000), (["t1"], 5000), (["t5.1"], 4000))),
          check=lambda s: s.bundles == {"USV1": {("t1", "t5.1"): 9000, ("t1",): 5000, ("t5.1",): 4000}}),

@@ -44,6 +44,7 @@ def test_units_are_remembered_by_task_and_never_shared() -> None:
     first.append(first[0])  # a caller changes its list: not the remembered one
     again = get_units(LEVEE)
     assert [u.id for u in again] == ["t4.1", "t4.2", "t4.3.1", "t4.3.2"]
+    assert all(a is b for a, b in zip(again, first, strict=False))  # remembered, not cut again
     anew = parse_task({"id": "t4", "name": "surveyLevee", "type": "CN", "subtasks": [
         at("t4.1"),
         {"id": "t4.2", "name": "sweep", "type": "DS", "subtasks": [at("t4.2.1"), at("t4.2.2")]},
