@@ -59,7 +59,7 @@ from alloc.optimum import _lp_duals, _milp, _Rows
 from alloc.problem import Problem, declaration_of, fixed_of
 from alloc.propose import SOLVERS, Prepare, Tick, get_rank
 from alloc.utility import RobotProfile
-from chain.model import BUNDLE_EPSILON_MILLI, ChainState, Declaration, Quote, Unit
+from chain.model import BUNDLE_EPSILON_MILLI, ByIdentity, ChainState, Declaration, Quote, Unit
 from chain.payloads import MAX_BUNDLES_PER_TX
 
 EPSILON_MILLI = BUNDLE_EPSILON_MILLI  # a tenth of a utility: the least margin worth a bid
@@ -494,8 +494,8 @@ class Bidder:
         others = [b for b in market.bids if b.robot != self.name]
         if prices is not None and math.isfinite(prices.bound):
             floor = -math.inf
-            own_margin = self.own_margin(market, prices)
-            if standing > 0 and own_margin is not None:  # (unproven: no floor)
+            own_margin = self.own_margin(market, prices) if standing > 0 else None
+            if own_margin is not None:  # (none standing, or unproven: no floor)
                 ceiling = market.bound_at(prices, without=self.name)
                 ceiling = prices.bound if ceiling is None else min(ceiling, prices.bound)
                 floor = standing + EPSILON_MILLI - ceiling - own_margin - PRUNE_TOLERANCE
@@ -702,22 +702,14 @@ def market_of(state: ChainState) -> Market:
     return Market(public, tuple(bids))
 
 
-_BOOK_MEMO: dict[int, tuple[Mapping[tuple[str, ...], int], tuple[Bid, ...]]] = {}
-_BOOK_MEMO_SIZE = 4096
+_BOOKS: ByIdentity[tuple[Bid, ...]] = ByIdentity(4096)
 
 
 def _book_bids(robot: str, book: Mapping[tuple[str, ...], int]) -> tuple[Bid, ...]:
     """A robot's book on the chain as its bids, in order of units; remembered while the
     book is the same object (the rules replace a book that changes, never change one in
-    place; it is held, so its id is not reused). A pure cache."""
-    hit = _BOOK_MEMO.get(id(book))
-    if hit is not None and hit[0] is book:
-        return hit[1]
-    if len(_BOOK_MEMO) >= _BOOK_MEMO_SIZE:
-        _BOOK_MEMO.clear()
-    bids = tuple(Bid(robot, units, value) for units, value in sorted(book.items()))
-    _BOOK_MEMO[id(book)] = (book, bids)
-    return bids
+    place; a book is one robot's)."""
+    return _BOOKS.get(book, lambda b: tuple(Bid(robot, u, v) for u, v in sorted(b.items())))
 
 
 def block_quote(state: ChainState) -> dict[str, Any] | None:

@@ -13,7 +13,7 @@ import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from functools import lru_cache, partial
-from typing import Any, NewType
+from typing import Any, Generic, NewType, TypeVar
 
 from chain.encoding import (
     TAG_TX,
@@ -694,10 +694,10 @@ class ChainState:
         changes, never changed in place): hundreds of bundles, at every block."""
         out = {}
         if self.bundles:
-            books = {r: _encoded_once(book, _book_bytes) for r, book in self.bundles.items()}
+            books = {r: _ENCODED.get(book, _book_bytes) for r, book in self.bundles.items()}
             out["bundles"] = compose(books)
         if self.quotes:
-            quotes = {r: _encoded_once(q, _quote_bytes) for r, q in self.quotes.items()}
+            quotes = {r: _ENCODED.get(q, _quote_bytes) for r, q in self.quotes.items()}
             out["quotes"] = compose(quotes)
         return out
 
@@ -772,21 +772,32 @@ def _book_bytes(book: Mapping[tuple[str, ...], int]) -> bytes:
     return compose_list(parts)
 
 
-_ONCE_MEMO: dict[int, tuple[object, bytes]] = {}
-_ONCE_MEMO_SIZE = 8192
+Made = TypeVar("Made")
 
 
-def _encoded_once(value: Any, encoder: Callable[[Any], bytes]) -> bytes:
-    """``encoder(value)``, remembered while ``value`` is the same object (it is held, so
-    its id is not reused). A pure cache: the same bytes either way."""
-    hit = _ONCE_MEMO.get(id(value))
-    if hit is not None and hit[0] is value:
-        return hit[1]
-    if len(_ONCE_MEMO) >= _ONCE_MEMO_SIZE:
-        _ONCE_MEMO.clear()
-    enc = encoder(value)
-    _ONCE_MEMO[id(value)] = (value, enc)
-    return enc
+class ByIdentity(Generic[Made]):
+    """What was made of an object, remembered while it is the same object:
+    ``get(value, make)`` is ``make(value)``, made once while ``value`` is held here (so
+    its id is not reused). For values never changed in place, which states share (tasks,
+    books, quotes: a change replaces them). Bounded: all forgotten at once when full. A
+    pure cache: the same answer either way."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._memo: dict[int, tuple[object, Made]] = {}
+
+    def get(self, value: Any, make: Callable[[Any], Made]) -> Made:
+        hit = self._memo.get(id(value))
+        if hit is not None and hit[0] is value:
+            return hit[1]
+        if len(self._memo) >= self.size:
+            self._memo.clear()
+        made = make(value)
+        self._memo[id(value)] = (value, made)
+        return made
+
+
+_ENCODED: ByIdentity[bytes] = ByIdentity(8192)  # the books' and quotes' encodings
 
 
 def _quote_bytes(quote: Quote) -> bytes:

@@ -475,8 +475,8 @@ def _apply_tx(d: _Draft, tx: Tx) -> None:
         and tx.sender not in d.base.validators
     ):
         raise InvalidTransaction(f"only robots and validators may post {kind}")
-    if kind in BIDDING_KINDS and tx.sender in d.paused:
-        raise InvalidTransaction(f"{tx.sender} is paused: it bids again once resumed")
+    if kind in BIDDING_KINDS:
+        _not_paused(d, tx.sender)
     _APPLY[kind](d, tx.sender, payload)
     if tx.seq == ADVICE_SEQ:
         d.advised = True
@@ -591,6 +591,11 @@ def _apply_cancel(d: _Draft, sender: str, p: dict[str, Any]) -> None:
 
 
 BIDDING_KINDS = frozenset({"bid", "declare", "bundle"})  # what a paused robot may not post
+
+
+def _not_paused(d: _Draft, robot: str) -> None:
+    if robot in d.paused:
+        raise InvalidTransaction(f"{robot} is paused: it bids again once resumed")
 
 
 def _apply_pause(d: _Draft, sender: str, p: dict[str, Any]) -> None:
@@ -1058,8 +1063,7 @@ def _offer_bundle(d: _Draft, sender: str, b: dict[str, Any]) -> None:
     the bidding is over and offers are being made)."""
     if d.members[sender].kind != KIND_ROBOT:
         raise InvalidTransaction("only a robot bids a bundle with its offer")
-    if sender in d.paused:
-        raise InvalidTransaction(f"{sender} is paused: it bids again once resumed")
+    _not_paused(d, sender)
     units = tuple(b["units"])
     _check_bundle(d, sender, units)
     book = {**d.bundles.get(sender, {}), units: b["value_milli"]}

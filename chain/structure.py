@@ -22,28 +22,19 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 from chain.exceptions import InvalidTransaction
-from chain.model import Declaration, TaskNode, Unit
+from chain.model import ByIdentity, Declaration, TaskNode, Unit
 
-_UNITS_MEMO: dict[int, tuple[TaskNode, tuple[Unit, ...]]] = {}
-_UNITS_MEMO_SIZE = 16_384
+_UNITS: ByIdentity[tuple[Unit, ...]] = ByIdentity(16_384)
 
 
 def get_units(root: TaskNode) -> list[Unit]:
     """The units of ``root``: its AT and DS nodes, each with the CN choices above it.
     Remembered while ``root`` is the same object (a task is never changed in place, and
-    states share their tasks: every plan and rule would cut the same trees again). A pure
-    cache."""
-    hit = _UNITS_MEMO.get(id(root))
-    if hit is not None and hit[0] is root:
-        return list(hit[1])
-    if len(_UNITS_MEMO) >= _UNITS_MEMO_SIZE:
-        _UNITS_MEMO.clear()
-    units = _cut_units(root)
-    _UNITS_MEMO[id(root)] = (root, tuple(units))
-    return units
+    states share their tasks: every plan and rule would cut the same trees again)."""
+    return list(_UNITS.get(root, _cut_units))
 
 
-def _cut_units(root: TaskNode) -> list[Unit]:
+def _cut_units(root: TaskNode) -> tuple[Unit, ...]:
     units: list[Unit] = []
 
     def walk(node: TaskNode, groups: tuple[tuple[str, str], ...]) -> None:
@@ -56,7 +47,7 @@ def _cut_units(root: TaskNode) -> list[Unit]:
             walk(child, inner)
 
     walk(root, ())
-    return units
+    return tuple(units)
 
 
 @dataclass(frozen=True, slots=True)

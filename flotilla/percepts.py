@@ -20,7 +20,6 @@ from alloc.allocation import Allocation, compute_allocation
 from chain.encoding import from_milli
 from chain.model import ChainState, CommittedBlock
 from chain.node import Node
-from chain.payloads import parse_task
 from chain.replica import Replica
 from chain.terms import format_payload
 
@@ -139,8 +138,9 @@ def lifecycle_step(
     for tx in cblock.block.txs:
         p = tx.payload
         kind = p.get("kind")
-        if kind == "task":
-            task = parse_task(p["task"])
+        if kind == "task":  # (its id is new: the chain holds it, or cancelled it since)
+            tid = p["task"]["id"]
+            task = state.tasks.get(tid) or state.cancelled[tid]
             for node in task.leaves():
                 tasks[node.id] = {
                     "stage": "posted", "root": task.id, "robot": None, "progress": None,

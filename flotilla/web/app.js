@@ -328,12 +328,12 @@ function renderAlerts() {
     if ((d.paused || []).includes(name)) out.push(["warn", name, "is paused: it takes no task until resumed", "paused", "are paused: they take no task until resumed"]);
   }
   const reasons = new Map(); // by role: the same for every task of it
-  const reasonOf = (t) => { if (!reasons.has(t.role)) reasons.set(t.role, reasonUnallocated(t)); return reasons.get(t.role); };
+  const reasonFor = (t) => { if (!reasons.has(t.role)) reasons.set(t.role, reasonUnallocated(t)); return reasons.get(t.role); };
   const walk = (t) => {
     if (t.type !== "AT") { (t.subtasks || []).forEach(walk); return; }
     const s = a.tasks[t.id] || {};
     if (s.status !== "unallocated" && a.status === "final") return;
-    const reason = reasonOf(t);
+    const reason = reasonFor(t);
     const what = `${a.status === "final" ? "unallocated" : "has no robot"}: ${reason}`;
     if (a.status === "final" || reason.startsWith("no robot")) out.push(["warn", t.id, what, what, what.replace(/^has /, "have ")]);
   };
@@ -584,11 +584,10 @@ function renderMap() {
   const [x0, x1, y0, y1] = [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
   // One scale for both axes (a metre is as long across as up), the extent centred.
   const [W, H, left, top] = [330, 230, 50, 20];
-  let scale = (x1 > x0 || y1 > y0) ? Math.min(W / Math.max(x1 - x0, 1e-9), H / Math.max(y1 - y0, 1e-9)) : 1;
+  const fit = (x1 > x0 || y1 > y0) ? Math.min(W / Math.max(x1 - x0, 1e-9), H / Math.max(y1 - y0, 1e-9)) : 1;
   // The operator's zoom and pan, in world units (the grid and scale bar follow them).
   const view = page.view;
-  const scaleFit = scale;
-  scale = scaleFit * view.zoom;
+  const scale = fit * view.zoom;
   const cx = (x0 + x1) / 2 + view.dx, cy = (y0 + y1) / 2 + view.dy;
   page.mapScale = scale;
   const sx = (x) => left + W / 2 + (x - cx) * scale;
