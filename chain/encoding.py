@@ -35,6 +35,7 @@ TAG_PROPOSAL = b"flotilla/v1/proposal"
 TAG_PEER = b"flotilla/v1/peer"
 TAG_INVITE = b"flotilla/v1/invite"
 TAG_STATUS = b"flotilla/v1/status"
+TAG_READY = b"flotilla/v1/ready"
 
 
 def _check(value: JsonValue, depth: int = 0) -> None:

@@ -4,7 +4,8 @@ validates, feeding it events and carrying out its effects.
 For each chain where this daemon is a validator of the next height, ``Replica.machine``
 is a ``chain.consensus.Height``. The engine feeds it:
 - ``TxsAvailable`` when the mempool has something for the next block (once a burst of
-  transactions is over, or ``batch_ms`` after it began: it shares one block);
+  transactions is over: every robot in sight said it answered the head, ``chain.ready``,
+  or none came for a while, or ``batch_ms`` after it began: it shares one block);
 - ``Received`` for every proposal and vote of the current height that arrives on
   ``flotilla/v1/chain/<id>/consensus``; messages for later heights wait (bounded) while
   the daemon catches up, and a message for a height already decided is answered by
@@ -50,7 +51,7 @@ from chain.consensus import (
 from chain.consensus import step as consensus_step
 from chain.crypto import Signer
 from chain.exceptions import InvalidSignature, StorageError
-from chain.model import ChainState
+from chain.model import KIND_ROBOT, ChainState
 from chain.rules import ADVICE_SEQ, Assembled, assemble_block, sign_tx, with_advice
 from chain.transport import Transport
 from chain.votes import Evidence, Message, Proposal, verify_proposal, verify_vote
@@ -119,29 +120,76 @@ class Engine:
 
     def wake(self, rep: Replica) -> None:
         """The mempool has something: start the height once the burst it belongs to is
-        over (``QUIET_MS`` without a new transaction), or ``batch_ms`` after it began, so
-        that a fleet's answers to one block share the next (every block costs every peer
-        a verification) while a lone transaction waits only ``QUIET_MS``."""
+        over: once every robot of the chain in sight said it answered the head and its
+        transactions are here (``answered``), else after ``quiet_ms`` without a new
+        transaction, or ``batch_ms`` after it began; so that a fleet's answers to one
+        block share the next (every block costs every peer a verification) while a lone
+        transaction waits only ``QUIET_MS``."""
         now = self.node.clock.now_ms()
         rep.last_arrival_ms = now
         machine = rep.machine
-        if machine is None or machine.step != Step.WAITING or rep.waking:
+        if machine is None or machine.step != Step.WAITING:
             return
-        rep.waking = True
-        began = now
-        longest, quiet = batch_ms(rep.state), quiet_ms(rep.state)
+        if not rep.waking:
+            rep.waking, rep.woke_ms, rep.wakes = True, now, rep.wakes + 1
+            self.node.later(quiet_ms(rep.state), partial(self._go, rep, rep.wakes))
+        if self.answered(rep):
+            self._go(rep, rep.wakes)
 
-        def go() -> None:
-            now = self.node.clock.now_ms()
-            wait = min(rep.last_arrival_ms + quiet, began + longest) - now
+    def _go(self, rep: Replica, wake: int) -> None:
+        if not rep.waking or wake != rep.wakes:
+            return  # cut already, by the robots' word or an earlier timer
+        node = self.node
+        now = node.clock.now_ms()
+        answered = self.answered(rep)
+        if not answered:
+            quiet, longest = quiet_ms(rep.state), batch_ms(rep.state)
+            wait = min(rep.last_arrival_ms + quiet, rep.woke_ms + longest) - now
             if wait > 0:
-                self.node.later(wait, go)
+                node.later(wait, partial(self._go, rep, wake))
                 return
-            rep.waking = False
-            if rep.machine is not None and rep.mempool.candidates(rep.state):
-                self.feed(rep, TxsAvailable(now))
+        rep.waking = False
+        if rep.machine is not None and rep.mempool.candidates(rep.state):
+            node.metrics["blocks-cut-answered" if answered else "blocks-cut-waited"] += 1
+            self.feed(rep, TxsAvailable(now))
 
-        self.node.later(quiet, go)
+    def on_ready(self, rep: Replica, robot: str, height: int, seq: int) -> None:
+        """``robot`` answered the block at ``height`` (``chain.ready``), its transactions
+        up to ``seq`` sent: once every robot in sight has, a burst need wait no longer."""
+        if height != rep.state.height:
+            self.node.metrics["ignored-ready"] += 1  # a block behind, or (another
+            return  # validator decided it first) ahead
+        if rep.ready_height != height:
+            rep.ready_height, rep.ready = height, {}
+        rep.ready[robot] = max(seq, rep.ready.get(robot, 0))
+        if rep.waking and self.answered(rep):
+            self._go(rep, rep.wakes)
+
+    def answered(self, rep: Replica) -> bool:
+        """Whether every robot of the chain in sight (and not reported lost) said it
+        answered the head, the mempool holds its transactions up to the last it named,
+        and nothing else: a transaction no robot said it sent (the organisation's, a
+        robot's later one) may be the first of a burst, and waits as before (so does
+        every one on a chain with no robot in sight)."""
+        state, node = rep.state, self.node
+        if rep.ready_height != state.height or not rep.ready:
+            return False
+        if not rep.mempool.within(rep.ready):
+            return False
+        for name, member in state.members.items():
+            if member.kind != KIND_ROBOT or name in state.lost:
+                continue
+            if name != node.name and name not in node.peers_alive:
+                continue
+            last = rep.ready.get(name)
+            if last is None:
+                return False
+            committed = state.seqs.get(name, 0)
+            if last - committed > rep.mempool.held_by(name) or any(
+                (name, seq) not in rep.mempool for seq in range(committed + 1, last + 1)
+            ):
+                return False
+        return True
 
     def tick(self, rep: Replica) -> None:
         machine = rep.machine
@@ -355,13 +403,15 @@ def batch_ms(state: ChainState) -> int:
 
 
 def quiet_ms(state: ChainState) -> int:
-    """How long without a new transaction ends a burst: ``QUIET_MS``; on a bundles chain
-    two milliseconds per member. There every robot answers the block's quote, or an
-    offer, after it verified the block and made a plan of its own (35 of them share two
-    cores here: the answers spread over 300 ms), and a block cut before the last answers
-    moves the market again: it costs every peer one more verification and every robot
-    one more plan. At 35 robots, a millisecond and four per member cut most rounds in two
-    (19 blocks, 5.5 s to final); two and eight, none (11 blocks, 4.0 s)."""
+    """How long without a new transaction ends a burst, unless every robot in sight said
+    it answered the head first (``Engine.answered``): ``QUIET_MS``; on a bundles chain two
+    milliseconds per member. There every robot answers the block's quote, or an offer,
+    after it verified the block and made a plan of its own (35 of them share two cores
+    here: the answers spread over 300 ms), and a block cut before the last answers moves
+    the market again: it costs every peer one more verification and every robot one more
+    plan. At 35 robots, a millisecond and four per member cut most rounds in two (19
+    blocks, 5.5 s to final); two and eight, none (11 blocks, 4.0 s). With the robots'
+    word the wait after the last answer is gone (72 ms a round at 35 robots)."""
     return max(QUIET_MS, 2 * len(state.members)) if state.strategy == "bundles" else QUIET_MS
 
 

@@ -16,6 +16,7 @@ that much and no more. Refused transactions are resent until they are committed.
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Mapping
 
 from chain.model import ChainState, Tx
 
@@ -69,6 +70,11 @@ class Mempool:
 
     def held_by(self, sender: str) -> int:
         return self._held[sender]
+
+    def within(self, last: Mapping[str, int]) -> bool:
+        """Whether every transaction held is of a sender in ``last``, at or before the
+        sequence number it gives."""
+        return all(seq <= last.get(sender, -1) for sender, seq in self._txs)
 
     def _drop(self, keys: list[tuple[str, int]]) -> None:
         for key in keys:

@@ -42,6 +42,7 @@ from chain.exceptions import (
     CorruptStore,
     EncodingError,
     InvalidBlock,
+    InvalidSignature,
     InvalidTransaction,
     NotFound,
     StorageError,
@@ -53,6 +54,7 @@ from chain.model import KIND_ORGANISATION, KIND_ROBOT, ChainState, CommittedBloc
 from chain.model import is_name as is_valid_name
 from chain.outbox import Outbox
 from chain.privacy import Sealing, usable_key
+from chain.ready import open_ready, ready_bytes
 from chain.replica import Replica
 from chain.rules import (
     Admission,
@@ -242,6 +244,7 @@ class Node:
             t = self.transport
             self._voting[chain_id] = [
                 t.subscribe(key_chain(chain_id, "tx"), self.guard(self._on_tx_message)),
+                t.subscribe(key_chain(chain_id, "ready"), self.guard(self._on_ready_message)),
                 t.subscribe(
                     key_chain(chain_id, "consensus"), self.guard(self._on_consensus_message)
                 ),
@@ -592,6 +595,19 @@ class Node:
         if len(rep.state.validators) > 1 or not self.is_validator(rep):
             self.sealing.publish(rep, "tx", tx.encoded())
 
+    def ready(self, rep: Replica) -> None:
+        """This robot answered the block at the head of ``rep``: what it has to say on it
+        is signed and sent (``chain.ready``), so the next block need not wait for more."""
+        if rep.private or not self._running or not self.is_member(rep):
+            return
+        height = rep.state.height
+        seq = max(rep.outbox, default=rep.state.seqs.get(self.name, 0))
+        if self.is_validator(rep):
+            self.engine.on_ready(rep, self.name, height, seq)
+        if len(rep.state.validators) > 1 or not self.is_validator(rep):
+            data = ready_bytes(self.signer, rep.chain_id, height, seq)
+            self.sealing.publish(rep, "ready", data)
+
     def _report_evidence(self, rep: Replica, evidence: Evidence) -> None:
         """Record a double vote on the chain (once per validator and height from here)."""
         key = (evidence.validator, evidence.first.height)
@@ -799,6 +815,21 @@ class Node:
             return
         self.engine.wake(rep)
 
+    def _on_ready_message(self, key: str, data: bytes) -> None:
+        rep = self._chain_of(key)
+        if rep is None or not self.is_validator(rep):
+            return
+        plain = self.sealing.open(rep, key, data, Kind.READY)
+        if plain is None:
+            return
+        try:
+            ready = open_ready(decode_message(Kind.READY, plain), rep.state)
+        except (EncodingError, InvalidSignature) as exc:
+            self.reject("ready", str(exc))
+            return
+        self.metrics["ready-heard"] += 1
+        self.engine.on_ready(rep, ready.robot, ready.height, ready.seq)
+
     def _on_block_message(self, key: str, data: bytes) -> None:
         rep = self._chain_of(key)
         if rep is None or not (rep.perceiving or self.is_validator(rep)):
@@ -820,7 +851,8 @@ class Node:
         if cblock.block.height > rep.state.height + 1:
             self.sync(rep)
             return
-        self.on_block(rep, cblock, fresh=True)
+        if self.on_block(rep, cblock, fresh=True):
+            self.engine.announced(rep, cblock.block.height)  # (a late vote: no need again)
 
     def _on_consensus_message(self, key: str, data: bytes) -> None:
         rep = self._chain_of(key)

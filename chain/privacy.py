@@ -169,7 +169,8 @@ def _store_key(local_id: str) -> str:
 
 
 PULL_EVERY_MS = 2000
-HELD_UNTIL_CAUGHT_UP = ("tx", "status/")  # what a daemon behind might seal under a retired key
+# What a daemon behind might seal under a retired key:
+HELD_UNTIL_CAUGHT_UP = ("tx", "ready", "status/")
 
 
 class Sealing:

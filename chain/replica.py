@@ -46,7 +46,13 @@ class Replica:
     announced: dict[int, int] = field(default_factory=dict)
     copies: set[int] = field(default_factory=set)  # heights we heard another announce
     waking: bool = False
+    woke_ms: int = 0  # when the burst the next block waits out began
+    wakes: int = 0  # bursts begun (so a timer of an earlier one knows it is stale)
     last_arrival_ms: int = 0  # when the mempool last took a transaction
+    # The robots that said they answered the head (``chain.ready``): name -> their last
+    # transaction's sequence number, at ``ready_height``.
+    ready: dict[str, int] = field(default_factory=dict)
+    ready_height: int = -1
     reported: set[tuple[str, int]] = field(default_factory=set)  # equivocations reported
     keys: dict[int, bytes] = field(default_factory=dict)  # chain key by epoch (chain.privacy)
     caught_up: bool = False  # a catch-up round ended since this daemon started or joined

@@ -12,6 +12,7 @@ Key expressions (``<id>`` a chain id, ``<name>`` a daemon name):
     flotilla/v1/invite/<robot>             an organisation's invitation, pushed
     flotilla/v1/invites/<robot>/<org>      the same, pulled (queryable on the organisation)
     flotilla/v1/chain/<id>/tx              transactions
+    flotilla/v1/chain/<id>/ready           a robot's word that it answered a block
     flotilla/v1/chain/<id>/consensus       proposals and votes among the validators
     flotilla/v1/chain/<id>/block           committed blocks (with their certificate)
     flotilla/v1/chain/<id>/blocks/<name>   catch-up by height: ?from=<h>;limit=<n>;for=<asker>
@@ -57,7 +58,7 @@ def key_invites(robot: str, org: str) -> str:
 
 
 def key_chain(chain_id: str, channel: str) -> str:
-    """``channel`` is ``tx``, ``consensus``, ``block``, ``blocks/<name>`` or
+    """``channel`` is ``tx``, ``ready``, ``consensus``, ``block``, ``blocks/<name>`` or
     ``status/<name>``."""
     return f"{PREFIX}/chain/{chain_id}/{channel}"
 
@@ -101,6 +102,7 @@ class Kind(Enum):
     CARD = "card"
     INVITE = "invite"
     STATUS = "status"
+    READY = "ready"
 
 
 LIMITS = {
@@ -110,6 +112,7 @@ LIMITS = {
     Kind.CARD: MAX_SMALL_BYTES,
     Kind.INVITE: MAX_BLOCK_BYTES,  # it carries the chain's genesis block
     Kind.STATUS: MAX_SMALL_BYTES,
+    Kind.READY: MAX_SMALL_BYTES,
 }
 
 
@@ -131,6 +134,7 @@ _PARSERS: dict[Kind, Callable[[Any], Any]] = {
     Kind.CARD: _signed("card"),
     Kind.INVITE: _signed("invite"),
     Kind.STATUS: _signed("status"),
+    Kind.READY: _signed("ready"),
 }
 
 

@@ -50,7 +50,7 @@ def access_control(peers: list[str], routers: Sequence[str] = ()) -> dict[str, A
     come in on their links: each router holds its own clients to these rules, and is
     trusted to relay (its certificate may publish, and declare liveliness, as anyone)."""
     p = "flotilla/v1"
-    shared = [f"{p}/chain/*/tx", f"{p}/chain/*/consensus", f"{p}/chain/*/block", f"{p}/invite/*"]
+    shared = [f"{p}/chain/*/{c}" for c in ("tx", "ready", "consensus", "block")] + [f"{p}/invite/*"]
     rules: list[dict[str, Any]] = [
         {"id": "out", "messages": list(_ALL), "flows": ["egress"], "permission": "allow",
          "key_exprs": ["**"]},

@@ -17,6 +17,7 @@ and in the simulator (``flotilla.chaos``).
 from __future__ import annotations
 
 import logging
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
@@ -60,6 +61,12 @@ class Bidder:
         self.thinker = thinker
         self._ticking = False
         self.allocators: dict[str, Agent] = {}
+        # Per chain: plans and problems on their way, the height the allocator last
+        # took, the height this robot last said it answered (``chain.ready``).
+        self._pending: Counter[str] = Counter()
+        self._taken: dict[str, int] = {}
+        self._said: dict[str, int] = {}
+        self._depth = 0  # (effects within effects: say it once all are carried out)
         self.log = PeerLog(_log, {"peer": node.name})
         node.observers.append(self.on_block)
 
@@ -77,6 +84,7 @@ class Bidder:
         if rep.private or not self.node.is_member(rep):
             return
         event = Committed(rep.state, in_flight=self.node.has_outbox(rep.local_id))
+        self._taken[rep.local_id] = rep.state.height
         self._execute(rep, self._allocator(rep).on_event(event))
         self.after_commit(rep)
 
@@ -114,6 +122,29 @@ class Bidder:
         return self.profile
 
     def _execute(self, rep: Replica, effects: list[Any]) -> None:
+        self._depth += 1
+        try:
+            self._carry_out(rep, effects)
+        finally:
+            self._depth -= 1
+        if not self._depth:
+            self._say_ready(rep)
+
+    def _say_ready(self, rep: Replica) -> None:
+        """Once the allocator has taken the head and has nothing on its way, the
+        validators hear that this robot answered it (``chain.ready``): its
+        transactions on it are sent, the next block need not wait for more."""
+        local_id, height = rep.local_id, rep.state.height
+        if (
+            self._pending[local_id]
+            or self._taken.get(local_id) != height
+            or self._said.get(local_id) == height
+        ):
+            return
+        self._said[local_id] = height
+        self.node.ready(rep)
+
+    def _carry_out(self, rep: Replica, effects: list[Any]) -> None:
         for effect in effects:
             if isinstance(effect, SubmitTxs):
                 try:
@@ -129,14 +160,18 @@ class Bidder:
                 def solved(
                     assignments: dict[str, str], local_id: str = local_id, key: str = key
                 ) -> None:
+                    self._pending[local_id] -= 1
                     self._solved(local_id, key, assignments)
 
+                self._pending[local_id] += 1
                 self.solver(effect.problem, solved)
             elif isinstance(effect, Think):
 
                 def thought(answer: Thought, local_id: str = rep.local_id) -> None:
+                    self._pending[local_id] -= 1
                     self._answer(local_id, answer)
 
+                self._pending[rep.local_id] += 1
                 self.thinker(effect, thought)
             elif isinstance(effect, Prepare) and self.prepare is not None:
                 self.prepare()

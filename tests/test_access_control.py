@@ -101,8 +101,14 @@ def test_each_peer_publishes_only_on_its_own_keys(mesh: tuple[Cluster, Path]) ->
                == 200, timeout=TIMEOUT, what="USV1 to join over mutual TLS")  # fmt: skip
     eventually(lambda: any(r["name"] == "USV1" and r["position"] for r in json_of(org.get("/fleet"))),
                timeout=TIMEOUT, what="USV1's status at org")  # fmt: skip
-    status, tx = (f"flotilla/v1/chain/{chain_id}/{c}" for c in ("status", "tx"))
-    before = {k: org_metric(cluster, k) for k in ("rejected-status", "rejected-tx")}
+    # and its word that it answered a block (``chain.ready``) does too
+    json_of(org.post(f"/chains/{chain_id}/transactions",
+                     json={"payload": {"kind": "note", "data": "a block to answer"}}))  # fmt: skip
+    eventually(lambda: org_metric(cluster, "ready-heard") > 0, timeout=TIMEOUT,
+               what="USV1's ready at org")  # fmt: skip
+    status, tx, ready = (f"flotilla/v1/chain/{chain_id}/{c}" for c in ("status", "tx", "ready"))
+    kinds = ("rejected-status", "rejected-tx", "rejected-ready")
+    before = {k: org_metric(cluster, k) for k in kinds}
     cluster.daemons["USV1"].stop()
     eventually(lambda: not online(cluster, "USV1"), timeout=TIMEOUT, what="USV1 to be offline")
 
@@ -113,6 +119,7 @@ def test_each_peer_publishes_only_on_its_own_keys(mesh: tuple[Cluster, Path]) ->
         eventually(lambda: all(linked(s) for s in (mallory, uav1)),
                    timeout=TIMEOUT, what="both links up")  # fmt: skip
         mallory.put(tx, b"mallory's")
+        mallory.put(ready, b"mallory's")
         mallory.put(f"{status}/mallory", b"mallory's")
         tokens.append(mallory.liveliness().declare_token("flotilla/v1/alive/USV1"))
         uav1.put(f"{status}/USV1", b"UAV1 as USV1")  # not its key: dropped by Zenoh
@@ -120,13 +127,13 @@ def test_each_peer_publishes_only_on_its_own_keys(mesh: tuple[Cluster, Path]) ->
         tokens.append(uav1.liveliness().declare_token("flotilla/v1/alive/UAV1"))
         uav1.put(f"{status}/UAV1", b"UAV1 as itself")  # its key: reaches org (and is refused)
         uav1.put(tx, b"UAV1's")  # a shared channel: reaches org (and is refused)
-        eventually(lambda: org_metric(cluster, "rejected-tx") > before["rejected-tx"]
-                   and org_metric(cluster, "rejected-status") > before["rejected-status"],
+        uav1.put(ready, b"UAV1's")  # another
+        eventually(lambda: all(org_metric(cluster, k) > before[k] for k in kinds),
                    timeout=TIMEOUT, what="UAV1's own messages at org")  # fmt: skip
         eventually(lambda: online(cluster, "UAV1"), timeout=TIMEOUT, what="UAV1's own token")
         time.sleep(2)  # what else was let in would have arrived by now
-        assert org_metric(cluster, "rejected-status") == before["rejected-status"] + 1
-        assert org_metric(cluster, "rejected-tx") == before["rejected-tx"] + 1
+        for kind in kinds:
+            assert org_metric(cluster, kind) == before[kind] + 1, kind
         assert not online(cluster, "USV1")  # nobody else's token speaks for it
     finally:
         for token in tokens:

@@ -109,3 +109,15 @@ def test_a_sender_gets_its_byte_rate_and_no_more() -> None:
     assert pool.add(txs[4], 10, now_ms=1_000_000) is None  # never more than the burst saved
     assert [pool.add(tx, 1000, now_ms=1_000_000) for tx in txs[5:8]] == [None, None,
             "USV1 is over its 1000 bytes a second"]  # fmt: skip
+
+
+def test_within_says_whether_every_transaction_held_is_one_its_sender_named() -> None:
+    sc = case_study()
+    pool = Mempool()
+    assert pool.within({})  # nothing held
+    for tx in notes(sc, USV1, range(1, 3)):
+        pool.add(tx)
+    assert pool.within({"USV1": 2}) and pool.within({"USV1": 5, "UAV1": 0})
+    assert not pool.within({"USV1": 1})  # its second is beyond what it named
+    pool.add(notes(sc, UAV1, range(1, 2))[0])
+    assert not pool.within({"USV1": 2})  # UAV1 named nothing

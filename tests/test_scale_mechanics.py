@@ -26,6 +26,7 @@ from alloc.propose import (
 )
 from alloc.simulation import Simulation, run_agent
 from bench.generators import reference
+from chain.encoding import TAG_READY, encode, sign_input
 from chain.engine import MAX_MARKET_BATCH_MS, QUIET_MS, batch_ms, quiet_ms
 from chain.memory import MemoryNetwork
 from chain.mission import mission_payloads
@@ -511,3 +512,80 @@ def proposers_quotes(blocks: list[Any]) -> list[tuple[Any, Any]]:
             else:
                 assert tx.sender in ROBOTS and tx.payload["basis"] < block.header.height
     return found
+
+
+def mission_run(strategy: str, silent: str | None = None) -> tuple[int, dict[str, str], Node]:
+    """The case study on a chain of org and three robots, ``silent`` (if any) never
+    saying it answered a block: the virtual ms from posting to final on every peer, the
+    assignments, and org's node."""
+    world, chain_id = started(strategy=strategy)
+    if silent is not None:
+        node_of(world, silent).ready = lambda rep: None  # type: ignore[method-assign]
+    org = node_of(world, "org")
+    rep = org.replicas[chain_id]
+
+    def final() -> bool:
+        return all(
+            compute_allocation(node_of(world, n).replicas[chain_id].state).status == "final"
+            for n in ("org", *ROBOTS)
+        )
+
+    start = world.scheduler.now
+    org.submit(chain_id, mission_payloads(CASE_STUDY_MISSION))
+    world.scheduler.run_until(start + 60_000, final)
+    assert final()
+    return world.scheduler.now - start, compute_allocation(rep.state).assignments, org
+
+
+@pytest.mark.parametrize("strategy", ["bundles", "market"])
+def test_the_next_block_comes_once_every_robot_said_it_answered_the_last(strategy: str) -> None:
+    """Each robot tells the validators when it has answered a block (``chain.ready``); once
+    every robot has and its transactions are in, the next block is cut then, not after
+    the quiet time. The mission's own block (org's transactions: org says nothing) waits
+    as before, and so does every block when one robot never says it answered; the
+    allocation is the same, only later."""
+    elapsed, assignments, org = mission_run(strategy)
+    waited, same, slow = mission_run(strategy, silent="UAV2")
+    assert assignments == same == {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}
+    assert org.metrics["blocks-cut-answered"] >= 2
+    assert org.metrics["ready-heard"] >= 3 * org.metrics["blocks-cut-answered"]
+    assert slow.metrics["blocks-cut-answered"] == 0
+    assert slow.metrics["blocks-cut-waited"] > org.metrics["blocks-cut-waited"]
+    assert org.metrics["rejected-ready"] == slow.metrics["rejected-ready"] == 0
+    assert elapsed < waited
+
+
+def test_a_ready_that_is_not_a_robots_own_word_on_the_head_counts_for_nothing() -> None:
+    """What the validators make of ``ready`` messages (sealed with the chain's key, as
+    only members can): garbage, one signed by another key, one for another chain, one
+    of the organisation's (not a robot) are refused and counted; a robot's word on an
+    older block is ignored; only a robot's own word on the head counts, and a burst
+    still waits for the robots that did not give theirs."""
+    world, chain_id = started()
+    org = node_of(world, "org")
+    rep = org.replicas[chain_id]
+    world.scheduler.run_until(world.scheduler.now + 1000)
+    height = rep.state.height
+
+    def deliver(data: bytes) -> None:
+        sealed = org.sealing.seal(rep, "ready", data)
+        assert sealed is not None
+        org._on_ready_message(*sealed)
+
+    def word(name: str, *, signer: str | None = None, chain: str = chain_id, at: int = height,
+             seq: int = 0) -> bytes:  # fmt: skip
+        key = world.peers[signer or name].signer
+        body = {"chain": chain, "height": at, "robot": name, "seq": seq}
+        return encode({"ready": body, "signature": key.sign(sign_input(TAG_READY, body))})
+
+    rep.ready.clear()
+    for bad in (b"\x00garbage", b'{"ready":{},"signature":"00"}',
+                word("USV1", signer="UAV1"), word("USV1", chain="c" * 64), word("org")):  # fmt: skip
+        deliver(bad)
+    assert org.metrics["rejected-ready"] == 5
+    assert org.metrics["ready-heard"] == 0
+    deliver(word("USV1", at=height - 1))
+    assert org.metrics["ignored-ready"] == 1 and not rep.ready
+    deliver(word("USV1", seq=rep.state.seqs.get("USV1", 0)))
+    assert rep.ready == {"USV1": rep.state.seqs.get("USV1", 0)}
+    assert not org.engine.answered(rep)  # UAV1 and UAV2 are in sight and said nothing
