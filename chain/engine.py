@@ -124,7 +124,7 @@ class Engine:
         transactions are here (``answered``), else after ``quiet_ms`` without a new
         transaction, or ``batch_ms`` after it began; so that a fleet's answers to one
         block share the next (every block costs every peer a verification) while a lone
-        transaction waits only ``QUIET_MS``."""
+        transaction waits only ``quiet_ms``."""
         now = self.node.clock.now_ms()
         rep.last_arrival_ms = now
         machine = rep.machine
@@ -134,7 +134,13 @@ class Engine:
             rep.waking, rep.woke_ms, rep.wakes = True, now, rep.wakes + 1
             self.node.later(quiet_ms(rep.state), partial(self._go, rep, rep.wakes))
         if self.answered(rep):
-            self._go(rep, rep.wakes)
+            self._cut_soon(rep)
+
+    def _cut_soon(self, rep: Replica) -> None:
+        """Cut the burst's block from the event loop, not here: this may run inside the
+        commit of the block before (a robot validator's own word, or the first
+        transaction of the next burst), and blocks must not nest."""
+        self.node.later(0, partial(self._go, rep, rep.wakes))
 
     def _go(self, rep: Replica, wake: int) -> None:
         if not rep.waking or wake != rep.wakes:
@@ -163,7 +169,7 @@ class Engine:
             rep.ready_height, rep.ready = height, {}
         rep.ready[robot] = max(seq, rep.ready.get(robot, 0))
         if rep.waking and self.answered(rep):
-            self._go(rep, rep.wakes)
+            self._cut_soon(rep)
 
     def answered(self, rep: Replica) -> bool:
         """Whether every robot of the chain in sight (and not reported lost) said it

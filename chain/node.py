@@ -595,18 +595,25 @@ class Node:
         if len(rep.state.validators) > 1 or not self.is_validator(rep):
             self.sealing.publish(rep, "tx", tx.encoded())
 
-    def ready(self, rep: Replica) -> None:
-        """This robot answered the block at the head of ``rep``: what it has to say on it
-        is signed and sent (``chain.ready``), so the next block need not wait for more."""
+    def ready(self, rep: Replica) -> bool:
+        """Tell the validators this robot answered the block at the head of ``rep``
+        (``chain.ready``): every transaction it has is signed, so the next block need
+        wait for no more of its own once those are in (those the outbox's window holds
+        back leave it to the timers). False when it could not say so yet (not caught up,
+        or not given the chain's key: it says so at its next chance)."""
         if rep.private or not self._running or not self.is_member(rep):
-            return
+            return False
         height = rep.state.height
         seq = max(rep.outbox, default=rep.state.seqs.get(self.name, 0))
         if self.is_validator(rep):
             self.engine.on_ready(rep, self.name, height, seq)
         if len(rep.state.validators) > 1 or not self.is_validator(rep):
             data = ready_bytes(self.signer, rep.chain_id, height, seq)
-            self.sealing.publish(rep, "ready", data)
+            sealed = self.sealing.seal(rep, "ready", data)
+            if sealed is None:
+                return False
+            self.transport.publish(*sealed, others_only=True)
+        return True
 
     def _report_evidence(self, rep: Replica, evidence: Evidence) -> None:
         """Record a double vote on the chain (once per validator and height from here)."""

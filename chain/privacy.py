@@ -1,11 +1,12 @@
 """Chains private to their members: every chain message is sealed on the wire.
 
 Each chain has a secret *chain key* per epoch (32 random bytes). A message published on
-a chain's key expressions (transactions, consensus, blocks, robot status) is sealed with
-the newest chain key its sender holds: XChaCha20-Poly1305 under a random 24-byte nonce,
-the key expression as associated data (a message cannot be moved to another chain or
-channel), the epoch in clear in front so a receiver knows which key opens it. Whoever holds
-no key of the chain reads nothing but the key expression and the size.
+a chain's key expressions (transactions, robots' readiness, consensus, blocks, robot
+status) is sealed with the newest chain key its sender holds: XChaCha20-Poly1305 under a
+random 24-byte nonce, the key expression as associated data (a message cannot be moved
+to another chain or channel), the epoch in clear in front so a receiver knows which key
+opens it. Whoever holds no key of the chain reads nothing but the key expression and the
+size.
 
 How a member gets the keys:
 - epoch 0 is drawn by the organisation when it creates the chain;
@@ -181,9 +182,9 @@ class Sealing:
     The keys that came from outside the chain (drawn at creation, carried by an invitation)
     are kept on disk; those from ``chainkey`` entries are read from the blocks again when
     the chain is reloaded. A daemon seals nothing under an epoch older than its chain's
-    (it waits for the key), and no transaction or status before its first catch-up after a
-    start (it may be behind a rotation); it drops what is sealed under an epoch its chain
-    has left behind, so a removed member can neither read nor inject."""
+    (it waits for the key), and no transaction, readiness or status before its first
+    catch-up after a start (it may be behind a rotation); it drops what is sealed under an
+    epoch its chain has left behind, so a removed member can neither read nor inject."""
 
     def __init__(self, node: Node) -> None:
         self.node = node
@@ -256,7 +257,8 @@ class Sealing:
 
     def seal(self, rep: Replica, channel: str, data: bytes) -> tuple[str, bytes] | None:
         """``data`` sealed for ``rep``'s ``channel`` with its key expression; None while it
-        must wait (it is sent again later: the outbox resends, status is periodic)."""
+        must wait (it is sent again later: the outbox resends, status is periodic, a
+        robot says it is ready at its next chance)."""
         node = self.node
         newest = max(rep.keys, default=-1)
         if newest < rep.state.key_epoch:  # not (yet) given the chain's key: never an old one

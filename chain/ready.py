@@ -12,12 +12,13 @@ So a robot that has taken the block at height ``h`` and sent everything it has t
 it (its allocator has no plan on its way) tells the validators: ``ready`` at ``h``, with
 the sequence number of its last transaction, signed with its key. Once every robot of
 the chain that is in sight has said so, and the proposer holds each one's transactions
-up to the number it gave, the next block is cut at once. A robot that does not say so
-(an older daemon, one still catching up, one that crashed while still in sight) leaves
-the block to the quiet time, as before; a lie costs only time: a robot that says it is
-ready before its answer is sent finds that answer in the block after (so does one that
-forges nothing: another's word does not verify under its key). Nothing in a ``ready``
-reaches the chain: it is timing, never state.
+up to the number it gave and nothing else (a transaction no robot named, such as the
+organisation's, may be the first of a burst), the next block is cut at once. A robot
+that does not say so (an older daemon, one still catching up, one that crashed while
+still in sight) leaves the block to the quiet time, as before. A lie costs only time: a
+robot that says it is ready before its answer is sent finds that answer in the block
+after, and a word in another's name does not verify under that robot's key. Nothing in
+a ``ready`` reaches the chain: it is timing, never state.
 """
 
 from __future__ import annotations

@@ -20,6 +20,7 @@ import logging
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import replace
+from functools import partial
 from typing import Any
 
 from alloc.allocation import get_provisional
@@ -141,8 +142,8 @@ class Bidder:
             or self._said.get(local_id) == height
         ):
             return
-        self._said[local_id] = height
-        self.node.ready(rep)
+        if self.node.ready(rep):
+            self._said[local_id] = height
 
     def _carry_out(self, rep: Replica, effects: list[Any]) -> None:
         for effect in effects:
@@ -155,26 +156,38 @@ class Bidder:
                     self.log.warning("allocator move refused on %s: %s", rep.local_id, exc)
                     self._allocator(rep).in_flight = False
             elif isinstance(effect, Solve):
-                local_id, key = rep.local_id, effect.problem.key
-
-                def solved(
-                    assignments: dict[str, str], local_id: str = local_id, key: str = key
-                ) -> None:
-                    self._pending[local_id] -= 1
-                    self._solved(local_id, key, assignments)
-
-                self._pending[local_id] += 1
-                self.solver(effect.problem, solved)
+                answer = partial(self._solved, rep.local_id, effect.problem.key)
+                self._on_its_way(rep.local_id, partial(self.solver, effect.problem), answer)
             elif isinstance(effect, Think):
-
-                def thought(answer: Thought, local_id: str = rep.local_id) -> None:
-                    self._pending[local_id] -= 1
-                    self._answer(local_id, answer)
-
-                self._pending[rep.local_id] += 1
-                self.thinker(effect, thought)
+                answer = partial(self._answer, rep.local_id)
+                self._on_its_way(rep.local_id, partial(self.thinker, effect), answer)
             elif isinstance(effect, Prepare) and self.prepare is not None:
                 self.prepare()
+
+    def _on_its_way(
+        self,
+        local_id: str,
+        start: Callable[[Callable[[Any], None]], None],
+        answer: Callable[[Any], None],
+    ) -> None:
+        """Start a plan or a problem that answers by calling back (at once, or later from
+        another thread's result): on its way, for ``_say_ready``, until it does or fails
+        to start."""
+        answered = False
+
+        def done(result: Any) -> None:
+            nonlocal answered
+            answered = True
+            self._pending[local_id] -= 1
+            answer(result)
+
+        self._pending[local_id] += 1
+        try:
+            start(done)
+        except BaseException:
+            if not answered:
+                self._pending[local_id] -= 1
+            raise
 
     def _solved(self, local_id: str, key: str, assignments: dict[str, str]) -> None:
         self._answer(local_id, Solved(key, assignments))

@@ -12,6 +12,7 @@ from typing import Any
 import pytest
 
 from alloc.allocation import compute_allocation
+from alloc.bundles import Think, Thought, plan
 from alloc.case_study import CASE_STUDY_MISSION
 from alloc.market import Committed, SubmitTxs
 from alloc.propose import (
@@ -514,13 +515,30 @@ def proposers_quotes(blocks: list[Any]) -> list[tuple[Any, Any]]:
     return found
 
 
-def mission_run(strategy: str, silent: str | None = None) -> tuple[int, dict[str, str], Node]:
+COUNTS = ("blocks-cut-answered", "blocks-cut-waited", "rejected-ready", "ready-heard")
+
+
+def mission_run(
+    strategy: str, silent: str | None = None, think_ms: int = 0
+) -> tuple[int, int, dict[str, str], dict[str, int], World, str]:
     """The case study on a chain of org and three robots, ``silent`` (if any) never
-    saying it answered a block: the virtual ms from posting to final on every peer, the
-    assignments, and org's node."""
+    saying it answered a block, every robot's plans taking ``think_ms`` (answered later,
+    as robotd's worker thread does): the virtual ms from posting to final on every peer,
+    the blocks it took, the assignments, what org counted meanwhile (``COUNTS``), the
+    world and the chain."""
     world, chain_id = started(strategy=strategy)
     if silent is not None:
-        node_of(world, silent).ready = lambda rep: None  # type: ignore[method-assign]
+        node_of(world, silent).ready = lambda rep: False  # type: ignore[method-assign]
+    if think_ms:
+        for name in ROBOTS:
+            bidder = world.peers[name].bidder
+            assert bidder is not None
+
+            def later(think: Think, done: Callable[[Thought], None], name: str = name) -> None:
+                answer = plan(think)
+                world.scheduler.call_later(think_ms, lambda: done(answer), owner=name)
+
+            bidder.thinker = later
     org = node_of(world, "org")
     rep = org.replicas[chain_id]
 
@@ -530,29 +548,48 @@ def mission_run(strategy: str, silent: str | None = None) -> tuple[int, dict[str
             for n in ("org", *ROBOTS)
         )
 
-    start = world.scheduler.now
+    start, height = world.scheduler.now, rep.state.height
+    before = {k: org.metrics[k] for k in COUNTS}
     org.submit(chain_id, mission_payloads(CASE_STUDY_MISSION))
     world.scheduler.run_until(start + 60_000, final)
     assert final()
-    return world.scheduler.now - start, compute_allocation(rep.state).assignments, org
+    elapsed, blocks = world.scheduler.now - start, rep.state.height - height
+    counted = {k: org.metrics[k] - before[k] for k in COUNTS}
+    return elapsed, blocks, compute_allocation(rep.state).assignments, counted, world, chain_id
 
 
-@pytest.mark.parametrize("strategy", ["bundles", "market"])
+@pytest.mark.parametrize("strategy", ["bundles", "market", "propose"])
 def test_the_next_block_comes_once_every_robot_said_it_answered_the_last(strategy: str) -> None:
     """Each robot tells the validators when it has answered a block (``chain.ready``); once
     every robot has and its transactions are in, the next block is cut then, not after
-    the quiet time. The mission's own block (org's transactions: org says nothing) waits
-    as before, and so does every block when one robot never says it answered; the
-    allocation is the same, only later."""
-    elapsed, assignments, org = mission_run(strategy)
-    waited, same, slow = mission_run(strategy, silent="UAV2")
+    the quiet time, with the same transactions in it (as many blocks). The mission's own
+    block (org's transactions: org says nothing) waits as before, and so does every
+    block when one robot never says it answered; the allocation is the same, only later.
+    The same when plans take a while (a robot says it once its plan's answer is sent)."""
+    elapsed, blocks, assignments, org, world, chain_id = mission_run(strategy)
+    waited, as_many, same, slow, _, _ = mission_run(strategy, silent="UAV2")
     assert assignments == same == {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}
-    assert org.metrics["blocks-cut-answered"] >= 2
-    assert org.metrics["ready-heard"] >= 3 * org.metrics["blocks-cut-answered"]
-    assert slow.metrics["blocks-cut-answered"] == 0
-    assert slow.metrics["blocks-cut-waited"] > org.metrics["blocks-cut-waited"]
-    assert org.metrics["rejected-ready"] == slow.metrics["rejected-ready"] == 0
+    assert blocks == as_many
+    cut = org["blocks-cut-answered"]
+    assert cut >= 1 and org["blocks-cut-waited"] + cut == blocks
+    assert slow["blocks-cut-answered"] == 0 and slow["blocks-cut-waited"] == blocks
+    assert org["rejected-ready"] == slow["rejected-ready"] == 0
     assert elapsed < waited
+    _, blocks_then, same_then, patient, _, _ = mission_run(strategy, think_ms=30)
+    assert same_then == assignments and blocks_then == blocks
+    assert patient["blocks-cut-answered"] == cut
+
+    # Every robot said it answered the head; a burst of org's still shares one block.
+    node = node_of(world, "org")
+    rep = node.replicas[chain_id]
+    world.scheduler.run_until(world.scheduler.now + 100)
+    assert set(rep.ready) == set(ROBOTS) and rep.ready_height == rep.state.height
+    height = rep.state.height
+    for i in range(3):
+        node.submit(chain_id, [{"kind": "note", "data": f"burst {i}"}])
+        world.scheduler.run_until(world.scheduler.now + 2)
+    world.scheduler.run_until(world.scheduler.now + 500)
+    assert rep.state.height == height + 1
 
 
 def test_a_ready_that_is_not_a_robots_own_word_on_the_head_counts_for_nothing() -> None:
@@ -579,11 +616,12 @@ def test_a_ready_that_is_not_a_robots_own_word_on_the_head_counts_for_nothing() 
         return encode({"ready": body, "signature": key.sign(sign_input(TAG_READY, body))})
 
     rep.ready.clear()
+    heard = org.metrics["ready-heard"]
     for bad in (b"\x00garbage", b'{"ready":{},"signature":"00"}',
                 word("USV1", signer="UAV1"), word("USV1", chain="c" * 64), word("org")):  # fmt: skip
         deliver(bad)
     assert org.metrics["rejected-ready"] == 5
-    assert org.metrics["ready-heard"] == 0
+    assert org.metrics["ready-heard"] == heard
     deliver(word("USV1", at=height - 1))
     assert org.metrics["ignored-ready"] == 1 and not rep.ready
     deliver(word("USV1", seq=rep.state.seqs.get("USV1", 0)))
