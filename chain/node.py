@@ -795,13 +795,21 @@ class Node:
             return None
         return rep
 
-    def _on_tx_message(self, key: str, data: bytes) -> None:
+    def _for_validators(self, key: str, data: bytes, kind: Kind) -> tuple[Replica, bytes] | None:
+        """A message to a chain's validators (a transaction, a robot's readiness): the
+        chain and the plaintext, or None (not a chain this daemon validates, or sealed
+        with no key of it)."""
         rep = self._chain_of(key)
         if rep is None or not self.is_validator(rep):
+            return None
+        plain = self.sealing.open(rep, key, data, kind)
+        return None if plain is None else (rep, plain)
+
+    def _on_tx_message(self, key: str, data: bytes) -> None:
+        opened = self._for_validators(key, data, Kind.TX)
+        if opened is None:
             return
-        plain = self.sealing.open(rep, key, data, Kind.TX)
-        if plain is None:
-            return
+        rep, plain = opened
         try:
             tx = decode_message(Kind.TX, plain)
         except EncodingError as exc:
@@ -823,12 +831,10 @@ class Node:
         self.engine.wake(rep)
 
     def _on_ready_message(self, key: str, data: bytes) -> None:
-        rep = self._chain_of(key)
-        if rep is None or not self.is_validator(rep):
+        opened = self._for_validators(key, data, Kind.READY)
+        if opened is None:
             return
-        plain = self.sealing.open(rep, key, data, Kind.READY)
-        if plain is None:
-            return
+        rep, plain = opened
         try:
             ready = open_ready(decode_message(Kind.READY, plain), rep.state)
         except (EncodingError, InvalidSignature) as exc:
