@@ -177,6 +177,8 @@ class Bidder:
 
         def done(result: Any) -> None:
             nonlocal answered
+            if answered:
+                return  # (once: a second answer would count it as never on its way)
             answered = True
             self._pending[local_id] -= 1
             answer(result)

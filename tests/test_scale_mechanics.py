@@ -15,6 +15,7 @@ from alloc.allocation import compute_allocation
 from alloc.bundles import Think, Thought, plan
 from alloc.case_study import CASE_STUDY_MISSION
 from alloc.market import Committed, SubmitTxs
+from alloc.optimum import solve_optimum
 from alloc.propose import (
     SETTLE_TICKS,
     SOLVERS,
@@ -538,7 +539,13 @@ def mission_run(
                 answer = plan(think)
                 world.scheduler.call_later(think_ms, lambda: done(answer), owner=name)
 
-            bidder.thinker = later
+            def solve_later(
+                problem: Any, done: Callable[[dict[str, str]], None], name: str = name
+            ) -> None:
+                answer = solve_optimum(problem).assignments
+                world.scheduler.call_later(think_ms, lambda: done(answer), owner=name)
+
+            bidder.thinker, bidder.solver = later, solve_later
     org = node_of(world, "org")
     rep = org.replicas[chain_id]
 
@@ -565,7 +572,8 @@ def test_the_next_block_comes_once_every_robot_said_it_answered_the_last(strateg
     the quiet time, with the same transactions in it (as many blocks). The mission's own
     block (org's transactions: org says nothing) waits as before, and so does every
     block when one robot never says it answered; the allocation is the same, only later.
-    The same when plans take a while (a robot says it once its plan's answer is sent)."""
+    The same when plans and problems take a while (a robot says it once their answer is
+    sent)."""
     elapsed, blocks, assignments, org, world, chain_id = mission_run(strategy)
     waited, as_many, same, slow, _, _ = mission_run(strategy, silent="UAV2")
     assert assignments == same == {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}
@@ -627,3 +635,70 @@ def test_a_ready_that_is_not_a_robots_own_word_on_the_head_counts_for_nothing() 
     deliver(word("USV1", seq=rep.state.seqs.get("USV1", 0)))
     assert rep.ready == {"USV1": rep.state.seqs.get("USV1", 0)}
     assert not org.engine.answered(rep)  # UAV1 and UAV2 are in sight and said nothing
+
+
+class Chatty:
+    """An allocator that answers each of the next ``left`` blocks with a note."""
+
+    in_flight = False
+
+    def __init__(self, left: int) -> None:
+        self.left = left
+
+    def on_event(self, event: Any) -> list[Any]:
+        if isinstance(event, Committed) and self.left > 0:
+            self.left -= 1
+            return [SubmitTxs(({"kind": "note", "data": f"n{self.left}"},))]
+        return []
+
+
+def test_a_robot_validator_that_answers_every_block_gets_each_next_one_from_the_loop() -> None:
+    """A robot alone validating its chain, its allocator answering every block: each
+    block is cut by its own word, from the event loop, never inside the commit of the
+    one before (cut there, 200 blocks nested until the stack ran out, at about 100)."""
+    world = World(make_config(5, faults=False, validators=("USV1",), strategy="market"))
+    for peer in world.peers.values():
+        world.start(peer)
+    world.scheduler.run_until(200)
+    robot = Member("USV1", world.peers["USV1"].signer.public_key, KIND_ROBOT)
+    chain_id = node_of(world, "org").create_chain("c", ["USV1"], "market", [robot]).chain_id
+    world.scheduler.run_until(world.scheduler.now + 3000)
+    usv1 = node_of(world, "USV1")
+    rep = usv1.replicas[chain_id]
+    bidder = world.peers["USV1"].bidder
+    assert bidder is not None
+    bidder.allocators[chain_id] = Chatty(200)  # type: ignore[assignment]
+    height, cut = rep.state.height, usv1.metrics["blocks-cut-answered"]
+    bidder.on_commit(rep)
+    world.scheduler.run_until(world.scheduler.now + 10_000)
+    assert rep.state.height == height + 200
+    assert usv1.metrics["blocks-cut-answered"] - cut == 200
+    assert usv1.metrics["task-errors"] == 0
+
+
+def test_a_plan_that_fails_to_start_or_a_word_that_cannot_go_yet_is_not_lost() -> None:
+    """A robot's plan that raises as it starts is not counted as on its way (the robot
+    still says it answered, at its next chance); a word it could not seal (not caught
+    up) is said again at the next chance, not taken as said."""
+    world, chain_id = started(strategy="bundles")
+    bidder = world.peers["UAV1"].bidder
+    assert bidder is not None
+    node = node_of(world, "UAV1")
+    rep = node.replicas[chain_id]
+
+    def broken(think: Think, done: Callable[[Thought], None]) -> None:
+        raise RuntimeError("the solver is gone")
+
+    bidder.thinker = broken
+    bidder._taken[chain_id] = rep.state.height
+    bidder._said.pop(chain_id, None)
+    with pytest.raises(RuntimeError):
+        bidder._execute(rep, [Think(rep.state, bidder.profile, False, False, None, False)])
+    assert bidder._pending[chain_id] == 0
+    seal = node.sealing.seal
+    node.sealing.seal = lambda *args: None  # type: ignore[method-assign]
+    bidder._execute(rep, [])
+    assert bidder._said.get(chain_id) != rep.state.height  # not sealed: not said
+    node.sealing.seal = seal  # type: ignore[method-assign]
+    bidder._execute(rep, [])
+    assert bidder._said[chain_id] == rep.state.height
