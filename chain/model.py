@@ -752,24 +752,16 @@ def _book_json(book: Mapping[tuple[str, ...], int]) -> JsonValue:
     return [{"units": list(units), "value_milli": v} for units, v in sorted(book.items())]
 
 
-_BID_MEMO: dict[tuple[tuple[str, ...], int], bytes] = {}
-_BID_MEMO_SIZE = 65_536
-
-
 def _book_bytes(book: Mapping[tuple[str, ...], int]) -> bytes:
     """``encode(_book_json(book))``, each bid encoded once: a robot's book grows by a
     few bids a round and is replaced whole, so without this every round would encode
     all its bids again. A pure cache: the same bytes either way."""
-    parts = []
-    for bid in sorted(book.items()):
-        enc = _BID_MEMO.get(bid)
-        if enc is None:
-            if len(_BID_MEMO) >= _BID_MEMO_SIZE:
-                _BID_MEMO.clear()
-            enc = encode({"units": list(bid[0]), "value_milli": bid[1]})
-            _BID_MEMO[bid] = enc
-        parts.append(enc)
-    return compose_list(parts)
+    return compose_list([_bid_bytes(units, value) for units, value in sorted(book.items())])
+
+
+@lru_cache(maxsize=65_536)
+def _bid_bytes(units: tuple[str, ...], value_milli: int) -> bytes:
+    return encode({"units": list(units), "value_milli": value_milli})
 
 
 Made = TypeVar("Made")

@@ -592,8 +592,13 @@ class Node:
         if self.is_validator(rep):
             rep.mempool.add(tx)
             self.engine.wake(rep)
-        if len(rep.state.validators) > 1 or not self.is_validator(rep):
+        if self._others_validate(rep):
             self.sealing.publish(rep, "tx", tx.encoded())
+
+    def _others_validate(self, rep: Replica) -> bool:
+        """Whether a daemon other than this one validates ``rep`` (what this one tells
+        the validators must then be sent)."""
+        return len(rep.state.validators) > 1 or not self.is_validator(rep)
 
     def ready(self, rep: Replica) -> bool:
         """Tell the validators this robot answered the block at the head of ``rep``
@@ -607,12 +612,10 @@ class Node:
         seq = max(rep.outbox, default=rep.state.seqs.get(self.name, 0))
         if self.is_validator(rep):
             self.engine.on_ready(rep, self.name, height, seq)
-        if len(rep.state.validators) > 1 or not self.is_validator(rep):
-            data = ready_bytes(self.signer, rep.chain_id, height, seq)
-            sealed = self.sealing.seal(rep, "ready", data)
-            if sealed is None:
-                return False
-            self.transport.publish(*sealed, others_only=True)
+        if self._others_validate(rep):
+            return self.sealing.publish(
+                rep, "ready", ready_bytes(self.signer, rep.chain_id, height, seq)
+            )
         return True
 
     def _report_evidence(self, rep: Replica, evidence: Evidence) -> None:

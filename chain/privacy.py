@@ -274,12 +274,14 @@ class Sealing:
         key = key_chain(rep.chain_id, channel)
         return key, seal(rep.keys, key, data, node.random_bytes(NONCE_BYTES))
 
-    def publish(self, rep: Replica, channel: str, data: bytes) -> None:
+    def publish(self, rep: Replica, channel: str, data: bytes) -> bool:
         """Seal and publish to the other daemons (what this one says on a chain it has
-        already taken in: its transactions, votes and blocks)."""
+        already taken in: its transactions, votes and blocks); False when it must wait
+        (``seal``)."""
         sealed = self.seal(rep, channel, data)
         if sealed is not None:
             self.node.transport.publish(*sealed, others_only=True)
+        return sealed is not None
 
     def open(self, rep: Replica, key: str, data: bytes, kind: Kind) -> bytes | None:
         """The plaintext of a message of ``kind`` received on ``key`` of ``rep``, or None
