@@ -19,7 +19,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from chain.model import ChainState
+from chain.model import ByIdentity, ChainState, TaskNode
 from chain.rules import get_winner
 from chain.structure import complete_roots
 
@@ -111,6 +111,16 @@ def _bundle_values(state: ChainState, assignments: dict[str, str]) -> dict[str, 
     return values
 
 
+def _shape(task: TaskNode) -> list[tuple[str, tuple[str, ...]]]:
+    """Each node of a task with its leaves' ids."""
+    return [(node.id, tuple(n.id for n in node.leaves())) for node in task.walk()]
+
+
+# A task's shape, while it is the same object (states share their tasks): every peer works
+# out the allocation at every block.
+_SHAPES: ByIdentity[list[tuple[str, tuple[str, ...]]]] = ByIdentity(4096)
+
+
 def compute_allocation(state: ChainState) -> Allocation:
     if not state.tasks:
         status = "idle"
@@ -124,14 +134,13 @@ def compute_allocation(state: ChainState) -> Allocation:
     assignments = {leaf: shown[leaf] for leaf in sorted(shown)}
     tasks: dict[str, TaskStatus] = {}
     for task in state.tasks.values():
-        for node in task.walk():
-            leaves = [n.id for n in node.leaves()]
+        for node_id, leaves in _SHAPES.get(task, _shape):
             robots = tuple(sorted({shown[x] for x in leaves if x in shown}))
             done = all(x in state.done for x in leaves)
             if status != "final":
                 node_status = "allocated" if done else "bidding"
             else:
                 node_status = "allocated" if all(x in final for x in leaves) else "unallocated"
-            tasks[node.id] = TaskStatus(node_status, robots, done)
+            tasks[node_id] = TaskStatus(node_status, robots, done)
     values = get_leaf_values(state, shown)
     return Allocation(status, state.height, assignments, tasks, dict(sorted(values.items())))

@@ -22,8 +22,8 @@ from nacl.signing import VerifyKey
 
 from chain.exceptions import InvalidSignature
 
-_HEX64 = re.compile(r"^[0-9a-f]{64}$")
-_HEX128 = re.compile(r"^[0-9a-f]{128}$")
+_HEX64 = re.compile(r"[0-9a-f]{64}\Z")
+_HEX128 = re.compile(r"[0-9a-f]{128}\Z")
 
 
 @dataclass(frozen=True, slots=True)

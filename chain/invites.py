@@ -124,7 +124,7 @@ def parse_invite(data: bytes, me: str) -> Invite:
     return Invite(body["chain"], org_member, genesis, data, key)
 
 
-_KEY_HEX = re.compile(r"^[0-9a-f]{64}$")
+_KEY_HEX = re.compile(r"[0-9a-f]{64}\Z")
 LEGACY_TRUSTED = "trusted_org"  # trusted on first use before enrolment: still honoured
 ENROLLED = "enrolled_orgs"
 

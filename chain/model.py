@@ -16,6 +16,7 @@ from functools import lru_cache, partial
 from typing import Any, Generic, NewType, TypeVar
 
 from chain.encoding import (
+    MAX_INT,
     TAG_TX,
     JsonValue,
     compose,
@@ -31,8 +32,9 @@ ChainId = NewType("ChainId", str)
 TxId = NewType("TxId", str)
 BlockHash = NewType("BlockHash", str)
 
-NAME_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
-ID_RE = re.compile(r"^[A-Za-z0-9_.:-]{1,64}$")
+# Matched whole (``fullmatch``): with ``match``, ``$`` also matched before a final newline.
+NAME_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
+ID_RE = re.compile(r"[A-Za-z0-9_.:-]{1,64}")
 ZERO_HASH = "0" * 64
 PROTOCOL_VERSION = 2  # 2: blocks carry the certificate of their parent (last_commit)
 KIND_ORGANISATION = "organisation"
@@ -49,11 +51,11 @@ BUNDLE_EPSILON_MILLI = 100
 
 
 def is_name(text: object) -> bool:
-    return isinstance(text, str) and bool(NAME_RE.match(text))
+    return isinstance(text, str) and NAME_RE.fullmatch(text) is not None
 
 
 def is_id(text: object) -> bool:
-    return isinstance(text, str) and bool(ID_RE.match(text))
+    return isinstance(text, str) and ID_RE.fullmatch(text) is not None
 
 
 def _want(obj: object, keys: set[str], what: str) -> dict[str, Any]:
@@ -761,6 +763,18 @@ def _book_bytes(book: Mapping[tuple[str, ...], int]) -> bytes:
 
 @lru_cache(maxsize=65_536)
 def _bid_bytes(units: tuple[str, ...], value_milli: int) -> bytes:
+    """``encode({"units": list(units), "value_milli": value_milli})``: written out when the
+    units are task ids and the value an integer in range (what the rules let into a
+    book), which JSON spells as they are; by ``encode`` otherwise."""
+    if (
+        type(value_milli) is int
+        and -MAX_INT <= value_milli <= MAX_INT
+        and all(type(u) is str and ID_RE.fullmatch(u) for u in units)
+    ):
+        return b'{"units":[%s],"value_milli":%d}' % (
+            ",".join(f'"{u}"' for u in units).encode(),
+            value_milli,
+        )
     return encode({"units": list(units), "value_milli": value_milli})
 
 

@@ -38,6 +38,7 @@ refers to) are in ``chain.rules``. Amounts are integers in thousandths (``*_mill
 
 from __future__ import annotations
 
+import functools
 import itertools
 import re
 from typing import Any
@@ -108,7 +109,7 @@ _OPTIONAL: dict[str, set[str]] = {
 }
 MAX_CAPABILITIES = 64
 SEALED_KEY_HEX = 160  # a 32-byte chain key in a sealed box (48 bytes more), as hex
-_SEALED_KEY = re.compile(rf"^[0-9a-f]{{{SEALED_KEY_HEX}}}$")
+_SEALED_KEY = re.compile(rf"[0-9a-f]{{{SEALED_KEY_HEX}}}\Z")
 
 
 def _is_int(value: object) -> bool:
@@ -222,11 +223,23 @@ def _unit_list(units: object, what: str) -> None:
     if (
         not isinstance(units, list)
         or not 0 < len(units) <= MAX_BUNDLE_UNITS
-        or not all(isinstance(u, str) and is_id(u) for u in units)
+        or not all(isinstance(u, str) for u in units)
     ):
         raise InvalidTransaction(f"{what} must be a list of 1 to {MAX_BUNDLE_UNITS} task ids")
+    verdict = _units_verdict(tuple(units))
+    if verdict is not None:
+        raise InvalidTransaction(f"{what} {verdict}")
+
+
+@functools.lru_cache(maxsize=16_384)
+def _units_verdict(units: tuple[str, ...]) -> str | None:
+    """What is wrong with a list of units, or None: a robot bids the same bundles round
+    after round, at new values, so each list is checked once (a pure function)."""
+    if not all(is_id(u) for u in units):
+        return f"must be a list of 1 to {MAX_BUNDLE_UNITS} task ids"
     if any(a >= b for a, b in itertools.pairwise(units)):
-        raise InvalidTransaction(f"{what} must be sorted, each id once")
+        return "must be sorted, each id once"
+    return None
 
 
 def _bundle(p: dict[str, Any]) -> None:

@@ -40,7 +40,7 @@ PREVOTE = "prevote"
 PRECOMMIT = "precommit"
 VOTE_TYPES = (PREVOTE, PRECOMMIT)
 MAX_ROUND = 1_000_000
-_HASH = re.compile(r"^[0-9a-f]{64}$")
+_HASH = re.compile(r"[0-9a-f]{64}\Z")
 
 
 def _int(value: object, what: str, low: int = 0) -> int:

@@ -459,3 +459,30 @@ def test_what_a_signer_signs_needs_no_verification_and_a_forgery_still_fails(
     verify(USV1.public_key, tx.signature, tx.sign_input())
     verify(USV1.public_key, tx.signature, tx.sign_input())
     assert len(checked) == 3  # verified once, then remembered
+
+
+def test_a_key_or_signature_with_a_final_newline_is_refused_though_its_hex_would_read() -> None:
+    # bytes.fromhex skips white space, so "<signature>\n" would verify as the signature it
+    # spells: a second byte form of one transaction. Hex is matched whole.
+    tx = sign_tx(USV1, CHAIN, 8, {"kind": "note", "data": "x"})
+    verify(USV1.public_key, tx.signature, tx.sign_input())
+    with pytest.raises(InvalidSignature, match="signature is not 128 hex digits"):
+        verify(USV1.public_key, tx.signature + "\n", tx.sign_input())
+    with pytest.raises(InvalidSignature, match="public key is not 64 hex digits"):
+        verify(USV1.public_key + "\n", tx.signature, tx.sign_input())
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    units=st.lists(
+        st.text(alphabet="AZaz09_.:-\n\"é\\", min_size=1, max_size=70), min_size=1, max_size=6
+    ),
+    value=st.integers(min_value=-(2**53) + 1, max_value=2**53 - 1),
+)
+def test_a_bid_written_out_is_its_canonical_encoding(units: list[str], value: int) -> None:
+    # The state root spells a book's bids by hand when they are ids and integers.
+    from chain.model import _bid_bytes
+
+    assert _bid_bytes.__wrapped__(tuple(units), value) == encode(
+        {"units": units, "value_milli": value}
+    )

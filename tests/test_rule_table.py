@@ -1233,6 +1233,11 @@ SHAPES: list[tuple[str, dict[str, Any], str | None]] = [
     ("bid: a string value", {**bid(USV1, "t1"), "value_milli": "5"}, "bid value_milli must be a positive integer"),
     ("bid: a malformed robot", {**bid(USV1, "t1"), "robot": "a b"}, "task or robot malformed"),
     ("bid: a malformed task", {**bid(USV1, "t1"), "task": "a b"}, "task or robot malformed"),
+    # A name or id is matched whole: a final newline is not let through as the end.
+    ("bid: a robot with a final newline", {**bid(USV1, "t1"), "robot": "USV1\n"}, "task or robot malformed"),
+    ("bid: a task with a final newline", {**bid(USV1, "t1"), "task": "t1\n"}, "task or robot malformed"),
+    ("role: a name with a final newline", {"kind": "role", "name": "scan\n", "capabilities": ["fly"]},
+     "role name 'scan\\n' is not a valid id"),
     ("withdraw: a malformed robot", {"kind": "withdraw", "task": "t1", "robot": "a b"}, "task or robot malformed"),
     ("share: a member without its kind", {"kind": "share", "members": [{"name": "X", "key": _KEY}]},
      "each shared member is {name, key, kind[, capabilities]}"),
