@@ -237,7 +237,14 @@ class Market:
             if unit.id not in kept:
                 roots[unit.root] = roots.get(unit.root, 0.0) + prices.units.get(unit.id, 0.0)
         total += sum(max(0.0, v) for v in roots.values())
-        return total + sum(max(0.0, prices.margin(b)) for b in self.bids if b.robot != without)
+        # ``prices.margin`` of every bid, written out (a robot's plan weighs all of them):
+        # the same terms, summed in the same order.
+        units, robots = prices.units.get, prices.robots.get
+        return total + sum(
+            max(0.0, b.value_milli - sum(map(units, b.units, repeat(0.0))) - robots(b.robot, 0.0))
+            for b in self.bids
+            if b.robot != without
+        )
 
     def assignments(self, offer: Offer | None) -> dict[str, str]:
         """An offer as leaf -> robot, done work kept with whoever did it."""
@@ -565,8 +572,8 @@ def _pick(
     nodes = 0
     path: list[int] = []
 
-    def fits(i: int) -> bool:
-        return all(under.get(cn, child) == child for cn, child in groups[i])
+    def fits(i: int) -> bool:  # (most items lie under no CN task: nothing to check)
+        return not groups[i] or all(under.get(cn, child) == child for cn, child in groups[i])
 
     def search(k: int, room: int, value: float) -> None:
         nonlocal best_value, best, nodes
