@@ -475,7 +475,7 @@ def test_a_key_or_signature_with_a_final_newline_is_refused_though_its_hex_would
 @settings(max_examples=300, deadline=None)
 @given(
     units=st.lists(
-        st.text(alphabet="AZaz09_.:-\n\"é\\", min_size=1, max_size=70), min_size=1, max_size=6
+        st.text(alphabet='AZaz09_.:-\n"é\\', min_size=1, max_size=70), min_size=1, max_size=6
     ),
     value=st.integers(min_value=-(2**53) + 1, max_value=2**53 - 1),
 )
