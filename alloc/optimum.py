@@ -227,4 +227,7 @@ def _checked(problem: Problem, assignments: dict[str, str], optimal: bool) -> So
         return Solution(dict(sorted(assignments.items())), problem.value(assignments), optimal)
     except InvalidTransaction:
         greedy = solve_greedy(problem)
-        return Solution(greedy, problem.value(greedy), False)
+        try:
+            return Solution(greedy, problem.value(greedy), False)
+        except InvalidTransaction:  # (worth more than the chain holds: it is not proposed)
+            return Solution(greedy, 0, False)

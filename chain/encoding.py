@@ -199,9 +199,15 @@ def to_milli(number: int | float | str | Decimal) -> int:
     if isinstance(number, float) and not math.isfinite(number):
         raise EncodingError("amount must be finite")
     try:
-        scaled = (Decimal(str(number)) * 1000).quantize(Decimal(1), rounding=ROUND_HALF_EVEN)
+        exact = Decimal(str(number))
     except InvalidOperation as exc:
         raise EncodingError(f"not a number: {number!r}") from exc
+    if not exact.is_finite():  # ("nan", "inf" and their Decimals)
+        raise EncodingError(f"not a number: {number!r}")
+    try:
+        scaled = (exact * 1000).quantize(Decimal(1), rounding=ROUND_HALF_EVEN)
+    except ArithmeticError as exc:  # more digits than Decimal keeps ("1e99", "1e999999")
+        raise EncodingError(f"amount {number} too large") from exc
     value = int(scaled)
     if abs(value) > MAX_INT:
         raise EncodingError(f"amount {number} too large")

@@ -383,13 +383,13 @@ class Engine:
             return made
         try:
             payload = self.advise(made.state)
+            if payload is None:
+                return made
+            tx = sign_tx(self.signer, rep.chain_id, ADVICE_SEQ, payload)  # (may not encode)
+            advised = with_advice(rep.state, made, tx)
         except Exception:  # advice that fails is no reason to hold a block back
             self.node.log.exception("%s: no advice for block %d", rep.local_id, made.state.height)
             return made
-        if payload is None:
-            return made
-        tx = sign_tx(self.signer, rep.chain_id, ADVICE_SEQ, payload)
-        advised = with_advice(rep.state, made, tx)
         if advised is None:
             return made  # refused, or no room left in the block
         self.node.metrics["advice"] += 1

@@ -58,6 +58,11 @@ def is_id(text: object) -> bool:
     return isinstance(text, str) and ID_RE.fullmatch(text) is not None
 
 
+def _count(value: object) -> bool:
+    """A non-negative integer the chain can hold (not a bool)."""
+    return type(value) is int and 0 <= value <= MAX_INT
+
+
 def _want(obj: object, keys: set[str], what: str) -> dict[str, Any]:
     if not isinstance(obj, dict):
         raise EncodingError(f"{what} must be an object")
@@ -208,7 +213,7 @@ class Genesis:
         vals = g["validators"]
         if not isinstance(vals, list) or not vals or not all(is_name(v) for v in vals):
             raise EncodingError("genesis validators malformed")
-        if not isinstance(g["created_ms"], int) or not isinstance(g["nonce"], str):
+        if not _count(g["created_ms"]) or not isinstance(g["nonce"], str):
             raise EncodingError("genesis created_ms or nonce malformed")
         if g["strategy"] not in STRATEGIES:
             raise EncodingError(f"genesis strategy must be one of {list(STRATEGIES)}")
@@ -342,7 +347,9 @@ class Commit:
     @classmethod
     def from_json(cls, obj: object) -> Commit:
         c = _want(obj, {"height", "round", "block", "signatures"}, "commit")
-        if not isinstance(c["height"], int) or not isinstance(c["round"], int):
+        # Not True for 1: the signatures cover the height asked for, not this field, so
+        # a bool would be a second byte form of the same certificate.
+        if not _count(c["height"]) or not _count(c["round"]):
             raise EncodingError("commit height and round must be integers")
         sigs = c["signatures"]
         if not isinstance(c["block"], str) or not isinstance(sigs, dict):

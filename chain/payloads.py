@@ -119,7 +119,7 @@ def _is_int(value: object) -> bool:
 def validate_payload_shape(payload: dict[str, Any]) -> None:
     """Raise ``InvalidTransaction`` unless the payload has the fields of its kind."""
     kind = payload.get("kind")
-    if kind not in KINDS:
+    if not isinstance(kind, str) or kind not in KINDS:  # (a list or an object is no kind)
         raise InvalidTransaction(f"unknown payload kind {kind!r}; known: {sorted(KINDS)}")
     want = _FIELDS[str(kind)] | {"kind"}
     if not want <= set(payload) <= want | _OPTIONAL.get(str(kind), set()):

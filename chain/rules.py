@@ -38,7 +38,7 @@ from enum import Enum
 from typing import Any
 
 from chain.crypto import Signer, is_public_key, verify
-from chain.encoding import TAG_VOTE, from_milli, hash_value, merkle_root, sign_input
+from chain.encoding import MAX_INT, TAG_VOTE, from_milli, hash_value, merkle_root, sign_input
 from chain.exceptions import EncodingError, InvalidBlock, InvalidSignature, InvalidTransaction
 from chain.model import (
     BUNDLE_EPSILON_MILLI,
@@ -72,7 +72,14 @@ from chain.payloads import (
     parse_task,
     validate_payload_shape,
 )
-from chain.structure import Fixed, check_fixed, complete_roots, evaluate_proposal, get_units
+from chain.structure import (
+    Fixed,
+    check_fixed,
+    complete_roots,
+    evaluate_proposal,
+    get_units,
+    value_in_range,
+)
 from chain.validators import compute_validators_hash, get_proposer, quorum
 from chain.votes import Evidence, check_evidence
 from chain.wire import MAX_BLOCK_BYTES
@@ -1024,7 +1031,7 @@ def _offer_leaves(d: _Draft, bids: Mapping[str, tuple[str, ...]]) -> tuple[dict[
                 raise InvalidTransaction(
                     f"{robot}'s bundle {list(units)} does not hold {leaf}, assigned to it"
                 )
-    return leaves, value
+    return leaves, value_in_range(value, "offer")
 
 
 def _apply_offer(d: _Draft, sender: str, p: dict[str, Any]) -> None:
@@ -1099,6 +1106,8 @@ def _reduced_offer(d: _Draft, best: Best, leaves: set[str]) -> Best | None:
     if not bids:
         return None
     value = sum(d.bundles[r][u] for r, u in bids.items())
+    if not -MAX_INT <= value <= MAX_INT:
+        return None  # (its bundles bid again past what the chain holds: no offer stands)
     assignments = {**fixed.pinned, **fixed.done, **held}
     return replace(
         best, assignments=dict(sorted(assignments.items())), value_milli=value, bids=bids
@@ -1429,10 +1438,11 @@ def validate_commit(
         raise InvalidBlock("commit round comes before the block's")
     vote = sign_input(TAG_VOTE, vote_body(chain_id, height, commit.round, block_hash))
     for name, signature in commit.signatures.items():
-        if name not in validators:
+        member = members.get(name)
+        if name not in validators or member is None:  # (one of an earlier set, removed since)
             raise InvalidBlock(f"{name} is not a validator")
         try:
-            verify(members[name].key, signature, vote)
+            verify(member.key, signature, vote)
         except InvalidSignature as exc:
             raise InvalidBlock(f"bad vote signature from {name}") from exc
     needed = quorum(len(validators))
@@ -1481,7 +1491,11 @@ def validate_block(state: ChainState, block: Block) -> ChainState:
         except InvalidTransaction as exc:
             raise InvalidBlock(f"transaction {tx.tx_id[:12]}: {exc}") from exc
     after = draft.freeze(block.block_hash, h.timestamp_ms, state.head_commit, block=True)
-    if after.state_root != h.state_root:
+    try:
+        root = after.state_root
+    except EncodingError as exc:  # (a rule let in what the state cannot hold)
+        raise InvalidBlock(f"the state after it cannot be encoded: {exc}") from exc
+    if root != h.state_root:
         raise InvalidBlock("state root mismatch: this peer derives a different state")
     return after
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
+from chain.encoding import MAX_INT
 from chain.exceptions import EncodingError
 from chain.model import CommittedBlock
 from chain.privacy import Boxes
@@ -41,6 +42,11 @@ NOTHING_NEWER = b""  # the answer of a daemon that holds no block from the heigh
 Adopt = Callable[["Replica", CommittedBlock], bool]
 Reject = Callable[[str, str], None]
 Done = Callable[[int], None]
+
+
+def _decimal(text: str) -> bool:
+    """ASCII digits alone, a few of them (``int`` also reads "+1_2", " 12" and "١٢")."""
+    return text.isascii() and text.isdecimal() and len(text) <= 20
 
 
 class Syncer:
@@ -76,12 +82,13 @@ class Syncer:
         if member is None:
             self.reject("query", f"catch-up of {rep.local_id} for a non-member")
             return []
-        try:
-            start = max(int(params.get("from", "0")), 0)
-            limit = min(max(int(params.get("limit", str(CATCH_UP_BATCH))), 1), CATCH_UP_BATCH)
-        except ValueError:
+        start_text = params.get("from", "0")
+        limit_text = params.get("limit", str(CATCH_UP_BATCH))
+        if not all(_decimal(t) for t in (start_text, limit_text)):
             self.reject("query", f"bad catch-up parameters {params}")
             return []
+        start = min(int(start_text), MAX_INT)  # (a height past that is none SQLite holds)
+        limit = min(max(int(limit_text), 1), CATCH_UP_BATCH)
         reply_key = key_chain(rep.chain_id, f"blocks/{self.name}")
         rows = self.store.blocks(rep.local_id, start, limit)
         if not rows:  # "nothing after that here": an answer, unlike silence

@@ -18,12 +18,12 @@ from decimal import Decimal
 from typing import Any
 
 from chain.encoding import to_milli
-from chain.exceptions import TermSyntaxError
+from chain.exceptions import EncodingError, TermSyntaxError
 
 Arg = str | Decimal | list[Any]
 
 _ATOM = re.compile(r"[A-Za-z_][A-Za-z0-9_.:-]*")
-_NUMBER = re.compile(r"[-+]?(\d+(\.\d*)?|\.\d+)([eE][-+]?\d+)?")
+_NUMBER = re.compile(r"[-+]?([0-9]+(\.[0-9]*)?|\.[0-9]+)([eE][-+]?[0-9]+)?")  # ASCII digits
 MAX_TERM_LENGTH = 4096
 
 
@@ -122,6 +122,14 @@ def _number(args: list[Arg], i: int, starts: list[int], what: str) -> Decimal:
     return value
 
 
+def _milli(value: Decimal, at: int, what: str) -> int:
+    """``value`` in thousandths; one the chain cannot hold is an error at ``at``."""
+    try:
+        return to_milli(value)
+    except EncodingError as exc:
+        raise TermSyntaxError(f"{what}: {exc}", at) from exc
+
+
 def _arity(functor: str, args: list[Arg], allowed: tuple[int, ...], text: str) -> None:
     if len(args) not in allowed:
         want = " or ".join(str(n) for n in allowed)
@@ -151,11 +159,13 @@ def parse_term(text: str) -> dict[str, Any]:
         return {
             "kind": "region",
             "name": _atom(args, 0, starts, "region name"),
-            "position_milli": [to_milli(c) for c in pos],
+            "position_milli": [_milli(c, starts[1], "region position") for c in pos],
         }
     if functor == "task":
         _arity(functor, args, (4, 5), text)
-        reward = to_milli(_number(args, 4, starts, "reward")) if len(args) == 5 else 0
+        reward = 0
+        if len(args) == 5:
+            reward = _milli(_number(args, 4, starts, "reward"), starts[4], "reward")
         return {
             "kind": "task",
             "task": {
@@ -172,7 +182,7 @@ def parse_term(text: str) -> dict[str, Any]:
         return {
             "kind": "bid",
             "task": _atom(args, 0, starts, "task id"),
-            "value_milli": to_milli(_number(args, 1, starts, "bid value")),
+            "value_milli": _milli(_number(args, 1, starts, "bid value"), starts[1], "bid value"),
             "robot": _atom(args, 2, starts, "robot"),
         }
     if functor == "withdraw":

@@ -181,10 +181,12 @@ def peek_header(data: bytes) -> BlockHeader | None:
     end = data.find(b"}", len(_HEADER_AT))
     if end < 0:
         return None
+    text = data[len(_HEADER_AT) : end + 1]
     try:
-        return BlockHeader.from_json(parse(data[len(_HEADER_AT) : end + 1], max_size=4096))
+        header = BlockHeader.from_json(parse(text, max_size=4096))
     except EncodingError:
         return None
+    return header if header.encoded() == text else None  # (its one byte form only)
 
 
 def key_intersects(a: str, b: str) -> bool:

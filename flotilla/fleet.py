@@ -20,9 +20,9 @@ from collections.abc import Callable
 from typing import Any
 
 from chain.crypto import verify
-from chain.encoding import TAG_STATUS, encode, sign_input
+from chain.encoding import MAX_INT, TAG_STATUS, encode, sign_input
 from chain.exceptions import ChainError, EncodingError, InvalidSignature
-from chain.model import KIND_ROBOT, CommittedBlock, is_name
+from chain.model import KIND_ROBOT, CommittedBlock, is_id, is_name
 from chain.node import Node
 from chain.replica import Replica
 from chain.wire import Kind, chain_of_key, decode_message, key_chain, key_intersects, last_part
@@ -31,6 +31,30 @@ STATUS_EVERY_MS = 5000
 WATCH_MS = 30_000  # a robot follows the fleet this long after its /fleet was last read
 
 StatusProvider = Callable[[], dict[str, Any]]
+
+
+def _malformed(body: dict[str, Any]) -> str | None:
+    """What is wrong with the fields of a status the operators' page reads, or None: a
+    robot signs its own, and one that does not add up must not break ``/fleet`` for all
+    (fields it does not know, a later version's, are kept and not read)."""
+    position = body.get("position_milli", [0, 0])
+    capabilities = body.get("capabilities", [])
+    if not (isinstance(position, list) and len(position) == 2 and all(map(_is_int, position))):
+        return "position_milli must be two integers"
+    if not _is_int(body.get("cost_per_unit_milli", 0)):
+        return "cost_per_unit_milli must be an integer"
+    max_tasks = body.get("max_tasks", 0)
+    if not _is_int(max_tasks) or max_tasks < 0:
+        return "max_tasks must be a non-negative integer"
+    if not isinstance(capabilities, list) or not all(map(is_id, capabilities)):
+        return "capabilities must be a list of ids"
+    if not isinstance(body.get("kind", ""), str):
+        return "kind must be a string"
+    return None
+
+
+def _is_int(value: object) -> bool:
+    return type(value) is int and -MAX_INT <= value <= MAX_INT
 
 
 class Fleet:
@@ -168,8 +192,9 @@ class Fleet:
         try:
             obj = decode_message(Kind.STATUS, plain)
             body = obj["status"]
-            if not is_name(body.get("name")):
-                raise EncodingError("status body malformed")
+            wrong = "name" if not is_name(body.get("name")) else _malformed(body)
+            if wrong is not None:
+                raise EncodingError(f"status body malformed: {wrong}")
             verify(str(body.get("key")), obj["signature"], sign_input(TAG_STATUS, body))
         except (ChainError, InvalidSignature) as exc:
             node.reject("status", str(exc))

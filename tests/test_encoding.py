@@ -486,3 +486,38 @@ def test_a_bid_written_out_is_its_canonical_encoding(units: list[str], value: in
     assert _bid_bytes.__wrapped__(tuple(units), value) == encode(
         {"units": units, "value_milli": value}
     )
+
+
+def test_a_certificate_height_of_true_is_no_second_form_of_a_block() -> None:
+    from chain.wire import Kind, decode_message
+
+    # True == 1, and the signatures cover the height the peer asks for, not the field: a
+    # relay could store and re-announce "height":true as another encoding of block 1.
+    sc = Scenario.new()
+    sc.share(USV1)
+    honest = sc.blocks[0].encoded()
+    at = b'"commit":{"block":"%s","height":' % sc.blocks[0].commit.block_hash.encode()
+    assert decode_message(Kind.BLOCK, honest).commit.height == 1
+    for forged in (honest.replace(at + b"1,", at + b"true,"),
+                   sc.genesis.encoded().replace(b'"height":0,"round":0', b'"height":false,"round":0')):  # fmt: skip
+        with pytest.raises(EncodingError, match="commit height and round must be integers"):
+            decode_message(Kind.BLOCK, forged)
+
+
+def test_a_peeked_header_is_known_only_in_its_one_byte_form() -> None:
+    # A block announced again is known by its header alone; a reordered, spaced header
+    # followed by junk counted as a copy too (it held back a validator's backup).
+    from chain.wire import Kind, decode_message, peek_header
+
+    sc = Scenario.new()
+    sc.share(USV1)
+    data = sc.blocks[0].encoded()
+    header = sc.blocks[0].block.header
+    assert peek_header(data) == header
+    prefix = b'{"block":{"header":'
+    loose = json.dumps(header.to_json(), sort_keys=False, indent=1).encode()
+    assert loose != header.encoded()
+    junk = prefix + loose + b"} junk"
+    assert peek_header(junk) is None
+    with pytest.raises(EncodingError):
+        decode_message(Kind.BLOCK, junk)

@@ -117,6 +117,12 @@ def test_decode_takes_64_lists_deep() -> None:
         (float("-inf"), "amount must be finite"),
         (float("nan"), "amount must be finite"),
         ("9007199254740.992", "amount 9007199254740.992 too large"),
+        # Text and Decimals too: NaN was a ValueError, and more digits than Decimal keeps
+        # "not a number" or decimal.Overflow.
+        ("nan", "not a number: 'nan'"),
+        ("-Infinity", "not a number: '-Infinity'"),
+        ("1e99", "amount 1e99 too large"),
+        ("1e999999", "amount 1e999999 too large"),
     ],
 )
 def test_to_milli_reasons(amount: Any, reason: str) -> None:

@@ -3,17 +3,22 @@ nodes in the simulator."""
 
 from __future__ import annotations
 
+from typing import Any
+
+import pytest
+
 from chain.encoding import TAG_STATUS, encode, sign_input
 from chain.memory import actor
 from chain.node import Node
 from chain.wire import key_chain
+from flotilla.api import fleet_json
 from flotilla.fleet import WATCH_MS, Fleet
 from tests.test_scale_mechanics import node_of, started
 
 
-def status_from(name: str, signed_by: str | None = None) -> bytes:
+def status_from(name: str, signed_by: str | None = None, **fields: Any) -> bytes:
     signer = actor(signed_by or name)
-    body = {"name": name, "key": signer.public_key, "position": [1, 2]}
+    body = {"name": name, "key": signer.public_key, "position": [1, 2], **fields}
     return encode({"status": body, "signature": signer.sign(sign_input(TAG_STATUS, body))})
 
 
@@ -40,6 +45,40 @@ def test_a_status_from_a_robot_not_known_yet_is_ignored_and_a_wrong_one_refused(
     deliver("UAV1", status_from("UAV1", signed_by="UAV9"))
     assert org.metrics["rejected-status"] == 1
     assert "UAV1" not in fleet.statuses
+
+
+@pytest.mark.parametrize(
+    ("fields", "reason"),
+    [
+        ({"position_milli": "12"}, "position_milli must be two integers"),
+        ({"position_milli": 7}, "position_milli must be two integers"),
+        ({"position_milli": [1, True]}, "position_milli must be two integers"),
+        ({"cost_per_unit_milli": "x"}, "cost_per_unit_milli must be an integer"),
+        ({"max_tasks": -1}, "max_tasks must be a non-negative integer"),
+        ({"capabilities": "fly"}, "capabilities must be a list of ids"),
+        ({"kind": 3}, "kind must be a string"),
+    ],
+)
+def test_a_robots_own_status_that_does_not_add_up_is_refused_and_the_fleet_still_reads(
+    fields: dict[str, Any], reason: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    # Well signed by the robot itself: before, /fleet failed for every operator until
+    # that robot sent another status.
+    world, chain_id = started()
+    org = node_of(world, "org")
+    rep = org.replicas[chain_id]
+    fleet = Fleet(org)
+    fleet.start()
+    good = {"position_milli": [1000, 2000], "cost_per_unit_milli": 500, "max_tasks": 2,
+            "capabilities": ["fly"], "kind": "robot"}  # fmt: skip
+    for data in (status_from("USV1", **good), status_from("USV1", **{**good, **fields})):
+        sealed = org.sealing.seal(rep, "status/USV1", data)
+        assert sealed is not None
+        fleet._on_status(*sealed)
+    assert org.metrics["rejected-status"] == 1
+    assert f"status body malformed: {reason}" in caplog.text
+    (usv1,) = [r for r in fleet_json(org, fleet) if r["name"] == "USV1"]
+    assert (usv1["position"], usv1["cost_per_unit"]) == ([1.0, 2.0], 0.5)  # the last good one
 
 
 def test_a_robot_follows_the_fleet_only_while_its_fleet_is_read() -> None:

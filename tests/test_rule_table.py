@@ -36,6 +36,7 @@ from chain.rules import (
     make_genesis,
     sign_tx,
     validate_block,
+    validate_commit,
 )
 from chain.terms import parse_term
 from chain.validators import get_proposer
@@ -1180,6 +1181,13 @@ def test_a_certificate_for_another_block_or_an_earlier_round() -> None:
     forged = replace(certify(sc.state, block).commit, signatures={"org": "11" * 64})
     with pytest.raises(InvalidBlock, match=r"^bad vote signature from org$"):
         apply_block(sc.state, CommittedBlock(block, forged))
+    # A signer set of an earlier height may name a validator removed since (a peer
+    # checking a fork): refused as no validator, not a KeyError.
+    gone = replace(certify(sc.state, block).commit, signatures={"R_gone": "11" * 64})
+    h = block.header
+    with pytest.raises(InvalidBlock, match=r"^R_gone is not a validator$"):
+        validate_commit(sc.state.members, ("org", "R_gone"), h.chain_id, h.height,
+                        block.block_hash, gone)  # fmt: skip
 
 
 # --- the genesis ----------------------------------------------------------------------
@@ -1394,3 +1402,55 @@ def test_the_state_counts_every_transaction_applied() -> None:
     assert sc.state.tx_count == before + 3
     sc.commit([sc.tx(UAV2, NOTE)])
     assert sc.state.tx_count == before + 4
+
+
+def test_a_kind_that_is_a_list_or_an_object_is_an_unknown_kind() -> None:
+    # (it was looked up in a set: TypeError, a traceback per message and no rejection)
+    for kind in ([], {}, ["bid"]):
+        with pytest.raises(InvalidTransaction, match=r"^unknown payload kind"):
+            validate_payload_shape({"kind": kind})
+
+
+def _assembled(sc: Scenario, tx: Tx) -> Any:
+    state = sc.state
+    return assemble_block(state, [tx], "org", timestamp_ms=sc.clock + 10)
+
+
+def test_an_allocation_worth_more_than_the_chain_holds_is_refused_and_blocks_still_come() -> None:
+    """Each utility or bid may be 2^53-1 thousandths; a sum of them may not, or the state
+    could not be encoded and no block made (one robot stopped the chain: its proposal,
+    admitted, broke every block the proposer assembled)."""
+    top = 2**53 - 1
+    sc = case_study(strategy="propose")
+    sc.commit(
+        [sc.tx(UAV1, {"kind": "declare", "max_tasks": 10, "utilities": {"t2": top, "t3": top}})]
+    )
+    proposal = sc.tx(UAV1, {"kind": "propose", "assignments": {"t2": "UAV1", "t3": "UAV1"}})
+    made = _assembled(sc, proposal)
+    assert [r for _, r in made.rejected] == [
+        f"allocation worth {2 * top} thousandths: beyond ±2^53-1"
+    ]
+    assert made.state.best is None and made.state.state_root  # the block is made
+
+    sc = case_study(strategy="bundles")
+    sc.commit([sc.tx(USV1, {"kind": "bundle", "robot": "USV1", "bundles": [{"units": ["t1"], "value_milli": top}]}),
+               sc.tx(UAV1, {"kind": "bundle", "robot": "UAV1", "bundles": [{"units": ["t2"], "value_milli": 1000}]})])  # fmt: skip
+    offer = sc.tx(ORG, {"kind": "offer", "bids": {"USV1": ["t1"], "UAV1": ["t2"]}})
+    made = _assembled(sc, offer)
+    assert [r for _, r in made.rejected] == [
+        f"offer worth {top + 1000} thousandths: beyond ±2^53-1"
+    ]
+
+    # One robot bids its bundle of the standing offer again at the most it may: the offer,
+    # valued again, would pass the limit, and stands no more (as when it withdraws it).
+    sc = case_study(strategy="bundles")
+    sc.commit([sc.tx(USV1, {"kind": "bundle", "robot": "USV1", "bundles": [{"units": ["t1"], "value_milli": 2000}]}),
+               sc.tx(UAV1, {"kind": "bundle", "robot": "UAV1", "bundles": [{"units": ["t2"], "value_milli": 1000}]})])  # fmt: skip
+    sc.commit([sc.tx(ORG, {"kind": "offer", "bids": {"USV1": ["t1"], "UAV1": ["t2"]}})])
+    assert sc.state.best is not None and sc.state.best.value_milli == 3000
+    again = sc.tx(
+        USV1,
+        {"kind": "bundle", "robot": "USV1", "bundles": [{"units": ["t1"], "value_milli": top}]},
+    )
+    made = _assembled(sc, again)
+    assert made.rejected == () and made.state.best is None and made.state.state_root

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -37,6 +38,7 @@ from chain.node import RESEND_AFTER_MS, Node
 from chain.outbox import SEND_AHEAD, UNSENT
 from chain.privacy import open_sealed
 from chain.rules import MAX_SEQ_AHEAD
+from chain.store import SqliteStore
 from chain.validators import get_proposer
 from chain.wire import peek_header
 from flotilla.chaos import World, make_config
@@ -702,3 +704,51 @@ def test_a_plan_that_fails_to_start_or_a_word_that_cannot_go_yet_is_not_lost() -
     node.sealing.seal = seal  # type: ignore[method-assign]
     bidder._execute(rep, [])
     assert bidder._said[chain_id] == rep.state.height
+
+
+def test_a_proposers_advice_that_cannot_be_signed_is_left_out_and_the_block_still_comes() -> None:
+    """A quote beyond what the chain encodes (a price past 2^53-1): the block goes without
+    it (the robots solve the master themselves), where it stopped every block."""
+    world, chain_id = started(("org",), "bundles")
+    org = node_of(world, "org")
+    rep = org.replicas[chain_id]
+    real = org.engine.advise
+    assert real is not None
+
+    def too_dear(state: Any) -> dict[str, Any] | None:
+        quote = real(state)
+        return None if quote is None else {**quote, "units": {"t1": 2**60}}
+
+    org.engine.advise = too_dear
+    org.submit(chain_id, mission_payloads(CASE_STUDY_MISSION))
+
+    def final() -> bool:
+        return compute_allocation(rep.state).status == "final"
+
+    world.scheduler.run_until(world.scheduler.now + 60_000, final)
+    assert final()
+    assert compute_allocation(rep.state).assignments == {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}
+    assert org.metrics["advice"] == 0  # none of it went into a block
+
+
+def test_a_catch_up_query_with_odd_numbers_is_refused_and_a_far_height_finds_nothing(
+    tmp_path: Path,
+) -> None:
+    world, chain_id = started()
+    org = node_of(world, "org")
+    rep = org.replicas[chain_id]
+    disk = SqliteStore(tmp_path / "chain.db")  # what a daemon answers from
+    for cblock in org.stored_blocks(rep, 0, -1):
+        b = cblock.block
+        disk.put_block(rep.local_id, b.height, b.block_hash, cblock.encoded(), durable=True)
+    org.syncer.store = disk
+    key = f"flotilla/v1/chain/{chain_id}/blocks"
+    before = org.metrics["rejected-query"]
+    assert org.syncer.serve(key, {"for": "USV1", "from": "1", "limit": "2"})  # blocks
+    for odd in ("+1", " 1", "1_0", "١٢", "-1", "1" * 21, ""):
+        assert org.syncer.serve(key, {"for": "USV1", "from": odd}) == []
+    assert org.metrics["rejected-query"] == before + 7
+    # Past what SQLite's integers hold: nothing after that here, not an OverflowError.
+    far = org.syncer.serve(key, {"for": "USV1", "from": "9" * 20})
+    assert [data for _, data in far] == [b""]
+    disk.close()

@@ -45,6 +45,12 @@ def test_terms_of_the_paper(term: str, payload: dict) -> None:
         ("", 0, "expected a name"),
         ("bid(t1, [5, USV1)", 16, "expected ']'"),
         ("region(r, [1])", 10, "\\[x, y\\]"),
+        # Amounts the chain cannot hold are the term's errors (decimal.Overflow was a 500).
+        ("bid(t1, 1e20, USV1)", 8, "bid value: amount 1E\\+20 too large"),
+        ("bid(t1, 1e999999, USV1)", 8, "bid value: amount 1E\\+999999 too large"),
+        ("task(t1, c, r, ro, 1e99)", 19, "reward: amount 1E\\+99 too large"),
+        ("region(r, [1e99, 2])", 10, "region position: amount 1E\\+99 too large"),
+        ("bid(t1, \u0665, USV1)", 8, "expected a name"),  # an Arabic-Indic 5 is no number
     ],
 )
 def test_malformed_terms_say_where(term: str, position: int, message: str) -> None:
