@@ -222,7 +222,8 @@ def solve_optimum(problem: Problem, *, time_limit: float = 30.0) -> Solution:
 
 def _checked(problem: Problem, assignments: dict[str, str], optimal: bool) -> Solution:
     """The answer if the chain's rules accept it, else the greedy one (numerical trouble
-    must never yield an invalid allocation)."""
+    must never yield an invalid allocation), valued at 0 if that is refused too (worth
+    more than a block may hold: a proposer values an answer again before it proposes)."""
     try:
         return Solution(dict(sorted(assignments.items())), problem.value(assignments), optimal)
     except InvalidTransaction:

@@ -16,7 +16,8 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 from alloc.utility import RobotProfile, compute_utility
-from chain.encoding import hash_value
+from chain.encoding import MAX_INT, hash_value
+from chain.exceptions import InvalidTransaction
 from chain.model import ChainState, Declaration, TaskNode, Unit
 from chain.structure import Fixed, evaluate_proposal, get_units
 
@@ -114,8 +115,13 @@ class Problem:
         return sum(1 for leaf in unit.leaves if leaf not in self.done)
 
     def value(self, assignments: Mapping[str, str]) -> int:
-        """The value of a valid allocation; raises InvalidTransaction when it is not valid."""
-        return evaluate_proposal(self.tasks, self.declarations, self.fixed, assignments)
+        """The value of a valid allocation; raises InvalidTransaction when it is not valid,
+        or worth more than a block may leave standing (utilities of a robot's that add up
+        past 2^53-1 thousandths: no proposer takes it, ``chain.rules.assemble_block``)."""
+        value = evaluate_proposal(self.tasks, self.declarations, self.fixed, assignments)
+        if abs(value) > MAX_INT:
+            raise InvalidTransaction(f"allocation worth {value} thousandths (past 2^53-1)")
+        return value
 
 
 def fixed_of(state: ChainState) -> Fixed:

@@ -350,7 +350,7 @@ class Commit:
         # Not True for 1: the signatures cover the height asked for, not this field, so
         # a bool would be a second byte form of the same certificate.
         if not _count(c["height"]) or not _count(c["round"]):
-            raise EncodingError("commit height and round must be integers")
+            raise EncodingError("commit height and round must be non-negative integers")
         sigs = c["signatures"]
         if not isinstance(c["block"], str) or not isinstance(sigs, dict):
             raise EncodingError("commit block or signatures malformed")

@@ -72,14 +72,7 @@ from chain.payloads import (
     parse_task,
     validate_payload_shape,
 )
-from chain.structure import (
-    Fixed,
-    check_fixed,
-    complete_roots,
-    evaluate_proposal,
-    get_units,
-    value_in_range,
-)
+from chain.structure import Fixed, check_fixed, complete_roots, evaluate_proposal, get_units
 from chain.validators import compute_validators_hash, get_proposer, quorum
 from chain.votes import Evidence, check_evidence
 from chain.wire import MAX_BLOCK_BYTES
@@ -1031,7 +1024,7 @@ def _offer_leaves(d: _Draft, bids: Mapping[str, tuple[str, ...]]) -> tuple[dict[
                 raise InvalidTransaction(
                     f"{robot}'s bundle {list(units)} does not hold {leaf}, assigned to it"
                 )
-    return leaves, value_in_range(value, "offer")
+    return leaves, value
 
 
 def _apply_offer(d: _Draft, sender: str, p: dict[str, Any]) -> None:
@@ -1106,8 +1099,6 @@ def _reduced_offer(d: _Draft, best: Best, leaves: set[str]) -> Best | None:
     if not bids:
         return None
     value = sum(d.bundles[r][u] for r, u in bids.items())
-    if not -MAX_INT <= value <= MAX_INT:
-        return None  # (its bundles bid again past what the chain holds: no offer stands)
     assignments = {**fixed.pinned, **fixed.done, **held}
     return replace(
         best, assignments=dict(sorted(assignments.items())), value_milli=value, bids=bids
@@ -1346,26 +1337,26 @@ def assemble_block(
     height = state.height + 1
     if get_proposer(state.validators, height, round_) != proposer:
         raise InvalidBlock(f"{proposer} is not the proposer at height {height}, round {round_}")
-    draft = _Draft.of(state, height)
-    draft.proposer = proposer
-    included: list[Tx] = []
-    rejected: list[tuple[Tx, str]] = []
-    size = 0
-    for tx in candidates:
-        if len(included) >= MAX_TXS_PER_BLOCK:
-            break
-        tx_bytes = len(tx.encoded())
-        if size + tx_bytes > BLOCK_TX_BYTES:
-            break  # the rest waits for the next block: a block no peer accepts helps nobody
-        try:
-            _apply_signed(draft, tx)
-        except InvalidTransaction as exc:
-            rejected.append((tx, str(exc)))
-            continue
-        included.append(tx)
-        size += tx_bytes
+    candidates = list(candidates)
     ts = max(timestamp_ms, state.head_timestamp_ms + 1)
+    draft, included, rejected = _fill(state, height, proposer, candidates, guarded=False)
     after = draft.freeze(ZERO_HASH, ts, state.head_commit, block=True)
+    try:
+        root = after.state_root
+    except EncodingError:
+        # Each utility or bid may be 2^53-1 thousandths, and an allocation's worth is
+        # their sum: once it passes that, the state cannot be encoded. The proposer
+        # leaves out each transaction after which it does not (the rules, which every
+        # peer checks, ask only that the block's state does).
+        draft, included, rejected = _fill(state, height, proposer, candidates, guarded=True)
+        after = draft.freeze(ZERO_HASH, ts, state.head_commit, block=True)
+        try:
+            root = after.state_root
+        except EncodingError as exc:  # (another cause, unknown: a block without them)
+            rejected = [(tx, f"the state after them cannot be encoded: {exc}") for tx in candidates]
+            draft, included, _ = _fill(state, height, proposer, [], guarded=False)
+            after = draft.freeze(ZERO_HASH, ts, state.head_commit, block=True)
+            root = after.state_root
     header = BlockHeader(
         version=PROTOCOL_VERSION,
         chain_id=state.chain_id,
@@ -1376,11 +1367,50 @@ def assemble_block(
         proposer=proposer,
         validators_hash=compute_validators_hash(state.members, state.validators),
         tx_root=compute_tx_root(included),
-        state_root=after.state_root,
+        state_root=root,
         parent_commit=state.head_commit.commit_hash,
     )
     block = Block(header, tuple(included), last_commit=state.head_commit)
     return Assembled(block, replace(after, head_hash=block.block_hash), tuple(rejected))
+
+
+def _fill(
+    state: ChainState, height: int, proposer: str, candidates: list[Tx], *, guarded: bool
+) -> tuple[_Draft, list[Tx], list[tuple[Tx, str]]]:
+    """The draft of the next block with what of ``candidates`` applies, in order, within
+    the block's limits; ``guarded``: without each transaction after which the standing
+    allocation is worth more than the state can hold (the draft made again without it)."""
+    left_out: dict[int, str] = {}
+    while True:
+        draft = _Draft.of(state, height)
+        draft.proposer = proposer
+        included: list[Tx] = []
+        rejected: list[tuple[Tx, str]] = []
+        size = 0
+        again = False
+        for i, tx in enumerate(candidates):
+            if len(included) >= MAX_TXS_PER_BLOCK:
+                break
+            if i in left_out:
+                rejected.append((tx, left_out[i]))
+                continue
+            tx_bytes = len(tx.encoded())
+            if size + tx_bytes > BLOCK_TX_BYTES:
+                break  # the rest waits for the next block: a block no peer accepts helps nobody
+            try:
+                _apply_signed(draft, tx)
+            except InvalidTransaction as exc:
+                rejected.append((tx, str(exc)))
+                continue
+            if guarded and draft.best is not None and abs(draft.best.value_milli) > MAX_INT:
+                worth = draft.best.value_milli
+                left_out[i] = f"the allocation after it is worth {worth} thousandths (past 2^53-1)"
+                again = True  # (the draft holds it: made again without it)
+                break
+            included.append(tx)
+            size += tx_bytes
+        if not again:
+            return draft, included, rejected
 
 
 def with_advice(state: ChainState, made: Assembled, advice: Tx) -> Assembled | None:
@@ -1439,8 +1469,10 @@ def validate_commit(
     vote = sign_input(TAG_VOTE, vote_body(chain_id, height, commit.round, block_hash))
     for name, signature in commit.signatures.items():
         member = members.get(name)
-        if name not in validators or member is None:  # (one of an earlier set, removed since)
+        if name not in validators:
             raise InvalidBlock(f"{name} is not a validator")
+        if member is None:  # (a validator of an earlier set, removed since: a fork check)
+            raise InvalidBlock(f"{name} is no longer a member")
         try:
             verify(member.key, signature, vote)
         except InvalidSignature as exc:

@@ -21,7 +21,6 @@ from collections import defaultdict
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
-from chain.encoding import MAX_INT
 from chain.exceptions import InvalidTransaction
 from chain.model import ByIdentity, Declaration, TaskNode, Unit
 
@@ -162,15 +161,6 @@ def evaluate_proposal(
             raise InvalidTransaction(
                 f"{robot} would hold {held} tasks, its capacity is {declarations[robot].max_tasks}"
             )
-    return value_in_range(value, "allocation")
-
-
-def value_in_range(value: int, what: str) -> int:
-    """``value``, if the chain can hold it: each utility or bid is at most 2^53-1
-    thousandths, but a sum of them may not be (the state could not be encoded, and no
-    block could be made)."""
-    if not -MAX_INT <= value <= MAX_INT:
-        raise InvalidTransaction(f"{what} worth {value} thousandths: beyond ±2^53-1")
     return value
 
 

@@ -22,7 +22,7 @@ from typing import Any
 from chain.crypto import verify
 from chain.encoding import MAX_INT, TAG_STATUS, encode, sign_input
 from chain.exceptions import ChainError, EncodingError, InvalidSignature
-from chain.model import KIND_ROBOT, CommittedBlock, is_id, is_name
+from chain.model import KIND_ROBOT, CommittedBlock, is_name
 from chain.node import Node
 from chain.replica import Replica
 from chain.wire import Kind, chain_of_key, decode_message, key_chain, key_intersects, last_part
@@ -46,8 +46,8 @@ def _malformed(body: dict[str, Any]) -> str | None:
     max_tasks = body.get("max_tasks", 0)
     if not _is_int(max_tasks) or max_tasks < 0:
         return "max_tasks must be a non-negative integer"
-    if not isinstance(capabilities, list) or not all(map(is_id, capabilities)):
-        return "capabilities must be a list of ids"
+    if not isinstance(capabilities, list) or not all(isinstance(c, str) for c in capabilities):
+        return "capabilities must be a list of names"  # (as its config has them: any text)
     if not isinstance(body.get("kind", ""), str):
         return "kind must be a string"
     return None

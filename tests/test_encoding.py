@@ -7,7 +7,7 @@ import json
 import re
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from chain.crypto import verify
@@ -479,6 +479,7 @@ def test_a_key_or_signature_with_a_final_newline_is_refused_though_its_hex_would
     ),
     value=st.integers(min_value=-(2**53) + 1, max_value=2**53 - 1),
 )
+@example(units=["t1\n"], value=1)  # an id but for its final newline
 def test_a_bid_written_out_is_its_canonical_encoding(units: list[str], value: int) -> None:
     # The state root spells a book's bids by hand when they are ids and integers.
     from chain.model import _bid_bytes
@@ -500,7 +501,9 @@ def test_a_certificate_height_of_true_is_no_second_form_of_a_block() -> None:
     assert decode_message(Kind.BLOCK, honest).commit.height == 1
     for forged in (honest.replace(at + b"1,", at + b"true,"),
                    sc.genesis.encoded().replace(b'"height":0,"round":0', b'"height":false,"round":0')):  # fmt: skip
-        with pytest.raises(EncodingError, match="commit height and round must be integers"):
+        with pytest.raises(
+            EncodingError, match="commit height and round must be non-negative integers"
+        ):
             decode_message(Kind.BLOCK, forged)
 
 

@@ -55,7 +55,8 @@ def test_a_status_from_a_robot_not_known_yet_is_ignored_and_a_wrong_one_refused(
         ({"position_milli": [1, True]}, "position_milli must be two integers"),
         ({"cost_per_unit_milli": "x"}, "cost_per_unit_milli must be an integer"),
         ({"max_tasks": -1}, "max_tasks must be a non-negative integer"),
-        ({"capabilities": "fly"}, "capabilities must be a list of ids"),
+        ({"capabilities": "fly"}, "capabilities must be a list of names"),
+        ({"capabilities": ["fly", 3]}, "capabilities must be a list of names"),
         ({"kind": 3}, "kind must be a string"),
     ],
 )

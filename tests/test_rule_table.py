@@ -21,7 +21,7 @@ import pytest
 from alloc.allocation import compute_allocation
 from chain.crypto import Signer
 from chain.encoding import encode, merkle_root
-from chain.exceptions import InvalidBlock, InvalidTransaction
+from chain.exceptions import EncodingError, InvalidBlock, InvalidTransaction
 from chain.memory import actor
 from chain.model import KIND_ROBOT, Block, ChainState, CommittedBlock, Member, Quote, Tx
 from chain.payloads import MAX_NOTE_BYTES, validate_payload_shape
@@ -1182,10 +1182,10 @@ def test_a_certificate_for_another_block_or_an_earlier_round() -> None:
     with pytest.raises(InvalidBlock, match=r"^bad vote signature from org$"):
         apply_block(sc.state, CommittedBlock(block, forged))
     # A signer set of an earlier height may name a validator removed since (a peer
-    # checking a fork): refused as no validator, not a KeyError.
+    # checking a fork): refused, not a KeyError.
     gone = replace(certify(sc.state, block).commit, signatures={"R_gone": "11" * 64})
     h = block.header
-    with pytest.raises(InvalidBlock, match=r"^R_gone is not a validator$"):
+    with pytest.raises(InvalidBlock, match=r"^R_gone is no longer a member$"):
         validate_commit(sc.state.members, ("org", "R_gone"), h.chain_id, h.height,
                         block.block_hash, gone)  # fmt: skip
 
@@ -1411,46 +1411,102 @@ def test_a_kind_that_is_a_list_or_an_object_is_an_unknown_kind() -> None:
             validate_payload_shape({"kind": kind})
 
 
-def _assembled(sc: Scenario, tx: Tx) -> Any:
-    state = sc.state
-    return assemble_block(state, [tx], "org", timestamp_ms=sc.clock + 10)
+def _assembled(sc: Scenario, *txs: Tx) -> Any:
+    return assemble_block(sc.state, list(txs), "org", timestamp_ms=sc.clock + 10)
 
 
-def test_an_allocation_worth_more_than_the_chain_holds_is_refused_and_blocks_still_come() -> None:
-    """Each utility or bid may be 2^53-1 thousandths; a sum of them may not, or the state
-    could not be encoded and no block made (one robot stopped the chain: its proposal,
-    admitted, broke every block the proposer assembled)."""
+def test_an_allocation_worth_more_than_the_chain_holds_is_left_out_and_blocks_still_come() -> None:
+    """Each utility or bid may be 2^53-1 thousandths; an allocation's worth is their sum,
+    and a state holding one worth more cannot be encoded: every block the proposer made
+    failed (one robot stopped the chain). The proposer now leaves out each transaction
+    after which the standing allocation is worth more; the rules every peer checks are
+    as they were (only the block's state must encode), so a block whose allocation comes
+    back within bounds before its end is the same block to this version and the last."""
     top = 2**53 - 1
     sc = case_study(strategy="propose")
     sc.commit(
         [sc.tx(UAV1, {"kind": "declare", "max_tasks": 10, "utilities": {"t2": top, "t3": top}})]
     )
     proposal = sc.tx(UAV1, {"kind": "propose", "assignments": {"t2": "UAV1", "t3": "UAV1"}})
-    made = _assembled(sc, proposal)
+    note = sc.tx(USV1, NOTE)
+    made = _assembled(sc, proposal, note)
+    assert made.block.txs == (note,)  # the rest of the block is made as before
     assert [r for _, r in made.rejected] == [
-        f"allocation worth {2 * top} thousandths: beyond ±2^53-1"
+        f"the allocation after it is worth {2 * top} thousandths (past 2^53-1)"
     ]
-    assert made.state.best is None and made.state.state_root  # the block is made
+    assert made.state.best is None
+    apply_block(sc.state, certify(sc.state, made.block))  # and every peer takes it
 
     sc = case_study(strategy="bundles")
     sc.commit([sc.tx(USV1, {"kind": "bundle", "robot": "USV1", "bundles": [{"units": ["t1"], "value_milli": top}]}),
                sc.tx(UAV1, {"kind": "bundle", "robot": "UAV1", "bundles": [{"units": ["t2"], "value_milli": 1000}]})])  # fmt: skip
     offer = sc.tx(ORG, {"kind": "offer", "bids": {"USV1": ["t1"], "UAV1": ["t2"]}})
     made = _assembled(sc, offer)
-    assert [r for _, r in made.rejected] == [
-        f"offer worth {top + 1000} thousandths: beyond ±2^53-1"
-    ]
+    assert made.block.txs == () and len(made.rejected) == 1
 
-    # One robot bids its bundle of the standing offer again at the most it may: the offer,
-    # valued again, would pass the limit, and stands no more (as when it withdraws it).
+    # One robot bids its bundle of the standing offer again at the most it may, then lower
+    # in the same block: the offer passes the bound between the two and comes back.
     sc = case_study(strategy="bundles")
     sc.commit([sc.tx(USV1, {"kind": "bundle", "robot": "USV1", "bundles": [{"units": ["t1"], "value_milli": 2000}]}),
                sc.tx(UAV1, {"kind": "bundle", "robot": "UAV1", "bundles": [{"units": ["t2"], "value_milli": 1000}]})])  # fmt: skip
     sc.commit([sc.tx(ORG, {"kind": "offer", "bids": {"USV1": ["t1"], "UAV1": ["t2"]}})])
-    assert sc.state.best is not None and sc.state.best.value_milli == 3000
-    again = sc.tx(
+    up = sc.tx(
         USV1,
         {"kind": "bundle", "robot": "USV1", "bundles": [{"units": ["t1"], "value_milli": top}]},
     )
-    made = _assembled(sc, again)
-    assert made.rejected == () and made.state.best is None and made.state.state_root
+    down = sc.tx(
+        USV1,
+        {"kind": "bundle", "robot": "USV1", "bundles": [{"units": ["t1"], "value_milli": 2500}]},
+    )
+    made = _assembled(sc, up, down)
+    assert made.block.txs == (up, down) and made.rejected == ()
+    assert made.state.best is not None and made.state.best.value_milli == 3500
+    # Alone, the first is left out, and the offer stands as it was.
+    made = _assembled(sc, up)
+    assert made.block.txs == () and sc.state.best.value_milli == made.state.best.value_milli == 3000
+
+
+def test_a_block_whose_state_cannot_be_encoded_for_another_cause_goes_without_them(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Should a rule ever let in what the state cannot hold, for a cause the proposer does
+    not know, its block leaves every candidate out (refused, each with the reason) rather
+    than fail to be made; a peer given such a block refuses it as invalid."""
+    sc = market()
+    note = sc.tx(USV1, NOTE)
+    real = ChainState.state_root
+    base = sc.state.tx_count
+
+    def poisoned(state: ChainState) -> str:
+        if state.tx_count > base:
+            raise EncodingError("integer 9007199254740992 outside ±2^53-1")
+        return real.fget(state)  # type: ignore[attr-defined,no-any-return]
+
+    monkeypatch.setattr(ChainState, "state_root", property(poisoned))
+    made = _assembled(sc, note)
+    assert made.block.txs == ()
+    assert [r for _, r in made.rejected] == [
+        "the state after them cannot be encoded: integer 9007199254740992 outside ±2^53-1"
+    ]
+    honest = replace(
+        made.block, txs=(note,), header=replace(made.block.header, tx_root=compute_tx_root([note]))
+    )
+    with pytest.raises(InvalidBlock, match="the state after it cannot be encoded"):
+        validate_block(sc.state, honest)
+
+
+def test_a_solver_never_proposes_an_allocation_worth_more_than_a_block_may_hold() -> None:
+    # One robot's utility of 2^53-1 and an honest one's: the greedy answer holds both.
+    from alloc.greedy import solve_greedy
+    from alloc.optimum import solve_optimum
+    from alloc.problem import Problem
+
+    sc = case_study(strategy="propose")
+    sc.commit([sc.tx(UAV1, {"kind": "declare", "max_tasks": 10, "utilities": {"t2": 2**53 - 1}}),
+               sc.tx(USV1, {"kind": "declare", "max_tasks": 10, "utilities": {"t1": 5000}})])  # fmt: skip
+    problem = Problem.from_state(sc.state)
+    greedy = solve_greedy(problem)
+    assert greedy == {"t1": "USV1", "t2": "UAV1"}
+    with pytest.raises(InvalidTransaction, match=r"\(past 2\^53-1\)$"):
+        problem.value(greedy)
+    assert solve_optimum(problem).value_milli <= 2**53 - 1  # (no exception from the solver)
