@@ -1345,9 +1345,9 @@ def assemble_block(
         root = after.state_root
     except EncodingError:
         # Each utility or bid may be 2^53-1 thousandths, and an allocation's worth is
-        # their sum: once it passes that, the state cannot be encoded. The proposer
-        # leaves out each transaction after which it does not (the rules, which every
-        # peer checks, ask only that the block's state does).
+        # their sum: past that, the state cannot be encoded. The proposer leaves out each
+        # transaction after which the standing allocation is worth more (the rules, which
+        # every peer checks, ask only that the state after the block encodes).
         draft, included, rejected = _fill(state, height, proposer, candidates, guarded=True)
         after = draft.freeze(ZERO_HASH, ts, state.head_commit, block=True)
         try:
