@@ -5,8 +5,9 @@ A robot publishes its capabilities, capacity and position on
 chain's key (``chain.privacy``: only the chain's members read it), every few seconds and
 whenever they change (unless ``publish_status = false``), and answers queries for it.
 A daemon that follows the fleet keeps the latest verified status of each robot; a status
-not signed by the key the chain knows for a robot of that name is rejected. The
-statuses are for display only: no chain rule reads them.
+not signed by the key the chain knows for a robot of that name is rejected, and one made
+before the status held (its ``at_ms``, the robot's clock) is a copy sent again, and
+ignored. The statuses are for display only: no chain rule reads them.
 
 The organisation follows the fleet all the time. A robot follows it only while its own
 ``/fleet`` is read (``watch``: the operator's page on that robot), and for ``WATCH_MS``
@@ -50,6 +51,9 @@ def _malformed(body: dict[str, Any]) -> str | None:
         return "capabilities must be a list of names"  # (as its config has them: any text)
     if not isinstance(body.get("kind", ""), str):
         return "kind must be a string"
+    at = body.get("at_ms", 0)
+    if not _is_int(at) or at < 0:
+        return "at_ms must be a non-negative integer"
     return None
 
 
@@ -140,7 +144,10 @@ class Fleet:
         if self.provider is None:
             return None
         signer = self.node.signer
-        body = {"name": signer.name, "key": signer.public_key, **self.provider()}
+        # When it was made (this robot's clock): a copy of an older one, sent again by a
+        # member holding the chain key, is not taken over a newer one (``_on_status``).
+        at = self.node.clock.now_ms()
+        body = {"name": signer.name, "key": signer.public_key, "at_ms": at, **self.provider()}
         self.statuses[signer.name] = body  # its own, whether it follows the fleet or not
         self.heard_ms[signer.name] = self.node.clock.now_ms()
         return encode({"status": body, "signature": signer.sign(sign_input(TAG_STATUS, body))})
@@ -210,6 +217,10 @@ class Fleet:
             return
         if member.key != body["key"] or member.kind != KIND_ROBOT:
             node.reject("status", f"status for {body['name']}: not a robot of {rep.local_id}")
+            return
+        last = self.statuses.get(body["name"], {}).get("at_ms")
+        if last is not None and body.get("at_ms", -1) < last:
+            node.metrics["ignored-status"] += 1  # older than the one held: sent again
             return
         self.statuses[body["name"]] = dict(body)
         self.heard_ms[body["name"]] = node.clock.now_ms()

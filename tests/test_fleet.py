@@ -3,6 +3,7 @@ nodes in the simulator."""
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 import pytest
@@ -58,6 +59,7 @@ def test_a_status_from_a_robot_not_known_yet_is_ignored_and_a_wrong_one_refused(
         ({"capabilities": "fly"}, "capabilities must be a list of names"),
         ({"capabilities": ["fly", 3]}, "capabilities must be a list of names"),
         ({"kind": 3}, "kind must be a string"),
+        ({"at_ms": "1"}, "at_ms must be a non-negative integer"),
     ],
 )
 def test_a_robots_own_status_that_does_not_add_up_is_refused_and_the_fleet_still_reads(
@@ -115,3 +117,36 @@ def test_a_robot_follows_the_fleet_only_while_its_fleet_is_read() -> None:
     assert subscribed(robot)  # 30 s from the last read, not the first
     world.scheduler.run_until(world.scheduler.now + WATCH_MS)
     assert not subscribed(robot) and set(fleets["USV1"].statuses) == {"USV1"}
+
+
+def test_a_status_older_than_the_one_held_is_a_copy_sent_again_and_ignored() -> None:
+    # Any member holding the chain key can send a robot's older signed status again: it
+    # does not replace the newer one on the operators' page.
+    world, chain_id = started()
+    org = node_of(world, "org")
+    rep = org.replicas[chain_id]
+    fleet = Fleet(org)
+    fleet.start()
+
+    def deliver(data: bytes) -> None:
+        sealed = org.sealing.seal(rep, "status/USV1", data)
+        assert sealed is not None
+        fleet._on_status(*sealed)
+
+    old, new = (
+        status_from("USV1", at_ms=1000, max_tasks=1),
+        status_from("USV1", at_ms=2000, max_tasks=2),
+    )
+    deliver(new)
+    ignored = org.metrics["ignored-status"]
+    deliver(old)
+    deliver(status_from("USV1", max_tasks=0))  # (one of a version before: no time in it)
+    assert org.metrics["ignored-status"] == ignored + 2
+    assert fleet.statuses["USV1"]["max_tasks"] == 2
+    deliver(status_from("USV1", at_ms=3000, max_tasks=3))
+    assert fleet.statuses["USV1"]["max_tasks"] == 3
+    # What a robot tells carries its time.
+    usv1 = node_of(world, "USV1")
+    data = Fleet(usv1, provider=lambda: {"kind": "robot"}).status_bytes()
+    assert data is not None
+    assert json.loads(data)["status"]["at_ms"] == usv1.clock.now_ms()
