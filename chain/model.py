@@ -58,7 +58,12 @@ def is_id(text: object) -> bool:
     return isinstance(text, str) and ID_RE.fullmatch(text) is not None
 
 
-def _count(value: object) -> bool:
+def is_int(value: object) -> bool:
+    """An integer signed data may hold (within ±2^53-1; not a bool)."""
+    return isinstance(value, int) and not isinstance(value, bool) and abs(value) <= MAX_INT
+
+
+def is_count(value: object) -> bool:
     """A non-negative integer the chain can hold (not a bool)."""
     return type(value) is int and 0 <= value <= MAX_INT
 
@@ -213,7 +218,7 @@ class Genesis:
         vals = g["validators"]
         if not isinstance(vals, list) or not vals or not all(is_name(v) for v in vals):
             raise EncodingError("genesis validators malformed")
-        if not _count(g["created_ms"]) or not isinstance(g["nonce"], str):
+        if not is_count(g["created_ms"]) or not isinstance(g["nonce"], str):
             raise EncodingError("genesis created_ms or nonce malformed")
         if g["strategy"] not in STRATEGIES:
             raise EncodingError(f"genesis strategy must be one of {list(STRATEGIES)}")
@@ -349,7 +354,7 @@ class Commit:
         c = _want(obj, {"height", "round", "block", "signatures"}, "commit")
         # Not True for 1: the signatures cover the height asked for, not this field, so
         # a bool would be a second byte form of the same certificate.
-        if not _count(c["height"]) or not _count(c["round"]):
+        if not is_count(c["height"]) or not is_count(c["round"]):
             raise EncodingError("commit height and round must be non-negative integers")
         sigs = c["signatures"]
         if not isinstance(c["block"], str) or not isinstance(sigs, dict):

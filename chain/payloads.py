@@ -44,9 +44,9 @@ import re
 from typing import Any
 
 from chain.crypto import is_public_key
-from chain.encoding import MAX_INT, JsonValue, encode
+from chain.encoding import JsonValue, encode
 from chain.exceptions import EncodingError, InvalidTransaction
-from chain.model import KIND_ROBOT, TaskNode, is_id, is_name
+from chain.model import KIND_ROBOT, TaskNode, is_id, is_int, is_name
 from chain.votes import Evidence
 
 ORG_KINDS = frozenset(
@@ -112,10 +112,6 @@ SEALED_KEY_HEX = 160  # a 32-byte chain key in a sealed box (48 bytes more), as 
 _SEALED_KEY = re.compile(rf"[0-9a-f]{{{SEALED_KEY_HEX}}}\Z")
 
 
-def _is_int(value: object) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool) and abs(value) <= MAX_INT
-
-
 def validate_payload_shape(payload: dict[str, Any]) -> None:
     """Raise ``InvalidTransaction`` unless the payload has the fields of its kind."""
     kind = payload.get("kind")
@@ -153,7 +149,7 @@ def _region(p: dict[str, Any]) -> None:
     pos = p["position_milli"]
     if not is_id(p["name"]):
         raise InvalidTransaction(f"region name {p['name']!r} is not a valid id")
-    if not isinstance(pos, list) or len(pos) != 2 or not all(_is_int(c) for c in pos):
+    if not isinstance(pos, list) or len(pos) != 2 or not all(is_int(c) for c in pos):
         raise InvalidTransaction("region position_milli must be [x, y] integers")
 
 
@@ -174,7 +170,7 @@ def _task(p: dict[str, Any]) -> None:
 def _bid(p: dict[str, Any]) -> None:
     _task_robot(p)
     value = p["value_milli"]
-    if not _is_int(value) or value <= 0:
+    if not is_int(value) or value <= 0:
         raise InvalidTransaction("bid value_milli must be a positive integer")
 
 
@@ -190,7 +186,7 @@ def _pause(p: dict[str, Any]) -> None:
 
 def _progress(p: dict[str, Any]) -> None:
     _task_robot(p)
-    if not _is_int(p["percent"]) or not 0 <= p["percent"] <= 100:
+    if not is_int(p["percent"]) or not 0 <= p["percent"] <= 100:
         raise InvalidTransaction("progress percent must be an integer from 0 to 100")
 
 
@@ -200,13 +196,13 @@ def _task_robot(p: dict[str, Any]) -> None:
 
 
 def _declare(p: dict[str, Any]) -> None:
-    if not _is_int(p["max_tasks"]) or not 0 <= p["max_tasks"] <= 10_000:
+    if not is_int(p["max_tasks"]) or not 0 <= p["max_tasks"] <= 10_000:
         raise InvalidTransaction("declare max_tasks must be an integer from 0 to 10000")
     utilities = p["utilities"]
     if not isinstance(utilities, dict) or len(utilities) > MAX_LEAVES_PER_MESSAGE:
         raise InvalidTransaction("declare utilities must be an object {leaf: value_milli}")
     for leaf, value in utilities.items():
-        if not is_id(leaf) or not _is_int(value):
+        if not is_id(leaf) or not is_int(value):
             raise InvalidTransaction(f"declared utility for {leaf!r} malformed")
 
 
@@ -264,7 +260,7 @@ def _one_bundle(b: object, *, withdraw: bool = False) -> None:
         raise InvalidTransaction("each bundle is {units: [unit ids], value_milli}")
     _unit_list(b["units"], "bundle units")
     value = b["value_milli"]
-    if not _is_int(value) and not (withdraw and value is None):
+    if not is_int(value) and not (withdraw and value is None):
         raise InvalidTransaction(
             "bundle value_milli must be an integer" + (" or null (withdrawn)" if withdraw else "")
         )
@@ -283,19 +279,19 @@ def _offer(p: dict[str, Any]) -> None:
 
 
 def _quote(p: dict[str, Any]) -> None:
-    if not _is_int(p["basis"]) or p["basis"] < 0:
+    if not is_int(p["basis"]) or p["basis"] < 0:
         raise InvalidTransaction("quote basis must be a non-negative height")
     for field, is_key in (("units", is_id), ("robots", is_name)):
         prices = p[field]
         if not isinstance(prices, dict) or len(prices) > MAX_LEAVES_PER_MESSAGE:
             raise InvalidTransaction(f"quote {field} must be an object {{id: milli}}")
         for key, value in prices.items():
-            if not is_key(key) or not _is_int(value):
+            if not is_key(key) or not is_int(value):
                 raise InvalidTransaction(f"quote price {key!r}: {value!r} malformed")
 
 
 def _agree(p: dict[str, Any]) -> None:
-    if not _is_int(p["basis"]) or p["basis"] < 0:
+    if not is_int(p["basis"]) or p["basis"] < 0:
         raise InvalidTransaction("agree basis must be a non-negative height")
 
 
@@ -371,7 +367,7 @@ def _rekey(p: dict[str, Any]) -> None:
 
 
 def _chainkey(p: dict[str, Any]) -> None:
-    if not _is_int(p["epoch"]) or p["epoch"] < 1:
+    if not is_int(p["epoch"]) or p["epoch"] < 1:
         raise InvalidTransaction("chainkey epoch must be a positive integer")
     keys = p["keys"]
     if not isinstance(keys, dict) or not keys:
@@ -449,7 +445,7 @@ def _parse_node(obj: JsonValue, depth: int, seen: set[str], count: list[int]) ->
             raise InvalidTransaction(f"task {tid}: region and role must be ids")
         if not is_id(region) or not is_id(role):
             raise InvalidTransaction(f"task {tid}: region and role must be ids")
-        if not _is_int(reward):
+        if not is_int(reward):
             raise InvalidTransaction(f"task {tid}: reward_milli must be an integer")
         return TaskNode(tid, name, "AT", region=region, role=role, reward_milli=reward)
     if set(obj) != {"id", "name", "type", "subtasks"}:

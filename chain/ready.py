@@ -27,9 +27,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from chain.crypto import Signer, verify
-from chain.encoding import MAX_INT, TAG_READY, encode, sign_input
+from chain.encoding import TAG_READY, encode, sign_input
 from chain.exceptions import EncodingError
-from chain.model import KIND_ROBOT, ChainState, is_name
+from chain.model import KIND_ROBOT, ChainState, is_count, is_name
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,9 +52,8 @@ def open_ready(obj: dict[str, Any], state: ChainState) -> Ready:
     if set(body) != {"chain", "height", "robot", "seq"}:
         raise EncodingError("ready must be {chain, height, robot, seq}")
     height, seq = body["height"], body["seq"]
-    for number in (height, seq):
-        if type(number) is not int or not 0 <= number <= MAX_INT:
-            raise EncodingError("ready: height and seq must be integers from 0")
+    if not (is_count(height) and is_count(seq)):
+        raise EncodingError("ready: height and seq must be integers from 0")
     robot = body["robot"]
     if not is_name(robot) or body["chain"] != state.chain_id:
         raise EncodingError("ready for another chain, or of no robot")

@@ -1339,24 +1339,25 @@ def assemble_block(
         raise InvalidBlock(f"{proposer} is not the proposer at height {height}, round {round_}")
     candidates = list(candidates)
     ts = max(timestamp_ms, state.head_timestamp_ms + 1)
-    draft, included, rejected = _fill(state, height, proposer, candidates, guarded=False)
-    after = draft.freeze(ZERO_HASH, ts, state.head_commit, block=True)
-    try:
-        root = after.state_root
-    except EncodingError:
+
+    def made(guarded: bool, txs: list[Tx]) -> tuple[ChainState, list[Tx], list[tuple[Tx, str]]]:
+        draft, included, rejected = _fill(state, height, proposer, txs, guarded=guarded)
+        return draft.freeze(ZERO_HASH, ts, state.head_commit, block=True), included, rejected
+
+    after, included, rejected = made(False, candidates)
+    root = _root(after)
+    if isinstance(root, EncodingError):
         # Each utility or bid may be 2^53-1 thousandths, and an allocation's worth is
         # their sum: past that, the state cannot be encoded. The proposer leaves out each
         # transaction after which the standing allocation is worth more (the rules, which
         # every peer checks, ask only that the state after the block encodes).
-        draft, included, rejected = _fill(state, height, proposer, candidates, guarded=True)
-        after = draft.freeze(ZERO_HASH, ts, state.head_commit, block=True)
-        try:
-            root = after.state_root
-        except EncodingError as exc:  # (another cause, unknown: a block without them)
-            rejected = [(tx, f"the state after them cannot be encoded: {exc}") for tx in candidates]
-            draft, included, _ = _fill(state, height, proposer, [], guarded=False)
-            after = draft.freeze(ZERO_HASH, ts, state.head_commit, block=True)
-            root = after.state_root
+        after, included, rejected = made(True, candidates)
+        root = _root(after)
+    if isinstance(root, EncodingError):  # (another cause, unknown: a block without them)
+        reason = f"the state after them cannot be encoded: {root}"
+        rejected = [(tx, reason) for tx in candidates]
+        after, included, _ = made(False, [])
+        root = after.state_root
     header = BlockHeader(
         version=PROTOCOL_VERSION,
         chain_id=state.chain_id,
@@ -1372,6 +1373,14 @@ def assemble_block(
     )
     block = Block(header, tuple(included), last_commit=state.head_commit)
     return Assembled(block, replace(after, head_hash=block.block_hash), tuple(rejected))
+
+
+def _root(state: ChainState) -> str | EncodingError:
+    """The state root, or why the state cannot be encoded."""
+    try:
+        return state.state_root
+    except EncodingError as exc:
+        return exc
 
 
 def _fill(
@@ -1523,10 +1532,9 @@ def validate_block(state: ChainState, block: Block) -> ChainState:
         except InvalidTransaction as exc:
             raise InvalidBlock(f"transaction {tx.tx_id[:12]}: {exc}") from exc
     after = draft.freeze(block.block_hash, h.timestamp_ms, state.head_commit, block=True)
-    try:
-        root = after.state_root
-    except EncodingError as exc:  # (a rule let in what the state cannot hold)
-        raise InvalidBlock(f"the state after it cannot be encoded: {exc}") from exc
+    root = _root(after)
+    if isinstance(root, EncodingError):  # (a rule let in what the state cannot hold)
+        raise InvalidBlock(f"the state after it cannot be encoded: {root}") from root
     if root != h.state_root:
         raise InvalidBlock("state root mismatch: this peer derives a different state")
     return after

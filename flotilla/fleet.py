@@ -21,9 +21,9 @@ from collections.abc import Callable
 from typing import Any
 
 from chain.crypto import verify
-from chain.encoding import MAX_INT, TAG_STATUS, encode, sign_input
+from chain.encoding import TAG_STATUS, encode, sign_input
 from chain.exceptions import ChainError, EncodingError, InvalidSignature
-from chain.model import KIND_ROBOT, CommittedBlock, is_name
+from chain.model import KIND_ROBOT, CommittedBlock, is_int, is_name
 from chain.node import Node
 from chain.replica import Replica
 from chain.wire import Kind, chain_of_key, decode_message, key_chain, key_intersects, last_part
@@ -40,25 +40,21 @@ def _malformed(body: dict[str, Any]) -> str | None:
     (fields it does not know, a later version's, are kept and not read)."""
     position = body.get("position_milli", [0, 0])
     capabilities = body.get("capabilities", [])
-    if not (isinstance(position, list) and len(position) == 2 and all(map(_is_int, position))):
+    if not (isinstance(position, list) and len(position) == 2 and all(map(is_int, position))):
         return "position_milli must be two integers"
-    if not _is_int(body.get("cost_per_unit_milli", 0)):
+    if not is_int(body.get("cost_per_unit_milli", 0)):
         return "cost_per_unit_milli must be an integer"
     max_tasks = body.get("max_tasks", 0)
-    if not _is_int(max_tasks) or max_tasks < 0:
+    if not is_int(max_tasks) or max_tasks < 0:
         return "max_tasks must be a non-negative integer"
     if not isinstance(capabilities, list) or not all(isinstance(c, str) for c in capabilities):
         return "capabilities must be a list of names"  # (as its config has them: any text)
     if not isinstance(body.get("kind", ""), str):
         return "kind must be a string"
     at = body.get("at_ms", 0)
-    if not _is_int(at) or at < 0:
+    if not is_int(at) or at < 0:
         return "at_ms must be a non-negative integer"
     return None
-
-
-def _is_int(value: object) -> bool:
-    return type(value) is int and -MAX_INT <= value <= MAX_INT
 
 
 class Fleet:
