@@ -15,7 +15,8 @@ root" (all or nothing), by the interior point method (central duals: fewer round
 simplex vertex's). Its dual values are a price for each unit (π, negative when a
 unit needs help to complete its root) and a standing surplus for each robot (σ). A robot
 bids a new bundle when its value less the bundle's price and its surplus exceeds ε, the
-best such bundle it can find (its private knapsack) and a few near it. This is
+best such bundle it can find (its private knapsack), a few near it, and what else it
+could do (the best of the units none of those holds, and so on). This is
 Dantzig–Wolfe decomposition read as a market (the centre quotes prices, the divisions
 answer with plans): once no robot has a bundle with a margin above ε, the master's value
 is within ε per robot of the best fractional allocation of the whole problem, with every
@@ -66,6 +67,15 @@ EPSILON_MILLI = BUNDLE_EPSILON_MILLI  # a tenth of a utility: the least margin w
 # or an offer (the chain's rules refuse an offer that beats the standing one by less)
 VARIANTS = 6  # bundles a robot bids a round: its best, and its best without each of
 # the five dearest units of it
+DISJOINT = 10  # and then its best of the units none of those holds, and so on, up to this
+# many in that sequence (the best one first): so the master finds at once what else the
+# robot could do when its best is priced out. At 35 robots (six missions of each
+# generator, in the simulator) 6.8 blocks instead of 8.7 on ``reference`` missions, and
+# 10.0 instead of 13.7 on ``spatial`` ones, with fewer transactions and bundles
+FLEET_VARIANTS, FLEET_DISJOINT = 60, 100  # a small fleet's robots bid more of each, so
+# that a round brings the master about as many bundles as a fleet of ten's: with few
+# robots, few bundles combine into whole allocations (``columns``)
+
 PRICE_ROUNDS = 40
 OFFER_ROUNDS = 4
 TIME_LIMIT_S = 10.0
@@ -76,6 +86,15 @@ OFFER_GAP = 0.001  # an offer on a moving market takes the bids within 0.1 % of 
 # at its root node; `python -m bench.quality --instances 4 --robots 5 15 25 35` found the
 # same allocations at 0.1 %, in a quarter of the time, and a few more rounds at 0)
 PRUNE_TOLERANCE = 1.0  # thousandths: HiGHS's duals are exact to far less
+
+
+def columns(robots: int) -> tuple[int, int]:
+    """How many variants and bundles of what else it could do a robot of a fleet of
+    ``robots`` bids a round: at 5 robots 12 and 20 (30 missions of each generator in the
+    simulator: the worst 98.6 % of the optimum instead of 94.0 on ``spatial``, 82.2
+    instead of 73.8 on ``reference``), from 10 robots on ``VARIANTS`` and ``DISJOINT``."""
+    fleet = max(robots, 1)
+    return max(VARIANTS, FLEET_VARIANTS // fleet), max(DISJOINT, FLEET_DISJOINT // fleet)
 
 
 @dataclass(frozen=True, slots=True)
@@ -432,21 +451,38 @@ class Bidder:
         return unit.leaves if unit is not None else ()
 
     def bids_at(
-        self, market: Market, prices: Prices, epsilon: int = EPSILON_MILLI, variants: int = VARIANTS
+        self,
+        market: Market,
+        prices: Prices,
+        epsilon: int = EPSILON_MILLI,
+        variants: int = VARIANTS,
+        disjoint: int = DISJOINT,
     ) -> list[Bid]:
-        """New bundles whose margin at these prices exceeds ``epsilon``: the best one, and
-        the best without each of its dearest units in turn."""
+        """New bundles whose margin at these prices exceeds ``epsilon``: the best one,
+        the best without each of its dearest units in turn, and the best of the units
+        that none of the bundles before it in a sequence holds (``disjoint`` of them,
+        the best one first, while one is worth bidding)."""
         best = self._best_bundle(market, prices, frozenset())
         if best is None or best[0] <= epsilon:
             return []
         found = [best]
         pinned = market.public.fixed.pinned
-        free = [u for u in best[1].units if not any(x in pinned for x in market.by_id[u].leaves)]
-        dearest = sorted(free, key=lambda u: (-prices.units.get(u, 0.0), u))
+
+        def free(bid: Bid) -> list[str]:  # (work assigned to the robot is in all its bundles)
+            return [u for u in bid.units if not any(x in pinned for x in market.by_id[u].leaves)]
+
+        taken = free(best[1])
+        dearest = sorted(taken, key=lambda u: (-prices.units.get(u, 0.0), u))
         for unit_id in dearest[: variants - 1]:
             other = self._best_bundle(market, prices, frozenset([unit_id]))
             if other is not None:
                 found.append(other)
+        for _ in range(disjoint - 1):
+            other = self._best_bundle(market, prices, frozenset(taken))
+            if other is None or other[0] <= epsilon:
+                break
+            found.append(other)
+            taken += free(other[1])
         mine = {b.units for b in market.bids if b.robot == self.name}
         out: list[Bid] = []
         for margin, bid in found:
@@ -628,7 +664,7 @@ def auction(
     problem: Problem,
     *,
     epsilon: int = EPSILON_MILLI,
-    variants: int = VARIANTS,
+    variants: int | None = None,
     price_rounds: int = PRICE_ROUNDS,
     offer_rounds: int = OFFER_ROUNDS,
 ) -> Outcome:
@@ -637,6 +673,7 @@ def auction(
     public = Problem(problem.tasks, {}, problem.fixed)
     bidders = [Bidder(name, problem.declarations[name]) for name in sorted(problem.declarations)]
     market = Market(public)
+    many, disjoint = columns(len(bidders))
     messages = 0
     rounds = 0
     prices = market.prices()
@@ -644,7 +681,7 @@ def auction(
         rounds += 1
         new: list[Bid] = []
         for bidder in bidders:
-            bids = bidder.bids_at(market, prices, epsilon, variants)
+            bids = bidder.bids_at(market, prices, epsilon, variants or many, disjoint)
             messages += bool(bids)
             new.extend(bids)
         if not new:
@@ -833,7 +870,7 @@ def plan(think: Think) -> Thought:
         quote = market.prices().quote_payload(think.state.market_height)
         return Thought(think.basis, (quote,))
     prices = _prices(market, think)
-    new = bidder.bids_at(market, prices)
+    new = bidder.bids_at(market, prices, EPSILON_MILLI, *columns(len(think.state.active_robots())))
     if new:
         return Thought(think.basis, tuple(_bundle_payloads(bidder.name, new)))
     agree = ({"kind": "agree", "basis": think.basis},)

@@ -124,6 +124,51 @@ def test_bids_are_honest_feasible_and_carry_only_a_bundle_and_its_value(
                 assert cn_children.setdefault(cn, child) == child
 
 
+def _four_tasks(fixed: Fixed | None = None) -> tuple[Market, Bidder]:
+    tasks = {t: TaskNode(t, t, "AT") for t in "abcd"}
+    own = Declaration(2, {"a": 5_000, "b": 4_000, "c": 3_000, "d": 2_000})
+    return Market(Problem(tasks, {}, fixed or Fixed())), Bidder("R1", own)
+
+
+def test_a_robot_bids_its_best_bundle_its_variants_and_then_what_else_it_could_do() -> None:
+    """Its best pair, the best without each of its units, and then the best of the units
+    none of those holds: what the master has of it when the best is priced out."""
+    market, bidder = _four_tasks()
+    bids = bidder.bids_at(market, Prices({}, {}))
+    assert [(b.units, b.value_milli) for b in bids] == [
+        (("a", "b"), 9_000),  # the best
+        (("b", "c"), 7_000),  # the best without a
+        (("a", "c"), 8_000),  # the best without b
+        (("c", "d"), 5_000),  # the best of what neither a nor b is in
+    ]
+    assert bidder.bids_at(market, Prices({}, {}), disjoint=1) == bids[:3]
+    # A bundle of what is left is bid only while its margin is worth it: c and d priced
+    # at nearly what they are worth to it leave it 50 thousandths, less than ε.
+    priced = Prices({"c": 3_000.0, "d": 1_950.0}, {})
+    assert [b.units for b in bidder.bids_at(market, priced)] == [("a", "b"), ("b", "d"), ("a", "d")]
+
+
+def test_a_robot_of_a_small_fleet_bids_more_bundles_a_round() -> None:
+    """With few robots few bundles combine into whole allocations: each bids more, so that
+    a round brings the master about as many as a fleet of ten's; from ten on, as many."""
+    assert bundles_module.columns(5) == (12, 20)
+    assert bundles_module.columns(10) == bundles_module.columns(35) == (6, 10)
+    assert bundles_module.columns(0) == bundles_module.columns(1) == (60, 100)
+    tasks = {f"t{i}": TaskNode(f"t{i}", "job", "AT") for i in range(30)}
+    own = Declaration(1, {t: 1_000 + 10 * i for i, t in enumerate(tasks)})
+    market, bidder = Market(Problem(tasks, {}, Fixed())), Bidder("R1", own)
+    alone = bidder.bids_at(market, Prices({}, {}), EPSILON_MILLI, *bundles_module.columns(1))
+    many = bidder.bids_at(market, Prices({}, {}), EPSILON_MILLI, *bundles_module.columns(35))
+    assert (len(alone), len(many)) == (30, 10)  # capacity 1: each task is a bundle
+
+
+def test_work_assigned_to_a_robot_is_in_each_bundle_of_what_else_it_could_do() -> None:
+    market, bidder = _four_tasks(Fixed(pinned={"d": "R1"}))
+    bids = bidder.bids_at(market, Prices({}, {}))
+    assert all("d" in b.units for b in bids)
+    assert [b.units for b in bids] == [("a", "d"), ("b", "d"), ("c", "d"), ("d",)]
+
+
 @settings(max_examples=60, deadline=None)
 @given(problems(), st.integers(-3, 3), st.randoms(use_true_random=False))
 def test_a_robot_agrees_by_the_bound_only_when_no_offer_of_its_beats_the_standing_one(
