@@ -674,6 +674,7 @@ def auction(
     bidders = [Bidder(name, problem.declarations[name]) for name in sorted(problem.declarations)]
     market = Market(public)
     many, disjoint = columns(len(bidders))
+    many = many if variants is None else variants
     messages = 0
     rounds = 0
     prices = market.prices()
@@ -681,7 +682,7 @@ def auction(
         rounds += 1
         new: list[Bid] = []
         for bidder in bidders:
-            bids = bidder.bids_at(market, prices, epsilon, variants or many, disjoint)
+            bids = bidder.bids_at(market, prices, epsilon, many, disjoint)
             messages += bool(bids)
             new.extend(bids)
         if not new:
