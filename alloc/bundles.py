@@ -29,6 +29,17 @@ bundle that offer gives it and makes the offer; the best offer stands, and a new
 beat it by ε. Rounds of offers end when no robot can do better: at most value/ε of them.
 An offer's MILP leaves out the bids that LP duality shows cannot be in a better offer.
 
+Search: the bids' best fractional allocation may be worth more than any whole allocation
+of them (with few robots, one mission in thirty at 82 % of the optimum before): then no
+price makes the bundles of the optimum worth bidding. While the master is worth more
+than the standing offer by more than ``SEARCH_GAP``, the proposers branch, in the manner
+of branch and price (``Search``, ``advance``): a node is the master with some decisions
+made (a root done whole or not at all, a robot taking a unit or not), robots bid at its
+prices within its decisions and offer from the bids it allows, and pass when they have
+nothing to add; then the next node, depth first, until none left may beat the standing
+offer by more than the gap (at most ``SEARCH_NODES``). The offer that ends it is within
+1 % of the Dantzig–Wolfe bound, so of the optimum.
+
 On a chain (``Trader``): a robot plans on each new state (``Think``, answered by
 ``Thought``: the shell runs ``plan`` off the event loop). The proposer of a block that
 moves the market quotes the master's prices for the market it leaves in that block
@@ -38,7 +49,9 @@ of solving the same master itself. While the market moves, only the first ``SOLV
 of the rank look for offers; once an offer stands on the market as it is
 (``ChainState.market_height``: the last change to the bundles), or those robots have
 agreed, every robot looks for a better one, and agrees when it finds none. The chain's
-rules check every bundle and offer (``chain.rules``).
+rules check every bundle and offer (``chain.rules``). A quote names its search node;
+a robot's pass is an ``agree`` naming the quote (``ChainState.passed``), and the block
+with the last pass carries the next node's quote.
 
 What is revealed: the bundles a robot bids and their values. Units never in a bid of a
 robot stay private to it, and its capacity only shows as a lower bound (its largest
@@ -50,18 +63,18 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from itertools import repeat
 from typing import Any
 
 from alloc.market import Committed, ProfileChanged, SubmitTxs
-from alloc.optimum import _lp_duals, _milp, _Rows
+from alloc.optimum import _lp, _milp, _Rows
 from alloc.problem import Problem, declaration_of, fixed_of
 from alloc.propose import SOLVERS, Prepare, Tick, get_rank
 from alloc.utility import RobotProfile
 from chain.model import BUNDLE_EPSILON_MILLI, ByIdentity, ChainState, Declaration, Quote, Unit
-from chain.payloads import MAX_BUNDLES_PER_TX
+from chain.payloads import MAX_BUNDLES_PER_TX, MAX_SEARCH_DEPTH
 
 EPSILON_MILLI = BUNDLE_EPSILON_MILLI  # a tenth of a utility: the least margin worth a bid
 # or an offer (the chain's rules refuse an offer that beats the standing one by less)
@@ -86,6 +99,12 @@ OFFER_GAP = 0.001  # an offer on a moving market takes the bids within 0.1 % of 
 # at its root node; `python -m bench.quality --instances 4 --robots 5 15 25 35` found the
 # same allocations at 0.1 %, in a quarter of the time, and a few more rounds at 0)
 PRUNE_TOLERANCE = 1.0  # thousandths: HiGHS's duals are exact to far less
+SEARCH_GAP = 0.01  # the search for a whole allocation leaves a node whose value is within
+# 1 % (and ε) of the standing offer: the offer that ends it is proven within 1 % of the
+# best allocation of the robots' bundles convexified (the Dantzig–Wolfe bound)
+SEARCH_NODES = 64  # and it visits at most this many nodes
+PASS_PATIENCE = 5  # ticks a robot that passed on a search node waits for the next node
+# before it agrees instead (the proposers do not quote it: the search ends with it)
 
 
 def columns(robots: int) -> tuple[int, int]:
@@ -145,6 +164,127 @@ class Offer:
     bids: tuple[Bid, ...]  # at most one a robot; the offering robot's own among them
 
 
+@dataclass(frozen=True, slots=True)
+class Branch:
+    """One decision of the search: ``on`` (the root ``target`` done whole) or ``off`` (not
+    at all), ``has`` (``robot`` takes unit ``target``) or ``not`` (it does not); with
+    whether the other side is still to visit (``sibling``) and the value of the node it
+    branched from (``parent``: the other side is not worth visiting once no better)."""
+
+    op: str
+    target: str
+    robot: str | None = None
+    sibling: bool = False
+    parent: int = 0
+
+    def other(self) -> Branch:
+        return Branch(_OTHER_SIDE[self.op], self.target, self.robot, False, self.parent)
+
+    def to_json(self) -> dict[str, Any]:
+        subject = {"root": self.target} if self.robot is None else {
+            "robot": self.robot, "unit": self.target}  # fmt: skip
+        return {"op": self.op, **subject, "sibling": self.sibling, "parent": self.parent}
+
+    @classmethod
+    def of_json(cls, step: Mapping[str, Any]) -> Branch:
+        if step["op"] in ("on", "off"):
+            return cls(step["op"], step["root"], None, step["sibling"], step["parent"])
+        return cls(step["op"], step["unit"], step["robot"], step["sibling"], step["parent"])
+
+
+_OTHER_SIDE = {"on": "off", "off": "on", "has": "not", "not": "has"}
+
+
+def worth_visiting(value: float, best: int) -> bool:
+    """Whether a node worth ``value`` may hold an allocation better than ``best`` by more
+    than the search's gap (``SEARCH_GAP``) and ε."""
+    return value > best + EPSILON_MILLI + SEARCH_GAP * value
+
+
+@dataclass(frozen=True)
+class Search:
+    """A node of the search for a whole allocation, in the manner of branch and price:
+    when the bids' best fractional allocation is worth more than the standing offer by
+    more than ``SEARCH_GAP``, the proposers quote, one node at a time (depth first), the
+    prices of the master with the decisions of ``path`` made, and robots bid and offer
+    within them (``allows``, ``restrictions``) until none has anything to add (each
+    passes); then the next node. ``bound``: what the node's master is worth (None while
+    its ``on`` roots are not yet whole in it), ``since``: the problem height it began
+    at (a new problem begins a new search)."""
+
+    since: int
+    path: tuple[Branch, ...] = ()
+    nodes: int = 1
+    bound: int | None = None
+    closed: bool = False
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "since": self.since,
+            "nodes": self.nodes,
+            "bound": self.bound,
+            "closed": self.closed,
+            "path": [b.to_json() for b in self.path],
+        }
+
+    @classmethod
+    def of_json(cls, data: Mapping[str, Any]) -> Search:
+        path = tuple(Branch.of_json(step) for step in data["path"])
+        return cls(data["since"], path, data["nodes"], data["bound"], data["closed"])
+
+    def open(self, best: int) -> bool:
+        """Whether the search goes on past this node, ``best`` standing: robots pass on
+        it rather than agree."""
+        if self.closed or self.nodes >= SEARCH_NODES:
+            return False
+        if self.bound is None or worth_visiting(self.bound, best):
+            return True
+        return any(b.sibling and worth_visiting(b.parent, best) for b in self.path)
+
+    @cached_property
+    def _off(self) -> frozenset[str]:
+        return frozenset(b.target for b in self.path if b.op == "off")
+
+    @cached_property
+    def _on(self) -> frozenset[str]:
+        return frozenset(b.target for b in self.path if b.op == "on")
+
+    @cached_property
+    def _has(self) -> dict[str, str]:
+        return {b.target: b.robot for b in self.path if b.op == "has" and b.robot is not None}
+
+    @cached_property
+    def _not(self) -> frozenset[tuple[str | None, str]]:
+        return frozenset((b.robot, b.target) for b in self.path if b.op == "not")
+
+    def allows(self, bid: Bid, market: Market) -> bool:
+        """Whether ``bid`` may be in an allocation of this node."""
+        by_id = market.by_id
+        for unit_id in bid.units:
+            unit = by_id.get(unit_id)
+            if unit is not None and unit.root in self._off:
+                return False
+            holder = self._has.get(unit_id)
+            if holder is not None and holder != bid.robot:
+                return False
+            if (bid.robot, unit_id) in self._not:
+                return False
+        return all(u in bid.units for u, r in self._has.items() if r == bid.robot)
+
+    def restrictions(self, robot: str, market: Market) -> tuple[frozenset[str], frozenset[str]]:
+        """The units ``robot`` may not bid at this node, and those it must."""
+        banned = {u.id for u in market.units if u.root in self._off}
+        banned.update(u for u, r in self._has.items() if r != robot)
+        banned.update(u for r, u in self._not if r == robot)
+        return frozenset(banned), frozenset(u for u, r in self._has.items() if r == robot)
+
+    def market(self, market: Market) -> Market:
+        """``market`` with the bids this node allows only."""
+        if not self.path:
+            return market
+        return Market(market.public, tuple(b for b in market.bids if self.allows(b, market)))
+
+
 @dataclass(frozen=True)
 class Market:
     """What every robot sees: the tasks, the work that may not change (``Fixed`` inside
@@ -174,7 +314,7 @@ class Market:
         units = self.units
         index = {u.id: i for i, u in enumerate(units)}
         kept = self.kept
-        roots = sorted({u.root for u in units if u.id not in kept})
+        roots = self.roots
         first_bid = len(own)
         first_root = first_bid + len(bids)
         root_col = {root: first_root + i for i, root in enumerate(roots)}
@@ -212,27 +352,66 @@ class Market:
     def with_bids(self, new: list[Bid]) -> Market:
         return Market(self.public, (*self.bids, *new))
 
-    def prices(self) -> Prices:
+    def prices(self, search: Search | None = None) -> Prices:
         """The master's dual values; all zero before the first bid (or if HiGHS fails)."""
-        return self.master(TIME_LIMIT_S) or Prices({}, {})
+        return self.master(TIME_LIMIT_S, search) or Prices({}, {})
 
-    def master(self, time_limit: float) -> Prices | None:
+    def master(self, time_limit: float, search: Search | None = None) -> Prices | None:
         """The master's dual values (all zero before the first bid), or None when HiGHS
-        does not solve it within ``time_limit`` seconds."""
+        does not solve it within ``time_limit`` seconds; at a node of a ``search``, with
+        its decisions made (its bound -inf while its ``on`` roots are not whole in it)."""
+        solved = self.node(time_limit, search, interior=True)
+        return None if solved is None else solved[0]
+
+    def node(
+        self, time_limit: float, search: Search | None, *, interior: bool
+    ) -> tuple[Prices, list[Bid], list[float], dict[str, float]] | None:
+        """The master at ``search``'s node (None: the whole market): its prices, the bids
+        it allows, their values in its solution and its roots'. A root the node has done
+        whole (``on``) is worth a premium above any allocation's value, so that the
+        master covers it once it can (its prices then ask the robots to), and the bound
+        is the master's value less it."""
         if not self.bids:
-            return Prices({}, {})
+            return Prices({}, {}), [], [], {}
+        bids = list(self.bids) if search is None else list(search.market(self).bids)
         units = self.units
-        rows, robots, n = self.cover_rows([], list(self.bids))
-        cost = [float(b.value_milli) for b in self.bids] + [0.0] * (n - len(self.bids))
-        solved = _lp_duals(cost, [0.0] * n, [1.0] * n, rows, time_limit, interior=True)
+        rows, robots, n = self.cover_rows([], bids)
+        cost = [float(b.value_milli) for b in bids] + [0.0] * (n - len(bids))
+        upper = [1.0] * n
+        roots = self.roots
+        first_root = len(bids)
+        whole: list[int] = []
+        if search is not None and search.path:
+            best_of: dict[str, int] = {}
+            for b in bids:
+                best_of[b.robot] = max(best_of.get(b.robot, 0), b.value_milli)
+            premium = 1000.0 + sum(best_of.values())
+            for i, root in enumerate(roots):
+                if root in search._on:
+                    cost[first_root + i] += premium
+                    whole.append(first_root + i)
+                elif root in search._off:
+                    upper[first_root + i] = 0.0
+        solved = _lp(cost, [0.0] * n, upper, rows, time_limit, interior=interior)
         if solved is None:
             return None
-        duals, bound = solved
-        return Prices(
+        duals, value, x = solved
+        if whole:
+            value -= premium * sum(x[j] for j in whole)
+            if any(x[j] < 1.0 - 1e-6 for j in whole):
+                value = -math.inf
+        prices = Prices(
             {u.id: duals[i] for i, u in enumerate(units)},
             {r: duals[len(units) + i] for i, r in enumerate(robots)},
-            bound,
+            value,
         )
+        return prices, bids, x[: len(bids)], {r: x[first_root + i] for i, r in enumerate(roots)}
+
+    @cached_property
+    def roots(self) -> list[str]:
+        """The roots whose columns ``cover_rows`` adds, in its order."""
+        kept = self.kept
+        return sorted({u.root for u in self.units if u.id not in kept})
 
     def bounds(self, prices: Prices) -> bool:
         """Whether ``bound_at`` holds at these prices: every robot surplus, and every
@@ -352,10 +531,17 @@ class Bidder:
         return len(groups), lower
 
     def _best_bundle(
-        self, market: Market, prices: Prices, banned: frozenset[str]
+        self,
+        market: Market,
+        prices: Prices,
+        banned: frozenset[str],
+        forced: frozenset[str] = frozenset(),
     ) -> tuple[float, Bid] | None:
-        """The bundle of the greatest margin at these prices (its private knapsack):
-        by branch and bound (``_pick``), by HiGHS where that takes too long."""
+        """The bundle of the greatest margin at these prices (its private knapsack), with
+        none of the units ``banned`` and all those ``forced``: by branch and bound
+        (``_pick``), by HiGHS where that takes too long."""
+        if forced:
+            return self._best_bundle_of(market, prices, banned, forced)[0]
         return self._best_bundle_proven(market, prices, banned)[0]
 
     def _best_bundle_proven(
@@ -377,10 +563,14 @@ class Bidder:
         return self._best_bundle_of(market, prices, banned)
 
     def _best_bundle_of(
-        self, market: Market, prices: Prices, banned: frozenset[str]
+        self,
+        market: Market,
+        prices: Prices,
+        banned: frozenset[str],
+        must: frozenset[str] = frozenset(),
     ) -> tuple[tuple[float, Bid] | None, bool]:
         options = self._options(market, banned)
-        if not options:
+        if not options or not must <= {u.id for u, _ in options}:
             return None, True
         public = market.public
         pinned = public.fixed.pinned
@@ -388,7 +578,7 @@ class Bidder:
         sizes = [market.sizes[u.id] for u, _ in options]
         forced = [
             i for i, (u, _) in enumerate(options)
-            if any(pinned.get(leaf) == self.name for leaf in u.leaves)
+            if u.id in must or any(pinned.get(leaf) == self.name for leaf in u.leaves)
         ]  # fmt: skip
         proven = True
         try:
@@ -396,7 +586,7 @@ class Bidder:
                 profits, sizes, [u.groups for u, _ in options], self.declaration.max_tasks, forced
             )
         except _TooLong:
-            picked, proven = self._best_bundle_milp(market, options, profits)
+            picked, proven = self._best_bundle_milp(market, options, profits, forced)
         if not picked:
             return None, proven
         margin = sum(profits[i] for i in picked) - prices.robots.get(self.name, 0.0)
@@ -404,10 +594,16 @@ class Bidder:
         return (margin, Bid(self.name, units, sum(options[i][1] for i in picked))), proven
 
     def _best_bundle_milp(
-        self, market: Market, options: list[tuple[Unit, int]], profits: list[float]
+        self,
+        market: Market,
+        options: list[tuple[Unit, int]],
+        profits: list[float],
+        forced: list[int],
     ) -> tuple[list[int] | None, bool]:
         rows = _Rows()
         n_groups, lower = self._own_rows(market, options, rows, len(options))
+        for i in forced:
+            lower[i] = 1.0
         n = len(options) + n_groups
         cost = profits + [0.0] * n_groups
         x, optimal = _milp(cost, lower + [0.0] * n_groups, [1.0] * n, n, rows, TIME_LIMIT_S)
@@ -457,28 +653,37 @@ class Bidder:
         epsilon: int = EPSILON_MILLI,
         variants: int = VARIANTS,
         disjoint: int = DISJOINT,
+        search: Search | None = None,
     ) -> list[Bid]:
         """New bundles whose margin at these prices exceeds ``epsilon``: the best one,
         the best without each of its dearest units in turn, and the best of the units
         that none of the bundles before it in a sequence holds (``disjoint`` of them,
-        the best one first, while one is worth bidding)."""
-        best = self._best_bundle(market, prices, frozenset())
+        the best one first, while one is worth bidding); at a ``search`` node, within
+        its decisions."""
+        banned, forced = (
+            search.restrictions(self.name, market) if search is not None else (frozenset(),) * 2
+        )
+        best = self._best_bundle(market, prices, banned, forced)
         if best is None or best[0] <= epsilon:
             return []
         found = [best]
         pinned = market.public.fixed.pinned
 
-        def free(bid: Bid) -> list[str]:  # (work assigned to the robot is in all its bundles)
-            return [u for u in bid.units if not any(x in pinned for x in market.by_id[u].leaves)]
+        def free(bid: Bid) -> list[str]:  # (work assigned to the robot, or that the search
+            # gives it, is in all its bundles)
+            return [
+                u for u in bid.units
+                if u not in forced and not any(x in pinned for x in market.by_id[u].leaves)
+            ]  # fmt: skip
 
         taken = free(best[1])
         dearest = sorted(taken, key=lambda u: (-prices.units.get(u, 0.0), u))
         for unit_id in dearest[: variants - 1]:
-            other = self._best_bundle(market, prices, frozenset([unit_id]))
+            other = self._best_bundle(market, prices, banned | {unit_id}, forced)
             if other is not None:
                 found.append(other)
         for _ in range(disjoint - 1):
-            other = self._best_bundle(market, prices, frozenset(taken))
+            other = self._best_bundle(market, prices, banned | frozenset(taken), forced)
             if other is None or other[0] <= epsilon:
                 break
             found.append(other)
@@ -763,25 +968,130 @@ def block_quote(state: ChainState) -> dict[str, Any] | None:
     leaves it, when the block changed it (its bundles), else None. So a round of the
     market is one block (bundles in, their prices out) instead of two (the bundles, then
     a robot's quote of them); robots read it as they read the quoting robot's. None too
-    once the block made the allocation final (it pruned the bundles: no market left)."""
-    if state.strategy != "bundles" or state.market_height != state.height or not state.bundles:
+    once the block made the allocation final (it pruned the bundles: no market left).
+
+    The quote names the node of the search it prices (``Search``), the root at first;
+    once every robot has passed on a node (``ChainState.passed``), the block quotes the
+    next (``advance``), or the search closed."""
+    if state.strategy != "bundles" or not state.bundles:
         return None
-    if state.agreed >= set(state.active_robots()):
+    active = state.active_robots()
+    if state.agreed >= set(active):
         return None
-    prices = market_of(state).master(ADVICE_TIME_LIMIT_S)
-    return prices.quote_payload(state.market_height) if prices is not None else None
+    last = search_quote(state)
+    search = None
+    if (
+        last is not None
+        and last.search is not None
+        and last.search["since"] == state.problem_height
+    ):
+        search = Search.of_json(last.search)
+    market = market_of(state)
+    if state.market_height == state.height:
+        search = search or Search(state.problem_height)
+    elif (
+        search is not None
+        and not search.closed
+        and last is not None
+        and all(state.passed.get(r) == last.height for r in active)
+    ):
+        standing = state.best.value_milli if state.best is not None else 0
+        search = advance(market, search, standing)
+    else:
+        return None
+    prices = market.master(ADVICE_TIME_LIMIT_S, None if search.closed else search)
+    if prices is None:
+        return None
+    if not search.closed:
+        bound = round(prices.bound) if math.isfinite(prices.bound) else None
+        search = replace(search, bound=bound)
+    return {**prices.quote_payload(state.market_height), "search": search.to_json()}
+
+
+def search_quote(state: ChainState) -> Quote | None:
+    """The latest quote of a validator's (the search it names goes on from it)."""
+    quotes = [q for v in state.validators if (q := state.quotes.get(v)) is not None]
+    return max(quotes, key=lambda q: q.height, default=None)
+
+
+def advance(market: Market, search: Search, standing: int) -> Search:
+    """The search's next node once every robot has passed on ``search``, ``standing``
+    the standing offer's value: depth first, a child of this node if it is worth
+    visiting (on the most fractional root of its master's solution, else the most
+    fractional share of a unit a robot takes), else the other side of the deepest
+    decision still worth it; closed when none is, or past ``SEARCH_NODES``."""
+    if search.nodes >= SEARCH_NODES:
+        return replace(search, path=(), bound=None, closed=True)
+    bound = search.bound
+    if (
+        bound is not None
+        and worth_visiting(bound, standing)
+        and len(search.path) < MAX_SEARCH_DEPTH
+    ):
+        step = _branching(market, search)
+        if step is not None:
+            child = replace(step, sibling=True, parent=bound)
+            return replace(search, path=(*search.path, child), nodes=search.nodes + 1, bound=None)
+    path = list(search.path)
+    while path:
+        step = path.pop()
+        if step.sibling and worth_visiting(step.parent, standing):
+            return replace(search, path=(*path, step.other()), nodes=search.nodes + 1, bound=None)
+    return replace(search, path=(), bound=None, closed=True)
+
+
+FRACTIONAL = 1e-4
+
+
+def _branching(market: Market, search: Search) -> Branch | None:
+    """The decision to branch on at this node: the root whose master column is nearest
+    a half (done whole first if at least half), else the robot and unit whose share (the
+    sum of the robot's bids holding it) is; None if the master's solution is whole. The
+    simplex's vertex, not the interior point's centre: a whole solution shows whole."""
+    solved = market.node(TIME_LIMIT_S, search, interior=False)
+    if solved is None:
+        return None
+    _, bids, x, roots = solved
+    near = [(abs(v - 0.5), r) for r, v in roots.items() if FRACTIONAL < v < 1 - FRACTIONAL]
+    if near:
+        root = min(near)[1]
+        return Branch("on" if roots[root] >= 0.5 else "off", root)
+    share: dict[tuple[str, str], float] = {}
+    for bid, value in zip(bids, x, strict=True):
+        if value > FRACTIONAL:
+            for unit_id in bid.units:
+                key = (bid.robot, unit_id)
+                share[key] = share.get(key, 0.0) + value
+    near_shares = [(abs(v - 0.5), k) for k, v in share.items() if FRACTIONAL < v < 1 - FRACTIONAL]
+    if not near_shares:
+        return None
+    robot, unit_id = min(near_shares)[1]
+    return Branch("has" if share[(robot, unit_id)] >= 0.5 else "not", unit_id, robot)
+
+
+def node_of(quote: Quote | None, state: ChainState) -> Search | None:
+    """The search node a quote names, if it is of this problem and not closed."""
+    if quote is None or quote.search is None:
+        return None
+    search = _SEARCHES.get(quote, lambda q: Search.of_json(q.search))
+    return search if search.since == state.problem_height and not search.closed else None
+
+
+_SEARCHES: ByIdentity[Search] = ByIdentity(256)
 
 
 def fresh_quote(state: ChainState, quoter: str | None) -> Quote | None:
     """The quote for the market as ``state`` has it (its basis the last change to the
-    bundles): a validator's (the proposer's, in the block that changed it), else the
-    quoting robot's; None while neither has quoted it."""
-    senders = (*state.validators, quoter) if quoter is not None else state.validators
-    for sender in senders:
-        quote = state.quotes.get(sender)
-        if quote is not None and quote.basis == state.market_height:
-            return quote
-    return None
+    bundles): a validator's (the latest, in the block that changed it or named the next
+    node of the search), else the quoting robot's; None while neither has quoted it."""
+    quotes = [
+        q for v in state.validators
+        if (q := state.quotes.get(v)) is not None and q.basis == state.market_height
+    ]  # fmt: skip
+    if quotes:
+        return max(quotes, key=lambda q: q.height)
+    quote = state.quotes.get(quoter) if quoter is not None else None
+    return quote if quote is not None and quote.basis == state.market_height else None
 
 
 @dataclass(frozen=True, slots=True)
@@ -796,6 +1106,8 @@ class Think:
     exact: bool = True  # whether that offer may take any bid (else: OFFER_GAP)
     prices: Prices | None = None  # the quote to plan at (else: solve the master)
     quote: bool = False  # whether to quote its prices (it is the quoting robot)
+    search: Search | None = None  # the search node the quote prices (its decisions hold)
+    read: int = -1  # the height of the quote it reads
 
     @property
     def basis(self) -> int:
@@ -839,10 +1151,10 @@ def _prices(market: Market, think: Think) -> Prices:
     """The prices to plan at: the quote, if the robot can draw a bound from it
     (``Market.bounds``: an offer's pruning is exact at any prices with one; it draws the
     bound itself, ``_bounded``, once it looks beyond its bids), else the master's duals,
-    solved (with their bound)."""
+    solved (with their bound); at a search node, that node's."""
     quote = think.prices
     if quote is None or not market.bounds(quote):
-        return market.prices()
+        return market.prices(think.search)
     return quote
 
 
@@ -870,17 +1182,24 @@ def plan(think: Think) -> Thought:
     if think.quote:  # alone: its own bundles, if any, it bids at its quote, as all do
         quote = market.prices().quote_payload(think.state.market_height)
         return Thought(think.basis, (quote,))
-    prices = _prices(market, think)
-    new = bidder.bids_at(market, prices, EPSILON_MILLI, *columns(len(think.state.active_robots())))
+    search = think.search
+    node = market if search is None else search.market(market)  # the bids it allows
+    prices = _prices(node, think)
+    many = columns(len(think.state.active_robots()))
+    new = bidder.bids_at(market, prices, EPSILON_MILLI, *many, search)
     if new:
         return Thought(think.basis, tuple(_bundle_payloads(bidder.name, new)))
-    agree = ({"kind": "agree", "basis": think.basis},)
-    if bidder.cannot_beat(market, prices, think.standing):  # offering or not
+    # Nothing to bid: at a node of a search that goes on, a pass (else it agrees).
+    agreement: dict[str, Any] = {"kind": "agree", "basis": think.basis}
+    if search is not None and search.open(think.standing):
+        agreement["search"] = think.read
+    agree = (agreement,)
+    if bidder.cannot_beat(node, prices, think.standing):  # offering or not
         return Thought(think.basis, agree)
     if not think.offering:  # nothing to bid, and the offers are not for it yet: it waits
         return Thought(think.basis, ())
-    prices = _bounded(market, prices)
-    offer = bidder.offer(market, prices, think.standing, None if think.exact else OFFER_GAP)
+    prices = _bounded(node, prices)
+    offer = bidder.offer(node, prices, think.standing, None if think.exact else OFFER_GAP)
     if offer is not None and offer.value_milli >= think.standing + EPSILON_MILLI:
         known = set(market.bids)
         payload: dict[str, Any] = {
@@ -926,6 +1245,8 @@ class Trader:
     waiting: bool = False  # its last plan had nothing to bid and was not to offer yet
     awaiting: tuple[int, int] = (-1, 0)  # the market height it waits for a quote on, ticks
     prepared: bool = False  # it asked for its solver to be loaded
+    stalled: tuple[Basis | None, int] = (None, 0)  # what it passed on, ticks since
+    impatient: Basis | None = None  # it waited too long for the next node: it agrees
 
     def on_event(self, event: Committed | ProfileChanged | Thought | Tick | Any) -> list[Any]:
         if isinstance(event, Committed):
@@ -943,6 +1264,7 @@ class Trader:
             height, ticks = self.awaiting
             if state is not None and height == state.market_height:
                 self.awaiting = (height, ticks + 1)
+            self._stall()
         effects: list[Any] = []
         if not self.prepared and self.state is not None:
             self.prepared = True
@@ -963,8 +1285,23 @@ class Trader:
             and not self.in_flight
             and not self.waiting
             and self.profile.name not in state.agreed
+            and self.profile.name not in state.passed
         ):
             self.planned = None
+
+    def _stall(self) -> None:
+        """A robot that passed on a search node and, ``PASS_PATIENCE`` ticks on, has no
+        next node (its proposers do not quote it) plans again on the whole market, and
+        agrees when it has nothing to add: the search ends, the allocation is final."""
+        state = self.state
+        if state is None or self.profile.name not in state.passed or self.planned is None:
+            self.stalled = (None, 0)
+            return
+        made_on, ticks = self.stalled
+        ticks = ticks + 1 if made_on == self.planned else 1
+        self.stalled = (self.planned, ticks)
+        if ticks >= PASS_PATIENCE and not self.in_flight and self.thinking is None:
+            self.impatient, self.planned = self.planned, None
 
     def _act(self, thought: Thought) -> list[Any]:
         made_on, self.thinking = self.thinking, None
@@ -1001,7 +1338,7 @@ class Trader:
         solvers = get_rank(state)[:SOLVERS]
         solver = me in solvers
         current = best is not None and best.height > state.market_height
-        offering = solver or current or all(r in state.agreed for r in solvers)
+        offering = solver or current or all(r in state.agreed or r in state.passed for r in solvers)
         # Prices: the proposer of the block that moved the market quotes them in it, or
         # else the first solver, once it sees the block; every robot (that one too)
         # plans at the quote, once for each, or waits for it (a round is a quote and
@@ -1011,10 +1348,12 @@ class Trader:
         priced = bool(state.bundles)  # (else every price is 0: nothing to solve)
         quoting = False
         quoted: Prices | None = None
+        search: Search | None = None
         read = -1
         if priced:
             if quote is not None:
                 quoted, read = Prices.of_quote(quote), quote.height
+                search = node_of(quote, state)
             elif me == solvers[0]:
                 quoting = True
             elif not self.moved:  # (moved: its bundles re-valued first, at no price)
@@ -1028,6 +1367,8 @@ class Trader:
         if self.planned == basis and not (self.waiting and offering):
             return []  # its move on this state is made (or on its way to a block)
         self.thinking, self.moved = basis, False
+        if self.impatient == basis:
+            search = None
         # Every bid, once the round after the quote it reads brought no bundle.
         exact = current or (quoted is not None and read < state.height)
-        return [Think(state, self.profile, offering, exact, quoted, quoting)]
+        return [Think(state, self.profile, offering, exact, quoted, quoting, search, read)]

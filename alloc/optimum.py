@@ -140,6 +140,20 @@ def _lp_duals(
     ``interior``: by the interior point method without crossover, whose duals lie inside
     the optimal face rather than at a vertex of it (prices that guide column generation
     in fewer rounds); the simplex method if that does not end optimal."""
+    solved = _lp(cost, lower, upper, rows, time_limit, interior=interior)
+    return None if solved is None else (solved[0], solved[1])
+
+
+def _lp(
+    cost: list[float],
+    lower: list[float],
+    upper: list[float],
+    rows: _Rows,
+    time_limit: float,
+    *,
+    interior: bool = False,
+) -> tuple[list[float], float, list[float]] | None:
+    """``_lp_duals`` with the solution too (the columns' values)."""
     import highspy
 
     optimal = highspy.HighsModelStatus.kOptimal
@@ -152,7 +166,9 @@ def _lp_duals(
         h = _highs(cost, lower, upper, 0, rows, time_limit)
     if h.getModelStatus() != optimal:
         return None
-    return list(h.getSolution().row_dual), float(h.getInfo().objective_function_value)
+    solution = h.getSolution()
+    objective = float(h.getInfo().objective_function_value)
+    return list(solution.row_dual), objective, list(solution.col_value)
 
 
 def solve_optimum(problem: Problem, *, time_limit: float = 30.0) -> Solution:

@@ -511,14 +511,18 @@ class Quote:
     basis: int
     units: Mapping[str, int]
     robots: Mapping[str, int]
+    search: Mapping[str, Any] | None = None  # the search node they price (a validator's)
 
     def to_json(self) -> JsonValue:
-        return {
+        out: dict[str, JsonValue] = {
             "height": self.height,
             "basis": self.basis,
             "units": dict(sorted(self.units.items())),
             "robots": dict(sorted(self.robots.items())),
         }
+        if self.search is not None:
+            out["search"] = self.search
+        return out
 
 
 @dataclass(frozen=True, slots=True)
@@ -616,6 +620,8 @@ class ChainState:
     quotes: Mapping[str, Quote] = field(default_factory=dict)  # bundles chains: by sender
     cancelled: Mapping[str, TaskNode] = field(default_factory=dict)  # root tasks, by id
     paused: Mapping[str, str] = field(default_factory=dict)  # robot -> who paused it
+    passed: Mapping[str, int] = field(default_factory=dict)  # bundles chains: robot -> the
+    # height of the search quote it passed on (since the last change)
 
     @property
     def creator(self) -> str:
@@ -695,6 +701,7 @@ class ChainState:
             # Only once a robot is paused, a task cancelled (chains stored before keep
             # their roots).
             **({"paused": dict(sorted(self.paused.items()))} if self.paused else {}),
+            **({"passed": dict(sorted(self.passed.items()))} if self.passed else {}),
             **(
                 {"cancelled": [t.to_json() for _, t in sorted(self.cancelled.items())]}
                 if self.cancelled

@@ -21,8 +21,11 @@ refers to) are in ``chain.rules``. Amounts are integers in thousandths (``*_mill
                             bundle?: {units, value_milli}, a robot's own bundle bid with it
     quote     robot         basis: a market height, units: {unit id: milli}, robots:      [bundles]
                             {robot: milli}: its prices for the market as it was at that
-                            height (advice: no rule reads them)
-    agree     robot         basis: the height of the last change the robot has seen
+                            height (advice: no rule reads them); search?: the node of the
+                            search for a whole allocation they price (``_search``)
+    agree     robot         basis: the height of the last change the robot has seen;
+                            search?: the height of the quote of a search node it has
+                            nothing to add to (a pass: the search goes on, no final)
     done      robot         task (a leaf), robot (= sender)
     note      any member    data: any JSON (kept, not interpreted)
     validators organisation validators: [member names], the set from two blocks on
@@ -46,7 +49,7 @@ from typing import Any
 from chain.crypto import is_public_key
 from chain.encoding import JsonValue, encode
 from chain.exceptions import EncodingError, InvalidTransaction
-from chain.model import KIND_ROBOT, TaskNode, is_id, is_int, is_name
+from chain.model import KIND_ROBOT, TaskNode, is_count, is_id, is_int, is_name
 from chain.votes import Evidence
 
 ORG_KINDS = frozenset(
@@ -106,7 +109,11 @@ _OPTIONAL: dict[str, set[str]] = {
     "remove": {"chain_key"},
     "rekey": {"chain_key"},
     "offer": {"bundle"},
+    "quote": {"search"},
+    "agree": {"search"},
 }
+SEARCH_OPS = frozenset({"on", "off", "has", "not"})
+MAX_SEARCH_DEPTH = 64
 MAX_CAPABILITIES = 64
 SEALED_KEY_HEX = 160  # a 32-byte chain key in a sealed box (48 bytes more), as hex
 _SEALED_KEY = re.compile(rf"[0-9a-f]{{{SEALED_KEY_HEX}}}\Z")
@@ -288,11 +295,43 @@ def _quote(p: dict[str, Any]) -> None:
         for key, value in prices.items():
             if not is_key(key) or not is_int(value):
                 raise InvalidTransaction(f"quote price {key!r}: {value!r} malformed")
+    if "search" in p:
+        _search(p["search"])
+
+
+def _search(search: Any) -> None:
+    """A search node (``alloc.bundles.Search``): {since: the problem height it began at,
+    nodes: how many it visited, bound: the node's value or null, closed: bool, path:
+    [{op: on|off (root) or has|not (robot, unit), sibling: bool, parent: milli}]}."""
+    want = {"since", "nodes", "bound", "closed", "path"}
+    if not isinstance(search, dict) or set(search) != want:
+        raise InvalidTransaction(f"quote search must be an object with {sorted(want)}")
+    if not all(is_count(search[k]) for k in ("since", "nodes")):
+        raise InvalidTransaction("quote search since and nodes must be non-negative integers")
+    if search["bound"] is not None and not is_int(search["bound"]):
+        raise InvalidTransaction("quote search bound must be an integer or null")
+    if not isinstance(search["closed"], bool):
+        raise InvalidTransaction("quote search closed must be true or false")
+    path = search["path"]
+    if not isinstance(path, list) or len(path) > MAX_SEARCH_DEPTH:
+        raise InvalidTransaction(f"quote search path must be a list of at most {MAX_SEARCH_DEPTH}")
+    for step in path:
+        op = step.get("op") if isinstance(step, dict) else None
+        subject = {"root"} if op in ("on", "off") else {"robot", "unit"}
+        if op not in SEARCH_OPS or set(step) != {"op", "sibling", "parent", *subject}:
+            raise InvalidTransaction(f"quote search step {step!r} malformed")
+        if not isinstance(step["sibling"], bool) or not is_int(step["parent"]):
+            raise InvalidTransaction(f"quote search step {step!r} malformed")
+        ids = [step["root"]] if op in ("on", "off") else [step["unit"]]
+        if not all(is_id(i) for i in ids) or ("robot" in step and not is_name(step["robot"])):
+            raise InvalidTransaction(f"quote search step {step!r} malformed")
 
 
 def _agree(p: dict[str, Any]) -> None:
     if not is_int(p["basis"]) or p["basis"] < 0:
         raise InvalidTransaction("agree basis must be a non-negative height")
+    if "search" in p and not is_count(p["search"]):
+        raise InvalidTransaction("agree search must be a non-negative height (of a quote)")
 
 
 def _note(p: dict[str, Any]) -> None:

@@ -16,7 +16,11 @@ Auction deadlines are heights, never wall-clock times.
 Allocation bookkeeping kept here because it is part of the replicated state:
 ``last_change`` is the height of the last block that changed the mission, membership or
 bid book; a robot's ``agree`` counts only when its ``basis`` equals it; any change clears
-the agreements. Winner of a leaf: the highest bid, ties to the smaller robot name.
+the agreements. On a ``bundles`` chain an ``agree`` naming a ``search`` quote is a pass
+(``passed``): the robot has nothing to add to that node of the proposers' search for a
+whole allocation, which goes on; once every robot has passed, the block's proposer may
+quote the next node although the market did not change. Winner of a leaf: the highest
+bid, ties to the smaller robot name.
 
 Robots lost and regained, decided by the chain alone: a validator that loses sight of a
 robot (liveliness, in the daemon) posts ``liveness(robot, alive=false)``; once a quorum
@@ -291,6 +295,7 @@ class _Draft:
     quotes: dict[str, Quote] = field(default_factory=dict)
     cancelled: dict[str, TaskNode] = field(default_factory=dict)
     paused: dict[str, str] = field(default_factory=dict)  # robot -> who paused it
+    passed: dict[str, int] = field(default_factory=dict)  # robot -> search quote it passed
     proposer: str | None = None  # the block's (None: a transaction applied alone)
     advised: bool = False  # the block's proposer quoted its market (``ADVICE_SEQ``)
 
@@ -327,6 +332,7 @@ class _Draft:
             dict(s.quotes),
             dict(s.cancelled),
             dict(s.paused),
+            dict(s.passed),
         )
 
     def node_ids(self) -> set[str]:
@@ -341,6 +347,7 @@ class _Draft:
         (tasks, declarations, done work) changed too."""
         self.last_change = self.height
         self.agreed.clear()
+        self.passed.clear()
         if problem:
             self.problem_height = self.height
 
@@ -391,6 +398,7 @@ class _Draft:
             quotes=self.quotes,
             cancelled=self.cancelled,
             paused=self.paused,
+            passed=self.passed,
         )
 
     def fixed(self) -> Fixed:
@@ -421,9 +429,12 @@ def _check_advice(d: _Draft, sender: str, p: dict[str, Any]) -> None:
         )
     if d.advised:
         raise InvalidTransaction("a block carries at most one quote of its proposer's")
-    if p["basis"] != d.height or d.market_height != d.height:
+    if p["basis"] != d.market_height:
+        raise InvalidTransaction("a proposer's quote prices the market as its block leaves it")
+    if d.market_height != d.height and not set(_active_robots(d)) <= set(d.passed):
         raise InvalidTransaction(
-            "a proposer's quote prices the market its block changed, at its height"
+            "a proposer's quote prices the market its block changed, or the next node of "
+            "a search every robot passed on"
         )
 
 
@@ -681,6 +692,11 @@ def _apply_agree(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     if p["basis"] > d.height:
         raise InvalidTransaction(f"agree basis {p['basis']} is in the future")
     if p["basis"] == d.last_change:
+        if "search" in p:  # a pass: nothing to add to that search node; no final yet
+            if p["search"] > d.height:
+                raise InvalidTransaction(f"agree search {p['search']} is in the future")
+            d.passed[sender] = p["search"]
+            return
         d.agreed.add(sender)
         if d.tasks and set(_active_robots(d)) <= d.agreed:
             _settle(d)
@@ -831,6 +847,7 @@ def _settle(d: _Draft) -> None:
     d.assigned = {**complete_roots(d.tasks, holders), **d.assigned}
     _prune_bundles(d)
     d.quotes.clear()  # the market they priced is over
+    d.passed.clear()
     for unit_id, book in d.bids.items():
         unit = d.units.get(unit_id)
         owner = d.assigned.get(unit.leaves[0]) if unit is not None else None
@@ -1129,7 +1146,9 @@ def _apply_quote(d: _Draft, sender: str, p: dict[str, Any]) -> None:
         raise InvalidTransaction(f"quote prices {unknown[0]}, not a unit of this chain")
     for robot in sorted(p["robots"]):
         _robot(d, robot)
-    d.quotes[sender] = Quote(d.height, p["basis"], dict(p["units"]), dict(p["robots"]))
+    d.quotes[sender] = Quote(
+        d.height, p["basis"], dict(p["units"]), dict(p["robots"]), p.get("search")
+    )
 
 
 def _apply_note(d: _Draft, sender: str, p: dict[str, Any]) -> None:

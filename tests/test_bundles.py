@@ -20,11 +20,14 @@ import alloc.bundles as bundles_module
 from alloc.allocation import compute_allocation
 from alloc.bundles import (
     EPSILON_MILLI,
+    PASS_PATIENCE,
     QUOTE_PATIENCE,
     Bid,
     Bidder,
+    Branch,
     Market,
     Prices,
+    Search,
     Think,
     Thought,
     Trader,
@@ -36,7 +39,7 @@ from alloc.market import Committed, ProfileChanged, SubmitTxs
 from alloc.optimum import solve_optimum
 from alloc.problem import Problem
 from alloc.propose import Prepare, Tick, get_rank
-from alloc.simulation import Simulation, setup_chain, simulate
+from alloc.simulation import Simulation, run_agent, setup_chain, simulate
 from bench.generators import GENERATORS
 from chain.model import ChainState, Declaration, TaskNode
 from chain.rules import apply_block, genesis_state
@@ -169,6 +172,109 @@ def test_work_assigned_to_a_robot_is_in_each_bundle_of_what_else_it_could_do() -
     assert [b.units for b in bids] == [("a", "d"), ("b", "d"), ("c", "d"), ("d",)]
 
 
+def test_a_search_nodes_decisions_bind_the_bids_it_allows_and_those_robots_bid() -> None:
+    """A root done whole or not at all, a unit a robot takes or does not: a node allows
+    only the bids that keep its decisions, and a robot bids within them (what it must
+    take in every bundle, what it may not in none), its best first."""
+    cn = TaskNode("c", "c", "CN", subtasks=(TaskNode("c.1", "x", "AT"), TaskNode("c.2", "y", "AT")))
+    tasks = {"c": cn, **{t: TaskNode(t, t, "AT") for t in "abd"}}
+    market = Market(Problem(tasks, {}, Fixed()), (
+        Bid("R1", ("a", "b"), 9_000), Bid("R1", ("b", "c.1"), 7_000),
+        Bid("R2", ("b",), 3_000), Bid("R2", ("c.2",), 2_000),
+    ))  # fmt: skip
+    off = Search(0, (Branch("off", "c"),))
+    assert [b.units for b in off.market(market).bids] == [("a", "b"), ("b",)]
+    has = Search(0, (Branch("has", "b", "R2"),))
+    assert [(b.robot, b.units) for b in has.market(market).bids] == [("R2", ("b",))]
+    assert has.restrictions("R1", market) == (frozenset({"b"}), frozenset())
+    assert has.restrictions("R2", market) == (frozenset(), frozenset({"b"}))
+    both = Search(0, (Branch("on", "c"), Branch("not", "b", "R1")))
+    assert [b.units for b in both.market(market).bids] == [("b",), ("c.2",)]  # (R2's b stays)
+    own = Declaration(2, {"a": 5_000, "b": 4_000, "c.1": 3_000, "d": 2_000})
+    bidder, empty = Bidder("R1", own), Market(market.public)
+    assert bidder.bids_at(empty, Prices({}, {}))[0].units == ("a", "b")
+    within = bidder.bids_at(empty, Prices({}, {}), search=both)
+    assert within and all("b" not in b.units for b in within)
+    assert within[0].units == ("a", "c.1")
+    forced = bidder.bids_at(empty, Prices({}, {}), search=Search(0, (Branch("has", "d", "R1"),)))
+    assert forced and all("d" in b.units for b in forced)
+    assert forced[0].units == ("a", "d")
+
+
+def test_a_search_goes_on_while_a_node_or_a_side_left_may_beat_the_standing_offer() -> None:
+    """A node worth more than the standing offer by more than the gap, or a side still to
+    visit whose parent was, keeps the search open; closed, or past its nodes, it is not."""
+    assert Search(0, bound=10_000).open(9_000)
+    assert not Search(0, bound=10_000).open(9_950)  # within 1 % and ε
+    assert Search(0, bound=None).open(9_950)  # (its roots not yet whole: it goes on)
+    side = Branch("off", "c", None, sibling=True, parent=12_000)
+    assert Search(0, (side,), bound=9_000).open(9_950)
+    assert not Search(0, (side,), bound=9_000).open(11_900)
+    assert not Search(0, bound=10_000, closed=True).open(0)
+    assert not Search(0, bound=10_000, nodes=bundles_module.SEARCH_NODES).open(0)
+    data = Search(3, (side, Branch("has", "b", "R2", False, 11_000)), 4, 10_500).to_json()
+    assert Search.of_json(data) == Search(
+        3, (side, Branch("has", "b", "R2", False, 11_000)), 4, 10_500
+    )
+
+
+def test_on_a_chain_a_small_fleet_searches_past_the_bids_best_fractional_allocation() -> None:
+    """Five robots (reference generator, mission 1): the bids' best fractional allocation
+    is worth 108 against the optimum's 102, and the offers of the bids end at 100 (98 %);
+    the proposers' search, node by node, reaches the optimum: robots pass on a node with
+    nothing to add, the next node comes in the block of the last pass, and the robots agree
+    once no node left may beat the standing offer."""
+    mission, robots = parse_instance(GENERATORS["reference"](24, 5, 1))
+    sim = Simulation(mission, robots, "bundles")
+    sim.run(max_rounds=400)
+    result = sim.result()
+    assert result.status == "final"
+    problem = Problem.from_profiles(result.state, {r.name: r for r in robots})
+    assert result.value_milli == solve_optimum(problem).value_milli == 102_000
+    quotes = [
+        tx.payload for b in sim.log.blocks for tx in b.block.txs if tx.payload["kind"] == "quote"
+    ]
+    paths = [q["search"]["path"] for q in quotes]
+    assert any(paths) and all(q["search"]["since"] == quotes[0]["search"]["since"] for q in quotes)
+    for block in sim.log.blocks:
+        txs = block.block.txs
+        if any(
+            t.payload["kind"] == "quote" and t.payload["basis"] < block.block.header.height
+            for t in txs
+        ):
+            passes = {
+                t.sender for t in txs if t.payload["kind"] == "agree" and "search" in t.payload
+            }
+            assert passes  # the last pass (or passes) of the node before
+    assert not Search.of_json(quotes[-1]["search"]).open(result.value_milli)  # (so all agreed)
+    assert _replayed(sim).state_root == result.state.state_root
+
+
+def test_a_robot_that_passed_agrees_when_no_next_node_comes() -> None:
+    """A proposer that quotes no next node (slow, or of an older version) holds nothing
+    back for long: PASS_PATIENCE ticks on, each robot plans on the whole market and
+    agrees, and the allocation is final."""
+    mission, robots = parse_instance(GENERATORS["reference"](24, 5, 1))
+    sim = Simulation(mission, robots, "bundles")
+
+    def no_next_node(state: ChainState) -> dict | None:
+        return bundles_module.block_quote(state) if state.market_height == state.height else None
+
+    sim.log.advise = no_next_node
+    sim.run(max_rounds=400)
+    state = sim.log.state
+    assert compute_allocation(state).status != "final"
+    assert set(state.passed) == set(state.active_robots())
+    for _ in range(PASS_PATIENCE):
+        for name, agent in sorted(sim.agents.items()):
+            payloads = run_agent(agent, Tick(), sim.solve)
+            assert not payloads or all(p["kind"] == "agree" and "search" not in p for p in payloads)
+            if payloads:
+                sim.log.commit([sim.log.tx(sim.signers[name], p) for p in payloads], strict=False)
+    sim.run(max_rounds=50)
+    assert sim.result().status == "final"
+
+
 @settings(max_examples=60, deadline=None)
 @given(problems(), st.integers(-3, 3), st.randoms(use_true_random=False))
 def test_a_robot_agrees_by_the_bound_only_when_no_offer_of_its_beats_the_standing_one(
@@ -260,8 +366,8 @@ def test_on_a_chain_robots_reveal_bundles_never_utilities_or_capacity() -> None:
     """Every transaction of a whole run, read back from the chain: the robots send only
     bundles, offers and agreements; no payload carries a utility table, a capacity or a
     position, a bundle only names units its robot can play, within its capacity; and the
-    proposer quotes each block's market in that block, last, pricing only units and
-    robots."""
+    proposer quotes each block's market in that block (or the search's next node), last,
+    pricing only units and robots."""
     mission, robots = parse_instance(GENERATORS["reference"](24, 5, 0))
     sim = Simulation(mission, robots, "bundles")
     sim.run(max_rounds=200)
@@ -278,8 +384,10 @@ def test_on_a_chain_robots_reveal_bundles_never_utilities_or_capacity() -> None:
             kind = tx.payload["kind"]
             if kind == "quote":
                 assert tx.sender == ORG.name and tx is txs[-1]
-                assert tx.payload["basis"] == block.block.header.height
-                assert any(t.payload["kind"] == "bundle" or "bundle" in t.payload for t in txs)
+                if tx.payload["basis"] == block.block.header.height:  # the market it moved
+                    assert any(t.payload["kind"] == "bundle" or "bundle" in t.payload for t in txs)
+                else:  # or the search's next node, once every robot passed on the last
+                    assert any(t.payload["kind"] == "agree" and "search" in t.payload for t in txs)
                 assert set(tx.payload["units"]) <= set(state.units)
                 assert set(tx.payload["robots"]) <= set(profiles)
             if tx.sender not in profiles:

@@ -344,13 +344,29 @@ def raw(signer: Signer, seq: int, payload: dict[str, Any], chain_id: str | None 
 
 
 def advice(
-    sc: Scenario, signer: Signer, basis: int | None = None, units: dict[str, int] | None = None
+    sc: Scenario,
+    signer: Signer,
+    basis: int | None = None,
+    units: dict[str, int] | None = None,
+    search: dict[str, Any] | None = None,
 ) -> Tx:
     """A quote bound to the next block (``ADVICE_SEQ``), as its proposer adds it."""
     height = sc.state.height + 1
     payload = {"kind": "quote", "basis": height if basis is None else basis,
-               "units": {"t2": 3000} if units is None else units, "robots": {}}  # fmt: skip
+               "units": {"t2": 3000} if units is None else units, "robots": {},
+               **({} if search is None else {"search": search})}  # fmt: skip
     return sign_tx(signer, sc.state.chain_id, ADVICE_SEQ, payload)
+
+
+SEARCH = {"since": 0, "nodes": 2, "bound": 12500, "closed": False,
+          "path": [{"op": "on", "root": "t5", "sibling": True, "parent": 13000},
+                   {"op": "not", "robot": "UAV1", "unit": "t2", "sibling": False, "parent": 12900}]}  # fmt: skip
+
+
+def passes(sc: Scenario, *robots: Signer) -> list[Tx]:
+    """Each robot's pass on the search node of the market as it stands."""
+    return [sc.tx(r, {"kind": "agree", "basis": sc.state.last_change, "search": sc.state.market_height})
+            for r in robots]  # fmt: skip
 
 
 def some(*makes: Make) -> Make:
@@ -562,6 +578,19 @@ CASES = [
     Case("agree: on a block to come", with_bids,
          lambda sc: [sc.tx(USV1, {"kind": "agree", "basis": sc.state.height + 2})], "agree basis 6 is in the future"),
     Case("agree: a negative basis", market, one(USV1, {"kind": "agree", "basis": -1}), "agree basis must be a non-negative height"),
+    Case("agree: a pass on a search node is kept and makes nothing final, all robots passing", with_offer,
+         lambda sc: passes(sc, USV1, UAV1, UAV2),
+         check=lambda s: s.passed == dict.fromkeys(("USV1", "UAV1", "UAV2"), s.market_height)
+         and not s.agreed and not s.assigned and s.best is not None),
+    Case("agree: a change voids the passes", with_offer,
+         lambda sc: [*passes(sc, USV1), sc.tx(UAV2, bundle(UAV2, (["t3"], 2000)))],
+         check=lambda s: not s.passed and s.market_height == s.height),
+    Case("agree: a pass on a quote to come", with_offer,
+         lambda sc: [sc.tx(USV1, {"kind": "agree", "basis": sc.state.last_change, "search": sc.state.height + 2})],
+         "agree search 8 is in the future"),
+    Case("agree: a pass on no height", with_offer,
+         lambda sc: [sc.tx(USV1, {"kind": "agree", "basis": sc.state.last_change, "search": -1})],
+         "agree search must be a non-negative height (of a quote)"),
     Case("agree: the last robot's makes it final", all_but_uav2_agreed,
          lambda sc: [sc.tx(UAV2, {"kind": "agree", "basis": sc.state.last_change})],
          check=lambda s: s.assigned == {"t1": "USV1", "t2": "UAV1", "t3": "UAV2"}),
@@ -734,11 +763,31 @@ CASES = [
          lambda sc: [sc.tx(UAV1, bundle(UAV1, (["t2"], 3000))), advice(sc, UAV1)],
          "a quote without a sequence number is the block's proposer's, not UAV1's"),
     Case("quote: the proposer's, in a block that did not change the market", with_bundles,
-         lambda sc: [advice(sc, ORG)],
-         "a proposer's quote prices the market its block changed, at its height"),
+         lambda sc: [advice(sc, ORG, basis=sc.state.market_height)],
+         "a proposer's quote prices the market its block changed, or the next node of a search every robot passed on"),
+    Case("quote: the proposer's, once only some robots passed on the search", with_offer,
+         lambda sc: [*passes(sc, USV1, UAV1), advice(sc, ORG, basis=sc.state.market_height)],
+         "a proposer's quote prices the market its block changed, or the next node of a search every robot passed on"),
+    Case("quote: the proposer's next search node, once every robot passed (the market as it was)", with_offer,
+         lambda sc: [*passes(sc, USV1, UAV1, UAV2), advice(sc, ORG, basis=sc.state.market_height, search=SEARCH)],
+         check=lambda s: s.quotes["org"].basis == s.market_height < s.height
+         and s.quotes["org"].search == SEARCH and set(s.passed) == {"USV1", "UAV1", "UAV2"}),
     Case("quote: the proposer's, on an earlier market", with_bundles,
          lambda sc: [sc.tx(UAV1, bundle(UAV1, (["t2"], 3000))), advice(sc, ORG, basis=sc.state.height)],
-         "a proposer's quote prices the market its block changed, at its height"),
+         "a proposer's quote prices the market as its block leaves it"),
+    Case("quote: a search kept with the quote", bundles,
+         one(UAV1, {"kind": "quote", "basis": 0, "units": {}, "robots": {}, "search": SEARCH}),
+         check=lambda s: s.quotes["UAV1"].search == SEARCH),
+    Case("quote: a search that is no search", bundles,
+         one(UAV1, {"kind": "quote", "basis": 0, "units": {}, "robots": {}, "search": {"since": 0}}),
+         "quote search must be an object with ['bound', 'closed', 'nodes', 'path', 'since']"),
+    Case("quote: a search step that is no decision", bundles,
+         one(UAV1, {"kind": "quote", "basis": 0, "units": {}, "robots": {},
+                    "search": {**SEARCH, "path": [{"op": "maybe", "root": "t5", "sibling": True, "parent": 1}]}}),
+         "quote search step {'op': 'maybe', 'root': 't5', 'sibling': True, 'parent': 1} malformed"),
+    Case("quote: a search bound that is no integer", bundles,
+         one(UAV1, {"kind": "quote", "basis": 0, "units": {}, "robots": {}, "search": {**SEARCH, "bound": "high"}}),
+         "quote search bound must be an integer or null"),
     Case("quote: the proposer's, twice in a block", bundles,
          lambda sc: [sc.tx(UAV1, bundle(UAV1, (["t2"], 3000))), advice(sc, ORG), advice(sc, ORG, units={"t2": 1})],
          "a block carries at most one quote of its proposer's"),
