@@ -368,38 +368,37 @@ class Market:
     ) -> tuple[Prices, list[Bid], list[float], dict[str, float]] | None:
         """The master at ``search``'s node (None: the whole market): its prices, the bids
         it allows, their values in its solution and its roots'. A root the node has done
-        whole (``on``) is worth a premium above any allocation's value, so that the
-        master covers it once it can (its prices then ask the robots to), and the bound
-        is the master's value less it."""
+        whole (``on``) is so in the master (its column at 1); while the bids cannot yet
+        do it whole, the prices are those of the master that weighs it above any
+        allocation instead, so that they ask the robots for its units, and the bound is
+        -inf (the node is not yet whole)."""
         if not self.bids:
             return Prices({}, {}), [], [], {}
         bids = list(self.bids) if search is None else list(search.market(self).bids)
         units = self.units
         rows, robots, n = self.cover_rows([], bids)
         cost = [float(b.value_milli) for b in bids] + [0.0] * (n - len(bids))
-        upper = [1.0] * n
+        lower, upper = [0.0] * n, [1.0] * n
         roots = self.roots
         first_root = len(bids)
         whole: list[int] = []
         if search is not None and search.path:
-            best_of: dict[str, int] = {}
-            for b in bids:
-                best_of[b.robot] = max(best_of.get(b.robot, 0), b.value_milli)
-            premium = 1000.0 + sum(best_of.values())
             for i, root in enumerate(roots):
                 if root in search._on:
-                    cost[first_root + i] += premium
+                    lower[first_root + i] = 1.0
                     whole.append(first_root + i)
                 elif root in search._off:
                     upper[first_root + i] = 0.0
-        solved = _lp(cost, [0.0] * n, upper, rows, time_limit, interior=interior)
+        solved = _lp(cost, lower, upper, rows, time_limit, interior=interior)
+        value = solved[1] if solved is not None else -math.inf
+        if solved is None and whole:  # (not yet whole: the master that asks for it)
+            premium = 1000.0 + sum(abs(b.value_milli) for b in bids)
+            for j in whole:
+                lower[j], cost[j] = 0.0, premium
+            solved = _lp(cost, lower, upper, rows, time_limit, interior=interior)
         if solved is None:
             return None
-        duals, value, x = solved
-        if whole:
-            value -= premium * sum(x[j] for j in whole)
-            if any(x[j] < 1.0 - 1e-6 for j in whole):
-                value = -math.inf
+        duals, _, x = solved
         prices = Prices(
             {u.id: duals[i] for i, u in enumerate(units)},
             {r: duals[len(units) + i] for i, r in enumerate(robots)},
@@ -1048,21 +1047,30 @@ def _branching(market: Market, search: Search) -> Branch | None:
     a half (done whole first if at least half), else the robot and unit whose share (the
     sum of the robot's bids holding it) is; None if the master's solution is whole. The
     simplex's vertex, not the interior point's centre: a whole solution shows whole."""
-    solved = market.node(TIME_LIMIT_S, search, interior=False)
+    solved = market.node(ADVICE_TIME_LIMIT_S, search, interior=False)
     if solved is None:
         return None
     _, bids, x, roots = solved
-    near = [(abs(v - 0.5), r) for r, v in roots.items() if FRACTIONAL < v < 1 - FRACTIONAL]
+    decided = {(b.robot, b.target) for b in search.path}
+    near = [
+        (abs(v - 0.5), r) for r, v in roots.items()
+        if FRACTIONAL < v < 1 - FRACTIONAL and (None, r) not in decided
+    ]  # fmt: skip
     if near:
         root = min(near)[1]
         return Branch("on" if roots[root] >= 0.5 else "off", root)
     share: dict[tuple[str, str], float] = {}
+    kept = market.kept  # (assigned work stays with its robot: nothing to decide)
     for bid, value in zip(bids, x, strict=True):
         if value > FRACTIONAL:
             for unit_id in bid.units:
-                key = (bid.robot, unit_id)
-                share[key] = share.get(key, 0.0) + value
-    near_shares = [(abs(v - 0.5), k) for k, v in share.items() if FRACTIONAL < v < 1 - FRACTIONAL]
+                if unit_id not in kept:
+                    key = (bid.robot, unit_id)
+                    share[key] = share.get(key, 0.0) + value
+    near_shares = [
+        (abs(v - 0.5), k) for k, v in share.items()
+        if FRACTIONAL < v < 1 - FRACTIONAL and k not in decided
+    ]  # fmt: skip
     if not near_shares:
         return None
     robot, unit_id = min(near_shares)[1]
@@ -1070,11 +1078,17 @@ def _branching(market: Market, search: Search) -> Branch | None:
 
 
 def node_of(quote: Quote | None, state: ChainState) -> Search | None:
-    """The search node a quote names, if it is of this problem and not closed."""
+    """The search node a validator's quote names (the rules take one from the block's
+    proposer only), if it is of this problem, not closed and within ``SEARCH_NODES``
+    (at the last, robots plan on the whole market)."""
     if quote is None or quote.search is None:
         return None
+    if not any(state.quotes.get(v) is quote for v in state.validators):
+        return None
     search = _SEARCHES.get(quote, lambda q: Search.of_json(q.search))
-    return search if search.since == state.problem_height and not search.closed else None
+    if search.since != state.problem_height or search.closed or search.nodes >= SEARCH_NODES:
+        return None
+    return search
 
 
 _SEARCHES: ByIdentity[Search] = ByIdentity(256)
@@ -1285,16 +1299,22 @@ class Trader:
             and not self.in_flight
             and not self.waiting
             and self.profile.name not in state.agreed
-            and self.profile.name not in state.passed
+            and state.passed.get(self.profile.name) != self.planned[1]  # (passed on it)
         ):
             self.planned = None
 
     def _stall(self) -> None:
-        """A robot that passed on a search node and, ``PASS_PATIENCE`` ticks on, has no
-        next node (its proposers do not quote it) plans again on the whole market, and
-        agrees when it has nothing to add: the search ends, the allocation is final."""
+        """Once every robot has passed on the search node this one planned on, and
+        ``PASS_PATIENCE`` ticks on no next node has come (its proposers do not quote
+        it), it plans again on the whole market and agrees when it has nothing to add:
+        the search ends, the allocation is final."""
         state = self.state
-        if state is None or self.profile.name not in state.passed or self.planned is None:
+        planned = self.planned
+        if (
+            state is None
+            or planned is None
+            or not all(state.passed.get(r) == planned[1] for r in state.active_robots())
+        ):
             self.stalled = (None, 0)
             return
         made_on, ticks = self.stalled
@@ -1338,13 +1358,18 @@ class Trader:
         solvers = get_rank(state)[:SOLVERS]
         solver = me in solvers
         current = best is not None and best.height > state.market_height
-        offering = solver or current or all(r in state.agreed or r in state.passed for r in solvers)
         # Prices: the proposer of the block that moved the market quotes them in it, or
         # else the first solver, once it sees the block; every robot (that one too)
         # plans at the quote, once for each, or waits for it (a round is a quote and
         # what robots answer it). A robot that waits too long (QUOTE_PATIENCE) solves
         # the master itself.
         quote = fresh_quote(state, solvers[0] if solvers else None)
+        node = quote.height if quote is not None else None  # (a pass on it: as agreed)
+        offering = (
+            solver
+            or current
+            or all(r in state.agreed or state.passed.get(r) == node for r in solvers)
+        )
         priced = bool(state.bundles)  # (else every price is 0: nothing to solve)
         quoting = False
         quoted: Prices | None = None

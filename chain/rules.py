@@ -431,11 +431,21 @@ def _check_advice(d: _Draft, sender: str, p: dict[str, Any]) -> None:
         raise InvalidTransaction("a block carries at most one quote of its proposer's")
     if p["basis"] != d.market_height:
         raise InvalidTransaction("a proposer's quote prices the market as its block leaves it")
-    if d.market_height != d.height and not set(_active_robots(d)) <= set(d.passed):
+    if d.market_height != d.height and not _all_passed(d):
         raise InvalidTransaction(
             "a proposer's quote prices the market its block changed, or the next node of "
             "a search every robot passed on"
         )
+
+
+def _all_passed(d: _Draft) -> bool:
+    """Whether every active robot has passed on the search node of the latest quote of a
+    validator's."""
+    quotes = [q.height for v in d.base.validators if (q := d.quotes.get(v)) is not None]
+    if not quotes:
+        return False
+    last = max(quotes)
+    return all(d.passed.get(r) == last for r in _active_robots(d))
 
 
 def _apply_signed(d: _Draft, tx: Tx) -> None:
@@ -466,6 +476,8 @@ def _apply_tx(d: _Draft, tx: Tx) -> None:
     kind = payload["kind"]
     if tx.seq == ADVICE_SEQ:
         _check_advice(d, tx.sender, payload)
+    elif "search" in payload and kind == "quote":
+        raise InvalidTransaction("a quote names a search node only as its block's proposer's")
     if kind in ORG_KINDS and tx.sender != d.base.creator:
         raise InvalidTransaction(f"only the organisation {d.base.creator} may post {kind}")
     for strategy, kinds in STRATEGY_KINDS.items():
@@ -691,12 +703,18 @@ def _apply_withdraw(d: _Draft, sender: str, p: dict[str, Any]) -> None:
 def _apply_agree(d: _Draft, sender: str, p: dict[str, Any]) -> None:
     if p["basis"] > d.height:
         raise InvalidTransaction(f"agree basis {p['basis']} is in the future")
-    if p["basis"] == d.last_change:
-        if "search" in p:  # a pass: nothing to add to that search node; no final yet
-            if p["search"] > d.height:
-                raise InvalidTransaction(f"agree search {p['search']} is in the future")
+    if "search" in p:  # a pass: nothing to add to that search node; no final yet
+        if d.base.strategy != "bundles":
+            raise InvalidTransaction(
+                f"a pass on a search node belongs to the bundles strategy; this chain uses "
+                f"{d.base.strategy}"
+            )
+        if p["search"] > d.height:
+            raise InvalidTransaction(f"agree search {p['search']} is in the future")
+        if p["basis"] == d.last_change:
             d.passed[sender] = p["search"]
-            return
+        return
+    if p["basis"] == d.last_change:
         d.agreed.add(sender)
         if d.tasks and set(_active_robots(d)) <= d.agreed:
             _settle(d)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 import random
 from typing import Any
 
@@ -199,6 +200,30 @@ def test_a_search_nodes_decisions_bind_the_bids_it_allows_and_those_robots_bid()
     forced = bidder.bids_at(empty, Prices({}, {}), search=Search(0, (Branch("has", "d", "R1"),)))
     assert forced and all("d" in b.units for b in forced)
     assert forced[0].units == ("a", "d")
+
+
+def test_a_search_node_that_does_a_root_whole_has_it_whole_in_its_master() -> None:
+    """A CM root X done whole at a node is whole in its master (its column at 1), with
+    the node's value its bound; while the bids cannot do it whole, the bound is -inf and
+    the prices ask the robots for the unit none bids (its price a subsidy above any bid). (Weighing X above any allocation
+    instead, its master had stopped at two thirds of X and called the node not whole.)"""
+    x = TaskNode("X", "X", "CM", subtasks=tuple(TaskNode(f"X.{i}", "x", "AT") for i in range(3)))
+    tasks = {"X": x, **{f"t{i}": TaskNode(f"t{i}", "t", "AT") for i in range(4)}}
+    bids = (
+        Bid("R0", ("X.1",), 10_000), Bid("R0", ("X.0",), 20_000), Bid("R0", ("X.0", "X.2"), 1_000),
+        Bid("R0", ("t1",), 15_000), Bid("R1", ("X.0", "t1"), 5_000), Bid("R1", ("X.2",), 19_000),
+        Bid("R1", ("t0",), 2_000), Bid("R1", ("X.1", "t1", "t2"), 19_000),
+    )  # fmt: skip
+    market = Market(Problem(tasks, {}, Fixed()), bids)
+    for interior in (True, False):
+        on = market.node(10.0, Search(0, (Branch("on", "X"),)), interior=interior)
+        assert on is not None and round(on[0].bound) == 20_000 and on[3]["X"] > 1 - 1e-6
+        off = market.node(10.0, Search(0, (Branch("off", "X"),)), interior=interior)
+        assert off is not None and round(off[0].bound) == 17_000
+    short = Market(market.public, tuple(b for b in bids if "X.2" not in b.units))
+    solved = short.node(10.0, Search(0, (Branch("on", "X"),)), interior=False)
+    assert solved is not None and solved[0].bound == -math.inf
+    assert solved[0].units["X.2"] < -sum(b.value_milli for b in bids)  # (a subsidy)
 
 
 def test_a_search_goes_on_while_a_node_or_a_side_left_may_beat_the_standing_offer() -> None:

@@ -363,10 +363,18 @@ SEARCH = {"since": 0, "nodes": 2, "bound": 12500, "closed": False,
                    {"op": "not", "robot": "UAV1", "unit": "t2", "sibling": False, "parent": 12900}]}  # fmt: skip
 
 
-def passes(sc: Scenario, *robots: Signer) -> list[Tx]:
-    """Each robot's pass on the search node of the market as it stands."""
-    return [sc.tx(r, {"kind": "agree", "basis": sc.state.last_change, "search": sc.state.market_height})
+def passes(sc: Scenario, *robots: Signer, node: int | None = None) -> list[Tx]:
+    """Each robot's pass on the search node quoted with the market as it stands."""
+    height = sc.state.market_height if node is None else node
+    return [sc.tx(r, {"kind": "agree", "basis": sc.state.last_change, "search": height})
             for r in robots]  # fmt: skip
+
+
+def with_node() -> Scenario:
+    """``with_offer``, then UAV2 bids t3 and the proposer quotes the search node SEARCH."""
+    sc = with_offer()
+    sc.commit([sc.tx(UAV2, bundle(UAV2, (["t3"], 2000))), advice(sc, ORG, search=SEARCH)])
+    return sc
 
 
 def some(*makes: Make) -> Make:
@@ -585,6 +593,9 @@ CASES = [
     Case("agree: a change voids the passes", with_offer,
          lambda sc: [*passes(sc, USV1), sc.tx(UAV2, bundle(UAV2, (["t3"], 2000)))],
          check=lambda s: not s.passed and s.market_height == s.height),
+    Case("agree: a pass on a chain of another strategy", with_bids,
+         lambda sc: [sc.tx(USV1, {"kind": "agree", "basis": sc.state.last_change, "search": 0})],
+         "a pass on a search node belongs to the bundles strategy; this chain uses market"),
     Case("agree: a pass on a quote to come", with_offer,
          lambda sc: [sc.tx(USV1, {"kind": "agree", "basis": sc.state.last_change, "search": sc.state.height + 2})],
          "agree search 8 is in the future"),
@@ -765,19 +776,26 @@ CASES = [
     Case("quote: the proposer's, in a block that did not change the market", with_bundles,
          lambda sc: [advice(sc, ORG, basis=sc.state.market_height)],
          "a proposer's quote prices the market its block changed, or the next node of a search every robot passed on"),
-    Case("quote: the proposer's, once only some robots passed on the search", with_offer,
+    Case("quote: the proposer's, once only some robots passed on the search", with_node,
          lambda sc: [*passes(sc, USV1, UAV1), advice(sc, ORG, basis=sc.state.market_height)],
          "a proposer's quote prices the market its block changed, or the next node of a search every robot passed on"),
-    Case("quote: the proposer's next search node, once every robot passed (the market as it was)", with_offer,
+    Case("quote: the proposer's, once every robot passed, but on an older node", with_node,
+         lambda sc: [*passes(sc, USV1, UAV1, UAV2, node=sc.state.market_height - 1),
+                     advice(sc, ORG, basis=sc.state.market_height)],
+         "a proposer's quote prices the market its block changed, or the next node of a search every robot passed on"),
+    Case("quote: the proposer's next search node, once every robot passed (the market as it was)", with_node,
          lambda sc: [*passes(sc, USV1, UAV1, UAV2), advice(sc, ORG, basis=sc.state.market_height, search=SEARCH)],
          check=lambda s: s.quotes["org"].basis == s.market_height < s.height
          and s.quotes["org"].search == SEARCH and set(s.passed) == {"USV1", "UAV1", "UAV2"}),
     Case("quote: the proposer's, on an earlier market", with_bundles,
          lambda sc: [sc.tx(UAV1, bundle(UAV1, (["t2"], 3000))), advice(sc, ORG, basis=sc.state.height)],
          "a proposer's quote prices the market as its block leaves it"),
-    Case("quote: a search kept with the quote", bundles,
+    Case("quote: a search node in a robot's quote (the proposer's only)", bundles,
          one(UAV1, {"kind": "quote", "basis": 0, "units": {}, "robots": {}, "search": SEARCH}),
-         check=lambda s: s.quotes["UAV1"].search == SEARCH),
+         "a quote names a search node only as its block's proposer's"),
+    Case("quote: a search node in a validator's signed quote (the proposer's only)", bundles,
+         one(ORG, {"kind": "quote", "basis": 0, "units": {}, "robots": {}, "search": SEARCH}),
+         "a quote names a search node only as its block's proposer's"),
     Case("quote: a search that is no search", bundles,
          one(UAV1, {"kind": "quote", "basis": 0, "units": {}, "robots": {}, "search": {"since": 0}}),
          "quote search must be an object with ['bound', 'closed', 'nodes', 'path', 'since']"),
