@@ -38,7 +38,8 @@ made (a root done whole or not at all, a robot taking a unit or not), robots bid
 prices within its decisions and offer from the bids it allows, and pass when they have
 nothing to add; then the next node, depth first, until none left may beat the standing
 offer by more than the gap (at most ``SEARCH_NODES``). The offer that ends it is within
-1 % of the Dantzig–Wolfe bound, so of the optimum.
+1 % (and ε a robot: what a node's bids may leave unbid) of the Dantzig–Wolfe bound, so
+of the optimum.
 
 On a chain (``Trader``): a robot plans on each new state (``Think``, answered by
 ``Thought``: the shell runs ``plan`` off the event loop). The proposer of a block that
@@ -100,8 +101,8 @@ OFFER_GAP = 0.001  # an offer on a moving market takes the bids within 0.1 % of 
 # same allocations at 0.1 %, in a quarter of the time, and a few more rounds at 0)
 PRUNE_TOLERANCE = 1.0  # thousandths: HiGHS's duals are exact to far less
 SEARCH_GAP = 0.01  # the search for a whole allocation leaves a node whose value is within
-# 1 % (and ε) of the standing offer: the offer that ends it is proven within 1 % of the
-# best allocation of the robots' bundles convexified (the Dantzig–Wolfe bound)
+# 1 % (and ε) of the standing offer: the offer that ends it is within 1 % (and ε a
+# robot) of the best allocation of the robots' bundles convexified (the Dantzig–Wolfe bound)
 SEARCH_NODES = 64  # and it visits at most this many nodes
 PASS_PATIENCE = 5  # ticks a robot that passed on a search node waits for the next node
 # before it agrees instead (the proposers do not quote it: the search ends with it)
@@ -349,6 +350,27 @@ class Market:
             u.id for u in self.units if all(leaf in pinned for leaf in u.leaves if leaf not in done)
         )
 
+    @cached_property
+    def played(self) -> dict[str, dict[str, str]]:
+        """For each robot, the child of each CN task it plays already (work of its done
+        or assigned there): it may take nothing under another child of that task."""
+        fixed = self.public.fixed
+        owners = {**fixed.pinned, **fixed.done}
+        out: dict[str, dict[str, str]] = {}
+        for unit in self.public.units:
+            for leaf in unit.leaves:
+                robot = owners.get(leaf)
+                if robot is not None:
+                    out.setdefault(robot, {}).update(unit.groups)
+        return out
+
+    def clashes(self, robot: str, unit: Unit) -> bool:
+        """Whether ``unit`` lies under another child of a CN task ``robot`` plays."""
+        played = self.played.get(robot)
+        if not played:
+            return False
+        return any(played.get(cn, child) != child for cn, child in unit.groups)
+
     def with_bids(self, new: list[Bid]) -> Market:
         return Market(self.public, (*self.bids, *new))
 
@@ -488,7 +510,7 @@ class Bidder:
         pinned = public.fixed.pinned
         out = []
         for unit in market.units:
-            if not public.may_take(self.name, unit):
+            if not public.may_take(self.name, unit) or market.clashes(self.name, unit):
                 continue
             if all(leaf in utilities for leaf in unit.leaves):
                 # A unit worth nothing, or less, to the robot may still be worth taking:
@@ -928,7 +950,8 @@ def market_of(state: ChainState) -> Market:
     """The market as a ``bundles`` chain has it: its tasks, the work that may not change,
     and every robot's standing bundles that an offer may still name."""
     public = Problem(dict(state.tasks), {}, fixed_of(state))
-    open_units = {u.id for u in Market(public).units}
+    whole = Market(public)
+    open_units = {u.id for u in whole.units}
     every_unit_open = len(open_units) == len(state.units)
     kept: dict[str, set[str]] = {}
     for leaf, robot in public.fixed.pinned.items():
@@ -937,7 +960,7 @@ def market_of(state: ChainState) -> Market:
     for robot, book in sorted(state.bundles.items()):
         standing = _book_bids(robot, book)
         must = kept.get(robot)
-        if every_unit_open and not must:
+        if every_unit_open and not must and robot not in whole.played:
             bids.extend(standing)
             continue
         for bid in standing:
@@ -946,6 +969,9 @@ def market_of(state: ChainState) -> Market:
             if not open_units.issuperset(bid.units):
                 continue
             if must and not must <= {x for u in bid.units for x in state.units[u].leaves}:
+                continue
+            # Nor one under another child of a CN task its robot plays (done work too).
+            if any(whole.clashes(robot, whole.by_id[u]) for u in bid.units):
                 continue
             bids.append(bid)
     return Market(public, tuple(bids))

@@ -126,24 +126,6 @@ def _milp(
     return list(h.getSolution().col_value), optimal
 
 
-def _lp_duals(
-    cost: list[float],
-    lower: list[float],
-    upper: list[float],
-    rows: _Rows,
-    time_limit: float,
-    *,
-    interior: bool = False,
-) -> tuple[list[float], float] | None:
-    """Maximise ``cost · x`` over the reals: the rows' dual values (how much the objective
-    gains per unit of each row's bound) and the optimum, None if HiGHS proves none.
-    ``interior``: by the interior point method without crossover, whose duals lie inside
-    the optimal face rather than at a vertex of it (prices that guide column generation
-    in fewer rounds); the simplex method if that does not end optimal."""
-    solved = _lp(cost, lower, upper, rows, time_limit, interior=interior)
-    return None if solved is None else (solved[0], solved[1])
-
-
 def _lp(
     cost: list[float],
     lower: list[float],
@@ -153,7 +135,12 @@ def _lp(
     *,
     interior: bool = False,
 ) -> tuple[list[float], float, list[float]] | None:
-    """``_lp_duals`` with the solution too (the columns' values)."""
+    """Maximise ``cost · x`` over the reals: the rows' dual values (how much the objective
+    gains per unit of each row's bound), the optimum and the columns' values; None if
+    HiGHS proves none. ``interior``: by the interior point method without crossover,
+    whose duals lie inside the optimal face rather than at a vertex of it (prices that
+    guide column generation in fewer rounds); the simplex method if that does not end
+    optimal."""
     import highspy
 
     optimal = highspy.HighsModelStatus.kOptimal

@@ -76,6 +76,26 @@ LEASE_MS = 1000  # a frozen or cut-off peer disappears from the others' liveline
 SOLVE_MS = 20
 MISSION_TIMEOUT_MS = 20_000
 CONVERGE_MS = 90_000
+
+
+def _pair(tid: str, first: str, second: str) -> dict[str, Any]:
+    """A CN task of two leaves in regionA, worth 6 each: two robots' work, all or none."""
+    leaves = [
+        {"id": f"{tid}.{i}", "name": "job", "region": "regionA", "role": role, "reward": 6}
+        for i, role in ((1, first), (2, second))
+    ]
+    return {"id": tid, "name": "job", "type": "CN", "subtasks": leaves}
+
+
+# On a bundles chain the first mission has three such tasks in an odd cycle (USV1 and a
+# drone, the two drones, USV1 and a drone, each robot taking one unit): the bids' best
+# fractional allocation does each half (18) where a whole one does one and a single
+# task (17), so the proposers' search runs under the faults (``alloc.bundles.Search``).
+SEARCH_TASKS = [
+    _pair("c1", "collector", "mapper"),
+    _pair("c2", "mapper", "mapper"),
+    _pair("c3", "collector", "mapper"),
+]
 SECOND_MISSION = {
     "tasks": [
         {"id": "t7", "name": "collectWater", "region": "regionB", "role": "collector"},
@@ -530,6 +550,10 @@ class World:
                 self.outcomes["tasks cancelled"] += 1
             elif kind == "pause":
                 self.outcomes["robots paused" if tx.payload["paused"] else "robots resumed"] += 1
+            elif kind == "quote" and tx.payload.get("search", {}).get("path"):
+                self.outcomes["search nodes quoted"] += 1
+            elif kind == "agree" and "search" in tx.payload:
+                self.outcomes["passes"] += 1
         lost = rep.state.lost
         self.outcomes["robots lost"] += len(lost - self.lost_before)
         self.outcomes["robots back"] += len(self.lost_before - lost)
@@ -595,7 +619,10 @@ class World:
         )
         self.chain_id = rep.chain_id
         org.share(rep.local_id, [m for n, m in robots.items() if n not in self.config.validators])
-        org.submit(rep.local_id, mission_payloads(CASE_STUDY_MISSION))
+        mission: dict[str, Any] = dict(CASE_STUDY_MISSION)
+        if self.config.strategy == "bundles":
+            mission["tasks"] = [*mission["tasks"], *SEARCH_TASKS]
+        org.submit(rep.local_id, mission_payloads(mission))
         self.scheduler.run_until(self.scheduler.now + MISSION_TIMEOUT_MS, self._mission_committed)
         if not self._mission_committed():
             self.violate("the mission was not committed before any fault")
@@ -944,6 +971,8 @@ class Table:
             "tasks cancelled",
             "robots paused",
             "robots resumed",
+            "search nodes quoted",
+            "passes",
         ):
             rows.append((what, self.outcomes[what]))
         rows.append(("violations", len(self.failed)))

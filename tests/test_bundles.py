@@ -226,6 +226,21 @@ def test_a_search_node_that_does_a_root_whole_has_it_whole_in_its_master() -> No
     assert solved[0].units["X.2"] < -sum(b.value_milli for b in bids)  # (a subsidy)
 
 
+def test_a_robot_bids_nothing_under_another_child_of_a_cn_task_it_did_work_in() -> None:
+    """Work done under one child of a CN task keeps its robot from the others (the rules
+    refuse an offer giving it both): it bids no unit there, and the market knows it."""
+    cn = TaskNode("c", "c", "CN", subtasks=(TaskNode("c.1", "x", "AT"), TaskNode("c.2", "y", "AT")))
+    tasks = {"c": cn, "a": TaskNode("a", "a", "AT")}
+    market = Market(Problem(tasks, {}, Fixed(done={"c.1": "R1"})))
+    units = {u.id: u for u in market.units}
+    assert market.clashes("R1", units["c.2"]) and not market.clashes("R2", units["c.2"])
+    assert not market.clashes("R1", units["a"])
+    own = Declaration(2, {"c.1": 5_000, "c.2": 4_000, "a": 1_000})
+    bids = Bidder("R1", own).bids_at(market, Prices({}, {}))
+    assert bids and all("c.2" not in b.units for b in bids)
+    assert Bidder("R2", own).bids_at(market, Prices({}, {}))[0].units == ("a", "c.2")
+
+
 def test_a_search_goes_on_while_a_node_or_a_side_left_may_beat_the_standing_offer() -> None:
     """A node worth more than the standing offer by more than the gap, or a side still to
     visit whose parent was, keeps the search open; closed, or past its nodes, it is not."""

@@ -48,11 +48,27 @@ def test_every_invariant_holds_under_faults() -> None:
 
 def test_every_invariant_holds_under_faults_on_a_bundles_chain() -> None:
     """The same faults on chains of the ``bundles`` strategy, whose proposers quote the
-    market in their blocks (a transaction the proposer signs while it builds)."""
+    market in their blocks (a transaction the proposer signs while it builds), and whose
+    first mission makes them search for a whole allocation node by node, robots passing
+    on each (``flotilla.chaos.SEARCH_TASKS``)."""
     results = list(run_seeds(range(SEEDS // 5), processes=2, strategy="bundles"))
     failed = [r for r in results if not r.ok]
     assert not failed, report(failed, " --strategy bundles")
     assert sum(r.blocks for r in results) > 10 * len(results)
+    outcomes = sum((r.outcomes for r in results), start=type(results[0].outcomes)())
+    assert outcomes["search nodes quoted"] > 0 and outcomes["passes"] > 0
+
+
+@pytest.mark.parametrize("seed", [75, 135, 147])
+def test_a_bundle_under_another_child_of_a_cn_task_its_robot_did_work_in_is_in_no_offer(
+    seed: int,
+) -> None:
+    """Seeds where a robot that had done a leaf of a CN task (c2) still had a bundle
+    under its other child on the market: every robot's offer took it, the rules refused
+    each, and the market stalled, robots offering again and again. Such a bundle is in
+    no offer now, and a robot bids none."""
+    result = run_seed(seed, strategy="bundles")
+    assert result.ok, result.violations
 
 
 def test_a_seed_replays_exactly_even_in_another_interpreter() -> None:
