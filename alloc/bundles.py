@@ -1003,26 +1003,21 @@ def block_quote(state: ChainState) -> dict[str, Any] | None:
     active = state.active_robots()
     if state.agreed >= set(active):
         return None
-    last = search_quote(state)
-    search = None
-    if (
-        last is not None
-        and last.search is not None
-        and last.search["since"] == state.problem_height
-    ):
-        search = Search.of_json(last.search)
-    market = market_of(state)
+    last = last_search_quote(state)
+    search = _search_of(last, state)
     if state.market_height == state.height:
         search = search or Search(state.problem_height)
+        market = market_of(state)
     elif (
         search is not None
-        and not search.closed
         and last is not None
+        and not search.closed
         and all(state.passed.get(r) == last.height for r in active)
     ):
+        market = market_of(state)
         standing = state.best.value_milli if state.best is not None else 0
         search = advance(market, search, standing)
-    else:
+    else:  # (most blocks: the market as it was, its node still open)
         return None
     prices = market.master(ADVICE_TIME_LIMIT_S, None if search.closed else search)
     if prices is None:
@@ -1033,9 +1028,12 @@ def block_quote(state: ChainState) -> dict[str, Any] | None:
     return {**prices.quote_payload(state.market_height), "search": search.to_json()}
 
 
-def search_quote(state: ChainState) -> Quote | None:
-    """The latest quote of a validator's (the search it names goes on from it)."""
-    quotes = [q for v in state.validators if (q := state.quotes.get(v)) is not None]
+def last_search_quote(state: ChainState) -> Quote | None:
+    """The latest quote of a validator's that names a search node (a proposer's: the
+    search goes on from it; a validator's signed quote names none)."""
+    quotes = [
+        q for v in state.validators if (q := state.quotes.get(v)) is not None and q.search
+    ]  # fmt: skip
     return max(quotes, key=lambda q: q.height, default=None)
 
 
@@ -1103,16 +1101,20 @@ def _branching(market: Market, search: Search) -> Branch | None:
     return Branch("has" if share[(robot, unit_id)] >= 0.5 else "not", unit_id, robot)
 
 
-def node_of(quote: Quote | None, state: ChainState) -> Search | None:
-    """The search node a validator's quote names (the rules take one from the block's
-    proposer only), if it is of this problem, not closed and within ``SEARCH_NODES``
-    (at the last, robots plan on the whole market)."""
+def _search_of(quote: Quote | None, state: ChainState) -> Search | None:
+    """The search node a quote names (only a block's proposer's may: the rules), if it is
+    of this problem (a new problem begins a new search)."""
     if quote is None or quote.search is None:
         return None
-    if not any(state.quotes.get(v) is quote for v in state.validators):
-        return None
     search = _SEARCHES.get(quote, lambda q: Search.of_json(q.search))
-    if search.since != state.problem_height or search.closed or search.nodes >= SEARCH_NODES:
+    return search if search.since == state.problem_height else None
+
+
+def node_of(quote: Quote | None, state: ChainState) -> Search | None:
+    """The search node robots plan in: the quote's, if not closed and within
+    ``SEARCH_NODES`` (at the last, robots plan on the whole market)."""
+    search = _search_of(quote, state)
+    if search is None or search.closed or search.nodes >= SEARCH_NODES:
         return None
     return search
 
@@ -1128,8 +1130,8 @@ def fresh_quote(state: ChainState, quoter: str | None) -> Quote | None:
         q for v in state.validators
         if (q := state.quotes.get(v)) is not None and q.basis == state.market_height
     ]  # fmt: skip
-    if quotes:
-        return max(quotes, key=lambda q: q.height)
+    if quotes:  # (a proposer's, naming its search node, before a signed one)
+        return max(quotes, key=lambda q: (q.search is not None, q.height))
     quote = state.quotes.get(quoter) if quoter is not None else None
     return quote if quote is not None and quote.basis == state.market_height else None
 

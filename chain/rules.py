@@ -439,9 +439,11 @@ def _check_advice(d: _Draft, sender: str, p: dict[str, Any]) -> None:
 
 
 def _all_passed(d: _Draft) -> bool:
-    """Whether every active robot has passed on the search node of the latest quote of a
-    validator's."""
-    quotes = [q.height for v in d.base.validators if (q := d.quotes.get(v)) is not None]
+    """Whether every active robot has passed on the search node of the latest proposer's
+    quote (the quotes that name one)."""
+    quotes = [
+        q.height for v in d.base.validators if (q := d.quotes.get(v)) is not None and q.search
+    ]
     if not quotes:
         return False
     last = max(quotes)

@@ -42,7 +42,7 @@ from alloc.problem import Problem
 from alloc.propose import Prepare, Tick, get_rank
 from alloc.simulation import Simulation, run_agent, setup_chain, simulate
 from bench.generators import GENERATORS
-from chain.model import ChainState, Declaration, TaskNode
+from chain.model import ChainState, Declaration, Quote, TaskNode
 from chain.rules import apply_block, genesis_state
 from chain.structure import Fixed, validate_assignment
 from flotilla.instances import parse_instance
@@ -553,6 +553,23 @@ def test_a_robot_whose_move_was_refused_plans_again_at_the_next_block() -> None:
     sc.commit([sc.tx(ORG, {"kind": "note", "data": 2})])  # refused: out of its outbox
     (again,) = trader.on_event(Committed(sc.state, in_flight=False))
     assert isinstance(again, Think) and again.basis == think.basis
+
+
+def test_robots_read_the_proposers_quote_of_a_search_node_before_a_validators_signed_one() -> None:
+    """A robot that validates may sign a quote of the same market after a proposer's
+    (a plan a block late): robots still plan in the proposer's search node, and the
+    search goes on from it."""
+    state = dataclasses.replace(
+        case_study(strategy="bundles").state, validators=("org", "UAV1"), market_height=5
+    )
+    node = Search(0, (Branch("off", "t1"),), 2, 9_000).to_json()
+    advice, signed = Quote(5, 5, {}, {}, node), Quote(6, 5, {"t2": 1}, {})
+    state = dataclasses.replace(state, quotes={"org": advice, "UAV1": signed})
+    assert bundles_module.fresh_quote(state, "USV1") is advice
+    assert bundles_module.last_search_quote(state) is advice
+    alone = dataclasses.replace(state, quotes={"UAV1": signed})
+    assert bundles_module.fresh_quote(alone, "USV1") is signed
+    assert bundles_module.last_search_quote(alone) is None
 
 
 def test_a_proposers_quote_is_never_admitted_from_the_network() -> None:
