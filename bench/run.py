@@ -1,8 +1,11 @@
 """``make bench``: Flotilla's benchmarks, each printed beside a baseline measured in the same run.
 
-1. Block verification: ``apply_block`` on blocks of N bids (signature checks, rules, state
-   root) against the baseline of verifying the N Ed25519 signatures alone, the part no
-   implementation can skip.
+1. Block verification: blocks of N bids as a validator checks a proposal
+   (``validate_block``: signatures, rules, state root) and as a follower checks a
+   committed block (``apply_block``: the certificate, rules, state root; the certificate
+   vouches for the signatures), against the baseline of verifying the N Ed25519
+   signatures alone; then a follower's replay of a 35-robot ``bundles`` mission's blocks
+   (decoded and applied), against the same replay checking every signature.
 2. The case study end to end: tasks posted to ``final`` on all four real daemons (Zenoh,
    SQLite, HTTP), against the baseline of the same mechanism and chain rules run in memory
    with no network or disk.
@@ -27,14 +30,17 @@ from nacl.signing import VerifyKey
 
 from alloc.case_study import CASE_STUDY_MISSION, CASE_STUDY_PROFILES, case_study_log
 from alloc.simulation import Simulation
-from chain.crypto import verify
+from bench.generators import reference
+from chain.crypto import forget_verified, verify
 from chain.encoding import encode
 from chain.memory import actor
-from chain.model import Tx
+from chain.model import ChainState, CommittedBlock, Tx
 from chain.privacy import Boxes, open_sealed, seal
-from chain.rules import apply_block, build_block, sign_tx
+from chain.rules import apply_block, build_block, sign_tx, validate_block, with_commit
+from chain.wire import Kind, decode_message
 from flotilla.cluster import flooding_cluster
 from flotilla.demo import run_case_study
+from flotilla.instances import parse_instance
 
 
 def timed(fn: Callable[[], object], repeat: int) -> float:
@@ -53,7 +59,10 @@ def verify_all(keys: dict[str, str], txs: list[Tx]) -> None:
 
 def bench_blocks(sizes: list[int], repeat: int) -> None:
     print("1. verify and apply one block of N bids (median of", repeat, "runs)")
-    print(f"{'N':>6} {'apply_block ms':>15} {'sigs only ms':>13} {'µs/tx':>8} {'overhead':>9}")
+    print(
+        f"{'N':>6} {'validator ms':>13} {'follower ms':>12} {'sigs only ms':>13}"
+        f" {'follower µs/tx':>15} {'validator/sigs':>15}"
+    )
     for n in sizes:
         sc = case_study_log()
         robots = [actor(f"R{i}") for i in range(n)]
@@ -68,12 +77,52 @@ def bench_blocks(sizes: list[int], repeat: int) -> None:
             for i, r in enumerate(robots)
         ]
         block = build_block(sc.state, txs, sc.org, timestamp_ms=sc.clock + 10).block
+        state = sc.state
+
+        def validator(block: CommittedBlock = block, state: ChainState = state) -> None:
+            forget_verified()  # as a peer seeing them first (signing remembers its own)
+            validate_block(state, block.block)
+
+        validate_s = timed(validator, repeat)
         apply_s = timed(partial(apply_block, sc.state, block), repeat)
         keys = {r.name: r.public_key for r in robots}
-        sigs_s = timed(partial(verify_all, keys, txs), repeat)
-        print(
-            f"{n:>6} {apply_s * 1e3:>15.2f} {sigs_s * 1e3:>13.2f} {apply_s / n * 1e6:>8.1f} {apply_s / sigs_s:>8.2f}x"
+        sigs_s = timed(
+            lambda keys=keys, txs=txs: (forget_verified(), verify_all(keys, txs)), repeat
         )
+        print(
+            f"{n:>6} {validate_s * 1e3:>13.2f} {apply_s * 1e3:>12.2f} {sigs_s * 1e3:>13.2f}"
+            f" {apply_s / n * 1e6:>15.1f} {validate_s / sigs_s:>14.2f}x"
+        )
+    bench_replay(repeat)
+
+
+def bench_replay(repeat: int, robots: int = 35) -> None:
+    """A follower's replay of a ``bundles`` mission: every block decoded and applied, as
+    a robot daemon takes them; the baseline checks every signature as well."""
+    mission, profiles = parse_instance(reference(24, robots, 0))
+    sim = Simulation(mission, profiles, "bundles")
+    start, before = len(sim.log.blocks), sim.log.state
+    sim.run()
+    blocks = [b.encoded() for b in sim.log.blocks[start:]]
+
+    def replay(certified: bool) -> None:
+        forget_verified()
+        state = before
+        for data in blocks:
+            cblock = decode_message(Kind.BLOCK, data)
+            if certified:
+                state = apply_block(state, cblock)
+            else:
+                state = with_commit(validate_block(state, cblock.block), cblock.commit)
+
+    every = timed(partial(replay, False), repeat)
+    follower = timed(partial(replay, True), repeat)
+    txs = sum(len(decode_message(Kind.BLOCK, b).block.txs) for b in blocks)
+    print(
+        f"a follower's replay of a {robots}-robot bundles mission ({len(blocks)} blocks,"
+        f" {txs} transactions): {follower * 1e3:.1f} ms; checking every signature"
+        f" (baseline) {every * 1e3:.1f} ms ({follower / every:.2f}x)"
+    )
 
 
 def bench_case_study(runs: int) -> None:

@@ -36,7 +36,14 @@ BlockHash = NewType("BlockHash", str)
 NAME_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
 ID_RE = re.compile(r"[A-Za-z0-9_.:-]{1,64}")
 ZERO_HASH = "0" * 64
-PROTOCOL_VERSION = 2  # 2: blocks carry the certificate of their parent (last_commit)
+# The version of the blocks a peer makes: 2, blocks carry the certificate of their parent
+# (last_commit); 3, their transaction root holds the transactions' signatures too (so a
+# block's certificate vouches for them). Blocks of version 2 still verify (chains stored
+# before), their signatures checked one by one; a genesis header stays at 2 (it holds no
+# transaction: its form never changed, nor may the one header a genesis can have).
+PROTOCOL_VERSION = 3
+BLOCK_VERSIONS = (2, 3)
+GENESIS_VERSION = 2
 KIND_ORGANISATION = "organisation"
 KIND_ROBOT = "robot"
 # How a chain allocates (fixed at genesis, so every peer applies the same rules):

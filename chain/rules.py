@@ -42,10 +42,20 @@ from enum import Enum
 from typing import Any
 
 from chain.crypto import Signer, is_public_key, verify
-from chain.encoding import MAX_INT, TAG_VOTE, from_milli, hash_value, merkle_root, sign_input
+from chain.encoding import (
+    MAX_INT,
+    TAG_VOTE,
+    from_milli,
+    hash_value,
+    merkle_root,
+    sha256_hex,
+    sign_input,
+)
 from chain.exceptions import EncodingError, InvalidBlock, InvalidSignature, InvalidTransaction
 from chain.model import (
+    BLOCK_VERSIONS,
     BUNDLE_EPSILON_MILLI,
+    GENESIS_VERSION,
     KIND_ORGANISATION,
     KIND_ROBOT,
     PROTOCOL_VERSION,
@@ -150,7 +160,7 @@ def compute_genesis_header(genesis: Genesis) -> BlockHeader:
     """The one header a genesis can have: everything in it follows from the genesis."""
     state = _empty_state(genesis)
     return BlockHeader(
-        version=PROTOCOL_VERSION,
+        version=GENESIS_VERSION,
         chain_id=genesis.chain_id,
         height=0,
         round=0,
@@ -450,16 +460,17 @@ def _all_passed(d: _Draft) -> bool:
     return all(d.passed.get(r) == last for r in _active_robots(d))
 
 
-def _apply_signed(d: _Draft, tx: Tx) -> None:
-    """``tx`` signed by its sender's key as the draft has it now (a ``rekey`` earlier in
-    the block counts), then applied."""
+def _apply_signed(d: _Draft, tx: Tx, *, signature: bool = True) -> None:
+    """``tx`` from a member, (with ``signature``) signed by its sender's key as the
+    draft has it now (a ``rekey`` earlier in the block counts), then applied."""
     member = d.members.get(tx.sender)
     if member is None:
         raise InvalidTransaction(f"transaction from non-member {tx.sender}")
-    try:
-        verify(member.key, tx.signature, tx.sign_input())
-    except InvalidSignature as exc:
-        raise InvalidTransaction(str(exc)) from exc
+    if signature:
+        try:
+            verify(member.key, tx.signature, tx.sign_input())
+        except InvalidSignature as exc:
+            raise InvalidTransaction(str(exc)) from exc
     _apply_tx(d, tx)
 
 
@@ -1335,7 +1346,12 @@ _APPLY = {
 # --- blocks ----------------------------------------------------------------------------
 
 
-def compute_tx_root(txs: Iterable[Tx]) -> str:
+def compute_tx_root(txs: Iterable[Tx], version: int = PROTOCOL_VERSION) -> str:
+    """The Merkle root of a block's transactions: of their signed encodings (version 3:
+    the certificate of the block then vouches for each signature), or of their ids
+    (version 2, whose blocks' signatures every peer checks)."""
+    if version >= 3:
+        return merkle_root([sha256_hex(tx.encoded()) for tx in txs])
     return merkle_root([tx.tx_id for tx in txs])
 
 
@@ -1530,16 +1546,26 @@ def validate_commit(
         raise InvalidBlock(f"{len(commit.signatures)} votes, quorum is {needed}")
 
 
-def validate_block(state: ChainState, block: Block) -> ChainState:
+def validate_block(state: ChainState, block: Block, *, certified: bool = False) -> ChainState:
     """Everything about a proposed block but its own certificate: header, parent
     certificate, transactions, state root. Returns the state after it (holding the
     parent's certificate until the block's own is known: ``with_commit``).
+
+    A ``certified`` block (``apply_block``: its own certificate checked first) of
+    version 3 is not checked for its transactions' signatures: a quorum of the
+    validators precommitted it, so (with fewer than a third of them faulty, the fault
+    model of the consensus) a correct validator among them checked every one before it
+    did, and the signatures are those it checked, for the transaction root the
+    certificate signs holds them. Every other rule is checked as for a proposal, and the
+    state root compared. (Every peer checking every signature of every block was the
+    largest part of what a block cost a follower: 35 robots, each checking the others'
+    bundles.)
 
     Raises ``InvalidBlock`` and changes nothing when any of it is wrong."""
     h = block.header
     if block.genesis is not None:
         raise InvalidBlock("a genesis block can only start a chain")
-    if h.version != PROTOCOL_VERSION or h.chain_id != state.chain_id:
+    if h.version not in BLOCK_VERSIONS or h.chain_id != state.chain_id:
         raise InvalidBlock("wrong version or chain id")
     if h.height != state.height + 1:
         raise InvalidBlock(f"height {h.height} does not follow {state.height}")
@@ -1561,13 +1587,13 @@ def validate_block(state: ChainState, block: Block) -> ChainState:
         raise InvalidBlock("validators hash mismatch")
     if len(block.txs) > MAX_TXS_PER_BLOCK:
         raise InvalidBlock("too many transactions")
-    if h.tx_root != compute_tx_root(block.txs):
+    if h.tx_root != compute_tx_root(block.txs, h.version):
         raise InvalidBlock("transaction root mismatch")
     draft = _Draft.of(state, h.height)
     draft.proposer = h.proposer
     for tx in block.txs:
         try:
-            _apply_signed(draft, tx)
+            _apply_signed(draft, tx, signature=not (certified and h.version >= 3))
         except InvalidTransaction as exc:
             raise InvalidBlock(f"transaction {tx.tx_id[:12]}: {exc}") from exc
     after = draft.freeze(block.block_hash, h.timestamp_ms, state.head_commit, block=True)
@@ -1580,14 +1606,16 @@ def validate_block(state: ChainState, block: Block) -> ChainState:
 
 
 def apply_block(state: ChainState, cblock: CommittedBlock) -> ChainState:
-    """Verify a committed block on top of ``state`` and return the state after it.
+    """Verify a committed block on top of ``state`` and return the state after it: its
+    certificate first, then all of ``validate_block`` but its transactions' signatures
+    (the certificate vouches for those: see there).
 
     Raises ``InvalidBlock`` (and changes nothing) when any header field, transaction,
-    signature, certificate or the state root is wrong."""
+    the certificate or the state root is wrong."""
     block, h = cblock.block, cblock.block.header
     if block.genesis is not None:
         raise InvalidBlock("a genesis block can only start a chain")
-    if h.version != PROTOCOL_VERSION or h.chain_id != state.chain_id:
+    if h.version not in BLOCK_VERSIONS or h.chain_id != state.chain_id:
         raise InvalidBlock("wrong version or chain id")
     if h.height != state.height + 1:
         raise InvalidBlock(f"height {h.height} does not follow {state.height}")
@@ -1601,4 +1629,4 @@ def apply_block(state: ChainState, cblock: CommittedBlock) -> ChainState:
         cblock.commit,
         min_round=h.round,
     )
-    return with_commit(validate_block(state, block), cblock.commit)
+    return with_commit(validate_block(state, block, certified=True), cblock.commit)

@@ -1,13 +1,15 @@
 """Every chain rule, table-driven: for each rule of each payload kind, of the transaction
 envelope and of each block field, the valid case and the smallest invalid one, both
-checked through ``apply_block`` (the path every peer trusts a block by), not only
-through gossip admission.
+checked through the block checks (``validate_block``, every validator's check of a
+proposal, and ``apply_block``, a follower's of a committed block), not only through
+gossip admission.
 
 A valid case is committed by the in-memory log (``assemble_block`` then ``apply_block``
 with every validator's precommit) and its effect is checked. An invalid case is put in a
-block by a faulty proposer, who signs whatever it likes: the block carries the offending
-transaction and every validator's precommit, and ``apply_block`` must refuse it with the
-rule's reason and leave the state as it was.
+block by a faulty proposer, who signs whatever it likes: ``validate_block`` must refuse
+it with the rule's reason and leave the state as it was; and so must ``apply_block`` of
+that block with every validator's precommit, but for a transaction's signature, which
+the certificate vouches for (``SIGNATURE_REASONS``: a follower does not check it again).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import pytest
 
 from alloc.allocation import compute_allocation
 from chain.crypto import Signer
-from chain.encoding import encode, merkle_root
+from chain.encoding import encode, merkle_root, sha256_hex
 from chain.exceptions import EncodingError, InvalidBlock, InvalidTransaction
 from chain.memory import actor
 from chain.model import KIND_ROBOT, Block, ChainState, CommittedBlock, Member, Quote, Tx
@@ -1070,13 +1072,59 @@ def test_every_rule_through_apply_block(case: Case) -> None:
         assert case.check(sc.state), case.name
         return
     before, snapshot = sc.state, sc.state.to_json()
-    with pytest.raises(InvalidBlock) as refused:
-        apply_block(before, forge(sc, txs))
-    message = str(refused.value)  # the rule's whole message, after "transaction <id>: "
-    assert message == case.reason or message.endswith(f": {case.reason}"), message
-    if message != case.reason:
-        assert message.split(": ")[0] in {f"transaction {t.tx_id[:12]}" for t in txs}
-    assert before.to_json() == snapshot
+    forged = forge(sc, txs)
+    checks = [validate_block] + ([] if case.reason in SIGNATURE_REASONS else [apply_block])
+    for check in checks:
+        with pytest.raises(InvalidBlock) as refused:
+            check(before, forged.block if check is validate_block else forged)
+        message = str(refused.value)  # the rule's whole message, after "transaction <id>: "
+        assert message == case.reason or message.endswith(f": {case.reason}"), message
+        if message != case.reason:
+            assert message.split(": ")[0] in {f"transaction {t.tx_id[:12]}" for t in txs}
+        assert before.to_json() == snapshot
+
+
+# What only a validator checks of a block's transactions: a committed block's certificate
+# vouches for them (``chain.rules.validate_block``).
+SIGNATURE_REASONS = {"signature does not verify"}
+
+
+def test_a_follower_takes_a_transactions_signature_on_the_certificate_and_nothing_else() -> None:
+    """A transaction signed by another key, in a block a faulty proposer made (its state
+    root that of the transaction's effect): every validator refuses it as a proposal; a
+    follower given it with a quorum's precommits (the validators must all have been
+    faulty) applies it, for the certificate is what it trusts a block's signatures by;
+    with a certificate short of a quorum, or a signature swapped after the validators
+    signed (a relay's), it refuses it before looking further."""
+    sc = validators_four()
+    good = sc.tx(USV1, NOTE)
+    bad = replace(good, signature=sign_tx(UAV1, sc.state.chain_id, 1, NOTE).signature)
+    made = assemble_block(sc.state, [good], FOUR[0], timestamp_ms=sc.clock + 10).block
+    block = replace(made, txs=(bad,), header=replace(made.header, tx_root=compute_tx_root([bad])))
+    with pytest.raises(InvalidBlock, match="signature does not verify"):
+        validate_block(sc.state, block)
+    assert apply_block(sc.state, certify(sc.state, block)).seqs["USV1"] == 1
+    with pytest.raises(InvalidBlock, match="quorum"):
+        apply_block(sc.state, certify(sc.state, block, signers=FOUR[:2]))
+    swapped = certify(sc.state, made)
+    swapped = replace(swapped, block=replace(made, txs=(bad,)))
+    with pytest.raises(InvalidBlock, match="transaction root mismatch"):
+        apply_block(sc.state, swapped)
+
+
+def test_a_follower_checks_every_signature_of_a_version_2_block() -> None:
+    """Blocks stored before version 3 held only the transactions' ids in their root: the
+    certificate does not vouch for their signatures, so a follower checks each."""
+    sc = validators_four()
+    good = sc.tx(USV1, NOTE)
+    bad = replace(good, signature=sign_tx(UAV1, sc.state.chain_id, 1, NOTE).signature)
+    made = assemble_block(sc.state, [good], FOUR[0], timestamp_ms=sc.clock + 10).block
+    header = replace(made.header, version=2, tx_root=compute_tx_root([good], 2))
+    assert header.tx_root == compute_tx_root([bad], 2) != made.header.tx_root
+    after = apply_block(sc.state, certify(sc.state, replace(made, header=header)))
+    assert after.seqs["USV1"] == 1
+    with pytest.raises(InvalidBlock, match="signature does not verify"):
+        apply_block(sc.state, certify(sc.state, replace(made, header=header, txs=(bad,))))
 
 
 def test_the_rows_name_every_payload_kind() -> None:
@@ -1171,7 +1219,9 @@ def test_an_assembled_block_and_the_state_after_it() -> None:
     txs = [sc.tx(USV1, NOTE), sc.tx(UAV1, NOTE)]
     made = assemble_block(state, txs, "org", timestamp_ms=0)
     header = made.block.header
-    assert header.tx_root == merkle_root([t.tx_id for t in txs]) != merkle_root([])
+    signed = [sha256_hex(encode(t.to_json())) for t in txs]  # signatures in (version 3)
+    assert header.version == 3
+    assert header.tx_root == merkle_root(signed) != merkle_root([t.tx_id for t in txs])
     assert header.timestamp_ms == state.head_timestamp_ms + 1
     assert made.state.head_hash == made.block.block_hash
     assert made.state.head_timestamp_ms == header.timestamp_ms

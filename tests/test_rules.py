@@ -21,6 +21,7 @@ from chain.rules import (
     make_genesis,
     seal,
     sign_tx,
+    validate_block,
 )
 from chain.terms import parse_term
 from chain.validators import quorum
@@ -192,9 +193,14 @@ def test_a_transaction_tampered_inside_a_signed_block_is_caught() -> None:
     from chain.rules import compute_tx_root
 
     txs = (tampered_tx, *block.block.txs[1:])
+    with pytest.raises(InvalidBlock, match="transaction root mismatch"):  # on the way
+        apply_block(sc.state, replace(block, block=replace(block.block, txs=txs)))
     header = replace(block.block.header, tx_root=compute_tx_root(txs))
+    resigned = _resign(replace(block.block, header=header, txs=txs))  # a faulty validator
     with pytest.raises(InvalidBlock, match="signature"):
-        apply_block(sc.state, _resign(replace(block.block, header=header, txs=txs)))
+        validate_block(sc.state, resigned.block)  # the others' check of its proposal
+    with pytest.raises(InvalidBlock, match="state root mismatch"):  # and a follower's
+        apply_block(sc.state, resigned)
 
 
 @settings(max_examples=25, deadline=None)
