@@ -12,8 +12,9 @@ hold at most ``MAX_SEQ_AHEAD`` of a sender's transactions beyond its last commit
 so the sender sends ``SEND_AHEAD`` (half that: room for a validator a block behind it)
 and keeps the rest here, unsent, until a block moves the window (``due``), instead of
 having them refused and resent a second later. ``settle`` runs after every block:
-what the block included leaves; if the first one left can no longer be committed, it and
-every later one are dropped (a sequence number that can never be filled blocks the rest);
+what the block included leaves; one left that can no longer be committed gives its
+sequence number to a ``note`` saying so, and the rest stay as they were signed (a number
+that is never filled would block them all, acknowledged as they were);
 a transaction that lost its sequence number to another of ours (a store that forgot) is
 signed again with a new one, unless the chain would refuse it now.
 """
@@ -147,29 +148,76 @@ class Outbox:
             if tx.tx_id not in rep.txs:  # another of ours took its sequence number
                 node.metrics["tx-displaced"] += 1
                 displaced.append(dict(tx.payload))
-        if rep.outbox:
-            first = min(rep.outbox)
-            tx, _ = rep.outbox[first]
-            try:
-                if first != committed + 1:
-                    raise InvalidTransaction(f"seq {first} after committed {committed}")
-                apply_tx(rep.state, tx, rep.state.height + 1)
-            except InvalidTransaction as exc:
-                node.log.warning(
-                    "dropping %d pending transaction(s) on %s: %s",
-                    len(rep.outbox),
-                    rep.local_id,
-                    exc,
-                )
-                node.metrics["tx-dropped"] += len(rep.outbox)
-                gone.extend(rep.outbox)
-                rep.outbox.clear()
+        if rep.outbox and min(rep.outbox) != committed + 1:
+            node.log.warning(
+                "dropping %d pending transaction(s) on %s: seq %d after committed %d",
+                len(rep.outbox),
+                rep.local_id,
+                min(rep.outbox),
+                committed,
+            )
+            node.metrics["tx-dropped"] += len(rep.outbox)
+            gone.extend(rep.outbox)
+            rep.outbox.clear()
+        elif rep.outbox:
+            gone.extend(self._fill_refused(rep))
         if gone:
             try:
                 node.store.drop_pending(rep.local_id, gone)
             except StorageError as exc:  # they are replaced when their numbers are reused
                 node.log.warning("could not forget settled transactions: %s", exc)
         return displaced
+
+    def _fill_refused(self, rep: Replica) -> list[int]:
+        """Drop the first pending transactions while the chain now refuses them (the
+        state moved under them: a robot the organisation would resume resumed itself),
+        and give the number of each that has others after it to a ``note`` saying so,
+        signed anew: those
+        after it were acknowledged too, and would never be committed with its number
+        unfilled. They stay as they were signed (not re-signed with new numbers:
+        validators may still hold them under the old ones, and a transaction signed
+        twice could be committed twice). Returns the numbers dropped for good: the
+        refused ones at the end, or all from the first note that cannot be committed
+        either (the daemon is no longer a member)."""
+        node, state = self.node, rep.state
+        refused: dict[int, Tx] = {}  # seq -> its note
+        for seq in sorted(rep.outbox):
+            tx, _ = rep.outbox[seq]
+            try:
+                apply_tx(state, tx, state.height + 1)
+                break  # (those after it are checked once they come first: one a block)
+            except InvalidTransaction as exc:
+                reason = str(exc)
+            note = sign_tx(node.signer, rep.chain_id, seq, _refusal_note(tx, reason))
+            try:
+                state = apply_tx(state, note, state.height + 1)
+            except InvalidTransaction as exc:
+                reason = f"{reason}; a note in its place: {exc}"
+                refused.update({s: note for s in rep.outbox if s >= seq})
+                break
+            node.log.warning("%s: pending %s #%d is refused now: %s", rep.local_id,
+                             tx.kind, seq, reason)  # fmt: skip
+            refused[seq] = note
+        node.metrics["tx-dropped"] += len(refused)
+        dropped: list[int] = []
+        for seq in sorted(rep.outbox, reverse=True):  # the refused ones at the end go
+            if seq not in refused:
+                break
+            dropped.append(rep.outbox.pop(seq)[0].seq)
+        filled = [refused[seq] for seq in sorted(refused) if seq in rep.outbox]
+        for note in filled:
+            rep.outbox[note.seq] = (note, UNSENT)
+        if filled:
+            node.log.warning("%s: %d note(s) take the numbers of refused transactions, "
+                             "so that the %d after them stay", rep.local_id, len(filled),
+                             len(rep.outbox) - len(filled))  # fmt: skip
+            try:
+                node.store.put_pending(rep.local_id, [(t.seq, t.encoded()) for t in filled])
+            except StorageError as exc:  # the refused one is loaded again, and filled again
+                node.log.warning("could not keep the notes of refused transactions: %s", exc)
+        if refused:
+            rep.projection = None
+        return dropped
 
     def resign(self, rep: Replica, payloads: list[dict[str, Any]]) -> None:
         """Sign again what another of our transactions displaced, if the chain still
@@ -185,6 +233,14 @@ class Outbox:
                 self.node.log.error(
                     "%s: a displaced %s is refused now: %s", rep.local_id, payload["kind"], exc
                 )
+
+
+def _refusal_note(tx: Tx, reason: str) -> dict[str, Any]:
+    """What takes the number of a transaction of ours the chain now refuses."""
+    return {
+        "kind": "note",
+        "data": {"refused": tx.tx_id, "kind": tx.kind, "reason": reason[:500]},
+    }
 
 
 def _named(payload: dict[str, Any], i: int, n: int) -> str:

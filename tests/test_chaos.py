@@ -71,6 +71,14 @@ def test_a_bundle_under_another_child_of_a_cn_task_its_robot_did_work_in_is_in_n
     assert result.ok, result.violations
 
 
+def test_an_acknowledged_mission_after_a_refused_pause_is_kept() -> None:
+    """Seed 276: the organisation's lifting of a robot's pause was refused (the robot had
+    resumed itself meanwhile), and the outbox dropped the second mission signed after
+    it, acknowledged as it was. The refused one's number goes to a note now."""
+    result = run_seed(276, strategy="bundles")
+    assert result.ok, result.violations
+
+
 def test_a_seed_replays_exactly_even_in_another_interpreter() -> None:
     first, again = run_seed(11), run_seed(11)
     assert (first.digest, first.steps, first.blocks) == (again.digest, again.steps, again.blocks)

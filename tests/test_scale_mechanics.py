@@ -752,3 +752,47 @@ def test_a_catch_up_query_with_odd_numbers_is_refused_and_a_far_height_finds_not
     far = org.syncer.serve(key, {"for": "USV1", "from": "9" * 20})
     assert [data for _, data in far] == [b""]
     disk.close()
+
+
+def test_a_pending_transaction_the_chain_comes_to_refuse_gives_its_number_to_a_note() -> None:
+    """The organisation resumes USV1 while USV1 resumes itself: one of the two is refused
+    once the other commits. Its sender had acknowledged a transaction after it; that one
+    commits as it was signed, for the refused one's number goes to a note that says why
+    (before, the outbox dropped every transaction after it: seed 276 of the fault
+    simulator's bundles chains lost the organisation's second mission so)."""
+    world, chain_id = started(("org",), "bundles")
+    org, usv1 = node_of(world, "org"), node_of(world, "USV1")
+    org.submit(chain_id, mission_payloads(CASE_STUDY_MISSION))
+    usv1.submit(chain_id, [{"kind": "pause", "robot": "USV1", "paused": True}])
+    def paused() -> bool:
+        return all("USV1" in n.replicas[chain_id].state.paused for n in (org, usv1))
+
+    world.scheduler.run_until(world.scheduler.now + 30_000, paused)
+    assert paused()
+    resume = {"kind": "pause", "robot": "USV1", "paused": False}
+    later = {
+        "USV1": usv1.submit(chain_id, [resume, {"kind": "note", "data": "after my resume"}])[1],
+        "org": org.submit(chain_id, [resume, {"kind": "region", "name": "rB", "position_milli": [1, 1]}])[1],
+    }  # fmt: skip
+
+    def settled() -> bool:
+        return all(
+            not node_of(world, n).replicas[chain_id].outbox for n in ("org", "USV1")
+        ) and all(
+            org.find_tx(org.replicas[chain_id], t)["status"] == "committed" for t in later.values()
+        )
+
+    world.scheduler.run_until(world.scheduler.now + 30_000, settled)
+    assert settled()
+    state = org.replicas[chain_id].state
+    assert "USV1" not in state.paused and "rB" in state.regions
+    notes = [
+        (tx.sender, tx.payload["data"])
+        for b in org.stored_blocks(org.replicas[chain_id], 1, -1)
+        for tx in b.block.txs
+        if tx.kind == "note" and isinstance(tx.payload["data"], dict)
+    ]
+    assert len(notes) == 1, notes
+    sender, data = notes[0]
+    assert data["kind"] == "pause" and data["reason"] == "USV1 is not paused"
+    assert node_of(world, sender).metrics["tx-dropped"] >= 1  # (and robots' late offers)
