@@ -68,6 +68,13 @@ class Mempool:
         self._held[tx.sender] += 1
         return None
 
+    def get(self, sender: str, seq: int) -> Tx | None:
+        return self._txs.get((sender, seq))
+
+    def discard(self, sender: str, seq: int) -> None:
+        if (sender, seq) in self._txs:
+            self._drop([(sender, seq)])
+
     def held_by(self, sender: str) -> int:
         return self._held[sender]
 

@@ -191,7 +191,8 @@ class Node:
                 for row in rows[1:]:
                     height += 1
                     cblock = decode_message(Kind.BLOCK, row)
-                    self._adopt(rep, cblock, apply_block(rep.state, cblock), live=False)
+                    state = apply_block(rep.state, cblock, own=(self.name,))
+                    self._adopt(rep, cblock, state, live=False)
             except ChainError as exc:
                 # Never serve, extend or re-sign on top of a chain that does not verify
                 # (a damaged disk, or a hand-edited file): the operator decides.
@@ -745,7 +746,7 @@ class Node:
             self.reject("block", f"block {height} timestamp too far in the future")
             return False
         try:
-            state = apply_block(rep.state, cblock)
+            state = apply_block(rep.state, cblock, own=(self.name,))
         except InvalidBlock as exc:
             self.reject("block", f"{rep.local_id} block {height}: {exc}")
             return False
@@ -825,6 +826,16 @@ class Node:
         if verdict.admission is Admission.IGNORE:
             self.metrics["ignored-tx"] += 1
             return
+        # Its sender signed both: the one held first stays, unless the chain refuses it
+        # now (then this one stands in for it, its outbox's note: ``chain.outbox``).
+        held = rep.mempool.get(tx.sender, tx.seq)
+        if (
+            held is not None
+            and held.tx_id != tx.tx_id
+            and admit_tx(rep.state, held).admission is Admission.REJECT
+        ):
+            rep.mempool.discard(tx.sender, tx.seq)
+            self.metrics["tx-replaced"] += 1
         # A FUTURE transaction (a sequence gap) waits in the mempool for its predecessors;
         # the producer takes each sender's transactions only in sequence.
         refused = rep.mempool.add(tx, len(plain), self.clock.now_ms())

@@ -22,6 +22,7 @@ signed again with a new one, unless the chain would refuse it now.
 from __future__ import annotations
 
 import re
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 from chain.exceptions import ChainError, EncodingError, InvalidTransaction, StorageError
@@ -147,7 +148,8 @@ class Outbox:
             tx, _ = rep.outbox.pop(seq)
             if tx.tx_id not in rep.txs:  # another of ours took its sequence number
                 node.metrics["tx-displaced"] += 1
-                displaced.append(dict(tx.payload))
+                if not _is_refusal_note(tx.payload):  # (what it stood in for committed)
+                    displaced.append(dict(tx.payload))
         if rep.outbox and min(rep.outbox) != committed + 1:
             node.log.warning(
                 "dropping %d pending transaction(s) on %s: seq %d after committed %d",
@@ -241,6 +243,11 @@ def _refusal_note(tx: Tx, reason: str) -> dict[str, Any]:
         "kind": "note",
         "data": {"refused": tx.tx_id, "kind": tx.kind, "reason": reason[:500]},
     }
+
+
+def _is_refusal_note(payload: Mapping[str, Any]) -> bool:
+    data = payload.get("data")
+    return payload.get("kind") == "note" and isinstance(data, dict) and "refused" in data
 
 
 def _named(payload: dict[str, Any], i: int, n: int) -> str:

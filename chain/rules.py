@@ -36,7 +36,7 @@ the whole root is released and planned again.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Collection, Iterable, Mapping
 from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import Any
@@ -1347,11 +1347,13 @@ _APPLY = {
 
 
 def compute_tx_root(txs: Iterable[Tx], version: int = PROTOCOL_VERSION) -> str:
-    """The Merkle root of a block's transactions: of their signed encodings (version 3:
-    the certificate of the block then vouches for each signature), or of their ids
-    (version 2, whose blocks' signatures every peer checks)."""
-    if version >= 3:
-        return merkle_root([sha256_hex(tx.encoded()) for tx in txs])
+    """The Merkle root of a block's transactions: of their signed encodings, with their
+    count (version 3: the certificate of the block then vouches for each signature), or
+    of their ids (version 2, whose blocks' signatures every peer checks)."""
+    if version >= 3:  # (the count too: a Merkle tree pairs an odd level's last with
+        # itself, so that without it [a, b, c] and [a, b, c, c] would share a root)
+        leaves = [sha256_hex(tx.encoded()) for tx in txs]
+        return sha256_hex(b"%d:%s" % (len(leaves), merkle_root(leaves).encode()))
     return merkle_root([tx.tx_id for tx in txs])
 
 
@@ -1546,22 +1548,22 @@ def validate_commit(
         raise InvalidBlock(f"{len(commit.signatures)} votes, quorum is {needed}")
 
 
-def validate_block(state: ChainState, block: Block, *, certified: bool = False) -> ChainState:
-    """Everything about a proposed block but its own certificate: header, parent
-    certificate, transactions, state root. Returns the state after it (holding the
-    parent's certificate until the block's own is known: ``with_commit``).
-
-    A ``certified`` block (``apply_block``: its own certificate checked first) of
-    version 3 is not checked for its transactions' signatures: a quorum of the
-    validators precommitted it, so (with fewer than a third of them faulty, the fault
-    model of the consensus) a correct validator among them checked every one before it
-    did, and the signatures are those it checked, for the transaction root the
-    certificate signs holds them. Every other rule is checked as for a proposal, and the
-    state root compared. (Every peer checking every signature of every block was the
-    largest part of what a block cost a follower: 35 robots, each checking the others'
-    bundles.)
+def validate_block(state: ChainState, block: Block) -> ChainState:
+    """Everything about a proposed block but its own certificate: header (of this
+    version), parent certificate, transactions and their signatures, state root. Returns
+    the state after it (holding the parent's certificate until the block's own is known:
+    ``with_commit``).
 
     Raises ``InvalidBlock`` and changes nothing when any of it is wrong."""
+    if block.genesis is None and block.header.version != PROTOCOL_VERSION:
+        raise InvalidBlock("wrong version or chain id")
+    return _validate(state, block, None)
+
+
+def _validate(state: ChainState, block: Block, signed_by: Collection[str] | None) -> ChainState:
+    """``validate_block``, checking only the signatures of ``signed_by``'s transactions
+    unless that is None (or the block is of version 2). ``apply_block`` passes the
+    senders it checks of a certified block."""
     h = block.header
     if block.genesis is not None:
         raise InvalidBlock("a genesis block can only start a chain")
@@ -1591,9 +1593,10 @@ def validate_block(state: ChainState, block: Block, *, certified: bool = False) 
         raise InvalidBlock("transaction root mismatch")
     draft = _Draft.of(state, h.height)
     draft.proposer = h.proposer
+    checked = None if h.version < 3 else signed_by
     for tx in block.txs:
         try:
-            _apply_signed(draft, tx, signature=not (certified and h.version >= 3))
+            _apply_signed(draft, tx, signature=checked is None or tx.sender in checked)
         except InvalidTransaction as exc:
             raise InvalidBlock(f"transaction {tx.tx_id[:12]}: {exc}") from exc
     after = draft.freeze(block.block_hash, h.timestamp_ms, state.head_commit, block=True)
@@ -1605,13 +1608,25 @@ def validate_block(state: ChainState, block: Block, *, certified: bool = False) 
     return after
 
 
-def apply_block(state: ChainState, cblock: CommittedBlock) -> ChainState:
+def apply_block(
+    state: ChainState, cblock: CommittedBlock, *, own: Collection[str] = ()
+) -> ChainState:
     """Verify a committed block on top of ``state`` and return the state after it: its
-    certificate first, then all of ``validate_block`` but its transactions' signatures
-    (the certificate vouches for those: see there).
+    certificate first, then all of ``validate_block`` but the signatures of its
+    transactions, save those of ``own`` (a peer's own: it knows what it signed).
+
+    The certificate vouches for the others (blocks of version 3; of version 2 every
+    signature is checked): a quorum of the validators precommitted the block, so, with
+    fewer than a third of them faulty (the consensus's fault model), a correct validator
+    among them checked every signature before it did, and they are the signatures it
+    checked, for the transaction root the certificate signs holds them. A faulty sole
+    validator (beyond that model: the organisation, by default) could put a transaction
+    in a robot's name: that robot refuses the block, for its own are checked. (Every
+    peer checking every signature of every block was the largest part of what a block
+    cost a follower: 35 robots, each checking the others' bundles.)
 
     Raises ``InvalidBlock`` (and changes nothing) when any header field, transaction,
-    the certificate or the state root is wrong."""
+    checked signature, the certificate or the state root is wrong."""
     block, h = cblock.block, cblock.block.header
     if block.genesis is not None:
         raise InvalidBlock("a genesis block can only start a chain")
@@ -1629,4 +1644,4 @@ def apply_block(state: ChainState, cblock: CommittedBlock) -> ChainState:
         cblock.commit,
         min_round=h.round,
     )
-    return with_commit(validate_block(state, block, certified=True), cblock.commit)
+    return with_commit(_validate(state, block, own), cblock.commit)

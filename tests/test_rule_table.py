@@ -1112,6 +1112,37 @@ def test_a_follower_takes_a_transactions_signature_on_the_certificate_and_nothin
         apply_block(sc.state, swapped)
 
 
+def test_a_robot_refuses_a_certified_block_with_a_transaction_in_its_name_it_did_not_sign() -> None:
+    """A sole validator (the organisation) gone rogue certifies a bid in USV1's name:
+    the others take it on the certificate, USV1 (whose own are checked) refuses it."""
+    sc = market()
+    good = sc.tx(USV1, NOTE)
+    bad = replace(good, signature=sign_tx(UAV1, sc.state.chain_id, 1, NOTE).signature)
+    made = assemble_block(sc.state, [good], "org", timestamp_ms=sc.clock + 10).block
+    forged = certify(
+        sc.state, replace(made, txs=(bad,), header=replace(made.header, tx_root=compute_tx_root([bad])))
+    )  # fmt: skip
+    assert apply_block(sc.state, forged, own=("UAV1",)).seqs["USV1"] == 1
+    with pytest.raises(InvalidBlock, match="signature does not verify"):
+        apply_block(sc.state, forged, own=("USV1",))
+
+
+def test_a_proposal_is_of_this_version_and_a_root_counts_its_transactions() -> None:
+    """Validators make and take blocks of version 3 only (a proposer of version 2
+    blocks would leave their signatures to every follower again); and the root of a
+    block's transactions differs when the last is repeated (a Merkle tree pairs an odd
+    level's last with itself)."""
+    sc = market()
+    txs = [sc.tx(USV1, NOTE), sc.tx(UAV1, NOTE), sc.tx(UAV2, NOTE)]
+    made = assemble_block(sc.state, txs, "org", timestamp_ms=sc.clock + 10).block
+    old = replace(made, header=replace(made.header, version=2, tx_root=compute_tx_root(txs, 2)))
+    with pytest.raises(InvalidBlock, match="wrong version"):
+        validate_block(sc.state, old)
+    assert apply_block(sc.state, certify(sc.state, old)).seqs["UAV2"] == 1
+    assert compute_tx_root([*txs, txs[-1]]) != compute_tx_root(txs)
+    assert merkle_root([t.tx_id for t in [*txs, txs[-1]]]) == merkle_root([t.tx_id for t in txs])
+
+
 def test_a_follower_checks_every_signature_of_a_version_2_block() -> None:
     """Blocks stored before version 3 held only the transactions' ids in their root: the
     certificate does not vouch for their signatures, so a follower checks each."""
@@ -1221,7 +1252,8 @@ def test_an_assembled_block_and_the_state_after_it() -> None:
     header = made.block.header
     signed = [sha256_hex(encode(t.to_json())) for t in txs]  # signatures in (version 3)
     assert header.version == 3
-    assert header.tx_root == merkle_root(signed) != merkle_root([t.tx_id for t in txs])
+    counted = sha256_hex(b"2:" + merkle_root(signed).encode())
+    assert header.tx_root == counted != merkle_root([t.tx_id for t in txs])
     assert header.timestamp_ms == state.head_timestamp_ms + 1
     assert made.state.head_hash == made.block.block_hash
     assert made.state.head_timestamp_ms == header.timestamp_ms

@@ -754,16 +754,21 @@ def test_a_catch_up_query_with_odd_numbers_is_refused_and_a_far_height_finds_not
     disk.close()
 
 
-def test_a_pending_transaction_the_chain_comes_to_refuse_gives_its_number_to_a_note() -> None:
+@pytest.mark.parametrize("validators", [("org",), ("org", "USV1", "UAV1", "UAV2")])
+def test_a_pending_transaction_the_chain_comes_to_refuse_gives_its_number_to_a_note(
+    validators: tuple[str, ...],
+) -> None:
     """The organisation resumes USV1 while USV1 resumes itself: one of the two is refused
     once the other commits. Its sender had acknowledged a transaction after it; that one
     commits as it was signed, for the refused one's number goes to a note that says why
     (before, the outbox dropped every transaction after it: seed 276 of the fault
-    simulator's bundles chains lost the organisation's second mission so)."""
-    world, chain_id = started(("org",), "bundles")
+    simulator's bundles chains lost the organisation's second mission so). A validator
+    that still holds the refused one takes the note in its place."""
+    world, chain_id = started(validators, "bundles")
     org, usv1 = node_of(world, "org"), node_of(world, "USV1")
     org.submit(chain_id, mission_payloads(CASE_STUDY_MISSION))
     usv1.submit(chain_id, [{"kind": "pause", "robot": "USV1", "paused": True}])
+
     def paused() -> bool:
         return all("USV1" in n.replicas[chain_id].state.paused for n in (org, usv1))
 
@@ -796,3 +801,5 @@ def test_a_pending_transaction_the_chain_comes_to_refuse_gives_its_number_to_a_n
     sender, data = notes[0]
     assert data["kind"] == "pause" and data["reason"] == "USV1 is not paused"
     assert node_of(world, sender).metrics["tx-dropped"] >= 1  # (and robots' late offers)
+    if len(validators) > 1:  # some held the refused one (or a robot's refused offer)
+        assert sum(node_of(world, v).metrics["tx-replaced"] for v in validators) > 0
