@@ -589,9 +589,23 @@ class Node:
         for tx in self.outbox.due(rep, self.clock.now_ms(), None):
             self._send_tx(rep, tx)
 
+    def _hold(self, rep: Replica, tx: Tx, size: int = 0) -> str | None:
+        """Keep ``tx`` in the mempool (``Mempool.add``). One its sender signed under the
+        same number stays, unless the chain refuses it now: then ``tx`` stands in for
+        it (the note the sender's outbox put in its place, ``chain.outbox``)."""
+        held = rep.mempool.get(tx.sender, tx.seq)
+        if (
+            held is not None
+            and held.tx_id != tx.tx_id
+            and admit_tx(rep.state, held).admission is Admission.REJECT
+        ):
+            rep.mempool.discard(tx.sender, tx.seq)
+            self.metrics["tx-replaced"] += 1
+        return rep.mempool.add(tx, size, self.clock.now_ms())
+
     def _send_tx(self, rep: Replica, tx: Tx) -> None:
         if self.is_validator(rep):
-            rep.mempool.add(tx)
+            self._hold(rep, tx)
             self.engine.wake(rep)
         if self._others_validate(rep):
             self.sealing.publish(rep, "tx", tx.encoded())
@@ -826,19 +840,9 @@ class Node:
         if verdict.admission is Admission.IGNORE:
             self.metrics["ignored-tx"] += 1
             return
-        # Its sender signed both: the one held first stays, unless the chain refuses it
-        # now (then this one stands in for it, its outbox's note: ``chain.outbox``).
-        held = rep.mempool.get(tx.sender, tx.seq)
-        if (
-            held is not None
-            and held.tx_id != tx.tx_id
-            and admit_tx(rep.state, held).admission is Admission.REJECT
-        ):
-            rep.mempool.discard(tx.sender, tx.seq)
-            self.metrics["tx-replaced"] += 1
         # A FUTURE transaction (a sequence gap) waits in the mempool for its predecessors;
         # the producer takes each sender's transactions only in sequence.
-        refused = rep.mempool.add(tx, len(plain), self.clock.now_ms())
+        refused = self._hold(rep, tx, len(plain))
         if refused is not None:
             self.reject("tx", f"{tx.sender}#{tx.seq}: {refused}")
             return

@@ -194,11 +194,19 @@ class Outbox:
             try:
                 state = apply_tx(state, note, state.height + 1)
             except InvalidTransaction as exc:
-                reason = f"{reason}; a note in its place: {exc}"
-                refused.update({s: note for s in rep.outbox if s >= seq})
+                after = [s for s in rep.outbox if s >= seq]
+                node.log.warning(
+                    "dropping %d pending transaction(s) on %s: %s; a note in its place: %s",
+                    len(after),
+                    rep.local_id,
+                    reason,
+                    exc,
+                )
+                refused.update(dict.fromkeys(after, note))
                 break
-            node.log.warning("%s: pending %s #%d is refused now: %s", rep.local_id,
-                             tx.kind, seq, reason)  # fmt: skip
+            node.log.warning(
+                "%s: pending %s #%d is refused now: %s", rep.local_id, tx.kind, seq, reason
+            )
             refused[seq] = note
         node.metrics["tx-dropped"] += len(refused)
         dropped: list[int] = []
@@ -210,9 +218,13 @@ class Outbox:
         for note in filled:
             rep.outbox[note.seq] = (note, UNSENT)
         if filled:
-            node.log.warning("%s: %d note(s) take the numbers of refused transactions, "
-                             "so that the %d after them stay", rep.local_id, len(filled),
-                             len(rep.outbox) - len(filled))  # fmt: skip
+            node.log.warning(
+                "%s: %d note(s) take the numbers of refused transactions, so that the %d "
+                "after them stay",
+                rep.local_id,
+                len(filled),
+                len(rep.outbox) - len(filled),
+            )
             try:
                 node.store.put_pending(rep.local_id, [(t.seq, t.encoded()) for t in filled])
             except StorageError as exc:  # the refused one is loaded again, and filled again
