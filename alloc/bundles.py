@@ -76,6 +76,7 @@ from alloc.propose import SOLVERS, Prepare, Tick, get_rank
 from alloc.utility import RobotProfile
 from chain.model import BUNDLE_EPSILON_MILLI, ByIdentity, ChainState, Declaration, Quote, Unit
 from chain.payloads import MAX_BUNDLES_PER_TX, MAX_SEARCH_DEPTH
+from chain.rules import search_passed
 
 EPSILON_MILLI = BUNDLE_EPSILON_MILLI  # a tenth of a utility: the least margin worth a bid
 # or an offer (the chain's rules refuse an offer that beats the standing one by less)
@@ -1010,9 +1011,8 @@ def block_quote(state: ChainState) -> dict[str, Any] | None:
         market = market_of(state)
     elif (
         search is not None
-        and last is not None
         and not search.closed
-        and all(state.passed.get(r) == last.height for r in active)
+        and search_passed(state.validators, state.quotes, state.passed, active)
     ):
         market = market_of(state)
         standing = state.best.value_milli if state.best is not None else 0

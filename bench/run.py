@@ -34,7 +34,7 @@ from bench.generators import reference
 from chain.crypto import forget_verified, verify
 from chain.encoding import encode
 from chain.memory import actor
-from chain.model import ChainState, CommittedBlock, Tx
+from chain.model import Block, ChainState, Tx
 from chain.privacy import Boxes, open_sealed, seal
 from chain.rules import apply_block, build_block, sign_tx, validate_block, with_commit
 from chain.wire import Kind, decode_message
@@ -53,8 +53,14 @@ def timed(fn: Callable[[], object], repeat: int) -> float:
 
 
 def verify_all(keys: dict[str, str], txs: list[Tx]) -> None:
+    forget_verified()  # as a peer seeing them first (signing remembers its own)
     for tx in txs:
         verify(keys[tx.sender], tx.signature, tx.sign_input())
+
+
+def validate_fresh(state: ChainState, block: Block) -> None:
+    forget_verified()
+    validate_block(state, block)
 
 
 def bench_blocks(sizes: list[int], repeat: int) -> None:
@@ -77,18 +83,10 @@ def bench_blocks(sizes: list[int], repeat: int) -> None:
             for i, r in enumerate(robots)
         ]
         block = build_block(sc.state, txs, sc.org, timestamp_ms=sc.clock + 10).block
-        state = sc.state
-
-        def validator(block: CommittedBlock = block, state: ChainState = state) -> None:
-            forget_verified()  # as a peer seeing them first (signing remembers its own)
-            validate_block(state, block.block)
-
-        validate_s = timed(validator, repeat)
+        validate_s = timed(partial(validate_fresh, sc.state, block.block), repeat)
         apply_s = timed(partial(apply_block, sc.state, block), repeat)
         keys = {r.name: r.public_key for r in robots}
-        sigs_s = timed(
-            lambda keys=keys, txs=txs: (forget_verified(), verify_all(keys, txs)), repeat
-        )
+        sigs_s = timed(partial(verify_all, keys, txs), repeat)
         print(
             f"{n:>6} {validate_s * 1e3:>13.2f} {apply_s * 1e3:>12.2f} {sigs_s * 1e3:>13.2f}"
             f" {apply_s / n * 1e6:>15.1f} {validate_s / sigs_s:>14.2f}x"
@@ -104,6 +102,7 @@ def bench_replay(repeat: int, robots: int = 35) -> None:
     start, before = len(sim.log.blocks), sim.log.state
     sim.run()
     blocks = [b.encoded() for b in sim.log.blocks[start:]]
+    txs = sum(len(b.block.txs) for b in sim.log.blocks[start:])
 
     def replay(certified: bool) -> None:
         forget_verified()
@@ -117,7 +116,6 @@ def bench_replay(repeat: int, robots: int = 35) -> None:
 
     every = timed(partial(replay, False), repeat)
     follower = timed(partial(replay, True), repeat)
-    txs = sum(len(decode_message(Kind.BLOCK, b).block.txs) for b in blocks)
     print(
         f"a follower's replay of a {robots}-robot bundles mission ({len(blocks)} blocks,"
         f" {txs} transactions): {follower * 1e3:.1f} ms; checking every signature"

@@ -449,15 +449,23 @@ def _check_advice(d: _Draft, sender: str, p: dict[str, Any]) -> None:
 
 
 def _all_passed(d: _Draft) -> bool:
-    """Whether every active robot has passed on the search node of the latest proposer's
-    quote (the quotes that name one)."""
-    quotes = [
-        q.height for v in d.base.validators if (q := d.quotes.get(v)) is not None and q.search
-    ]
-    if not quotes:
-        return False
-    last = max(quotes)
-    return all(d.passed.get(r) == last for r in _active_robots(d))
+    return search_passed(d.base.validators, d.quotes, d.passed, _active_robots(d))
+
+
+def search_passed(
+    validators: Iterable[str],
+    quotes: Mapping[str, Quote],
+    passed: Mapping[str, int],
+    active: Iterable[str],
+) -> bool:
+    """Whether every robot of ``active`` has passed on the search node of the latest
+    proposer's quote (of the quotes that name one): its next node may be quoted (the
+    rules' check of a proposer's quote, and the proposer's own, ``alloc.bundles``)."""
+    last = max(
+        (q.height for v in validators if (q := quotes.get(v)) is not None and q.search),
+        default=None,
+    )
+    return last is not None and all(passed.get(r) == last for r in active)
 
 
 def _apply_signed(d: _Draft, tx: Tx, *, signature: bool = True) -> None:
