@@ -20,6 +20,7 @@ import math
 from decimal import ROUND_HALF_EVEN, Decimal, InvalidOperation
 from typing import Any
 
+import orjson
 import rfc8785
 
 from chain.exceptions import EncodingError
@@ -101,11 +102,17 @@ def encode(value: JsonValue) -> bytes:
 def _ascii_form(value: JsonValue) -> bytes | None:
     """RFC 8785 of an already checked value when it is all ASCII, else None.
 
-    For ASCII text of integers, strings, booleans and null, RFC 8785 is what the standard
-    library writes with sorted keys and no spaces: keys sort the same by code point as by
-    UTF-16 unit, and the escapes are the same. Anything else goes through ``rfc8785``."""
-    text = json.dumps(value, ensure_ascii=False, sort_keys=True, separators=(",", ":"))
-    return text.encode() if text.isascii() else None
+    For ASCII text of integers, strings, booleans and null, RFC 8785 is what JSON writes
+    with sorted keys and no spaces: keys sort the same by code point as by UTF-16 unit,
+    and the escapes are the same. ``orjson`` writes it so, in a tenth of the time the
+    standard library takes (``tests/test_encoding.py`` holds the two to the same bytes);
+    what it does not take (a key that is a subclass of ``str``), and anything not ASCII,
+    goes through ``rfc8785``."""
+    try:
+        text = orjson.dumps(value, option=orjson.OPT_SORT_KEYS)
+    except orjson.JSONEncodeError:
+        return None
+    return text if text.isascii() else None
 
 
 def compose(members: dict[str, bytes]) -> bytes:

@@ -7,12 +7,14 @@ import json
 import re
 
 import pytest
+import rfc8785
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from chain.crypto import verify
 from chain.encoding import (
     MAX_INT,
+    _ascii_form,
     decode,
     encode,
     from_milli,
@@ -524,3 +526,52 @@ def test_a_peeked_header_is_known_only_in_its_one_byte_form() -> None:
     assert peek_header(junk) is None
     with pytest.raises(EncodingError):
         decode_message(Kind.BLOCK, junk)
+
+
+canonical_or_not = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.integers(min_value=-MAX_INT, max_value=MAX_INT)
+    | st.text(max_size=6)
+    | st.text(alphabet=st.characters(max_codepoint=127), max_size=6)
+    | st.builds(_Text, st.text(alphabet=st.characters(max_codepoint=127), max_size=3))
+    | st.builds(_Count, st.integers(min_value=-MAX_INT, max_value=MAX_INT)),
+    lambda children: (
+        st.lists(children, max_size=4)
+        | st.tuples(children, children)
+        | st.dictionaries(
+            st.text(max_size=3)
+            | st.text(alphabet=st.characters(max_codepoint=127), max_size=3)
+            | st.builds(_Text, st.text(alphabet=st.characters(max_codepoint=127), max_size=3)),
+            children,
+            max_size=4,
+        )
+    ),
+    max_leaves=25,
+)
+
+
+@settings(max_examples=1000)
+@given(canonical_or_not)
+@example({'\x7f\x1f\n"\\/': ["\x00", "\u2028", "é"]})
+@example({_Text("b"): _Count(3), "a": (True, None)})
+def test_the_fast_writer_writes_what_rfc8785_writes(value: object) -> None:
+    """``encode`` takes ``orjson``'s bytes when they are ASCII: they are RFC 8785's, and
+    the standard library's (what the fast path wrote before), byte for byte."""
+    assert encode(value) == bytes(rfc8785.dumps(value))
+    ours = _ascii_form(value)
+    text = json.dumps(value, ensure_ascii=False, sort_keys=True, separators=(",", ":"))
+    if not text.isascii():
+        assert ours is None
+    elif ours is None:  # orjson takes no key that is a subclass of str: rfc8785 writes it
+        assert _has_text_key(value)
+    else:
+        assert ours == text.encode()
+
+
+def _has_text_key(value: object) -> bool:
+    if isinstance(value, dict):
+        return any(type(k) is _Text or _has_text_key(v) for k, v in value.items())
+    if isinstance(value, list | tuple):
+        return any(_has_text_key(v) for v in value)
+    return False
