@@ -308,6 +308,10 @@ class _Draft:
     passed: dict[str, int] = field(default_factory=dict)  # robot -> search quote it passed
     proposer: str | None = None  # the block's (None: a transaction applied alone)
     advised: bool = False  # the block's proposer quoted its market (``ADVICE_SEQ``)
+    # The checks that only refuse (a payload's shape, a bundle's units) are made for the
+    # transaction being applied; a follower takes them on a block's certificate for the
+    # others' transactions (``apply_block``).
+    checks: bool = True
 
     @classmethod
     def of(cls, s: ChainState, height: int) -> _Draft:
@@ -493,7 +497,8 @@ def _apply_tx(d: _Draft, tx: Tx) -> None:
     if tx.seq != expected and tx.seq != ADVICE_SEQ:
         raise InvalidTransaction(f"seq {tx.seq} from {tx.sender}, expected {expected}")
     payload = dict(tx.payload)
-    validate_payload_shape(payload)
+    if d.checks:
+        validate_payload_shape(payload)
     kind = payload["kind"]
     if tx.seq == ADVICE_SEQ:
         _check_advice(d, tx.sender, payload)
@@ -957,6 +962,8 @@ def _check_bundle(
     robot plays one of them). ``takes``: the units already found that ``robot`` may take
     on this draft as it is (the bundles of one transaction share most of their units),
     added to."""
+    if not d.checks:
+        return
     under: dict[str, tuple[str, str]] = {}
     for unit_id in units:
         unit = d.units.get(unit_id)
@@ -1569,9 +1576,9 @@ def validate_block(state: ChainState, block: Block) -> ChainState:
 
 
 def _validate(state: ChainState, block: Block, signed_by: Collection[str] | None) -> ChainState:
-    """``validate_block``, checking only the signatures of ``signed_by``'s transactions
-    unless that is None (or the block is of version 2). ``apply_block`` passes the
-    senders it checks of a certified block."""
+    """``validate_block``, checking only the signatures, and the checks that only refuse,
+    of ``signed_by``'s transactions unless that is None (or the block is of version 2).
+    ``apply_block`` passes the senders it checks of a certified block."""
     h = block.header
     if block.genesis is not None:
         raise InvalidBlock("a genesis block can only start a chain")
@@ -1599,14 +1606,35 @@ def _validate(state: ChainState, block: Block, signed_by: Collection[str] | None
         raise InvalidBlock("too many transactions")
     if h.tx_root != compute_tx_root(block.txs, h.version):
         raise InvalidBlock("transaction root mismatch")
+    checked = None if h.version < 3 else signed_by
+    if checked is None:
+        return _run(state, block, None, every_check=True)
+    try:
+        return _run(state, block, checked, every_check=False)
+    except Exception:  # a certified block that fails with the others' refusing checks
+        # left to its certificate (where a payload of the wrong shape may fail as a
+        # KeyError or a TypeError) is applied again with them, which names its fault
+        return _run(state, block, checked, every_check=True)
+
+
+def _run(
+    state: ChainState, block: Block, checked: Collection[str] | None, *, every_check: bool
+) -> ChainState:
+    """Apply the transactions of a block whose header is checked, then check the state
+    root. Signatures are checked for the transactions of ``checked``'s senders (for all
+    when that is None), and so are the checks that only refuse (``_Draft.checks``),
+    unless ``every_check`` has them made for all."""
+    h = block.header
     draft = _Draft.of(state, h.height)
     draft.proposer = h.proposer
-    checked = None if h.version < 3 else signed_by
     for tx in block.txs:
+        full = checked is None or tx.sender in checked
+        draft.checks = full or every_check
         try:
-            _apply_signed(draft, tx, signature=checked is None or tx.sender in checked)
+            _apply_signed(draft, tx, signature=full)
         except InvalidTransaction as exc:
             raise InvalidBlock(f"transaction {tx.tx_id[:12]}: {exc}") from exc
+    draft.checks = True
     after = draft.freeze(block.block_hash, h.timestamp_ms, state.head_commit, block=True)
     root = _root(after)
     if isinstance(root, EncodingError):  # (a rule let in what the state cannot hold)
@@ -1620,18 +1648,23 @@ def apply_block(
     state: ChainState, cblock: CommittedBlock, *, own: Collection[str] = ()
 ) -> ChainState:
     """Verify a committed block on top of ``state`` and return the state after it: its
-    certificate first, then all of ``validate_block`` but the signatures of its
-    transactions, save those of ``own`` (a peer's own: it knows what it signed).
+    certificate first, then all of ``validate_block`` but, for the transactions of others
+    than ``own`` (a peer's own: it knows what it signed), their signatures and the checks
+    that only refuse (a payload's shape, a bundle's units: ``_Draft.checks``). Every rule
+    that decides what a transaction does is applied, and the state root checked.
 
     The certificate vouches for the others (blocks of version 3; of version 2 every
-    signature is checked): a quorum of the validators precommitted the block, so, with
-    fewer than a third of them faulty (the consensus's fault model), a correct validator
-    among them checked every signature before it did, and they are the signatures it
-    checked, for the transaction root the certificate signs holds them. A faulty sole
-    validator (beyond that model: the organisation, by default) could put a transaction
-    in a robot's name: that robot refuses the block, for its own are checked. (Every
-    peer checking every signature of every block was the largest part of what a block
-    cost a follower: 35 robots, each checking the others' bundles.)
+    signature and check is made): a quorum of the validators precommitted the block, so,
+    with fewer than a third of them faulty (the consensus's fault model), a correct
+    validator among them checked every signature and rule before it did, and they are
+    the transactions it checked, for the transaction root the certificate signs holds
+    them. A faulty sole validator (beyond that model: the organisation, by default) could
+    put a transaction in a robot's name: that robot refuses the block, for its own are
+    checked. A certified block that fails so is applied again with every such check,
+    for the reason.
+    (Every peer checking every signature of every block was the largest part of what a
+    block cost a follower: 35 robots, each checking the others' bundles; then the shapes
+    and units of those bundles.)
 
     Raises ``InvalidBlock`` (and changes nothing) when any header field, transaction,
     checked signature, the certificate or the state root is wrong."""

@@ -14,6 +14,7 @@ the certificate vouches for (``SIGNATURE_REASONS``: a follower does not check it
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
@@ -1125,6 +1126,60 @@ def test_a_robot_refuses_a_certified_block_with_a_transaction_in_its_name_it_did
     assert apply_block(sc.state, forged, own=("UAV1",)).seqs["USV1"] == 1
     with pytest.raises(InvalidBlock, match="signature does not verify"):
         apply_block(sc.state, forged, own=("USV1",))
+
+
+def forge_applied(sc: Scenario, txs: list[Tx]) -> CommittedBlock:
+    """The next block as a faulty quorum certifies it: ``txs`` applied without the checks
+    that only refuse (``chain.rules._Draft.checks``), and the state root of what they did."""
+    from chain.rules import ZERO_HASH, _apply_tx, _Draft
+
+    state = sc.state
+    proposer = get_proposer(state.validators, state.height + 1, 0)
+    empty = assemble_block(state, [], proposer, timestamp_ms=sc.clock + 10).block
+    draft = _Draft.of(state, state.height + 1)
+    draft.proposer, draft.checks = proposer, False
+    for tx in txs:
+        _apply_tx(draft, tx)
+    after = draft.freeze(ZERO_HASH, empty.header.timestamp_ms, state.head_commit, block=True)
+    header = replace(empty.header, tx_root=compute_tx_root(txs), state_root=after.state_root)
+    return certify(state, replace(empty, header=header, txs=tuple(txs)))
+
+
+def test_a_follower_takes_the_checks_that_only_refuse_of_the_others_on_the_certificate() -> None:
+    """A bundle one robot cannot take (two children of one CN task), certified by a
+    faulty quorum with the state root of what it did: every validator refuses it as a
+    proposal; a follower applies it (the certificate vouches for the others' bundles as
+    for their signatures), with the effects every peer derives; its sender, whose own
+    transactions are checked in full, refuses the block with the rule's reason."""
+    sc = bundles()
+    tx = sc.tx(USV1, bundle(USV1, (["t5.1", "t5.2"], 9000)))
+    forged = forge_applied(sc, [tx])
+    reason = "lie under different children of CN task t5"
+    with pytest.raises(InvalidBlock, match=reason):
+        validate_block(sc.state, forged.block)
+    after = apply_block(sc.state, forged, own=("UAV1",))
+    assert after.bundles["USV1"] == {("t5.1", "t5.2"): 9000}
+    with pytest.raises(InvalidBlock, match=reason):
+        apply_block(sc.state, forged, own=("USV1",))
+
+
+@pytest.mark.parametrize(
+    ("bundles_field", "reason"),
+    [("t1", "bundles must be a list"), ([["t1"]], "each bundle is {units"),
+     ([{"units": "t1", "value_milli": 1}], "bundle units must be a list")],
+)  # fmt: skip
+def test_a_certified_payload_of_the_wrong_shape_is_refused_for_its_shape(
+    bundles_field: object, reason: str
+) -> None:
+    """A payload of the wrong shape in a certified block, which the rules' effects would
+    read as something else or fail on (a string for a list): the follower, having left
+    its shape to the certificate, checks the block again in full and refuses it for its
+    shape (never a TypeError)."""
+    sc = bundles()
+    payload = {"kind": "bundle", "robot": "USV1", "bundles": bundles_field}
+    forged = forge(sc, [sc.tx(USV1, payload)])
+    with pytest.raises(InvalidBlock, match=re.escape(reason)):
+        apply_block(sc.state, forged, own=("UAV1",))
 
 
 def test_a_proposal_is_of_this_version_and_a_root_counts_its_transactions() -> None:
