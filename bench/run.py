@@ -34,13 +34,16 @@ from bench.generators import reference
 from chain.crypto import forget_verified, verify
 from chain.encoding import encode
 from chain.memory import actor
-from chain.model import Block, ChainState, Tx
+from chain.model import Block, ChainState, Tx, _bid_bytes
+from chain.payloads import _units_verdict
 from chain.privacy import Boxes, open_sealed, seal
 from chain.rules import apply_block, build_block, sign_tx, validate_block, with_commit
 from chain.wire import Kind, decode_message
 from flotilla.cluster import flooding_cluster
 from flotilla.demo import run_case_study
 from flotilla.instances import parse_instance
+
+forget_units, forget_bids = _units_verdict.cache_clear, _bid_bytes.cache_clear
 
 
 def timed(fn: Callable[[], object], repeat: int) -> float:
@@ -96,7 +99,9 @@ def bench_blocks(sizes: list[int], repeat: int) -> None:
 
 def bench_replay(repeat: int, robots: int = 35) -> None:
     """A follower's replay of a ``bundles`` mission: every block decoded and applied, as
-    a robot daemon takes them; the baseline checks every signature as well."""
+    a robot daemon takes them, each run with the pure caches of what it saw before
+    emptied (a follower sees each block once); the baseline checks every signature and
+    every rule of every transaction, as a validator does a proposal."""
     mission, profiles = parse_instance(reference(24, robots, 0))
     sim = Simulation(mission, profiles, "bundles")
     start, before = len(sim.log.blocks), sim.log.state
@@ -106,6 +111,8 @@ def bench_replay(repeat: int, robots: int = 35) -> None:
 
     def replay(certified: bool) -> None:
         forget_verified()
+        forget_units()
+        forget_bids()
         state = before
         for data in blocks:
             cblock = decode_message(Kind.BLOCK, data)
