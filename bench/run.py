@@ -99,9 +99,11 @@ def bench_blocks(sizes: list[int], repeat: int) -> None:
 
 def bench_replay(repeat: int, robots: int = 35) -> None:
     """A follower's replay of a ``bundles`` mission: every block decoded and applied, as
-    a robot daemon takes them, each run with the pure caches of what it saw before
-    emptied (a follower sees each block once); the baseline checks every signature and
-    every rule of every transaction, as a validator does a proposal."""
+    a robot daemon takes them, each run with the caches of what it checked and encoded
+    of the bids before emptied (a follower sees each block once; the encodings of the
+    large fields it keeps while they are unchanged stay warm, as in a daemon); the
+    baseline checks every signature and every rule of every transaction, as a validator
+    does a proposal."""
     mission, profiles = parse_instance(reference(24, robots, 0))
     sim = Simulation(mission, profiles, "bundles")
     start, before = len(sim.log.blocks), sim.log.state
@@ -125,8 +127,8 @@ def bench_replay(repeat: int, robots: int = 35) -> None:
     follower = timed(partial(replay, True), repeat)
     print(
         f"a follower's replay of a {robots}-robot bundles mission ({len(blocks)} blocks,"
-        f" {txs} transactions): {follower * 1e3:.1f} ms; checking every signature"
-        f" (baseline) {every * 1e3:.1f} ms ({follower / every:.2f}x)"
+        f" {txs} transactions): {follower * 1e3:.1f} ms; checking every signature and"
+        f" rule (baseline) {every * 1e3:.1f} ms ({follower / every:.2f}x)"
     )
 
 

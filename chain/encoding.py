@@ -105,14 +105,34 @@ def _ascii_form(value: JsonValue) -> bytes | None:
     For ASCII text of integers, strings, booleans and null, RFC 8785 is what JSON writes
     with sorted keys and no spaces: keys sort the same by code point as by UTF-16 unit,
     and the escapes are the same. ``orjson`` writes it so, in a tenth of the time the
-    standard library takes (``tests/test_encoding.py`` holds the two to the same bytes);
-    what it does not take (a key that is a subclass of ``str``), and anything not ASCII,
-    goes through ``rfc8785``."""
+    standard library takes (``tests/test_encoding.py`` holds the two to the same bytes),
+    if it is a release that writes every ASCII character as the standard library does
+    (``_ORJSON_AGREES``: 3.10.17 wrote a vertical tab as a bare backslash-u; else the
+    standard library writes it here). What orjson does not take (a key, a tuple that is a
+    subclass), and anything not ASCII, goes through ``rfc8785``."""
+    if not _ORJSON_AGREES:
+        text = json.dumps(value, ensure_ascii=False, sort_keys=True, separators=(",", ":"))
+        return text.encode() if text.isascii() else None
     try:
-        text = orjson.dumps(value, option=orjson.OPT_SORT_KEYS)
+        fast = orjson.dumps(value, option=orjson.OPT_SORT_KEYS)
     except orjson.JSONEncodeError:
         return None
-    return text if text.isascii() else None
+    return fast if fast.isascii() else None
+
+
+def _orjson_agrees() -> bool:
+    """Whether this orjson writes every ASCII character, in keys and in values, nested
+    and sorted, as the standard library does (what every peer must write)."""
+    every = "".join(map(chr, range(128)))
+    probe = {every: [every, {"b": 1, "a": [True, None, -(2**53) + 1]}], "": 0}
+    want = json.dumps(probe, ensure_ascii=False, sort_keys=True, separators=(",", ":"))
+    try:
+        return orjson.dumps(probe, option=orjson.OPT_SORT_KEYS) == want.encode()
+    except orjson.JSONEncodeError:
+        return False
+
+
+_ORJSON_AGREES = _orjson_agrees()
 
 
 def compose(members: dict[str, bytes]) -> bytes:

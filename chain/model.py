@@ -787,7 +787,7 @@ def _book_bytes(book: Mapping[tuple[str, ...], int]) -> bytes:
     return compose_list([_bid_bytes(units, value) for units, value in sorted(book.items())])
 
 
-@lru_cache(maxsize=65_536)
+@lru_cache(maxsize=65_536, typed=True)  # (typed: a value of true is not one of 1)
 def _bid_bytes(units: tuple[str, ...], value_milli: int) -> bytes:
     """``encode({"units": list(units), "value_milli": value_milli})``: written out when the
     units are task ids and the value an integer in range (what the rules let into a

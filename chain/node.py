@@ -57,6 +57,7 @@ from chain.privacy import Sealing, usable_key
 from chain.ready import open_ready, ready_bytes
 from chain.replica import Replica
 from chain.rules import (
+    RECHECKED,
     Admission,
     admit_tx,
     apply_block,
@@ -759,11 +760,15 @@ class Node:
         if fresh and drift > MAX_FUTURE_DRIFT_MS:
             self.reject("block", f"block {height} timestamp too far in the future")
             return False
+        rechecked = RECHECKED.total()
         try:
             state = apply_block(rep.state, cblock, own=(self.name,))
         except InvalidBlock as exc:
             self.reject("block", f"{rep.local_id} block {height}: {exc}")
             return False
+        if RECHECKED.total() != rechecked:  # a fault of the rules' fast path, not the block's
+            self.metrics["blocks-rechecked"] += 1
+            self.log.warning("block %d of %s taken only with every check", height, rep.local_id)
         try:
             self._commit(rep, cblock, state)
         except StorageError as exc:

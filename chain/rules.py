@@ -36,6 +36,7 @@ the whole root is released and planned again.
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Collection, Iterable, Mapping
 from dataclasses import dataclass, field, replace
 from enum import Enum
@@ -308,9 +309,9 @@ class _Draft:
     passed: dict[str, int] = field(default_factory=dict)  # robot -> search quote it passed
     proposer: str | None = None  # the block's (None: a transaction applied alone)
     advised: bool = False  # the block's proposer quoted its market (``ADVICE_SEQ``)
-    # The checks that only refuse (a payload's shape, a bundle's units) are made for the
-    # transaction being applied; a follower takes them on a block's certificate for the
-    # others' transactions (``apply_block``).
+    # The checks that only refuse (the shape of a payload of ``CERTIFIED_SHAPES``, a
+    # bundle's units) are made for the transaction being applied; a follower takes them
+    # on a block's certificate for the others' transactions (``apply_block``).
     checks: bool = True
 
     @classmethod
@@ -497,9 +498,9 @@ def _apply_tx(d: _Draft, tx: Tx) -> None:
     if tx.seq != expected and tx.seq != ADVICE_SEQ:
         raise InvalidTransaction(f"seq {tx.seq} from {tx.sender}, expected {expected}")
     payload = dict(tx.payload)
-    if d.checks:
+    kind = payload.get("kind")
+    if d.checks or not isinstance(kind, str) or kind not in CERTIFIED_SHAPES:
         validate_payload_shape(payload)
-    kind = payload["kind"]
     if tx.seq == ADVICE_SEQ:
         _check_advice(d, tx.sender, payload)
     elif "search" in payload and kind == "quote":
@@ -526,7 +527,7 @@ def _apply_tx(d: _Draft, tx: Tx) -> None:
         raise InvalidTransaction(f"only robots and validators may post {kind}")
     if kind in BIDDING_KINDS:
         _not_paused(d, tx.sender)
-    _APPLY[kind](d, tx.sender, payload)
+    _APPLY[str(kind)](d, tx.sender, payload)
     if tx.seq == ADVICE_SEQ:
         d.advised = True
     else:
@@ -1611,10 +1612,29 @@ def _validate(state: ChainState, block: Block, signed_by: Collection[str] | None
         return _run(state, block, None, every_check=True)
     try:
         return _run(state, block, checked, every_check=False)
-    except Exception:  # a certified block that fails with the others' refusing checks
-        # left to its certificate (where a payload of the wrong shape may fail as a
-        # KeyError or a TypeError) is applied again with them, which names its fault
-        return _run(state, block, checked, every_check=True)
+    except Exception as exc:  # a certified block that fails with the others' refusing
+        # checks left to its certificate (where a payload of the wrong shape may fail as
+        # a KeyError or a TypeError) is applied again with them, which names its fault
+        first = exc
+    try:
+        after = _run(state, block, checked, every_check=True)
+    except InvalidBlock:
+        raise
+    except Exception as exc:  # what a faulty quorum's block left in the state before
+        raise InvalidBlock(f"the block cannot be applied: {exc!r}") from exc
+    # Taken only with every check: skipping one changed what a transaction did, a fault
+    # of these rules, never of the block (``RECHECKED``; ``Node`` logs it).
+    RECHECKED[type(first).__name__] += 1
+    return after
+
+
+# Certified blocks a follower took only once every check was made (see ``_validate``),
+# by what the first run raised: each a fault of the rules' fast path. A count, not
+# state: the tests hold it at nought.
+RECHECKED: Counter[str] = Counter()
+# The kinds whose shapes a follower leaves to a block's certificate: a ``bundles``
+# market's own (nearly all of a mission's transactions). Every other kind keeps them.
+CERTIFIED_SHAPES = STRATEGY_KINDS["bundles"]
 
 
 def _run(
@@ -1650,24 +1670,28 @@ def apply_block(
     """Verify a committed block on top of ``state`` and return the state after it: its
     certificate first, then all of ``validate_block`` but, for the transactions of others
     than ``own`` (a peer's own: it knows what it signed), their signatures and the checks
-    that only refuse (a payload's shape, a bundle's units: ``_Draft.checks``). Every rule
-    that decides what a transaction does is applied, and the state root checked.
+    that only refuse of the bundles market's bidding (the shapes of ``CERTIFIED_SHAPES``'
+    payloads, a bundle's units: ``_Draft.checks``), nearly all of a mission's
+    transactions. Every rule that decides what a transaction does is applied, every
+    other kind's shape checked, and the state root compared.
 
     The certificate vouches for the others (blocks of version 3; of version 2 every
     signature and check is made): a quorum of the validators precommitted the block, so,
     with fewer than a third of them faulty (the consensus's fault model), a correct
     validator among them checked every signature and rule before it did, and they are
     the transactions it checked, for the transaction root the certificate signs holds
-    them. A faulty sole validator (beyond that model: the organisation, by default) could
-    put a transaction in a robot's name: that robot refuses the block, for its own are
-    checked. A certified block that fails so is applied again with every such check,
-    for the reason.
+    them. Beyond that model (a sole validator gone rogue: the organisation, by default),
+    a block may so carry a transaction in a robot's name that it did not sign, or a bid
+    of another's that the rules refuse, and its followers take it when its state root
+    is what it did; the robot in whose name it is refuses it, for its own are checked in
+    full. A certified block that fails so is applied again with every check, which names
+    its fault (``InvalidBlock``); one it then passes is counted in ``RECHECKED``.
     (Every peer checking every signature of every block was the largest part of what a
     block cost a follower: 35 robots, each checking the others' bundles; then the shapes
     and units of those bundles.)
 
-    Raises ``InvalidBlock`` (and changes nothing) when any header field, transaction,
-    checked signature, the certificate or the state root is wrong."""
+    Raises ``InvalidBlock`` (and changes nothing) when any header field, the certificate,
+    a checked signature or rule, or the state root is wrong."""
     block, h = cblock.block, cblock.block.header
     if block.genesis is not None:
         raise InvalidBlock("a genesis block can only start a chain")

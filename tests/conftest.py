@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 from hypothesis import Phase, settings
 
+from chain.rules import RECHECKED
 from flotilla.cluster import Cluster, flooding_cluster
 
 # Under `make mutation` (tests copied into mutants/): the same examples for every mutant,
@@ -23,6 +24,16 @@ if Path(__file__).resolve().parent.parent.name == "mutants":
         phases=[Phase.explicit, Phase.generate],
     )
     settings.load_profile("mutation")
+
+
+@pytest.fixture(autouse=True)
+def _no_block_rechecked() -> Iterator[None]:
+    """No test's valid block is taken by a follower only once every check is made: the
+    checks it leaves to a certificate never change what a transaction does
+    (``chain.rules.RECHECKED``; in this process, daemons log and count their own)."""
+    before = dict(RECHECKED)
+    yield
+    assert dict(RECHECKED) == before, f"blocks taken only with every check: {RECHECKED}"
 
 
 @pytest.fixture

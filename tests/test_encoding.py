@@ -555,6 +555,7 @@ canonical_or_not = st.recursive(
 @given(canonical_or_not)
 @example({'\x7f\x1f\n"\\/': ["\x00", "\u2028", "é"]})
 @example({_Text("b"): _Count(3), "a": (True, None)})
+@example({"".join(map(chr, range(128))): "".join(map(chr, range(128)))})
 def test_the_fast_writer_writes_what_rfc8785_writes(value: object) -> None:
     """``encode`` takes ``orjson``'s bytes when they are ASCII: they are RFC 8785's, and
     the standard library's (what the fast path wrote before), byte for byte."""
@@ -575,3 +576,18 @@ def _has_text_key(value: object) -> bool:
     if isinstance(value, list | tuple):
         return any(_has_text_key(v) for v in value)
     return False
+
+
+def test_an_orjson_that_writes_ascii_otherwise_is_not_used() -> None:
+    """The installed orjson writes every ASCII character as the standard library does
+    (the floor in pyproject.toml: 3.10.17 wrote a vertical tab as a bare backslash-u, a
+    split between peers of two releases); one that did not would be left aside, and the
+    bytes the same."""
+    import chain.encoding as encoding
+
+    assert encoding._ORJSON_AGREES
+    value = {"note": "a\x0bb\x7f", "list": [1, True, None, "\u2028"]}
+    fast = encode(value)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(encoding, "_ORJSON_AGREES", False)
+        assert encode(value) == fast == bytes(rfc8785.dumps(value))

@@ -1163,6 +1163,40 @@ def test_a_follower_takes_the_checks_that_only_refuse_of_the_others_on_the_certi
         apply_block(sc.state, forged, own=("USV1",))
 
 
+def test_a_follower_takes_a_bidding_payloads_shape_on_the_certificate_and_no_others() -> None:
+    """A bundle of units out of order (a fault of its shape alone), certified with the
+    root of what it did: a follower takes it, its sender refuses it. A declaration whose
+    capacity is ``true`` (a shape fault of a kind outside the bundles market's), made the
+    same way: every peer refuses it, for only the bidding's shapes are the certificate's."""
+    sc = bundles()
+    forged = forge_applied(sc, [sc.tx(USV1, bundle(USV1, (["t2", "t1"], 9000)))])
+    after = apply_block(sc.state, forged, own=("UAV1",))
+    assert after.bundles["USV1"] == {("t2", "t1"): 9000}
+    with pytest.raises(InvalidBlock, match="must be sorted"):
+        apply_block(sc.state, forged, own=("USV1",))
+    sc = propose()
+    declare = {"kind": "declare", "max_tasks": True, "utilities": {}}
+    with pytest.MonkeyPatch.context() as mp:  # a faulty quorum's rules, without shapes
+        mp.setattr("chain.rules.validate_payload_shape", lambda payload: None)
+        forged = forge_applied(sc, [sc.tx(USV1, declare)])
+    with pytest.raises(InvalidBlock, match="declare max_tasks must be an integer"):
+        apply_block(sc.state, forged, own=("UAV1",))
+
+
+def test_what_a_faulty_quorum_left_in_the_state_refuses_a_later_block_and_stops_nothing() -> None:
+    """A bundle of a unit that does not exist, certified with the root of what it did,
+    is in a follower's state; an offer naming it, later, fails on that state (a
+    ``KeyError``), with every check too: the follower refuses the block as one that
+    cannot be applied, an ``InvalidBlock`` like any other (the node logs and counts it)."""
+    sc = bundles()
+    forged = forge_applied(sc, [sc.tx(USV1, bundle(USV1, (["t9"], 1000)))])
+    sc.state = apply_block(sc.state, forged, own=("UAV1",))
+    sc.clock += 10
+    offer_t9 = forge(sc, [sc.tx(UAV2, offer(USV1=["t9"]))])
+    with pytest.raises(InvalidBlock, match="cannot be applied: KeyError"):
+        apply_block(sc.state, offer_t9, own=("UAV1",))
+
+
 @pytest.mark.parametrize(
     ("bundles_field", "reason"),
     [("t1", "bundles must be a list"), ([["t1"]], "each bundle is {units"),
