@@ -43,8 +43,6 @@ from flotilla.cluster import flooding_cluster
 from flotilla.demo import run_case_study
 from flotilla.instances import parse_instance
 
-forget_units, forget_bids = _units_verdict.cache_clear, _bid_bytes.cache_clear
-
 
 def timed(fn: Callable[[], object], repeat: int) -> float:
     samples = []
@@ -113,8 +111,8 @@ def bench_replay(repeat: int, robots: int = 35) -> None:
 
     def replay(certified: bool) -> None:
         forget_verified()
-        forget_units()
-        forget_bids()
+        _units_verdict.cache_clear()
+        _bid_bytes.cache_clear()
         state = before
         for data in blocks:
             cblock = decode_message(Kind.BLOCK, data)

@@ -111,7 +111,7 @@ def _ascii_form(value: JsonValue) -> bytes | None:
     standard library writes it here). What orjson does not take (a key, a tuple that is a
     subclass), and anything not ASCII, goes through ``rfc8785``."""
     if not _ORJSON_AGREES:
-        text = json.dumps(value, ensure_ascii=False, sort_keys=True, separators=(",", ":"))
+        text = _stdlib_form(value)
         return text.encode() if text.isascii() else None
     try:
         fast = orjson.dumps(value, option=orjson.OPT_SORT_KEYS)
@@ -120,14 +120,17 @@ def _ascii_form(value: JsonValue) -> bytes | None:
     return fast if fast.isascii() else None
 
 
+def _stdlib_form(value: JsonValue) -> str:
+    return json.dumps(value, ensure_ascii=False, sort_keys=True, separators=(",", ":"))
+
+
 def _orjson_agrees() -> bool:
     """Whether this orjson writes every ASCII character, in keys and in values, nested
     and sorted, as the standard library does (what every peer must write)."""
     every = "".join(map(chr, range(128)))
     probe = {every: [every, {"b": 1, "a": [True, None, -(2**53) + 1]}], "": 0}
-    want = json.dumps(probe, ensure_ascii=False, sort_keys=True, separators=(",", ":"))
     try:
-        return orjson.dumps(probe, option=orjson.OPT_SORT_KEYS) == want.encode()
+        return orjson.dumps(probe, option=orjson.OPT_SORT_KEYS) == _stdlib_form(probe).encode()
     except orjson.JSONEncodeError:
         return False
 

@@ -1654,7 +1654,6 @@ def _run(
             _apply_signed(draft, tx, signature=full)
         except InvalidTransaction as exc:
             raise InvalidBlock(f"transaction {tx.tx_id[:12]}: {exc}") from exc
-    draft.checks = True
     after = draft.freeze(block.block_hash, h.timestamp_ms, state.head_commit, block=True)
     root = _root(after)
     if isinstance(root, EncodingError):  # (a rule let in what the state cannot hold)
