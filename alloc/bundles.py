@@ -65,7 +65,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
-from functools import cached_property
+from functools import cached_property, partial
 from itertools import repeat
 from typing import Any
 
@@ -979,13 +979,31 @@ def market_of(state: ChainState) -> Market:
 
 
 _BOOKS: ByIdentity[tuple[Bid, ...]] = ByIdentity(4096)
+# Each robot's bids as last made, by their units: a robot's next book is mostly its last
+# one, and every robot reads every book at every block (a Bid is slow to make).
+_LAST_BIDS: dict[str, dict[tuple[str, ...], Bid]] = {}
 
 
 def _book_bids(robot: str, book: Mapping[tuple[str, ...], int]) -> tuple[Bid, ...]:
     """A robot's book on the chain as its bids, in order of units; remembered while the
     book is the same object (the rules replace a book that changes, never change one in
-    place; a book is one robot's)."""
-    return _BOOKS.get(book, lambda b: tuple(Bid(robot, u, v) for u, v in sorted(b.items())))
+    place; a book is one robot's), and each bid while it stands at the same value. A pure
+    cache: equal bids either way."""
+    return _BOOKS.get(book, partial(_made_bids, robot))
+
+
+def _made_bids(robot: str, book: Mapping[tuple[str, ...], int]) -> tuple[Bid, ...]:
+    last = _LAST_BIDS.get(robot, {})
+    made: dict[tuple[str, ...], Bid] = {}
+    for units, value in sorted(book.items()):
+        bid = last.get(units)
+        if bid is None or type(bid.value_milli) is not type(value) or bid.value_milli != value:
+            bid = Bid(robot, units, value)
+        made[units] = bid
+    if len(_LAST_BIDS) >= 4096:
+        _LAST_BIDS.clear()
+    _LAST_BIDS[robot] = made
+    return tuple(made.values())
 
 
 def block_quote(state: ChainState) -> dict[str, Any] | None:

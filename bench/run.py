@@ -38,6 +38,7 @@ from chain.model import Block, ChainState, Tx, _bid_bytes
 from chain.payloads import _units_verdict
 from chain.privacy import Boxes, open_sealed, seal
 from chain.rules import apply_block, build_block, sign_tx, validate_block, with_commit
+from chain.structure import _WHOLE
 from chain.wire import Kind, decode_message
 from flotilla.cluster import flooding_cluster
 from flotilla.demo import run_case_study
@@ -98,10 +99,10 @@ def bench_blocks(sizes: list[int], repeat: int) -> None:
 def bench_replay(repeat: int, robots: int = 35) -> None:
     """A follower's replay of a ``bundles`` mission: every block decoded and applied, as
     a robot daemon takes them, each run with the caches of what it checked and encoded
-    of the bids before emptied (a follower sees each block once; the encodings of the
-    large fields it keeps while they are unchanged stay warm, as in a daemon); the
-    baseline checks every signature and every rule of every transaction, as a validator
-    does a proposal."""
+    of the bids, and of the roots it found whole, before emptied (a follower sees each
+    block once; the encodings of the large fields it keeps while they are unchanged stay
+    warm, as in a daemon); the baseline checks every signature and every rule of every
+    transaction, as a validator does a proposal."""
     mission, profiles = parse_instance(reference(24, robots, 0))
     sim = Simulation(mission, profiles, "bundles")
     start, before = len(sim.log.blocks), sim.log.state
@@ -113,6 +114,7 @@ def bench_replay(repeat: int, robots: int = 35) -> None:
         forget_verified()
         _units_verdict.cache_clear()
         _bid_bytes.cache_clear()
+        _WHOLE.clear()
         state = before
         for data in blocks:
             cblock = decode_message(Kind.BLOCK, data)

@@ -35,6 +35,7 @@ BlockHash = NewType("BlockHash", str)
 # Matched whole (``fullmatch``): with ``match``, ``$`` also matched before a final newline.
 NAME_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
 ID_RE = re.compile(r"[A-Za-z0-9_.:-]{1,64}")
+IDS_RE = re.compile(r"[A-Za-z0-9_.:-]{1,64}(?:,[A-Za-z0-9_.:-]{1,64})*")  # (joined by commas)
 ZERO_HASH = "0" * 64
 # The version of the blocks a peer makes: 2, blocks carry the certificate of their parent
 # (last_commit); 3, their transaction root holds the transactions' signatures too (so a
@@ -795,12 +796,12 @@ def _bid_bytes(units: tuple[str, ...], value_milli: int) -> bytes:
     if (
         type(value_milli) is int
         and -MAX_INT <= value_milli <= MAX_INT
-        and all(type(u) is str and ID_RE.fullmatch(u) for u in units)
+        and all(type(u) is str for u in units)
+        and (joined := ",".join(units)).count(",") == len(units) - 1  # (no comma in one)
+        and IDS_RE.fullmatch(joined)
     ):
-        return b'{"units":[%s],"value_milli":%d}' % (
-            ",".join(f'"{u}"' for u in units).encode(),
-            value_milli,
-        )
+        units_text = joined.replace(",", '","').encode()
+        return b'{"units":["%s"],"value_milli":%d}' % (units_text, value_milli)
     return encode({"units": list(units), "value_milli": value_milli})
 
 
@@ -827,6 +828,9 @@ class ByIdentity(Generic[Made]):
         made = make(value)
         self._memo[id(value)] = (value, made)
         return made
+
+    def clear(self) -> None:
+        self._memo.clear()
 
 
 _ENCODED: ByIdentity[bytes] = ByIdentity(8192)  # the books' and quotes' encodings

@@ -20,6 +20,7 @@ from __future__ import annotations
 from collections import defaultdict
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import cast
 
 from chain.exceptions import InvalidTransaction
 from chain.model import ByIdentity, Declaration, TaskNode, Unit
@@ -168,12 +169,35 @@ def complete_roots(tasks: Mapping[str, TaskNode], assignments: Mapping[str, str]
     """The part of a leaf -> robot map whose roots are whole and valid (the rest dropped)."""
     out: dict[str, str] = {}
     for root in tasks.values():
-        part = {leaf.id: assignments[leaf.id] for leaf in root.leaves() if leaf.id in assignments}
-        if len(part) != len(root.leaves()):
-            continue
-        try:
-            _check_node(root, part)
-        except InvalidTransaction:
-            continue
-        out.update(part)
+        leaves, verdicts = _WHOLE.get(root, _no_verdicts)
+        got = tuple(map(assignments.get, leaves))
+        if None in got and not all(leaf in assignments for leaf in leaves):
+            continue  # (not whole; a leaf given None is given, as before)
+        robots = cast(tuple[str, ...], got)
+        valid = verdicts.get(robots)
+        if valid is None:
+            valid = _valid(root, dict(zip(leaves, robots, strict=True)))
+            if len(verdicts) >= 4096:
+                verdicts.clear()
+            verdicts[robots] = valid
+        if valid:
+            out.update(zip(leaves, robots, strict=True))
     return out
+
+
+def _valid(root: TaskNode, part: Mapping[str, str]) -> bool:
+    try:
+        _check_node(root, part)
+    except InvalidTransaction:
+        return False
+    return True
+
+
+def _no_verdicts(root: TaskNode) -> tuple[tuple[str, ...], dict[tuple[str, ...], bool]]:
+    return tuple(leaf.id for leaf in root.leaves()), {}
+
+
+# Each root's leaf ids, and whether it is valid with each robot for its leaves found so
+# far: the rules and the allocation ask of the same roots, with the same robots, at every
+# block and for every offer. A pure cache: the same answer either way.
+_WHOLE: ByIdentity[tuple[tuple[str, ...], dict[tuple[str, ...], bool]]] = ByIdentity(16_384)

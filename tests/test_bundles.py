@@ -740,3 +740,25 @@ def test_a_knapsack_highs_did_not_prove_settles_nothing(monkeypatch: Any) -> Non
     bidder = Bidder(name, problem.declarations[name])
     assert bidder.own_margin(market, prices) is None
     assert not bidder.cannot_beat(market, prices, huge)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(
+        st.dictionaries(
+            st.tuples(st.sampled_from(["t1", "t2", "t3.1", "t3.2"])).map(tuple)
+            | st.tuples(st.sampled_from(["t1", "t2"]), st.sampled_from(["t3.1", "t3.2"])),
+            st.integers(min_value=-3, max_value=3) | st.booleans(),
+            max_size=5,
+        ),
+        min_size=1,
+        max_size=6,
+    )
+)
+def test_a_book_read_again_is_the_bids_it_holds(books: list) -> None:
+    # The bids of a robot's books are made anew only where they changed (the others are
+    # reused): each book still reads as its own bids, in order, a value of true not 1.
+    for book in books:
+        got = bundles_module._book_bids("R1", dict(book))
+        assert got == tuple(Bid("R1", u, v) for u, v in sorted(book.items()))
+        assert [type(b.value_milli) for b in got] == [type(v) for _, v in sorted(book.items())]

@@ -477,11 +477,13 @@ def test_a_key_or_signature_with_a_final_newline_is_refused_though_its_hex_would
 @settings(max_examples=300, deadline=None)
 @given(
     units=st.lists(
-        st.text(alphabet='AZaz09_.:-\n"é\\', min_size=1, max_size=70), min_size=1, max_size=6
+        st.text(alphabet='AZaz09_.:-,\n"é\\', min_size=0, max_size=70), min_size=0, max_size=6
     ),
     value=st.integers(min_value=-(2**53) + 1, max_value=2**53 - 1),
 )
 @example(units=["t1\n"], value=1)  # an id but for its final newline
+@example(units=["t1,t2"], value=1)  # two ids joined, but one unit
+@example(units=[], value=1)
 def test_a_bid_written_out_is_its_canonical_encoding(units: list[str], value: int) -> None:
     # The state root spells a book's bids by hand when they are ids and integers.
     from chain.model import _bid_bytes

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from chain.exceptions import InvalidTransaction
 from chain.model import Declaration
@@ -156,3 +158,35 @@ def test_done_work_of_a_robot_that_declared_nothing_is_worth_nothing() -> None:
     declarations = {"A": Declaration(1, {"t2": 3000})}
     value = evaluate_proposal(tasks, declarations, Fixed(done={"t1": "X"}), {"t1": "X", "t2": "A"})
     assert value == 3000
+
+
+def _complete_roots_by_definition(tasks: dict, assignments: dict) -> dict:
+    out = {}
+    for root in tasks.values():
+        part = {x.id: assignments[x.id] for x in root.leaves() if x.id in assignments}
+        try:
+            if len(part) == len(root.leaves()):
+                validate_assignment({root.id: root}, part)
+                out.update(part)
+        except InvalidTransaction:
+            pass
+    return out
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.sampled_from(["t1", "t4.1", "t4.2.1", "t4.2.2", "t4.3.1", "t4.3.2"]),
+            st.sampled_from(["A", "B", "C", "D"]),
+        ),
+        max_size=8,
+    )
+)
+def test_complete_roots_is_its_definition_asked_again_or_not(pairs: list) -> None:
+    # complete_roots remembers each root's verdict for the robots on its leaves: the same
+    # answer as working it out, the first time and every time after.
+    assignments = dict(pairs)
+    expected = _complete_roots_by_definition(TASKS, assignments)
+    assert complete_roots(TASKS, assignments) == expected
+    assert complete_roots(TASKS, assignments) == expected
