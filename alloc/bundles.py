@@ -993,17 +993,25 @@ def _book_bids(robot: str, book: Mapping[tuple[str, ...], int]) -> tuple[Bid, ..
 
 
 def _made_bids(robot: str, book: Mapping[tuple[str, ...], int]) -> tuple[Bid, ...]:
+    """A bid is taken again only for the very units it was made of (the rules copy a
+    book's unchanged keys into the next) at an integer value equal to its own."""
     last = _LAST_BIDS.get(robot, {})
-    made: dict[tuple[str, ...], Bid] = {}
+    made: list[Bid] = []
     for units, value in sorted(book.items()):
         bid = last.get(units)
-        if bid is None or type(bid.value_milli) is not type(value) or bid.value_milli != value:
+        if (
+            bid is None
+            or bid.units is not units
+            or type(value) is not int
+            or type(bid.value_milli) is not int
+            or bid.value_milli != value
+        ):
             bid = Bid(robot, units, value)
-        made[units] = bid
+        made.append(bid)
     if len(_LAST_BIDS) >= 4096:
         _LAST_BIDS.clear()
-    _LAST_BIDS[robot] = made
-    return tuple(made.values())
+    _LAST_BIDS[robot] = {bid.units: bid for bid in made}
+    return tuple(made)
 
 
 def block_quote(state: ChainState) -> dict[str, Any] | None:

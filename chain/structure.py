@@ -170,14 +170,19 @@ def complete_roots(tasks: Mapping[str, TaskNode], assignments: Mapping[str, str]
     out: dict[str, str] = {}
     for root in tasks.values():
         leaves, verdicts = _WHOLE.get(root, _no_verdicts)
+        if verdicts is None:
+            continue  # (two leaves of one id: never whole)
         got = tuple(map(assignments.get, leaves))
         if None in got and not all(leaf in assignments for leaf in leaves):
             continue  # (not whole; a leaf given None is given, as before)
         robots = cast(tuple[str, ...], got)
-        valid = verdicts.get(robots)
+        try:
+            valid = verdicts.get(robots)
+        except TypeError:  # (a robot that is no name: worked out, not remembered)
+            valid = _valid(root, dict(zip(leaves, robots, strict=True)))
         if valid is None:
             valid = _valid(root, dict(zip(leaves, robots, strict=True)))
-            if len(verdicts) >= 4096:
+            if len(verdicts) >= 1024:
                 verdicts.clear()
             verdicts[robots] = valid
         if valid:
@@ -193,11 +198,12 @@ def _valid(root: TaskNode, part: Mapping[str, str]) -> bool:
     return True
 
 
-def _no_verdicts(root: TaskNode) -> tuple[tuple[str, ...], dict[tuple[str, ...], bool]]:
-    return tuple(leaf.id for leaf in root.leaves()), {}
+def _no_verdicts(root: TaskNode) -> tuple[tuple[str, ...], dict[tuple[str, ...], bool] | None]:
+    leaves = tuple(leaf.id for leaf in root.leaves())
+    return leaves, ({} if len(set(leaves)) == len(leaves) else None)
 
 
 # Each root's leaf ids, and whether it is valid with each robot for its leaves found so
 # far: the rules and the allocation ask of the same roots, with the same robots, at every
 # block and for every offer. A pure cache: the same answer either way.
-_WHOLE: ByIdentity[tuple[tuple[str, ...], dict[tuple[str, ...], bool]]] = ByIdentity(16_384)
+_WHOLE: ByIdentity[tuple[tuple[str, ...], dict[tuple[str, ...], bool] | None]] = ByIdentity(4096)

@@ -742,23 +742,32 @@ def test_a_knapsack_highs_did_not_prove_settles_nothing(monkeypatch: Any) -> Non
     assert not bidder.cannot_beat(market, prices, huge)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(
     st.lists(
-        st.dictionaries(
-            st.tuples(st.sampled_from(["t1", "t2", "t3.1", "t3.2"])).map(tuple)
-            | st.tuples(st.sampled_from(["t1", "t2"]), st.sampled_from(["t3.1", "t3.2"])),
-            st.integers(min_value=-3, max_value=3) | st.booleans(),
-            max_size=5,
+        st.lists(
+            st.tuples(
+                st.sampled_from([("t1",), ("t2",), ("t3.1",), ("t1", "t3.1"), ("t2", "t3.2")]),
+                st.none() | st.integers(min_value=-3, max_value=3) | st.booleans(),
+            ),
+            max_size=4,
         ),
         min_size=1,
         max_size=6,
     )
 )
-def test_a_book_read_again_is_the_bids_it_holds(books: list) -> None:
-    # The bids of a robot's books are made anew only where they changed (the others are
-    # reused): each book still reads as its own bids, in order, a value of true not 1.
-    for book in books:
-        got = bundles_module._book_bids("R1", dict(book))
+def test_a_book_read_again_is_the_bids_it_holds(steps: list) -> None:
+    # Each book is the last one changed as the rules change it (a copy, some bundles bid
+    # at a value, some withdrawn: None): its bids are made anew only where it changed,
+    # and it still reads as its own bids, in order, a value of true not 1.
+    book: dict = {}
+    for changes in steps:
+        book = dict(book)
+        for units, value in changes:
+            if value is None:
+                book.pop(tuple(units), None)
+            else:
+                book[tuple(units)] = value
+        got = bundles_module._book_bids("R1", book)
         assert got == tuple(Bid("R1", u, v) for u, v in sorted(book.items()))
         assert [type(b.value_milli) for b in got] == [type(v) for _, v in sorted(book.items())]

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from chain.exceptions import InvalidTransaction
-from chain.model import Declaration
+from chain.model import Declaration, TaskNode
 from chain.payloads import parse_task
 from chain.structure import (
     Fixed,
@@ -173,20 +173,31 @@ def _complete_roots_by_definition(tasks: dict, assignments: dict) -> dict:
     return out
 
 
+LEAVES = ["t1", "t4.1", "t4.2.1", "t4.2.2", "t4.3.1", "t4.3.2"]
+TWIN = parse_task(at("t9.1"))
+TWINS = TaskNode("t9", "twins", "CM", subtasks=(TWIN, TWIN))  # (no chain takes it)
+
+
 @settings(max_examples=300, deadline=None)
 @given(
     st.lists(
-        st.tuples(
-            st.sampled_from(["t1", "t4.1", "t4.2.1", "t4.2.2", "t4.3.1", "t4.3.2"]),
-            st.sampled_from(["A", "B", "C", "D"]),
+        st.lists(
+            st.tuples(st.sampled_from([*LEAVES, "t9.1"]), st.sampled_from(["A", "B", "C", None])),
+            max_size=8,
         ),
-        max_size=8,
+        min_size=1,
+        max_size=4,
     )
 )
-def test_complete_roots_is_its_definition_asked_again_or_not(pairs: list) -> None:
+@example([list(zip(LEAVES[1:], "ABBCC", strict=True)), list(zip(LEAVES[1:], "BABCC", strict=True))])
+def test_complete_roots_is_its_definition_asked_again_or_not(steps: list) -> None:
     # complete_roots remembers each root's verdict for the robots on its leaves: the same
-    # answer as working it out, the first time and every time after.
-    assignments = dict(pairs)
-    expected = _complete_roots_by_definition(TASKS, assignments)
-    assert complete_roots(TASKS, assignments) == expected
-    assert complete_roots(TASKS, assignments) == expected
+    # answer as working it out, for one assignment after another (a robot's order on a
+    # root's leaves matters; a leaf given None is given; a root with two leaves of one
+    # id is never whole).
+    tasks = {**TASKS, "t9": TWINS}
+    for pairs in steps:
+        assignments = dict(pairs)
+        expected = _complete_roots_by_definition(tasks, assignments)
+        assert complete_roots(tasks, assignments) == expected
+        assert complete_roots(tasks, assignments) == expected
