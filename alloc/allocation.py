@@ -121,7 +121,28 @@ def _shape(task: TaskNode) -> list[tuple[str, tuple[str, ...]]]:
 _SHAPES: ByIdentity[list[tuple[str, tuple[str, ...]]]] = ByIdentity(4096)
 
 
-def compute_allocation(state: ChainState) -> Allocation:
+@dataclass(frozen=True, slots=True)
+class Outline:
+    """The allocation of a state but for each task's status: what a peer's history and
+    its robot's software follow at every block (``compute_allocation`` adds the tasks,
+    for those who ask)."""
+
+    status: str
+    height: int
+    assignments: dict[str, str]
+    value_milli: int
+
+
+def outline_allocation(state: ChainState) -> Outline:
+    status, _, shown = _shown(state)
+    assignments = {leaf: shown[leaf] for leaf in sorted(shown)}
+    value = sum(get_leaf_values(state, shown).values())
+    return Outline(status, state.height, assignments, value)
+
+
+def _shown(state: ChainState) -> tuple[str, dict[str, str], dict[str, str]]:
+    """The status, the roots whole in the provisional allocation, and what is shown:
+    those once final, else the provisional allocation."""
     if not state.tasks:
         status = "idle"
     elif is_final(state):
@@ -130,7 +151,11 @@ def compute_allocation(state: ChainState) -> Allocation:
         status = "bidding"
     provisional = get_provisional(state)
     final = complete_roots(state.tasks, provisional)
-    shown = final if status == "final" else provisional
+    return status, final, final if status == "final" else provisional
+
+
+def compute_allocation(state: ChainState) -> Allocation:
+    status, final, shown = _shown(state)
     assignments = {leaf: shown[leaf] for leaf in sorted(shown)}
     tasks: dict[str, TaskStatus] = {}
     for task in state.tasks.values():

@@ -136,10 +136,24 @@ def fixed_of(state: ChainState) -> Fixed:
 
 def declaration_of(profile: RobotProfile, state: ChainState) -> Declaration:
     """What a robot publishes on a ``propose`` chain: its capacity and its utility for every
-    leaf it can play."""
+    leaf it can play. Worked out again only when what it is made of changed (a robot
+    plans at every block; do not change what it returns: it is shared)."""
+    made_of = (state.leaves, state.roles, state.regions, state.members.get(profile.name))
+    last = _DECLARED.get(profile.name)
+    if last is not None and last[0] is profile and last[1] == made_of:
+        return last[2]
     utilities = {}
     for leaf in state.leaves.values():
         u = compute_utility(profile, leaf, state)
         if u is not None:
             utilities[leaf.id] = u
-    return Declaration(profile.max_tasks, utilities)
+    declaration = Declaration(profile.max_tasks, utilities)
+    if len(_DECLARED) >= 4096:
+        _DECLARED.clear()
+    _DECLARED[profile.name] = (profile, made_of, declaration)
+    return declaration
+
+
+# Each robot's last declaration, with the profile and the parts of the state it was made
+# of (``compute_utility`` reads no other): a pure cache, the same declaration either way.
+_DECLARED: dict[str, tuple[RobotProfile, tuple[object, ...], Declaration]] = {}

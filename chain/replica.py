@@ -35,6 +35,9 @@ class Replica:
     # The allocation of ``state``, kept for the shell (``flotilla.percepts.allocation_of``):
     # the robot's planner, the percepts and the API all ask for it after each block.
     allocation: tuple[ChainState, Any] | None = None
+    # Its outline (``flotilla.percepts.outline_of``): what the history and the robot's
+    # software follow at every block, without each task's status.
+    outline: tuple[ChainState, Any] | None = None
     mempool: Mempool = field(default_factory=Mempool)
     txs: dict[str, int] = field(default_factory=dict)  # tx id -> height
     syncing: bool = False

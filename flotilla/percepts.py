@@ -16,7 +16,7 @@ import asyncio
 from collections import Counter
 from typing import Any
 
-from alloc.allocation import Allocation, compute_allocation
+from alloc.allocation import Allocation, Outline, compute_allocation, outline_allocation
 from chain.encoding import from_milli
 from chain.model import ChainState, CommittedBlock
 from chain.node import Node
@@ -111,6 +111,16 @@ def allocation_of(rep: Replica) -> Allocation:
     return allocation
 
 
+def outline_of(rep: Replica) -> Outline:
+    """``allocation_of`` but for each task's status (``outline_allocation``): what is
+    followed at every block, likewise computed once and shared."""
+    kept = rep.outline
+    if kept is None or kept[0] is not rep.state:
+        kept = rep.outline = (rep.state, outline_allocation(rep.state))
+    outline: Outline = kept[1]
+    return outline
+
+
 TERMINAL = ("done", "cancelled")
 
 
@@ -118,7 +128,7 @@ def lifecycle_step(
     tasks: dict[str, dict[str, Any]],
     state: ChainState,
     cblock: CommittedBlock,
-    allocation: Allocation,
+    allocation: Allocation | Outline,
 ) -> None:
     """Advance each atomic task's lifecycle by one committed block, ``state`` and
     ``allocation`` being what follows it: posted → bidding → assigned → underway → done,
@@ -189,7 +199,7 @@ class History:
         node.observers.append(self.on_block)
 
     def on_block(self, rep: Replica, cblock: CommittedBlock, live: bool) -> None:
-        a = allocation_of(rep)
+        a = outline_of(rep)
         lifecycle_step(self.lifecycles.setdefault(rep.local_id, {}), rep.state, cblock, a)
         entries = self.entries.setdefault(rep.local_id, [])
         last = entries[-1] if entries else None

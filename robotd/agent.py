@@ -29,7 +29,7 @@ from chain.replica import Replica
 from flotilla.aio import TaskSet
 from flotilla.config import HookConfig
 from flotilla.fleet import Fleet
-from flotilla.percepts import allocation_of
+from flotilla.percepts import outline_of
 from robotd.bidder import Bidder
 
 _log = logging.getLogger("flotilla.robot")
@@ -76,7 +76,7 @@ class RobotAgent(Bidder):
 
     def _check_desires(self, rep: Replica) -> None:
         """Tell the robot's control software when its allocated tasks change."""
-        allocation = allocation_of(rep)
+        allocation = outline_of(rep)
         mine = tuple(
             sorted(
                 leaf

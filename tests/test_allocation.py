@@ -6,7 +6,19 @@ from __future__ import annotations
 
 from typing import Any
 
-from alloc.allocation import Allocation, TaskStatus, compute_allocation, is_final
+import pytest
+
+from alloc.allocation import (
+    Allocation,
+    TaskStatus,
+    compute_allocation,
+    is_final,
+    outline_allocation,
+)
+from alloc.simulation import Simulation
+from bench.generators import reference
+from chain.rules import apply_block
+from flotilla.instances import parse_instance
 from tests.scenario import ORG, UAV1, UAV2, USV1, Scenario, case_study
 
 
@@ -123,3 +135,22 @@ def test_propose_values_come_from_the_declarations() -> None:
     assert "t1" not in after.values_milli
     assert after.values_milli == {"t2": 5000, "t3": 3000}
     assert after.tasks["t1"] == TaskStatus("allocated", ("USV1",), True)
+
+
+@pytest.mark.parametrize("strategy", ["bundles", "propose", "market"])
+def test_the_outline_is_the_allocation_but_for_its_tasks(strategy: str) -> None:
+    # What the history and a robot's software follow at every block (outline_allocation)
+    # is the allocation's status, height, assignments and value, block by block.
+    mission, profiles = parse_instance(reference(8, 5, 1))
+    sim = Simulation(mission, profiles, strategy)
+    state, start = sim.log.state, len(sim.log.blocks)
+    sim.run()
+    seen = set()
+    for cblock in sim.log.blocks[start:]:
+        state = apply_block(state, cblock)
+        a, o = compute_allocation(state), outline_allocation(state)
+        assert (o.status, o.height, o.assignments, o.value_milli) == (
+            a.status, a.height, a.assignments, a.value_milli
+        )  # fmt: skip
+        seen.add(a.status)
+    assert seen >= {"bidding", "final"}

@@ -248,3 +248,35 @@ def test_a_position_change_makes_the_allocation_adapt(strategy: str) -> None:
     result = sim.result()
     assert result.status == "final"
     assert result.assignments == {"n1": "B"}
+
+
+def test_a_declaration_is_worked_out_again_when_what_it_reads_changed() -> None:
+    # declaration_of keeps each robot's last declaration while its profile and the
+    # leaves, roles, regions and its membership it reads stay equal.
+    from alloc.problem import declaration_of
+    from alloc.utility import compute_utility
+    from chain.model import Declaration, Member
+
+    def by_definition(profile: RobotProfile, state) -> Declaration:  # type: ignore[no-untyped-def]
+        utilities = {}
+        for leaf in state.leaves.values():
+            u = compute_utility(profile, leaf, state)
+            if u is not None:
+                utilities[leaf.id] = u
+        return Declaration(profile.max_tasks, utilities)
+
+    s0 = case_study(strategy="propose").state
+    profile = replace(CASE_STUDY_PROFILES["UAV1"], utilities={})  # (by distance)
+    region, role = s0.leaves["t2"].region, s0.leaves["t2"].role
+    me = s0.members["UAV1"]
+    s1 = replace(s0, regions={**s0.regions, region: (99_000, -4_000)})
+    s2 = replace(s0, roles={**s0.roles, role: ("teleport",)})
+    s3 = replace(s0, members={**s0.members, "UAV1": Member(me.name, me.key, me.kind, ())})
+    moved = replace(profile, position=(7.0, 7.0))
+    for state, p in [(s0, profile), (s1, profile), (s2, profile), (s3, profile), (s0, profile),
+                     (s0, moved), (s0, profile)]:  # fmt: skip
+        assert declaration_of(p, state) == by_definition(p, state)
+    assert by_definition(profile, s1) != by_definition(profile, s0)  # (each change tells)
+    assert by_definition(profile, s2) != by_definition(profile, s0)
+    assert by_definition(profile, s3) != by_definition(profile, s0)
+    assert by_definition(moved, s0) != by_definition(profile, s0)
