@@ -331,12 +331,12 @@ class Market:
         rows = _Rows()
         for i, unit in enumerate(units):
             if unit.id in kept:
-                rows.add([(c, 1.0) for c in covering[i]], -math.inf, 1.0)
+                rows.add_ones(covering[i], -math.inf, 1.0)
             else:
-                rows.add([*((c, 1.0) for c in covering[i]), (root_col[unit.root], -1.0)], 0.0, 0.0)
+                rows.add_ones(covering[i], 0.0, 0.0, (root_col[unit.root], -1.0))
         robots = sorted(per_robot)
         for robot in robots:
-            rows.add([(c, 1.0) for c in per_robot[robot]], -math.inf, 1.0)
+            rows.add_ones(per_robot[robot], -math.inf, 1.0)
         return rows, robots, first_root + len(roots)
 
     @cached_property

@@ -57,6 +57,21 @@ class _Rows:
         self.lo.append(lo)
         self.hi.append(hi)
 
+    def add_ones(
+        self, cols: list[int], lo: float, hi: float, last: tuple[int, float] | None = None
+    ) -> None:
+        """``add`` of a row whose terms are ``cols`` at 1 (and then ``last``): the same
+        row, without a term at a time (the master's rows: hundreds of bids at every
+        block)."""
+        self.starts.append(len(self.cols))
+        self.cols.extend(cols)
+        self.vals.extend([1.0] * len(cols))
+        if last is not None:
+            self.cols.append(last[0])
+            self.vals.append(last[1])
+        self.lo.append(lo)
+        self.hi.append(hi)
+
 
 def load_solver() -> None:
     """Import HiGHS ahead of the first solve (a robot that will solve, while the others

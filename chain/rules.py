@@ -350,6 +350,20 @@ class _Draft:
             dict(s.passed),
         )
 
+    def fork(self) -> _Draft:
+        """A copy to go on applying to, this one left as it is: its mappings and sets
+        copied (the market's bids one level deeper, as ``of`` copies them; every other
+        value in them is replaced when it changes, never changed in place)."""
+        copy = replace(self)
+        for name in self.__slots__:
+            value = getattr(self, name)
+            if type(value) is dict:
+                setattr(copy, name, dict(value))
+            elif type(value) is set:
+                setattr(copy, name, set(value))
+        copy.bids = {k: dict(v) for k, v in self.bids.items()}
+        return copy
+
     def node_ids(self) -> set[str]:
         """Every task id used on the chain, a cancelled task's too (never used again)."""
         ids: set[str] = set()
@@ -1386,11 +1400,15 @@ def seal(signer: Signer, block: Block, round_: int | None = None) -> CommittedBl
 
 @dataclass(frozen=True, slots=True)
 class Assembled:
-    """A block ready to be proposed, the state after it, and what was left out."""
+    """A block ready to be proposed, the state after it, and what was left out; with the
+    draft of its transactions and their size, so that its proposer's advice goes on
+    from it (``with_advice``) rather than applying the block again (None: made again)."""
 
     block: Block
     state: ChainState
     rejected: tuple[tuple[Tx, str], ...]
+    draft: _Draft | None = field(default=None, repr=False, compare=False)
+    size: int = field(default=0, repr=False, compare=False)
 
 
 def assemble_block(
@@ -1415,8 +1433,10 @@ def assemble_block(
 
     def made(guarded: bool, txs: list[Tx]) -> tuple[ChainState, list[Tx], list[tuple[Tx, str]]]:
         draft, included, rejected = _fill(state, height, proposer, txs, guarded=guarded)
+        drafts.append(draft)
         return draft.freeze(ZERO_HASH, ts, state.head_commit, block=True), included, rejected
 
+    drafts: list[_Draft] = []
     after, included, rejected = made(False, candidates)
     root = _root(after)
     if isinstance(root, EncodingError):
@@ -1431,10 +1451,28 @@ def assemble_block(
         rejected = [(tx, reason) for tx in candidates]
         after, included, _ = made(False, [])
         root = after.state_root
+    made_at = _assembled(state, round_, proposer, ts, included, after, root, tuple(rejected))
+    if len(drafts) > 1:
+        return made_at  # (the advice, if any, makes it again: ``with_advice``)
+    size = sum(len(tx.encoded()) for tx in included)
+    return replace(made_at, draft=drafts[0], size=size)
+
+
+def _assembled(
+    state: ChainState,
+    round_: int,
+    proposer: str,
+    ts: int,
+    included: list[Tx],
+    after: ChainState,
+    root: str,
+    rejected: tuple[tuple[Tx, str], ...],
+) -> Assembled:
+    """The block of ``included`` on ``state``, the state ``after`` it with its root."""
     header = BlockHeader(
         version=PROTOCOL_VERSION,
         chain_id=state.chain_id,
-        height=height,
+        height=state.height + 1,
         round=round_,
         parent=state.head_hash,
         timestamp_ms=ts,
@@ -1445,7 +1483,7 @@ def assemble_block(
         parent_commit=state.head_commit.commit_hash,
     )
     block = Block(header, tuple(included), last_commit=state.head_commit)
-    return Assembled(block, replace(after, head_hash=block.block_hash), tuple(rejected))
+    return Assembled(block, replace(after, head_hash=block.block_hash), rejected)
 
 
 def _root(state: ChainState) -> str | EncodingError:
@@ -1498,7 +1536,38 @@ def _fill(
 def with_advice(state: ChainState, made: Assembled, advice: Tx) -> Assembled | None:
     """The block ``made`` on ``state`` with its proposer's ``advice`` (``ADVICE_SEQ``)
     after its transactions, as the same proposer in the same round; None when the rules
-    refuse it or the block has no room left. What ``made`` left out stays reported."""
+    refuse it or the block has no room left. What ``made`` left out stays reported.
+
+    The advice is applied to a copy of the draft ``made`` kept, as ``_fill`` would apply
+    it after the others: the block is not applied a second time (the proposer's own
+    block, on the way to the next round: half of building it, at 35 robots). Without a
+    draft, or if the state after it cannot be encoded, the block is made again
+    (``_with_advice_again``), which is the same block."""
+    h = made.block.header
+    draft = made.draft
+    if draft is None:
+        return _with_advice_again(state, made, advice)
+    if len(made.block.txs) >= MAX_TXS_PER_BLOCK:
+        return None
+    if made.size + len(advice.encoded()) > BLOCK_TX_BYTES:
+        return None
+    draft = draft.fork()
+    try:
+        _apply_signed(draft, advice)
+    except InvalidTransaction:
+        return None
+    after = draft.freeze(ZERO_HASH, h.timestamp_ms, state.head_commit, block=True)
+    root = _root(after)
+    if isinstance(root, EncodingError):
+        return _with_advice_again(state, made, advice)
+    included = [*made.block.txs, advice]
+    advised = _assembled(state, h.round, h.proposer, h.timestamp_ms, included, after, root, ())
+    size = made.size + len(advice.encoded())
+    return replace(advised, rejected=made.rejected, draft=draft, size=size)
+
+
+def _with_advice_again(state: ChainState, made: Assembled, advice: Tx) -> Assembled | None:
+    """``with_advice``, the block made again with the advice after its transactions."""
     h = made.block.header
     advised = assemble_block(
         state, [*made.block.txs, advice], h.proposer, timestamp_ms=h.timestamp_ms, round_=h.round

@@ -14,6 +14,7 @@ import math
 import random
 from typing import Any
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -41,7 +42,7 @@ from alloc.optimum import solve_optimum
 from alloc.problem import Problem
 from alloc.propose import Prepare, Tick, get_rank
 from alloc.simulation import Simulation, run_agent, setup_chain, simulate
-from bench.generators import GENERATORS
+from bench.generators import GENERATORS, reference
 from chain.model import ChainState, Declaration, Quote, TaskNode
 from chain.rules import apply_block, genesis_state
 from chain.structure import Fixed, validate_assignment
@@ -771,3 +772,33 @@ def test_a_book_read_again_is_the_bids_it_holds(steps: list) -> None:
         got = bundles_module._book_bids("R1", book)
         assert got == tuple(Bid("R1", u, v) for u, v in sorted(book.items()))
         assert [type(b.value_milli) for b in got] == [type(v) for _, v in sorted(book.items())]
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_proposers_quote_goes_on_from_its_block_as_if_made_again(seed: int) -> None:
+    # with_advice applies the quote to a copy of the block's draft instead of making the
+    # block again: the same block, byte for byte, and the same state, at every block a
+    # proposer quoted in a mission (and the draft it went on from is left as it was).
+    from chain.rules import ADVICE_SEQ, _with_advice_again, assemble_block, with_advice
+
+    mission, profiles = parse_instance(reference(12, 8, seed))
+    sim = Simulation(mission, profiles, "bundles")
+    state, start = sim.log.state, len(sim.log.blocks)
+    sim.run()
+    quoted = 0
+    for cblock in sim.log.blocks[start:]:
+        block, h = cblock.block, cblock.block.header
+        if block.txs and block.txs[-1].seq == ADVICE_SEQ:
+            made = assemble_block(
+                state, block.txs[:-1], h.proposer, timestamp_ms=h.timestamp_ms, round_=h.round
+            )
+            before = made.state.state_root
+            fast = with_advice(state, made, block.txs[-1])
+            again = _with_advice_again(state, made, block.txs[-1])
+            assert fast is not None and again is not None
+            assert fast.block.encoded() == again.block.encoded() == block.encoded()
+            assert fast.state == again.state
+            assert made.state.state_root == before  # (its draft copied, not changed)
+            quoted += 1
+        state = apply_block(state, cblock)
+    assert quoted >= 2

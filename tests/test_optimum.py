@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
 from alloc.greedy import solve_greedy
 from alloc.optimum import solve_optimum
@@ -97,3 +98,25 @@ def test_simulate_cli_prints_the_contract_shape(
     else:  # the market is not optimal (issue 11), but it allocates
         assert 0 < value <= best
         assert len(out["assignments"]) >= 3
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.lists(st.integers(min_value=0, max_value=50), max_size=6),
+            st.none() | st.tuples(st.integers(min_value=0, max_value=50), st.just(-1.0)),
+        ),
+        max_size=6,
+    )
+)
+def test_a_row_of_ones_is_the_row_of_its_terms(rows: list) -> None:
+    # _Rows.add_ones writes the rows the master's cover rows wrote term by term.
+    from alloc.optimum import _Rows
+
+    by_terms, by_ones = _Rows(), _Rows()
+    for cols, last in rows:
+        by_terms.add([(c, 1.0) for c in cols] + ([last] if last else []), 0.0, 1.0)
+        by_ones.add_ones(cols, 0.0, 1.0, last)
+    for name in ("starts", "cols", "vals", "lo", "hi"):
+        assert getattr(by_terms, name) == getattr(by_ones, name)
