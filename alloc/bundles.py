@@ -458,13 +458,17 @@ class Market:
                 roots[unit.root] = roots.get(unit.root, 0.0) + prices.units.get(unit.id, 0.0)
         total += sum(max(0.0, v) for v in roots.values())
         # ``prices.margin`` of every bid, written out (a robot's plan weighs all of them):
-        # the same terms, summed in the same order.
+        # the same terms, summed in the same order; a margin of 0 or less adds nothing
+        # (at the master's duals, nearly every bid's).
         units, robots = prices.units.get, prices.robots.get
-        return total + sum(
-            max(0.0, b.value_milli - sum(map(units, b.units, repeat(0.0))) - robots(b.robot, 0.0))
-            for b in self.bids
-            if b.robot != without
-        )
+        positive = 0.0
+        for b in self.bids:
+            if b.robot == without:
+                continue
+            margin = b.value_milli - sum(map(units, b.units, repeat(0.0))) - robots(b.robot, 0.0)
+            if margin > 0.0:
+                positive += margin
+        return total + positive
 
     def assignments(self, offer: Offer | None) -> dict[str, str]:
         """An offer as leaf -> robot, done work kept with whoever did it."""
@@ -835,8 +839,10 @@ def _pick(
     nodes = 0
     path: list[int] = []
 
-    def fits(i: int) -> bool:  # (most items lie under no CN task: nothing to check)
-        return not groups[i] or all(under.get(cn, child) == child for cn, child in groups[i])
+    no_cn = [not g for g in groups]  # (most items lie under no CN task: nothing to check)
+
+    def fits(i: int) -> bool:
+        return no_cn[i] or all(under.get(cn, child) == child for cn, child in groups[i])
 
     def search(k: int, room: int, value: float) -> None:
         nonlocal best_value, best, nodes
@@ -848,7 +854,7 @@ def _pick(
         bound, left = value, room
         for j in range(k, len(items)):
             i = items[j]
-            if sizes[i] <= room and fits(i):
+            if sizes[i] <= room and (no_cn[i] or fits(i)):
                 if sizes[i] <= left:
                     bound, left = bound + profits[i], left - sizes[i]
                 else:
@@ -858,7 +864,7 @@ def _pick(
             return
         for j in range(k, len(items)):
             i = items[j]
-            if sizes[i] > room or not fits(i):
+            if sizes[i] > room or not (no_cn[i] or fits(i)):
                 continue
             added = [cn for cn, child in groups[i] if cn not in under]
             for cn, child in groups[i]:

@@ -802,3 +802,32 @@ def test_a_proposers_quote_goes_on_from_its_block_as_if_made_again(seed: int) ->
             quoted += 1
         state = apply_block(state, cblock)
     assert quoted >= 2
+
+
+@settings(max_examples=60, deadline=None)
+@given(problems(), st.randoms(use_true_random=False))
+def test_the_bound_at_prices_is_its_sum_written_out(instance: tuple, rng: random.Random) -> None:
+    # Market.bound_at adds only the positive margins: the same float as summing
+    # max(0, margin) over every bid in order, at the master's prices and at others.
+    tasks, declarations = instance
+    problem = Problem(tasks, declarations)
+    market = Market(Problem(problem.tasks, {}, problem.fixed), tuple(auction(problem).bids))
+    master = market.prices()
+    shifted = Prices(
+        {u: p + rng.randint(-20, 20) * 0.37 for u, p in master.units.items()},
+        {r: max(0.0, p + rng.randint(-2, 20) * 0.37) for r, p in master.robots.items()},
+    )
+    for prices in (master, shifted):
+        for without in (None, *sorted(declarations)):
+            got = market.bound_at(prices, without)
+            if got is None:
+                continue
+            kept = market.kept
+            total = sum(prices.robots.values()) + sum(prices.units.get(u, 0.0) for u in kept)
+            roots: dict[str, float] = {}
+            for unit in market.units:
+                if unit.id not in kept:
+                    roots[unit.root] = roots.get(unit.root, 0.0) + prices.units.get(unit.id, 0.0)
+            total += sum(max(0.0, v) for v in roots.values())
+            margins = (max(0.0, prices.margin(b)) for b in market.bids if b.robot != without)
+            assert got == total + sum(margins)
