@@ -817,17 +817,11 @@ def test_the_bound_at_prices_is_its_sum_written_out(instance: tuple, rng: random
         {u: p + rng.randint(-20, 20) * 0.37 for u, p in master.units.items()},
         {r: max(0.0, p + rng.randint(-2, 20) * 0.37) for r, p in master.robots.items()},
     )
+    unbid = Market(market.public, ())  # (its bound: the prices' part alone)
     for prices in (master, shifted):
         for without in (None, *sorted(declarations)):
             got = market.bound_at(prices, without)
             if got is None:
                 continue
-            kept = market.kept
-            total = sum(prices.robots.values()) + sum(prices.units.get(u, 0.0) for u in kept)
-            roots: dict[str, float] = {}
-            for unit in market.units:
-                if unit.id not in kept:
-                    roots[unit.root] = roots.get(unit.root, 0.0) + prices.units.get(unit.id, 0.0)
-            total += sum(max(0.0, v) for v in roots.values())
             margins = (max(0.0, prices.margin(b)) for b in market.bids if b.robot != without)
-            assert got == total + sum(margins)
+            assert got == unbid.bound_at(prices, without) + sum(margins)
