@@ -813,9 +813,9 @@ def test_the_bound_at_prices_is_its_sum_written_out(instance: tuple, rng: random
     problem = Problem(tasks, declarations)
     market = Market(Problem(problem.tasks, {}, problem.fixed), tuple(auction(problem).bids))
     master = market.prices()
-    shifted = Prices(
-        {u: p + rng.randint(-20, 20) * 0.37 for u, p in master.units.items()},
-        {r: max(0.0, p + rng.randint(-2, 20) * 0.37) for r, p in master.robots.items()},
+    shifted = Prices(  # (lower: the bids the master chose have small margins above 0)
+        {u: p - rng.random() * 0.5 for u, p in master.units.items()},
+        {r: max(0.0, p - rng.random() * 0.5) for r, p in master.robots.items()},
     )
     unbid = Market(market.public, ())  # (its bound: the prices' part alone)
     for prices in (master, shifted):
