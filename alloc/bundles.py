@@ -841,8 +841,8 @@ def _pick(
 
     no_cn = [not g for g in groups]  # (most items lie under no CN task: nothing to check)
 
-    def fits(i: int) -> bool:
-        return no_cn[i] or all(under.get(cn, child) == child for cn, child in groups[i])
+    def fits(i: int) -> bool:  # (an item under a CN task: under the children taken)
+        return all(under.get(cn, child) == child for cn, child in groups[i])
 
     def search(k: int, room: int, value: float) -> None:
         nonlocal best_value, best, nodes

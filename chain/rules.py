@@ -1432,30 +1432,27 @@ def assemble_block(
     ts = max(timestamp_ms, state.head_timestamp_ms + 1)
 
     def made(guarded: bool, txs: list[Tx]) -> tuple[ChainState, list[Tx], list[tuple[Tx, str]]]:
-        draft, included, rejected = _fill(state, height, proposer, txs, guarded=guarded)
-        drafts.append(draft)
+        draft, included, rejected, _ = _fill(state, height, proposer, txs, guarded=guarded)
         return draft.freeze(ZERO_HASH, ts, state.head_commit, block=True), included, rejected
 
-    drafts: list[_Draft] = []
-    after, included, rejected = made(False, candidates)
+    draft, included, rejected, size = _fill(state, height, proposer, candidates, guarded=False)
+    after = draft.freeze(ZERO_HASH, ts, state.head_commit, block=True)
     root = _root(after)
-    if isinstance(root, EncodingError):
-        # Each utility or bid may be 2^53-1 thousandths, and an allocation's worth is
-        # their sum: past that, the state cannot be encoded. The proposer leaves out each
-        # transaction after which the standing allocation is worth more (the rules, which
-        # every peer checks, ask only that the state after the block encodes).
-        after, included, rejected = made(True, candidates)
-        root = _root(after)
+    if not isinstance(root, EncodingError):  # (the advice, if any, goes on from its draft)
+        made_at = _assembled(state, round_, proposer, ts, included, after, root, tuple(rejected))
+        return replace(made_at, draft=draft, size=size)
+    # Each utility or bid may be 2^53-1 thousandths, and an allocation's worth is their
+    # sum: past that, the state cannot be encoded. The proposer leaves out each
+    # transaction after which the standing allocation is worth more (the rules, which
+    # every peer checks, ask only that the state after the block encodes).
+    after, included, rejected = made(True, candidates)
+    root = _root(after)
     if isinstance(root, EncodingError):  # (another cause, unknown: a block without them)
         reason = f"the state after them cannot be encoded: {root}"
         rejected = [(tx, reason) for tx in candidates]
         after, included, _ = made(False, [])
         root = after.state_root
-    made_at = _assembled(state, round_, proposer, ts, included, after, root, tuple(rejected))
-    if len(drafts) > 1:
-        return made_at  # (the advice, if any, makes it again: ``with_advice``)
-    size = sum(len(tx.encoded()) for tx in included)
-    return replace(made_at, draft=drafts[0], size=size)
+    return _assembled(state, round_, proposer, ts, included, after, root, tuple(rejected))
 
 
 def _assembled(
@@ -1496,10 +1493,11 @@ def _root(state: ChainState) -> str | EncodingError:
 
 def _fill(
     state: ChainState, height: int, proposer: str, candidates: list[Tx], *, guarded: bool
-) -> tuple[_Draft, list[Tx], list[tuple[Tx, str]]]:
+) -> tuple[_Draft, list[Tx], list[tuple[Tx, str]], int]:
     """The draft of the next block with what of ``candidates`` applies, in order, within
-    the block's limits; ``guarded``: without each transaction after which the standing
-    allocation is worth more than the state can hold (the draft made again without it)."""
+    the block's limits, and the bytes of those included; ``guarded``: without each
+    transaction after which the standing allocation is worth more than the state can
+    hold (the draft made again without it)."""
     left_out: dict[int, str] = {}
     while True:
         draft = _Draft.of(state, height)
@@ -1530,7 +1528,7 @@ def _fill(
             included.append(tx)
             size += tx_bytes
         if not again:
-            return draft, included, rejected
+            return draft, included, rejected, size
 
 
 def with_advice(state: ChainState, made: Assembled, advice: Tx) -> Assembled | None:
@@ -1547,9 +1545,8 @@ def with_advice(state: ChainState, made: Assembled, advice: Tx) -> Assembled | N
     draft = made.draft
     if draft is None:
         return _with_advice_again(state, made, advice)
-    if len(made.block.txs) >= MAX_TXS_PER_BLOCK:
-        return None
-    if made.size + len(advice.encoded()) > BLOCK_TX_BYTES:
+    size = made.size + len(advice.encoded())
+    if len(made.block.txs) >= MAX_TXS_PER_BLOCK or size > BLOCK_TX_BYTES:
         return None
     draft = draft.fork()
     try:
@@ -1562,7 +1559,6 @@ def with_advice(state: ChainState, made: Assembled, advice: Tx) -> Assembled | N
         return _with_advice_again(state, made, advice)
     included = [*made.block.txs, advice]
     advised = _assembled(state, h.round, h.proposer, h.timestamp_ms, included, after, root, ())
-    size = made.size + len(advice.encoded())
     return replace(advised, rejected=made.rejected, draft=draft, size=size)
 
 

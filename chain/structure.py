@@ -177,14 +177,14 @@ def complete_roots(tasks: Mapping[str, TaskNode], assignments: Mapping[str, str]
             continue  # (not whole; a leaf given None is given, as before)
         robots = cast(tuple[str, ...], got)
         try:
-            valid = verdicts.get(robots)
-        except TypeError:  # (a robot that is no name: worked out, not remembered)
+            valid = verdicts[robots]
+        except (KeyError, TypeError) as missing:  # (TypeError: a robot that is no name,
+            # worked out and not remembered)
             valid = _valid(root, dict(zip(leaves, robots, strict=True)))
-        if valid is None:
-            valid = _valid(root, dict(zip(leaves, robots, strict=True)))
-            if len(verdicts) >= 1024:
-                verdicts.clear()
-            verdicts[robots] = valid
+            if isinstance(missing, KeyError):
+                if len(verdicts) >= 1024:
+                    verdicts.clear()
+                verdicts[robots] = valid
         if valid:
             out.update(zip(leaves, robots, strict=True))
     return out
