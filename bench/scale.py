@@ -15,6 +15,7 @@ many times orgd lost sight of a robot meanwhile.
     python -m bench.scale --robots 35 --strategies propose --validators 4  # orgd + 3 robots
     python -m bench.scale --lease 5        # the daemons' Zenoh lease (zenoh.lease), seconds
     python -m bench.scale --topology mesh routers   # strategy "/r": robots as Zenoh clients
+    python -m bench.scale --robots 35 --strategies bundles --breakdown  # CPU by stage
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -68,6 +69,9 @@ class Run:
     # payload MB the daemons received meanwhile, each delivery counted where it arrives
     # (messages and replies; not Zenoh's framing, keep-alives or hops through routers)
     delivered_mb: float = 0.0
+    # CPU ms by stage over the mission (``cpu_split``): orgd's, and each robot's
+    cpu_org: dict[str, float] = field(default_factory=dict)
+    cpu_robots: list[dict[str, float]] = field(default_factory=list)
 
 
 def robot_config(directory: Path, robot: dict[str, Any]) -> Path:
@@ -101,14 +105,35 @@ def peak_rss_mb(pid: int) -> float:
     return 0.0
 
 
-def wire_bytes(cluster: Cluster) -> int:
-    """Payload bytes every daemon has received so far (``GET /health``: samples and
-    replies, each counted where it arrives)."""
-    total = 0
-    for daemon in cluster.daemons.values():
-        health = json_of(httpx.get(f"{daemon.url}/health", timeout=30))
-        total += int(health["metrics"].get("bytes-received", 0))
-    return total
+def healths(cluster: Cluster) -> dict[str, dict[str, Any]]:
+    """Every daemon's ``GET /health``."""
+    return {
+        name: json_of(httpx.get(f"{daemon.url}/health", timeout=30))
+        for name, daemon in cluster.daemons.items()
+    }
+
+
+def wire_bytes(health: dict[str, dict[str, Any]]) -> int:
+    """Payload bytes every daemon has received so far (samples and replies, each counted
+    where it arrives)."""
+    return sum(int(h["metrics"].get("bytes-received", 0)) for h in health.values())
+
+
+def cpu_split(
+    before: dict[str, dict[str, Any]], after: dict[str, dict[str, Any]]
+) -> dict[str, dict[str, float]]:
+    """Each daemon's CPU milliseconds by stage between two readings of ``/health``
+    (``chain.meter``), with ``other``: its process's CPU that no stage names (the event
+    loop, Zenoh's threads, HTTP, garbage collection)."""
+    out = {}
+    for name, now in after.items():
+        then = before[name]["cpu_ms"]
+        spent = {k: v - then.get(k, 0.0) for k, v in now["cpu_ms"].items()}
+        process = spent.pop("process")
+        spent["other"] = process - sum(spent.values())
+        spent["process"] = process
+        out[name] = spent
+    return out
 
 
 def pids(cluster: Cluster) -> dict[str, int]:
@@ -246,7 +271,7 @@ def measure(
         cpu0 = {name: cpu_seconds(pid) for name, pid in procs.items()}
         spies = profilers(cluster, ["org", names[0]], profile)
         lost_before = cluster.daemons["org"].logs().count("lost from sight")
-        received = wire_bytes(cluster)
+        health = healths(cluster)
         posted = time.time()
         json_of(org.post(f"/chains/{chain_id}/mission", json=mission))
         try:
@@ -256,7 +281,9 @@ def measure(
             seconds = math.inf
         finally:
             stop_profilers(spies)
-        received = wire_bytes(cluster) - received
+        health_after = healths(cluster)
+        received = wire_bytes(health_after) - wire_bytes(health)
+        split = cpu_split(health, health_after)
         lost = cluster.daemons["org"].logs().count("lost from sight") - lost_before
         after = json_of(org.get(f"/chains/{chain_id}"))
         if timeline:
@@ -280,6 +307,8 @@ def measure(
         lost,
         tasks,
         received / 1e6,
+        split["org"],
+        [split[n] for n in names],
     )
 
 
@@ -321,6 +350,28 @@ def print_table(runs: list[Run]) -> None:
             f" {statistics.median(r.delivered_mb for r in group):>12.2f}"
             f" {statistics.median(r.baseline_s for r in group):>10.3f}"
         )
+
+
+def print_breakdown(runs: list[Run]) -> None:
+    """Where each daemon's CPU went over the mission, by stage (``chain.meter``): orgd's,
+    and the robots' mean and worst, in ms (medians of the runs)."""
+    keys = sorted({(r.robots, r.strategy) for r in runs}, key=lambda k: (k[1], k[0]))
+    for n, strategy in keys:
+        group = [r for r in runs if (r.robots, r.strategy) == (n, strategy) and r.cpu_robots]
+        if not group:
+            continue
+        stages = sorted(
+            {k for r in group for d in (r.cpu_org, *r.cpu_robots) for k in d} - {"other", "process"}
+        )
+        print(f"\n  CPU by stage, {n} robots, {strategy} (ms over the mission; chain.meter)")
+        print(f"  {'stage':<14} {'orgd':>8} {'robot mean':>11} {'robot max':>10}")
+        for stage in [*stages, "other", "process"]:
+            org = statistics.median(r.cpu_org.get(stage, 0.0) for r in group)
+            mean = statistics.median(
+                statistics.mean(d.get(stage, 0.0) for d in r.cpu_robots) for r in group
+            )
+            worst = max(d.get(stage, 0.0) for r in group for d in r.cpu_robots)
+            print(f"  {stage:<14} {org:>8.1f} {mean:>11.1f} {worst:>10.1f}")
 
 
 def plot(runs: list[Run], path: Path) -> None:
@@ -374,6 +425,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--timeline", action="store_true", help="print each run's blocks: when, and what"
     )
+    parser.add_argument(
+        "--breakdown", action="store_true",
+        help="print where the daemons' CPU went, by stage (their /health cpu_ms)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     load_solver()  # so that the first baseline does not pay for importing HiGHS
     if args.lease is not None:
@@ -398,6 +453,8 @@ def main(argv: list[str] | None = None) -> None:
                                 measure(n, strategy, seed, where, spy, v, topology, args.timeline)
                             )
     print_table(runs)
+    if args.breakdown:
+        print_breakdown(runs)
     if args.plot is not None:
         plot(runs, args.plot)
 

@@ -358,19 +358,21 @@ class Engine:
         state: ChainState = rep.state
         if state.height + 1 != effect.height:
             return None
-        made = assemble_block(
-            state,
-            rep.mempool.candidates(state),
-            self.signer.name,
-            timestamp_ms=self.node.clock.now_ms(),
-            round_=effect.round,
-        )
+        with self.node.meter.stage("block-build"):
+            made = assemble_block(
+                state,
+                rep.mempool.candidates(state),
+                self.signer.name,
+                timestamp_ms=self.node.clock.now_ms(),
+                round_=effect.round,
+            )
         for tx, reason in made.rejected:
             # The sender drops its later transactions too and re-signs from this sequence
             # number on, so those still waiting here are obsolete.
             rep.mempool.drop_from(tx.sender, tx.seq)
             self.node.reject("tx", f"{tx.sender}#{tx.seq} left out of block: {reason}")
-        made = self._advised(rep, made)
+        with self.node.meter.stage("quote"):
+            made = self._advised(rep, made)
         return BlockBuilt(effect.round, made.block, self.node.clock.now_ms(), made.state)
 
     def _advised(self, rep: Replica, made: Assembled) -> Assembled:

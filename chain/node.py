@@ -50,6 +50,7 @@ from chain.exceptions import (
 )
 from chain.invites import Invitations, Invite
 from chain.liveness import LOST_AFTER_MS, Watch
+from chain.meter import Meter, metered
 from chain.model import KIND_ORGANISATION, KIND_ROBOT, ChainState, CommittedBlock, Member, Tx
 from chain.model import is_name as is_valid_name
 from chain.outbox import Outbox
@@ -139,6 +140,7 @@ class Node:
         self.replicas: dict[str, Replica] = {}
         self.invites: dict[str, Invite] = {}
         self.metrics: Counter[str] = Counter()
+        self.meter = Meter()  # where this daemon's CPU goes, by stage (``/health``)
         self.observers: list[Observer] = []
         self.peers_alive: set[str] = set()
         self.peer_watchers: list[Callable[[str, bool], None]] = []  # (peer, alive) on change
@@ -561,6 +563,7 @@ class Node:
         """The committed state with this node's own pending transactions applied."""
         return self.outbox.projected(rep)
 
+    @metered("submit")
     def submit(
         self, local_id: str, payloads: list[dict[str, Any]], *, durable: bool = True
     ) -> list[str]:
@@ -616,6 +619,7 @@ class Node:
         the validators must then be sent)."""
         return len(rep.state.validators) > 1 or not self.is_validator(rep)
 
+    @metered("ready")
     def ready(self, rep: Replica) -> bool:
         """Tell the validators this robot answered the block at the head of ``rep``
         (``chain.ready``): every transaction it has is signed, so the next block need
@@ -678,13 +682,14 @@ class Node:
                 rep.mempool.drop_from(str(tx.payload["member"]), 0)
         rep.mempool.prune(state)
         displaced = self.outbox.settle(rep)
-        for observer in list(self.observers):
-            try:
-                observer(rep, cblock, live)
-            except Exception:  # a percept consumer must not stop replication
-                if self.strict:
-                    raise
-                self.log.exception("observer failed on %s", rep.local_id)
+        with self.meter.stage("observers"):
+            for observer in list(self.observers):
+                try:
+                    observer(rep, cblock, live)
+                except Exception:  # a percept consumer must not stop replication
+                    if self.strict:
+                        raise
+                    self.log.exception("observer failed on %s", rep.local_id)
         if displaced and self._running:
             self.outbox.resign(rep, displaced)
         if rep.outbox and self._running and not rep.private:
@@ -695,13 +700,14 @@ class Node:
     ) -> None:
         """Store, adopt and (``announce``) publish a verified block (the store first: never
         lose it), then start the next height."""
-        data = cblock.encoded()
-        # A validator's copy waits for the disk (it decided the block; what a follower
-        # loses to a power cut, it fetches again).
-        durable = self.name in rep.state.voters
-        self.store.put_block(
-            rep.local_id, cblock.block.height, cblock.block.block_hash, data, durable=durable
-        )
+        with self.meter.stage("block-store"):
+            data = cblock.encoded()
+            # A validator's copy waits for the disk (it decided the block; what a
+            # follower loses to a power cut, it fetches again).
+            durable = self.name in rep.state.voters
+            self.store.put_block(
+                rep.local_id, cblock.block.height, cblock.block.block_hash, data, durable=durable
+            )
         self.metrics["blocks-committed"] += 1
         if announce:  # sealed with the key the block was made under: before adopting it
             self.sealing.publish(rep, "block", data)
@@ -762,7 +768,8 @@ class Node:
             return False
         rechecked = RECHECKED.total()
         try:
-            state = apply_block(rep.state, cblock, own=(self.name,))
+            with self.meter.stage("block-apply"):
+                state = apply_block(rep.state, cblock, own=(self.name,))
         except InvalidBlock as exc:
             self.reject("block", f"{rep.local_id} block {height}: {exc}")
             return False
@@ -828,6 +835,7 @@ class Node:
         plain = self.sealing.open(rep, key, data, kind)
         return None if plain is None else (rep, plain)
 
+    @metered("tx-in")
     def _on_tx_message(self, key: str, data: bytes) -> None:
         opened = self._for_validators(key, data, Kind.TX)
         if opened is None:
@@ -853,6 +861,7 @@ class Node:
             return
         self.engine.wake(rep)
 
+    @metered("ready-in")
     def _on_ready_message(self, key: str, data: bytes) -> None:
         opened = self._for_validators(key, data, Kind.READY)
         if opened is None:
@@ -866,6 +875,7 @@ class Node:
         self.metrics["ready-heard"] += 1
         self.engine.on_ready(rep, ready.robot, ready.height, ready.seq)
 
+    @metered("block-in")
     def _on_block_message(self, key: str, data: bytes) -> None:
         rep = self._chain_of(key)
         if rep is None or not (rep.perceiving or self.is_validator(rep)):
@@ -890,6 +900,7 @@ class Node:
         if self.on_block(rep, cblock, fresh=True):
             self.engine.announced(rep, cblock.block.height)  # (a late vote: no need again)
 
+    @metered("consensus-in")
     def _on_consensus_message(self, key: str, data: bytes) -> None:
         rep = self._chain_of(key)
         if rep is None:

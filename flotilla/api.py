@@ -310,6 +310,7 @@ def controller_router() -> APIRouter:
             "chains": len(node.replicas),
             "peers": sorted(node.peers_alive),
             "metrics": {**dict(node.metrics), **getattr(node.transport, "stats", {})},
+            "cpu_ms": node.meter.snapshot(),
         }
 
     @r.post("/chains", status_code=201, dependencies=Auth, summary="createBlockchain")

@@ -24,6 +24,7 @@ from alloc.optimum import load_solver, solve_optimum
 from alloc.problem import Problem
 from alloc.utility import RobotProfile
 from chain.encoding import from_milli, to_milli
+from chain.meter import timed
 from chain.node import Node
 from chain.replica import Replica
 from flotilla.aio import TaskSet
@@ -193,7 +194,7 @@ class RobotAgent(Bidder):
 
     async def _think(self, think: Think, done: Callable[[Thought], None]) -> None:
         try:
-            thought = await asyncio.to_thread(plan, think)
+            thought = await asyncio.to_thread(timed(self.node.meter, "plan", plan), think)
         except Exception:  # the solver failed: agree, never leave the allocator waiting
             self.log.exception("planning failed at %d; agreeing instead", think.basis)
             thought = Thought(think.basis, ({"kind": "agree", "basis": think.basis},))
@@ -204,7 +205,9 @@ class RobotAgent(Bidder):
 
     async def _solve(self, problem: Problem, done: Callable[[dict[str, str]], None]) -> None:
         try:
-            solution = await asyncio.to_thread(solve_optimum, problem)
+            solution = await asyncio.to_thread(
+                timed(self.node.meter, "solve", solve_optimum), problem
+            )
             assignments = solution.assignments
             self.log.info(
                 "solved %s: value %s (%s)", problem.key, from_milli(solution.value_milli),

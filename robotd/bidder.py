@@ -86,7 +86,7 @@ class Bidder:
             return
         event = Committed(rep.state, in_flight=self.node.has_outbox(rep.local_id))
         self._taken[rep.local_id] = rep.state.height
-        self._execute(rep, self._allocator(rep).on_event(event))
+        self._execute(rep, self._decide(self._allocator(rep), event))
         self.after_commit(rep)
 
     def after_commit(self, rep: Replica) -> None:
@@ -106,7 +106,7 @@ class Bidder:
             for local_id, alloc in list(self.allocators.items()):
                 rep = self.node.replicas.get(local_id)
                 if rep is not None and not isinstance(alloc, Allocator):
-                    self._execute(rep, alloc.on_event(Tick()))
+                    self._execute(rep, self._decide(alloc, Tick()))
         finally:
             self.node.later(TICK_MS, self._tick)
 
@@ -118,9 +118,14 @@ class Bidder:
                 del self.allocators[local_id]
                 continue
             event = Committed(rep.state, in_flight=self.node.has_outbox(local_id))
-            self._execute(rep, alloc.on_event(event))
-            self._execute(rep, alloc.on_event(ProfileChanged(self.profile)))
+            self._execute(rep, self._decide(alloc, event))
+            self._execute(rep, self._decide(alloc, ProfileChanged(self.profile)))
         return self.profile
+
+    def _decide(self, alloc: Agent, event: Any) -> list[Any]:
+        """The allocator's answer to ``event`` (timed: ``chain.meter``)."""
+        with self.node.meter.stage("allocator"):
+            return alloc.on_event(event)
 
     def _execute(self, rep: Replica, effects: list[Any]) -> None:
         self._depth += 1
@@ -199,7 +204,7 @@ class Bidder:
         alloc = self.allocators.get(local_id)
         if rep is None or alloc is None:
             return
-        self._execute(rep, alloc.on_event(answer))
+        self._execute(rep, self._decide(alloc, answer))
 
     def held(self) -> dict[str, list[str]]:
         out: dict[str, list[str]] = {}
