@@ -35,7 +35,8 @@ class Meter:
     ) -> None:
         self._clock = clock
         self._process = process
-        self._seconds: dict[str, float] = {}
+        self._seconds: dict[str, float] = {}  # (the stages: their thread's only)
+        self._added: dict[str, float] = {}  # (``add``: from any thread, under the lock)
         self._stack: list[str] = []
         self._mark = 0.0
         self._stages: dict[str, _Stage] = {}
@@ -52,15 +53,14 @@ class Meter:
     def add(self, name: str, seconds: float) -> None:
         """``seconds`` of CPU spent on ``name`` by another thread."""
         with self._lock:
-            self._seconds[name] = self._seconds.get(name, 0.0) + seconds
+            self._added[name] = self._added.get(name, 0.0) + seconds
 
     def _switch(self, push: str | None) -> None:
         now = self._clock()
         stack = self._stack
         if stack:
             top = stack[-1]
-            with self._lock:
-                self._seconds[top] = self._seconds.get(top, 0.0) + (now - self._mark)
+            self._seconds[top] = self._seconds.get(top, 0.0) + (now - self._mark)
         if push is None:
             stack.pop()
         else:
@@ -69,9 +69,13 @@ class Meter:
 
     def snapshot(self) -> dict[str, float]:
         """Milliseconds by stage (a stage still open counts up to its last change), and
-        ``process``: the process's CPU so far."""
+        ``process``: the process's CPU so far. From the stages' thread (the API runs on
+        the event loop's)."""
+        seconds = dict(self._seconds)
         with self._lock:
-            out = {name: round(s * 1000, 3) for name, s in sorted(self._seconds.items())}
+            for name, more in self._added.items():
+                seconds[name] = seconds.get(name, 0.0) + more
+        out = {name: round(s * 1000, 3) for name, s in sorted(seconds.items())}
         out["process"] = round(self._process() * 1000, 3)
         return out
 
