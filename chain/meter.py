@@ -41,10 +41,12 @@ class Meter:
         self._mark = 0.0
         self._stages: dict[str, _Stage] = {}
         self._lock = threading.Lock()  # (``add`` comes from other threads)
+        self._owner: int | None = None  # the thread the stages are timed on
 
     def stage(self, name: str) -> _Stage:
         """A context manager timing ``name`` on this thread, exclusive of the stages
-        entered inside it. For one thread only (the node's event loop)."""
+        entered inside it. Stages are timed on one thread, the first to enter one (the
+        node's event loop); on any other they time nothing."""
         made = self._stages.get(name)
         if made is None:
             made = self._stages[name] = _Stage(self, name)
@@ -56,6 +58,11 @@ class Meter:
             self._added[name] = self._added.get(name, 0.0) + seconds
 
     def _switch(self, push: str | None) -> None:
+        me = threading.get_ident()
+        if self._owner != me:
+            if self._owner is not None:
+                return
+            self._owner = me
         now = self._clock()
         stack = self._stack
         if stack:

@@ -45,6 +45,26 @@ def test_a_stage_left_by_an_exception_is_closed_and_counted() -> None:
     assert meter.snapshot() == {"failing": 4.0, "next": 2.0, "process": 0.0}
 
 
+def test_a_stage_entered_on_another_thread_than_the_first_times_nothing() -> None:
+    meter = Meter(clock=Script(0.0, 0.002), process=lambda: 0.0)
+    with meter.stage("loop"):  # (this thread's: the first to enter one)
+        pass
+    errors: list[BaseException] = []
+
+    def elsewhere() -> None:
+        try:
+            with meter.stage("other"), meter.stage("inner"):
+                pass
+        except BaseException as exc:  # (a clock read here would find the script empty)
+            errors.append(exc)
+
+    worker = threading.Thread(target=elsewhere)
+    worker.start()
+    worker.join(timeout=30)
+    assert errors == []
+    assert meter.snapshot() == {"loop": 2.0, "process": 0.0}
+
+
 def test_work_of_other_threads_is_added_with_the_cpu_they_spent() -> None:
     meter = Meter()
 
