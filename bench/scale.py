@@ -353,8 +353,8 @@ def print_table(runs: list[Run]) -> None:
 
 
 def print_breakdown(runs: list[Run]) -> None:
-    """Where each daemon's CPU went over the mission, by stage (``chain.meter``): orgd's,
-    and the robots' mean and worst, in ms (medians of the runs)."""
+    """Where each daemon's CPU went over the mission, by stage (``chain.meter``), in ms:
+    orgd's and the robots' mean (medians of the runs), and the worst robot of any run."""
     keys = sorted({(r.robots, r.strategy) for r in runs}, key=lambda k: (k[1], k[0]))
     for n, strategy in keys:
         group = [r for r in runs if (r.robots, r.strategy) == (n, strategy) and r.cpu_robots]

@@ -263,14 +263,15 @@ class Engine:
     # --- the machine's events and effects -------------------------------------------
 
     def feed(self, rep: Replica, event: Event) -> None:
-        queue = [event]
-        while queue and rep.machine is not None:
-            current, before = queue.pop(0), rep.machine
-            follow = self._carry_out(rep, *consensus_step(before, current))
-            if follow is None:  # the disk refused: the same again in a while
-                self.node.later(RETRY_MS, partial(self._retry, rep, before, current))
-                return
-            queue.extend(follow)
+        with self.node.meter.stage("consensus"):
+            queue = [event]
+            while queue and rep.machine is not None:
+                current, before = queue.pop(0), rep.machine
+                follow = self._carry_out(rep, *consensus_step(before, current))
+                if follow is None:  # the disk refused: the same again in a while
+                    self.node.later(RETRY_MS, partial(self._retry, rep, before, current))
+                    return
+                queue.extend(follow)
 
     def _retry(self, rep: Replica, before: Height, event: Event) -> None:
         # The machine ignores an event that no longer applies (another round, a step

@@ -7,8 +7,8 @@ answering a block (``allocator``) submits a transaction (``submit``) inside the
 observers the block's commit tells (``observers``), and each millisecond counts once,
 under the innermost stage. Work done in another thread (a plan, a MILP) is added with
 the CPU time that thread spent (``add``). ``process`` is the whole process's CPU (every
-thread: Zenoh's own, the HTTP server, garbage collection), so what no stage names is
-``process`` less the sum of the stages.
+thread: Zenoh's own, the HTTP server), so what no stage names is ``process`` less the
+sum of the stages. A garbage collection counts under the stage it interrupts.
 
 Timing a stage costs two readings of the thread's CPU clock (a microsecond or so): a
 few dozen a block, against the milliseconds a block costs.

@@ -695,6 +695,7 @@ class Node:
         if rep.outbox and self._running and not rep.private:
             self._send_due(rep)  # the window moved (``chain.outbox``)
 
+    @metered("block-commit")
     def _commit(
         self, rep: Replica, cblock: CommittedBlock, state: ChainState, *, announce: bool = False
     ) -> None:

@@ -119,8 +119,10 @@ def test_every_daemon_of_a_mission_reports_where_its_cpu_went(flooding: Cluster)
         stages = {k: v for k, v in cpu.items() if k != "process"}
         assert all(v >= 0 for v in stages.values()), name
         assert sum(stages.values()) <= cpu["process"] + 1.0, name  # a part of the whole
-        if name == "org":
-            assert cpu["block-build"] > 0 and cpu["tx-in"] > 0 and cpu["submit"] > 0
+        assert cpu["block-commit"] > 0 and cpu["block-store"] > 0, name
+        if name == "org":  # it validates: it heard the bids, voted and built the blocks
+            assert cpu["tx-in"] > 0 and cpu["consensus"] > 0 and cpu["block-build"] > 0
+            assert cpu["submit"] > 0
         else:  # each robot applied blocks, decided on them and sent its bids
             assert cpu["block-in"] > 0 and cpu["block-apply"] > 0, name
             assert cpu["allocator"] > 0 and cpu["submit"] > 0 and cpu["ready"] > 0, name
