@@ -1431,12 +1431,14 @@ def assemble_block(
     candidates = list(candidates)
     ts = max(timestamp_ms, state.head_timestamp_ms + 1)
 
-    def made(guarded: bool, txs: list[Tx]) -> tuple[ChainState, list[Tx], list[tuple[Tx, str]]]:
-        draft, included, rejected, _ = _fill(state, height, proposer, txs, guarded=guarded)
-        return draft.freeze(ZERO_HASH, ts, state.head_commit, block=True), included, rejected
+    def made(
+        guarded: bool, txs: list[Tx]
+    ) -> tuple[_Draft, ChainState, list[Tx], list[tuple[Tx, str]], int]:
+        draft, included, rejected, size = _fill(state, height, proposer, txs, guarded=guarded)
+        after = draft.freeze(ZERO_HASH, ts, state.head_commit, block=True)
+        return draft, after, included, rejected, size
 
-    draft, included, rejected, size = _fill(state, height, proposer, candidates, guarded=False)
-    after = draft.freeze(ZERO_HASH, ts, state.head_commit, block=True)
+    draft, after, included, rejected, size = made(False, candidates)
     root = _root(after)
     if not isinstance(root, EncodingError):  # (the advice, if any, goes on from its draft)
         made_at = _assembled(state, round_, proposer, ts, included, after, root, tuple(rejected))
@@ -1445,12 +1447,12 @@ def assemble_block(
     # sum: past that, the state cannot be encoded. The proposer leaves out each
     # transaction after which the standing allocation is worth more (the rules, which
     # every peer checks, ask only that the state after the block encodes).
-    after, included, rejected = made(True, candidates)
+    _, after, included, rejected, _ = made(True, candidates)
     root = _root(after)
     if isinstance(root, EncodingError):  # (another cause, unknown: a block without them)
         reason = f"the state after them cannot be encoded: {root}"
         rejected = [(tx, reason) for tx in candidates]
-        after, included, _ = made(False, [])
+        _, after, included, _, _ = made(False, [])
         root = after.state_root
     return _assembled(state, round_, proposer, ts, included, after, root, tuple(rejected))
 

@@ -177,11 +177,12 @@ def complete_roots(tasks: Mapping[str, TaskNode], assignments: Mapping[str, str]
             continue  # (not whole; a leaf given None is given, as before)
         robots = cast(tuple[str, ...], got)
         try:
-            valid = verdicts[robots]
-        except (KeyError, TypeError) as missing:  # (TypeError: a robot that is no name,
-            # worked out and not remembered)
+            valid, keep = verdicts.get(robots), True
+        except TypeError:  # (a robot that is no name: worked out, not remembered)
+            valid, keep = None, False
+        if valid is None:
             valid = _valid(root, dict(zip(leaves, robots, strict=True)))
-            if isinstance(missing, KeyError):
+            if keep:
                 if len(verdicts) >= 1024:
                     verdicts.clear()
                 verdicts[robots] = valid
