@@ -7,12 +7,11 @@ from __future__ import annotations
 import threading
 import time
 
-import httpx
 import pytest
 
-from bench.scale import cpu_split
+from bench.scale import cpu_split, healths
 from chain.meter import Meter, metered, timed
-from flotilla.cluster import Cluster, json_of
+from flotilla.cluster import Cluster
 from flotilla.demo import run_case_study
 
 
@@ -111,10 +110,7 @@ def test_the_bench_splits_a_daemons_cpu_between_two_readings_by_stage() -> None:
 
 def test_every_daemon_of_a_mission_reports_where_its_cpu_went(flooding: Cluster) -> None:
     run_case_study(flooding, lambda line: None, timeout=120)
-    split = {
-        name: json_of(httpx.get(f"{d.url}/health", timeout=30))["cpu_ms"]
-        for name, d in flooding.daemons.items()
-    }
+    split = {name: health["cpu_ms"] for name, health in healths(flooding).items()}
     for name, cpu in split.items():
         stages = {k: v for k, v in cpu.items() if k != "process"}
         assert all(v >= 0 for v in stages.values()), name
